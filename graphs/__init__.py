@@ -1,0 +1,1 @@
+"""Declarative graph recipes (TOML), shipped as package data; see README.md here."""

@@ -1,0 +1,1 @@
+"""Readers and writers of the scene contract (docs/scene-format.md)."""

@@ -1,0 +1,39 @@
+"""Atomic file writes: write a temporary file beside the target, fsync, rename."""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` so that readers see either the old or the new file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def dumps(obj) -> str:
+    """Compact JSON, NaN refused (the contract has none)."""
+    return json.dumps(obj, allow_nan=False, separators=(",", ":"))
+
+
+def write_json_atomic(path, obj, indent: int | None = 1) -> None:
+    write_text_atomic(path, json.dumps(obj, allow_nan=False, indent=indent) + "\n")
+
+
+def write_jsonl_atomic(path, rows) -> None:
+    write_text_atomic(path, "".join(dumps(r) + "\n" for r in rows))

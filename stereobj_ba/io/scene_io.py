@@ -1,0 +1,656 @@
+"""Symmetric load_x / save_x for every file of the scene contract.
+
+Every reader validates what it reads and raises :class:`SceneFormatError`
+naming the file, the 1-based line (for .jsonl) and the key. Writers are
+atomic (temporary file, then rename).
+
+Example:
+    >>> scene = load_scene("data_samples/small")          # doctest: +SKIP
+    >>> scene.rig.corners.shape                             # doctest: +SKIP
+    (5123, 4, 2)
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..camera import VALID_DIST_LENGTHS, CameraModel
+from ..errors import SceneFormatError
+from ..frames import is_rigid
+from ..scene import (
+    BOARD,
+    LEFT,
+    MARKERS,
+    RIGHT,
+    TARGET_NAMES,
+    VIEW_NAMES,
+    Annotations,
+    BoardTag,
+    Flags,
+    ObjectModel,
+    PoseLabels,
+    Rig,
+    RigDetections,
+    Scene,
+    SceneEstimate,
+    SceneSpec,
+    StaticDetections,
+    Symmetry,
+)
+from .atomic import write_json_atomic, write_jsonl_atomic
+
+SCENE_FORMAT = "stereobj-ba.scene/1"
+SOLUTION_FORMAT = "stereobj-ba.solution/1"
+GROUND_TRUTH_FORMAT = "stereobj-ba.ground_truth/1"
+FLAGS_FORMAT = "stereobj-ba.flags/1"
+
+
+# --------------------------------------------------------------------------- validation
+class _Ctx:
+    """Where we are: file and line, for error messages."""
+
+    __slots__ = ("file", "line")
+
+    def __init__(self, file, line=None):
+        self.file = str(file)
+        self.line = line
+
+    def error(self, key, message) -> SceneFormatError:
+        return SceneFormatError(self.file, message, line=self.line, key=key)
+
+    def get(self, obj: dict, key: str, kind=None, path: str | None = None):
+        name = f"{path}.{key}" if path else key
+        if not isinstance(obj, dict):
+            raise self.error(path or key, f"expected an object, got {type(obj).__name__}")
+        if key not in obj:
+            raise self.error(name, "missing")
+        value = obj[key]
+        if kind is not None:
+            self.check_type(value, kind, name)
+        return value
+
+    def check_type(self, value, kind, name):
+        if kind is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise self.error(name, f"expected a number, got {_jtype(value)}")
+            if not math.isfinite(value):
+                raise self.error(name, f"not finite ({value})")
+        elif kind is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise self.error(name, f"expected an integer, got {_jtype(value)}")
+        elif not isinstance(value, kind) or (kind is not bool and isinstance(value, bool)):
+            want = {str: "a string", dict: "an object", list: "a list"}.get(kind, str(kind))
+            raise self.error(name, f"expected {want}, got {_jtype(value)}")
+
+    def array(self, value, shape: tuple, name: str) -> np.ndarray:
+        """A finite float array of the given shape (-1 = any length)."""
+        try:
+            a = np.array(value, dtype=float)
+        except (ValueError, TypeError):
+            raise self.error(name, f"expected a numeric array of shape {_shape_str(shape)}") from None
+        if a.ndim != len(shape) or any(s != -1 and s != d for s, d in zip(shape, a.shape)):
+            raise self.error(name, f"expected shape {_shape_str(shape)}, got {list(a.shape)}")
+        if _has_bool(value):
+            raise self.error(name, "booleans are not numbers")
+        if not np.all(np.isfinite(a)):
+            raise self.error(name, "contains NaN or infinite numbers")
+        return a
+
+    def rigid(self, value, name: str) -> np.ndarray:
+        T = self.array(value, (4, 4), name)
+        if not is_rigid(T, tol=1e-5):
+            raise self.error(name, "not a rigid transform (rotation must be orthonormal with det +1, last row 0 0 0 1)")
+        return T
+
+    def positive(self, value, name: str) -> float:
+        self.check_type(value, float, name)
+        if value <= 0:
+            raise self.error(name, f"must be positive, got {value}")
+        return float(value)
+
+    def tag_id(self, key: str, name: str) -> int:
+        try:
+            i = int(key)
+        except (TypeError, ValueError):
+            raise self.error(name, f"tag id {key!r} is not an integer string") from None
+        if i < 0 or str(i) != key:
+            raise self.error(name, f"tag id {key!r} must be a non-negative integer string")
+        return i
+
+
+def _jtype(v) -> str:
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "a list",
+            dict: "an object", type(None): "null"}.get(type(v), type(v).__name__)
+
+
+def _shape_str(shape) -> str:
+    return "[" + ", ".join("n" if s == -1 else str(s) for s in shape) + "]"
+
+
+def _has_bool(v) -> bool:
+    if isinstance(v, bool):
+        return True
+    if isinstance(v, list):
+        return any(_has_bool(x) for x in v)
+    return False
+
+
+def _read_json(path: Path) -> Any:
+    ctx = _Ctx(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ctx.error(None, "file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ctx.error(None, f"cannot read: {e}") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise SceneFormatError(str(path), f"invalid JSON: {e.msg} (column {e.colno})", line=e.lineno) from None
+
+
+def _iter_jsonl(path: Path):
+    """Yield (line number, object) for each non-blank line."""
+    ctx = _Ctx(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ctx.error(None, "file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ctx.error(None, f"cannot read: {e}") from None
+    for i, raw in enumerate(text.splitlines(), 1):
+        if not raw.strip():
+            continue
+        try:
+            obj = json.loads(raw)
+        except json.JSONDecodeError as e:
+            raise SceneFormatError(str(path), f"invalid JSON: {e.msg} (column {e.colno})", line=i) from None
+        if not isinstance(obj, dict):
+            raise SceneFormatError(str(path), f"expected a JSON object, got {_jtype(obj)}", line=i)
+        yield i, obj
+
+
+def _check_format(ctx: _Ctx, obj: dict, expected: str):
+    fmt = ctx.get(obj, "format", str)
+    if fmt != expected:
+        family = expected.rsplit("/", 1)[0]
+        if fmt.startswith(family + "/"):
+            raise ctx.error("format", f"unsupported version {fmt!r} (this reader knows {expected!r})")
+        raise ctx.error("format", f"expected {expected!r}, got {fmt!r}")
+
+
+def _mat(a: np.ndarray) -> list:
+    return np.asarray(a, float).tolist()
+
+
+# --------------------------------------------------------------------------- scene.json
+def load_scene_spec(path: str | Path) -> SceneSpec:
+    """Read and validate scene.json."""
+    path = Path(path)
+    ctx = _Ctx(path)
+    d = _read_json(path)
+    if not isinstance(d, dict):
+        raise ctx.error(None, f"expected a JSON object, got {_jtype(d)}")
+    _check_format(ctx, d, SCENE_FORMAT)
+    name = ctx.get(d, "name", str)
+    family = ctx.get(d, "tag_family", str)
+
+    cameras = {}
+    for cname, c in ctx.get(d, "cameras", dict).items():
+        p = f"cameras.{cname}"
+        ctx.check_type(c, dict, p)
+        w = ctx.get(c, "width", int, p)
+        h = ctx.get(c, "height", int, p)
+        if w <= 0 or h <= 0:
+            raise ctx.error(f"{p}.width", f"image size must be positive, got {w}x{h}")
+        K = ctx.array(ctx.get(c, "K", path=p), (3, 3), f"{p}.K")
+        if K[0, 0] <= 0 or K[1, 1] <= 0 or np.any(K[[0, 1, 2, 2], [1, 0, 0, 1]] != 0) or K[2, 2] != 1:
+            raise ctx.error(f"{p}.K", "must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (OpenCV has no skew)")
+        dist = ctx.array(c.get("dist", []), (-1,), f"{p}.dist")
+        if len(dist) not in VALID_DIST_LENGTHS:
+            raise ctx.error(f"{p}.dist", f"{len(dist)} coefficients; OpenCV takes 0, 4, 5, 8, 12 or 14")
+        cameras[cname] = CameraModel(cname, w, h, K, dist)
+
+    statics = ctx.get(d, "static_cameras", list)
+    for i, s in enumerate(statics):
+        ctx.check_type(s, str, f"static_cameras[{i}]")
+        if s not in cameras:
+            raise ctx.error(f"static_cameras[{i}]", f"camera {s!r} is not in 'cameras'")
+    if len(set(statics)) != len(statics):
+        raise ctx.error("static_cameras", "lists a camera twice")
+
+    r = ctx.get(d, "rig", dict)
+    rig = Rig(ctx.get(r, "left", str, "rig"), ctx.get(r, "right", str, "rig"),
+              ctx.rigid(ctx.get(r, "left_T_right", path="rig"), "rig.left_T_right"))
+    for side in ("left", "right"):
+        if getattr(rig, side) not in cameras:
+            raise ctx.error(f"rig.{side}", f"camera {getattr(rig, side)!r} is not in 'cameras'")
+        if getattr(rig, side) in statics:
+            raise ctx.error(f"rig.{side}", "a rig camera cannot also be a static camera")
+
+    board = {}
+    b = ctx.get(d, "board", dict)
+    for key, t in ctx.get(b, "tags", dict, "board").items():
+        p = f"board.tags.{key}"
+        tid = ctx.tag_id(key, p)
+        ctx.check_type(t, dict, p)
+        board[tid] = BoardTag(ctx.positive(ctx.get(t, "size", path=p), f"{p}.size"),
+                              ctx.rigid(ctx.get(t, "world_T_tag", path=p), f"{p}.world_T_tag"))
+    if not board:
+        raise ctx.error("board.tags", "the board has no tags")
+
+    markers = {}
+    for key, m in ctx.get(d, "markers", dict).items():
+        p = f"markers.{key}"
+        tid = ctx.tag_id(key, p)
+        ctx.check_type(m, dict, p)
+        markers[tid] = ctx.positive(ctx.get(m, "size", path=p), f"{p}.size")
+
+    objects = {}
+    for oname, o in ctx.get(d, "objects", dict).items():
+        p = f"objects.{oname}"
+        ctx.check_type(o, dict, p)
+        model = ctx.get(o, "model", str, p)
+        kps = ctx.array(ctx.get(o, "keypoints", path=p), (-1, 3), f"{p}.keypoints")
+        if len(kps) < 3:
+            raise ctx.error(f"{p}.keypoints", f"needs at least 3 keypoints, got {len(kps)}")
+        sym = _load_symmetry(ctx, o.get("symmetry", {"type": "none"}), len(kps), f"{p}.symmetry")
+        objects[oname] = ObjectModel(oname, model, kps, sym)
+
+    known = {"format", "name", "tag_family", "cameras", "static_cameras", "rig", "board", "markers", "objects"}
+    extra = {k: v for k, v in d.items() if k not in known}
+    return SceneSpec(name, family, cameras, tuple(statics), rig, board, markers, objects, extra)
+
+
+def _load_symmetry(ctx: _Ctx, s, n_kp: int, p: str) -> Symmetry:
+    ctx.check_type(s, dict, p)
+    kind = ctx.get(s, "type", str, p)
+    if kind == "none":
+        return Symmetry()
+    if kind == "discrete":
+        perms = ctx.get(s, "keypoint_permutations", list, p)
+        rows = []
+        for j, perm in enumerate(perms):
+            key = f"{p}.keypoint_permutations[{j}]"
+            ctx.check_type(perm, list, key)
+            for v in perm:
+                ctx.check_type(v, int, key)
+            if sorted(perm) != list(range(n_kp)):
+                raise ctx.error(key, f"must be a permutation of 0..{n_kp - 1}")
+            rows.append(perm)
+        if not rows:
+            raise ctx.error(f"{p}.keypoint_permutations", "a discrete symmetry needs at least one permutation")
+        return Symmetry("discrete", np.array(rows, np.int64))
+    if kind == "continuous":
+        axis = ctx.array(ctx.get(s, "axis", path=p), (3,), f"{p}.axis")
+        if np.linalg.norm(axis) < 1e-9:
+            raise ctx.error(f"{p}.axis", "must be a non-zero vector")
+        point = ctx.array(s.get("point", [0, 0, 0]), (3,), f"{p}.point")
+        return Symmetry("continuous", np.zeros((0, n_kp), np.int64), axis / np.linalg.norm(axis), point)
+    raise ctx.error(f"{p}.type", f"unknown symmetry type {kind!r} (none, discrete, continuous)")
+
+
+def _dump_symmetry(s: Symmetry) -> dict:
+    if s.type == "discrete":
+        return {"type": "discrete", "keypoint_permutations": s.keypoint_permutations.tolist()}
+    if s.type == "continuous":
+        return {"type": "continuous", "axis": s.axis.tolist(), "point": s.point.tolist()}
+    return {"type": "none"}
+
+
+def scene_spec_to_json(spec: SceneSpec) -> dict:
+    return {
+        "format": SCENE_FORMAT,
+        "name": spec.name,
+        "tag_family": spec.tag_family,
+        "cameras": {n: {"width": c.width, "height": c.height, "K": _mat(c.K), "dist": c.dist.tolist()}
+                    for n, c in spec.cameras.items()},
+        "static_cameras": list(spec.static_cameras),
+        "rig": {"left": spec.rig.left, "right": spec.rig.right, "left_T_right": _mat(spec.rig.left_T_right)},
+        "board": {"tags": {str(i): {"size": t.size, "world_T_tag": _mat(t.world_T_tag)} for i, t in spec.board.items()}},
+        "markers": {str(i): {"size": s} for i, s in spec.markers.items()},
+        "objects": {n: {"model": o.model, "keypoints": _mat(o.keypoints), "symmetry": _dump_symmetry(o.symmetry)}
+                    for n, o in spec.objects.items()},
+        **spec.extra,
+    }
+
+
+def save_scene_spec(spec: SceneSpec, path: str | Path) -> None:
+    write_json_atomic(path, scene_spec_to_json(spec))
+
+
+# --------------------------------------------------------------------------- detections
+def _tags_block(ctx: _Ctx, tags, name: str, frame: int, ids: list, corners: list, extra: list, lines: list,
+                extra_value) -> None:
+    ctx.check_type(tags, dict, name)
+    for key, c in tags.items():
+        tid = ctx.tag_id(key, f"{name}.{key}")
+        if not (isinstance(c, list) and len(c) == 4 and all(isinstance(q, list) and len(q) == 2 for q in c)):
+            n = len(c) if isinstance(c, list) else None
+            raise ctx.error(f"{name}.{key}", "a tag needs 4 corners [[u, v] x4]" + (f", got {n}" if n is not None else ""))
+        for q in c:
+            for v in q:
+                ctx.check_type(v, float, f"{name}.{key}")
+        ids.append(tid)
+        corners.append(c)
+        extra.append(extra_value)
+        lines.append(ctx.line)
+
+
+def load_static_detections(path: str | Path, camera: str | None = None) -> StaticDetections:
+    """Read detections/<static camera>.jsonl."""
+    path = Path(path)
+    camera = camera or path.stem
+    ctx = _Ctx(path)
+    fnums, ftargets, frame, target, ids, corners, lines = [], [], [], [], [], [], []
+    seen = set()
+    for ln, obj in _iter_jsonl(path):
+        ctx.line = ln
+        f = ctx.get(obj, "frame", int)
+        if f < 0:
+            raise ctx.error("frame", f"must be non-negative, got {f}")
+        if f in seen:
+            raise ctx.error("frame", f"frame {f} is listed twice")
+        seen.add(f)
+        tname = ctx.get(obj, "target", str)
+        if tname not in TARGET_NAMES:
+            raise ctx.error("target", f"must be 'board' or 'markers', got {tname!r}")
+        t = TARGET_NAMES.index(tname)
+        fnums.append(f)
+        ftargets.append(t)
+        n0 = len(ids)
+        _tags_block(ctx, ctx.get(obj, "tags"), "tags", f, ids, corners, target, lines, t)
+        frame.extend([f] * (len(ids) - n0))
+    return StaticDetections(camera, np.array(fnums, np.int64), np.array(ftargets, np.int8),
+                            np.array(frame, np.int64), np.array(target, np.int8), np.array(ids, np.int64),
+                            np.array(corners, float).reshape(-1, 4, 2), np.array(lines, np.int64))
+
+
+def save_static_detections(det: StaticDetections, path: str | Path) -> None:
+    rows = []
+    order = np.argsort(det.frame, kind="stable")
+    starts = {}
+    fr = det.frame[order]
+    for f, lo, hi in _runs(fr):
+        starts[int(f)] = order[lo:hi]
+    for f, t in zip(det.frame_numbers, det.frame_targets):
+        idx = starts.get(int(f), [])
+        rows.append({"frame": int(f), "target": TARGET_NAMES[int(t)],
+                     "tags": {str(int(det.tag[i])): det.corners[i].tolist() for i in idx}})
+    write_jsonl_atomic(path, rows)
+
+
+def _runs(sorted_values: np.ndarray):
+    """(value, start, stop) for each run of equal values in a sorted array."""
+    if len(sorted_values) == 0:
+        return
+    cut = np.flatnonzero(np.diff(sorted_values)) + 1
+    starts = np.r_[0, cut]
+    stops = np.r_[cut, len(sorted_values)]
+    for a, b in zip(starts, stops):
+        yield sorted_values[a], a, b
+
+
+def load_rig_detections(path: str | Path) -> RigDetections:
+    """Read detections/rig.jsonl."""
+    path = Path(path)
+    ctx = _Ctx(path)
+    fnums, stamps, frame, view, ids, corners, lines = [], [], [], [], [], [], []
+    seen = set()
+    for ln, obj in _iter_jsonl(path):
+        ctx.line = ln
+        f = ctx.get(obj, "frame", int)
+        if f < 0:
+            raise ctx.error("frame", f"must be non-negative, got {f}")
+        if f in seen:
+            raise ctx.error("frame", f"frame {f} is listed twice")
+        seen.add(f)
+        stamp = obj.get("stamp")
+        if stamp is not None:
+            ctx.check_type(stamp, float, "stamp")
+        fnums.append(f)
+        stamps.append(np.nan if stamp is None else float(stamp))
+        for v, vname in enumerate(VIEW_NAMES):
+            if vname in obj:
+                n0 = len(ids)
+                _tags_block(ctx, obj[vname], vname, f, ids, corners, view, lines, v)
+                frame.extend([f] * (len(ids) - n0))
+        unknown = set(obj) - {"frame", "stamp", "left", "right"}
+        if unknown and any(k in ("tags", "target") for k in unknown):
+            raise ctx.error(sorted(unknown)[0], "rig frames have 'left' and 'right', not static-camera keys")
+    return RigDetections(np.array(fnums, np.int64), np.array(stamps, float), np.array(frame, np.int64),
+                         np.array(view, np.int8), np.array(ids, np.int64),
+                         np.array(corners, float).reshape(-1, 4, 2), np.array(lines, np.int64))
+
+
+def save_rig_detections(det: RigDetections, path: str | Path) -> None:
+    order = np.lexsort((det.view, det.frame))
+    by_frame = {int(f): order[lo:hi] for f, lo, hi in _runs(det.frame[order])}
+    rows = []
+    for f, s in zip(det.frame_numbers, det.stamps):
+        row = {"frame": int(f)}
+        if not np.isnan(s):
+            row["stamp"] = float(s)
+        idx = by_frame.get(int(f), [])
+        for v, vname in enumerate(VIEW_NAMES):
+            sel = [i for i in idx if det.view[i] == v]
+            row[vname] = {str(int(det.tag[i])): det.corners[i].tolist() for i in sel}
+        rows.append(row)
+    write_jsonl_atomic(path, rows)
+
+
+# --------------------------------------------------------------------------- annotations
+def load_annotations(path: str | Path, spec: SceneSpec | None = None) -> Annotations:
+    """Read annotations.jsonl; with ``spec``, objects and keypoint indices are checked."""
+    path = Path(path)
+    ctx = _Ctx(path)
+    obj_, frame, view, kp, uv, sig, lines = [], [], [], [], [], [], []
+    for ln, o in _iter_jsonl(path):
+        ctx.line = ln
+        name = ctx.get(o, "object", str)
+        f = ctx.get(o, "frame", int)
+        if f < 0:
+            raise ctx.error("frame", f"must be non-negative, got {f}")
+        vname = ctx.get(o, "view", str)
+        if vname not in VIEW_NAMES:
+            raise ctx.error("view", f"must be 'left' or 'right', got {vname!r}")
+        k = ctx.get(o, "keypoint", int)
+        if spec is not None:
+            if name not in spec.objects:
+                raise ctx.error("object", f"unknown object {name!r} (scene.json lists {sorted(spec.objects)})")
+            n_kp = len(spec.objects[name].keypoints)
+            if not 0 <= k < n_kp:
+                raise ctx.error("keypoint", f"object {name!r} has keypoints 0..{n_kp - 1}, got {k}")
+        elif k < 0:
+            raise ctx.error("keypoint", f"must be non-negative, got {k}")
+        p = ctx.array(ctx.get(o, "uv"), (2,), "uv")
+        s = o.get("sigma_px")
+        if s is not None:
+            s = ctx.positive(s, "sigma_px")
+        obj_.append(name)
+        frame.append(f)
+        view.append(VIEW_NAMES.index(vname))
+        kp.append(k)
+        uv.append(p)
+        sig.append(np.nan if s is None else s)
+        lines.append(ln)
+    return Annotations(np.array(obj_, dtype=str) if obj_ else np.zeros(0, "U1"), np.array(frame, np.int64),
+                       np.array(view, np.int8), np.array(kp, np.int64), np.array(uv, float).reshape(-1, 2),
+                       np.array(sig, float), np.array(lines, np.int64))
+
+
+def annotation_rows(ann: Annotations) -> list[dict]:
+    rows = []
+    for i in range(len(ann)):
+        r = {"object": str(ann.object[i]), "frame": int(ann.frame[i]), "view": VIEW_NAMES[int(ann.view[i])],
+             "keypoint": int(ann.keypoint[i]), "uv": ann.uv[i].tolist()}
+        if not np.isnan(ann.sigma_px[i]):
+            r["sigma_px"] = float(ann.sigma_px[i])
+        rows.append(r)
+    return rows
+
+
+def save_annotations(ann: Annotations, path: str | Path) -> None:
+    """Write annotations.jsonl in row order (line numbers become 1..n)."""
+    write_jsonl_atomic(path, annotation_rows(ann))
+
+
+# --------------------------------------------------------------------------- whole scene
+def load_scene(root: str | Path) -> Scene:
+    """Load a scene directory (scene.json, detections/, annotations.jsonl)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise SceneFormatError(str(root), "not a scene directory")
+    spec = load_scene_spec(root / "scene.json")
+    det_dir = root / "detections"
+    static = {}
+    for cam in spec.static_cameras:
+        p = det_dir / f"{cam}.jsonl"
+        static[cam] = load_static_detections(p, cam) if p.exists() else _empty_static(cam)
+    rp = det_dir / "rig.jsonl"
+    if not rp.exists():
+        raise SceneFormatError(str(rp), "file not found (every scene needs the rig's detections)")
+    rig = load_rig_detections(rp)
+    ap = root / "annotations.jsonl"
+    ann = load_annotations(ap, spec) if ap.exists() else Annotations.empty()
+    return Scene(root, spec, static, rig, ann)
+
+
+def _empty_static(cam: str) -> StaticDetections:
+    z = np.zeros(0, np.int64)
+    return StaticDetections(cam, z, z.astype(np.int8), z, z.astype(np.int8), z, np.zeros((0, 4, 2)), z)
+
+
+def save_scene(scene: Scene, root: str | Path) -> None:
+    """Write scene.json, detections/ and annotations.jsonl under ``root``."""
+    root = Path(root)
+    save_scene_spec(scene.spec, root / "scene.json")
+    for cam, det in scene.static.items():
+        save_static_detections(det, root / "detections" / f"{cam}.jsonl")
+    save_rig_detections(scene.rig, root / "detections" / "rig.jsonl")
+    save_annotations(scene.annotations, root / "annotations.jsonl")
+
+
+# --------------------------------------------------------------------------- solution / ground truth
+def estimate_to_json(est: SceneEstimate, fmt: str = SOLUTION_FORMAT) -> dict:
+    d = {
+        "format": fmt,
+        "static_cameras": {n: {"world_T_camera": _mat(T)} for n, T in est.world_T_static.items()},
+        "markers": {str(i): {"corners_world": _mat(c)} for i, c in est.marker_corners_world.items()},
+        "objects": {n: {"world_T_object": _mat(T)} for n, T in est.world_T_object.items()},
+        "rig": {"world_T_left": {str(int(f)): _mat(T) for f, T in zip(est.rig_frames, est.world_T_left)}},
+    }
+    if fmt == SOLUTION_FORMAT:
+        d["summary"] = est.extra.get("summary", {})
+        d.update({k: v for k, v in est.extra.items() if k != "summary"})
+    else:
+        d.update(est.extra)
+    return d
+
+
+def _load_estimate(path: str | Path, fmt: str) -> SceneEstimate:
+    path = Path(path)
+    ctx = _Ctx(path)
+    d = _read_json(path)
+    if not isinstance(d, dict):
+        raise ctx.error(None, f"expected a JSON object, got {_jtype(d)}")
+    _check_format(ctx, d, fmt)
+    statics = {}
+    for n, c in ctx.get(d, "static_cameras", dict).items():
+        statics[n] = ctx.rigid(ctx.get(c, "world_T_camera", path=f"static_cameras.{n}"),
+                               f"static_cameras.{n}.world_T_camera")
+    markers = {}
+    for key, m in ctx.get(d, "markers", dict).items():
+        tid = ctx.tag_id(key, f"markers.{key}")
+        markers[tid] = ctx.array(ctx.get(m, "corners_world", path=f"markers.{key}"), (4, 3),
+                                 f"markers.{key}.corners_world")
+    objects = {n: ctx.rigid(ctx.get(o, "world_T_object", path=f"objects.{n}"), f"objects.{n}.world_T_object")
+               for n, o in ctx.get(d, "objects", dict).items()}
+    rig = ctx.get(ctx.get(d, "rig", dict), "world_T_left", dict, "rig")
+    frames, poses = [], []
+    for key, T in rig.items():
+        try:
+            f = int(key)
+        except ValueError:
+            raise ctx.error(f"rig.world_T_left.{key}", "frame keys must be integer strings") from None
+        frames.append(f)
+        poses.append(ctx.rigid(T, f"rig.world_T_left.{key}"))
+    frames = np.array(frames, np.int64)
+    order = np.argsort(frames, kind="stable")
+    if len(np.unique(frames)) != len(frames):
+        raise ctx.error("rig.world_T_left", "a frame is listed twice")
+    poses = np.array(poses, float).reshape(-1, 4, 4)[order]
+    known = {"format", "static_cameras", "markers", "objects", "rig"}
+    extra = {k: v for k, v in d.items() if k not in known}
+    return SceneEstimate(statics, markers, objects, frames[order], poses, extra)
+
+
+def load_solution(path: str | Path) -> SceneEstimate:
+    """Read solution/solution.json (summary goes to ``extra['summary']``)."""
+    return _load_estimate(path, SOLUTION_FORMAT)
+
+
+def save_solution(est: SceneEstimate, path: str | Path) -> None:
+    write_json_atomic(path, estimate_to_json(est, SOLUTION_FORMAT), indent=None)
+
+
+def load_ground_truth(path: str | Path) -> SceneEstimate:
+    """Read ground_truth.json (extra keys such as "noise" go to ``extra``)."""
+    return _load_estimate(path, GROUND_TRUTH_FORMAT)
+
+
+def save_ground_truth(est: SceneEstimate, path: str | Path) -> None:
+    write_json_atomic(path, estimate_to_json(est, GROUND_TRUTH_FORMAT), indent=None)
+
+
+# --------------------------------------------------------------------------- poses.jsonl, flags.json
+def poses_rows(labels: PoseLabels) -> list[dict]:
+    names = list(labels.left_T_object)
+    return [{"frame": int(f), "left_T_object": {n: _mat(labels.left_T_object[n][i]) for n in names}}
+            for i, f in enumerate(labels.frames)]
+
+
+def save_poses(labels: PoseLabels, path: str | Path) -> None:
+    write_jsonl_atomic(path, poses_rows(labels))
+
+
+def load_poses(path: str | Path) -> PoseLabels:
+    path = Path(path)
+    ctx = _Ctx(path)
+    frames, per = [], {}
+    names = None
+    for ln, o in _iter_jsonl(path):
+        ctx.line = ln
+        frames.append(ctx.get(o, "frame", int))
+        lto = ctx.get(o, "left_T_object", dict)
+        if names is None:
+            names = list(lto)
+            per = {n: [] for n in names}
+        if set(lto) != set(names):
+            raise ctx.error("left_T_object", "every line must list the same objects")
+        for n in names:
+            per[n].append(ctx.rigid(lto[n], f"left_T_object.{n}"))
+    return PoseLabels(np.array(frames, np.int64),
+                      {n: np.array(v, float).reshape(-1, 4, 4) for n, v in (per or {}).items()})
+
+
+def flags_to_json(flags: Flags) -> dict:
+    return {"format": FLAGS_FORMAT, "clicks": flags.clicks, "relabels": flags.relabels, "frames": flags.frames}
+
+
+def save_flags(flags: Flags, path: str | Path) -> None:
+    write_json_atomic(path, flags_to_json(flags))
+
+
+def load_flags(path: str | Path) -> Flags:
+    path = Path(path)
+    ctx = _Ctx(path)
+    d = _read_json(path)
+    if not isinstance(d, dict):
+        raise ctx.error(None, f"expected a JSON object, got {_jtype(d)}")
+    _check_format(ctx, d, FLAGS_FORMAT)
+    return Flags(list(ctx.get(d, "clicks", list)), list(ctx.get(d, "relabels", list)), list(ctx.get(d, "frames", list)))
