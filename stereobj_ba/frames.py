@@ -130,3 +130,39 @@ def tag_corners_local(size: float) -> np.ndarray:
     """
     h = size / 2.0
     return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) cross-product matrices."""
+    v = np.asarray(v, float)
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """(..., 6) tangent [rx, ry, rz, tx, ty, tz] -> (..., 4, 4), GTSAM's Pose3 Expmap."""
+    xi = np.asarray(xi, float)
+    w, v = xi[..., :3], xi[..., 3:]
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    W = skew(w)
+    small = th < 1e-10
+    ths = np.where(small, 1.0, th)
+    A = np.where(small, 0.5, (1 - np.cos(ths)) / ths**2)
+    Bc = np.where(small, 1.0 / 6.0, (ths - np.sin(ths)) / ths**3)
+    V = np.eye(3) + A * W + Bc * (W @ W)
+    return make_T(rodrigues(w), np.einsum("...ij,...j->...i", V, v))
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) -> (..., 6) tangent [r, t] (inverse of se3_exp)."""
+    w = log_rotation(T[..., :3, :3])
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    W = skew(w)
+    small = th < 1e-10
+    ths = np.where(small, 1.0, th)
+    c = np.where(small, 1.0 / 12.0, (1 - ths * np.sin(ths) / (2 * (1 - np.cos(ths)))) / ths**2)
+    Vinv = np.eye(3) - 0.5 * W + c * (W @ W)
+    return np.concatenate([w, np.einsum("...ij,...j->...i", Vinv, T[..., :3, 3])], -1)

@@ -1,0 +1,238 @@
+"""Graph fragments for each factor family, and their composition."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from .. import keys
+from ..frames import tag_corners_local, transform_points
+from ..measurements import Measurements
+from ..recipe import GraphRecipe, Kernel
+from ..scene import BOARD, LEFT, MARKERS, Scene, SceneEstimate
+
+FIXED_SIGMA = 1e-8   # prior sigma (m, rad) that holds a non-free variable at its initial value
+
+
+@dataclass
+class Fragment:
+    """Factors of one family. rows[i] is the measurement-table row of factor i (-1: structural)."""
+
+    family: str
+    graph: gtsam.NonlinearFactorGraph
+    rows: np.ndarray
+
+
+@dataclass
+class GraphBundle:
+    graph: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    fragments: list[Fragment]
+    offsets: dict[str, int] = field(default_factory=dict)   # family -> index of its first factor in graph
+
+
+def _kernel(k: Kernel):
+    if k.name == "none":
+        return None
+    m = gtsam.noiseModel.mEstimator
+    return {"huber": m.Huber, "cauchy": m.Cauchy, "tukey": m.Tukey, "geman_mcclure": m.GemanMcClure}[k.name].Create(k.k)
+
+
+def noise_models(sqrt_info: np.ndarray, kernel: Kernel, scale: float = 1.0) -> list:
+    """One Gaussian (optionally robust) 2-D model per row of sqrt_info (n, 2, 2); scale divides sigma."""
+    robust = _kernel(kernel)
+    out = []
+    SqrtInfo = gtsam.noiseModel.Gaussian.SqrtInformation
+    Robust = gtsam.noiseModel.Robust.Create
+    for S in sqrt_info * scale:
+        nm = SqrtInfo(S)
+        out.append(Robust(robust, nm) if robust is not None else nm)
+    return out
+
+
+def _cal(K: np.ndarray) -> gtsam.Cal3_S2:
+    return gtsam.Cal3_S2(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2])
+
+
+# --------------------------------------------------------------------------- fragments
+def static_fragment(scene: Scene, meas: Measurements, recipe: GraphRecipe, marker_tags, scale: float = 1.0) -> Fragment:
+    """Static cameras: averaged board corners (to known board points) and marker corners."""
+    st = meas.static
+    keep = (st.target == BOARD) | np.isin(st.tag, list(marker_tags))
+    rows = np.flatnonzero(keep)
+    cals = [_cal(scene.camera(n).K) for n in scene.spec.static_cameras]
+    nms = noise_models(st.sqrt_info[rows], recipe.robust["static_corners"], scale)
+    g = gtsam.NonlinearFactorGraph()
+    Factor = gtsam.GenericProjectionFactorCal3_S2
+    for r, nm in zip(rows, nms):
+        pt = keys.B(st.tag[r], st.corner[r]) if st.target[r] == BOARD else keys.N(st.tag[r], st.corner[r])
+        g.add(Factor(st.uv[r], nm, keys.C(int(st.cam[r])), pt, cals[st.cam[r]], False, False))
+    # the board's caliper-measured corners: known points
+    board = scene.spec.board_corners_world()
+    used = sorted({(int(t), int(c)) for t, c, tg in zip(st.tag, st.corner, st.target) if tg == BOARD})
+    bn = gtsam.noiseModel.Isotropic.Sigma(3, recipe.noise.board_corner_m)
+    for t, c in used:
+        g.add(gtsam.PriorFactorPoint3(keys.B(t, c), board[t][c], bn))
+    return Fragment("static_corners", g, np.r_[rows, np.full(len(used), -1)])
+
+
+def rigid_fragment(family: str, pose_key, point_keys, local_keys, local_points: np.ndarray, sigma: float) -> Fragment:
+    """Points tied to a rigid body: world point = world_T_body * local point (ReferenceFrameFactor).
+
+    GTSAM's ReferenceFrameFactor(global, trans, local) enforces local = trans * global, so the body-frame
+    (CAD) point is its "global" and the world point its "local".
+    """
+    g = gtsam.NonlinearFactorGraph()
+    nm = gtsam.noiseModel.Isotropic.Sigma(3, sigma)
+    for pk, lk, lp in zip(point_keys, local_keys, local_points):
+        g.add(gtsam.ReferenceFrameFactorPoint3Pose3(lk, pose_key, pk, nm))
+        g.add(gtsam.PriorFactorPoint3(lk, lp, nm))
+    return Fragment(family, g, np.full(g.size(), -1))
+
+
+def markers_fragment(scene: Scene, recipe: GraphRecipe, marker_tags) -> Fragment:
+    """Each marker: a square of known side (caliper), i.e. a rigid body with its 4 corners."""
+    g = gtsam.NonlinearFactorGraph()
+    for t in marker_tags:
+        fr = rigid_fragment("markers", keys.M(t), [keys.N(t, c) for c in range(4)], [keys.A(t, c) for c in range(4)],
+                            tag_corners_local(scene.spec.markers[t]), recipe.noise.rigid_m)
+        g.push_back(fr.graph)
+    return Fragment("markers", g, np.full(g.size(), -1))
+
+
+def rig_fragment(scene: Scene, meas: Measurements, recipe: GraphRecipe, frames, marker_tags, scale: float = 1.0) -> Fragment:
+    """Rig tag corners: left camera = world_T_left, right camera through left_T_right."""
+    rc = meas.rig
+    rows = np.flatnonzero(np.isin(rc.frame, frames) & np.isin(rc.tag, list(marker_tags)))
+    return _rig_projection_fragment("rig_corners", scene, rc.frame[rows], rc.view[rows], rc.uv[rows],
+                                    noise_models(rc.sqrt_info[rows], recipe.robust["rig_corners"], scale),
+                                    [keys.N(t, c) for t, c in zip(rc.tag[rows], rc.corner[rows])], rows)
+
+
+def _rig_projection_fragment(family, scene, frame, view, uv, nms, point_keys, rows) -> Fragment:
+    rig = scene.spec.rig
+    cal = [_cal(scene.camera(rig.left).K), _cal(scene.camera(rig.right).K)]
+    body = gtsam.Pose3(rig.left_T_right)
+    Factor = gtsam.GenericProjectionFactorCal3_S2
+    g = gtsam.NonlinearFactorGraph()
+    for f, v, z, nm, pk in zip(frame, view, uv, nms, point_keys):
+        if v == LEFT:
+            g.add(Factor(z, nm, keys.X(int(f)), pk, cal[0], False, False))
+        else:
+            g.add(Factor(z, nm, keys.X(int(f)), pk, cal[1], False, False, body))
+    return Fragment(family, g, np.asarray(rows))
+
+
+def clicks_fragment(scene: Scene, meas: Measurements, recipe: GraphRecipe, frames, click_rows=None,
+                    scale: float = 1.0) -> Fragment:
+    """Keypoint clicks: projection of the keypoint's world point into the clicked view."""
+    ck = meas.clicks
+    rows = np.flatnonzero(np.isin(ck.frame, frames)) if click_rows is None else np.asarray(click_rows)
+    return _rig_projection_fragment("clicks", scene, ck.frame[rows], ck.view[rows], ck.uv[rows],
+                                    noise_models(ck.sqrt_info[rows], recipe.robust["clicks"], scale),
+                                    [keys.K(int(o), int(k)) for o, k in zip(ck.obj[rows], ck.keypoint[rows])], rows)
+
+
+def objects_fragment(scene: Scene, recipe: GraphRecipe, clicked: dict[int, np.ndarray]) -> Fragment:
+    """Each object: its clicked keypoints tied rigidly to world_T_object by the CAD model."""
+    g = gtsam.NonlinearFactorGraph()
+    objs = list(scene.spec.objects.values())
+    for oi, kps in clicked.items():
+        cad = objs[oi].keypoints[kps]
+        fr = rigid_fragment("objects", keys.O(oi), [keys.K(oi, int(k)) for k in kps],
+                            [keys.P(oi, int(k)) for k in kps], cad, recipe.noise.rigid_m)
+        g.push_back(fr.graph)
+    return Fragment("objects", g, np.full(g.size(), -1))
+
+
+def fixed_fragment(values: gtsam.Values, pose_keys) -> Fragment:
+    """Hold poses at their values (recipe free.* = false)."""
+    g = gtsam.NonlinearFactorGraph()
+    nm = gtsam.noiseModel.Isotropic.Sigma(6, FIXED_SIGMA)
+    for k in pose_keys:
+        g.add(gtsam.PriorFactorPose3(k, values.atPose3(k), nm))
+    return Fragment("fixed", g, np.full(g.size(), -1))
+
+
+# --------------------------------------------------------------------------- values and composition
+def initial_values(scene: Scene, est: SceneEstimate, world_T_marker: dict[int, np.ndarray],
+                   clicked: dict[int, np.ndarray], board_points) -> gtsam.Values:
+    v = gtsam.Values()
+    for i, n in enumerate(scene.spec.static_cameras):
+        if n in est.world_T_static:
+            v.insert(keys.C(i), gtsam.Pose3(est.world_T_static[n]))
+    board = scene.spec.board_corners_world()
+    for t, c in board_points:
+        v.insert(keys.B(t, c), board[t][c])
+    for t, T in world_T_marker.items():
+        v.insert(keys.M(t), gtsam.Pose3(T))
+        local = tag_corners_local(scene.spec.markers[t])
+        world = transform_points(T, local[None])[0]
+        for c in range(4):
+            v.insert(keys.N(t, c), world[c])
+            v.insert(keys.A(t, c), local[c])
+    for f, T in zip(est.rig_frames, est.world_T_left):
+        v.insert(keys.X(int(f)), gtsam.Pose3(T))
+    objs = list(scene.spec.objects.items())
+    for oi, kps in clicked.items():
+        name, obj = objs[oi]
+        T = est.world_T_object[name]
+        world = transform_points(T, obj.keypoints[kps][None])[0]
+        v.insert(keys.O(oi), gtsam.Pose3(T))
+        for k, pw, pl in zip(kps, world, obj.keypoints[kps]):
+            v.insert(keys.K(oi, int(k)), pw)
+            v.insert(keys.P(oi, int(k)), pl)
+    return v
+
+
+def clicked_keypoints(meas: Measurements, frames, click_rows=None) -> dict[int, np.ndarray]:
+    ck = meas.clicks
+    rows = np.flatnonzero(np.isin(ck.frame, frames)) if click_rows is None else np.asarray(click_rows, int)
+    out = {}
+    for o in np.unique(ck.obj[rows]):
+        out[int(o)] = np.unique(ck.keypoint[rows][ck.obj[rows] == o])
+    return out
+
+
+def build_graph(scene: Scene, meas: Measurements, recipe: GraphRecipe, est: SceneEstimate,
+                world_T_marker: dict[int, np.ndarray], click_rows=None, scales: dict[str, float] | None = None
+                ) -> GraphBundle:
+    """The joint graph of a scene around an estimate (usually the sequential pipeline's).
+
+    Args:
+        click_rows: rows of meas.clicks to use (default: all in posed frames).
+        scales: family -> factor dividing that family's sigmas (variance-component estimates).
+    """
+    scales = scales or {}
+    frames = est.rig_frames
+    marker_tags = sorted(world_T_marker)
+    clicked = clicked_keypoints(meas, frames, click_rows)
+    st = meas.static
+    board_points = sorted({(int(t), int(c)) for t, c, tg in zip(st.tag, st.corner, st.target) if tg == BOARD})
+    values = initial_values(scene, est, world_T_marker, clicked, board_points)
+    frags = [
+        static_fragment(scene, meas, recipe, marker_tags, scales.get("static_corners", 1.0)),
+        markers_fragment(scene, recipe, marker_tags),
+        rig_fragment(scene, meas, recipe, frames, marker_tags, scales.get("rig_corners", 1.0)),
+        clicks_fragment(scene, meas, recipe, frames, click_rows, scales.get("clicks", 1.0)),
+        objects_fragment(scene, recipe, clicked),
+    ]
+    fixed = []
+    fr = recipe.free
+    if not fr.static_cameras:
+        fixed += [keys.C(i) for i in range(len(scene.spec.static_cameras))]
+    if not fr.markers:
+        fixed += [keys.M(t) for t in marker_tags]
+    if not fr.rig:
+        fixed += [keys.X(int(f)) for f in frames]
+    if not fr.objects:
+        fixed += [keys.O(o) for o in clicked]
+    if fixed:
+        frags.append(fixed_fragment(values, fixed))
+    graph = gtsam.NonlinearFactorGraph()
+    offsets = {}
+    for f in frags:
+        offsets[f.family] = graph.size()
+        graph.push_back(f.graph)
+    return GraphBundle(graph, values, frags, offsets)

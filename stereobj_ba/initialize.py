@@ -1,0 +1,419 @@
+"""The StereOBJ-1M paper's sequential pipeline, vectorised.
+
+1. PnP of each static camera from the board's known corners;
+2. triangulation of the marker corners from the static cameras;
+3. PnP of every valid rig frame from the marker corners (both views);
+4. triangulation of the object keypoints from the clicks;
+5. Procrustes (Kabsch) fit of the CAD keypoints to the triangulated ones.
+
+Each stage is a weighted least-squares fit of its own (PnP seeds refined by
+batched Gauss-Newton on all observations of that stage); no stage revisits an
+earlier one. The result is both the recipe ``sequential`` and the initial
+estimate of the joint graph. numpy + OpenCV only; no gtsam here.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .errors import InitializationError
+from .frames import inv_T, kabsch, se3_exp, skew, tag_corners_local, transform_points
+from .measurements import Measurements
+from .scene import BOARD, LEFT, MARKERS, RIGHT, Scene, SceneEstimate
+
+PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP, cv2.SOLVEPNP_EPNP, cv2.SOLVEPNP_ITERATIVE)
+# per rig frame: planar IPPE and SQPnP (SQPnP alone fails on coplanar table markers); the previous frame competes
+RIG_PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP)
+MAX_FRAME_RMS_PX = 10.0   # a rig frame whose best pose reprojects worse than this (whitened RMS x sigma) is left out
+
+
+@dataclass(frozen=True)
+class Initialization:
+    """Output of the sequential pipeline.
+
+    estimate: the paper's answer (marker corners as triangulated, not squared).
+    world_T_marker: tag -> (4, 4) Kabsch fit of the square tag to its triangulated corners.
+    keypoints_world: object -> (n_kp, 3) triangulated keypoints (nan where not triangulable).
+    left_out: rig frames that could not be posed, [{"frame", "reason"}].
+    timings: stage -> seconds.
+    """
+
+    estimate: SceneEstimate
+    world_T_marker: dict[int, np.ndarray]
+    keypoints_world: dict[str, np.ndarray]
+    left_out: list[dict] = field(default_factory=list)
+    unused_markers: dict[int, str] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- projection helpers
+def project_ideal(p_cam: np.ndarray, K: np.ndarray):
+    """Ideal pixels (n, 2) and d uv / d p_cam (n, 2, 3) for points (n, 3); K is (3, 3) or (n, 3, 3)."""
+    K = np.broadcast_to(K, (len(p_cam), 3, 3))
+    fx, fy, cx, cy = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]
+    x, y, z = p_cam[:, 0], p_cam[:, 1], p_cam[:, 2]
+    iz = 1.0 / z
+    uv = np.stack([fx * x * iz + cx, fy * y * iz + cy], 1)
+    J = np.zeros((len(p_cam), 2, 3))
+    J[:, 0, 0] = fx * iz
+    J[:, 0, 2] = -fx * x * iz * iz
+    J[:, 1, 1] = fy * iz
+    J[:, 1, 2] = -fy * y * iz * iz
+    return uv, J
+
+
+def _whitened(S, r):
+    return np.einsum("nij,nj->ni", S, r)
+
+
+class _GroupSum:
+    """Sum rows into groups fast (np.add.reduceat on a precomputed sort), instead of np.add.at."""
+
+    def __init__(self, group: np.ndarray, n_groups: int):
+        self.order = np.argsort(group, kind="stable")
+        g = group[self.order]
+        self.starts = np.flatnonzero(np.r_[True, np.diff(g) != 0]) if len(g) else np.zeros(0, int)
+        self.ids = g[self.starts]
+        self.n = n_groups
+
+    def __call__(self, values: np.ndarray) -> np.ndarray:
+        out = np.zeros((self.n,) + values.shape[1:])
+        if len(self.starts):
+            out[self.ids] = np.add.reduceat(values[self.order], self.starts, axis=0)
+        return out
+
+
+def refine_poses(world_T_body: np.ndarray, body: np.ndarray, cam_T_body: np.ndarray, K: np.ndarray,
+                 world_p: np.ndarray, uv: np.ndarray, S: np.ndarray, iterations: int = 15):
+    """Batched Levenberg-Marquardt of many independent body poses (right perturbation).
+
+    Args:
+        world_T_body: (F, 4, 4) initial poses.
+        body: (n,) index of the body each observation belongs to.
+        cam_T_body: (n, 4, 4) camera of each observation relative to its body.
+        K: (n, 3, 3) ideal pinhole camera matrices.
+        world_p: (n, 3) known world points; uv: (n, 2) ideal px; S: (n, 2, 2) sqrt information.
+    Returns:
+        (F, 4, 4) refined poses and (F,) whitened cost per body.
+    """
+    T = world_T_body.copy()
+    F = len(T)
+    lam = np.full(F, 1e-4)
+    gsum = _GroupSum(body, F)
+
+    def cost_of(Tb):
+        body_p = transform_points(inv_T(Tb)[body], world_p[:, None, :])[:, 0]
+        pc = transform_points(cam_T_body, body_p[:, None, :])[:, 0]
+        pred, Juv = project_ideal(pc, K)
+        rw = _whitened(S, pred - uv)
+        c = np.bincount(body, (rw**2).sum(1), minlength=F)
+        return c, rw, body_p, Juv
+
+    cost, rw, body_p, Juv = cost_of(T)
+    for _ in range(iterations):
+        dpb = np.zeros((len(body), 3, 6))
+        dpb[:, :, :3] = skew(body_p)
+        dpb[:, :, 3:] = -np.eye(3)
+        J = S @ Juv @ cam_T_body[:, :3, :3] @ dpb                         # (n, 2, 6)
+        H = gsum(np.einsum("nki,nkj->nij", J, J))
+        g = gsum(np.einsum("nki,nk->ni", J, rw))
+        Hd = H + lam[:, None, None] * (np.eye(6) * (np.einsum("fii->fi", H)[:, :, None] + 1e-9))
+        xi = -np.linalg.solve(Hd, g[..., None])[..., 0]
+        Tn = T @ se3_exp(xi)
+        cn, rwn, bpn, Juvn = cost_of(Tn)
+        better = cn < cost
+        T[better] = Tn[better]
+        lam = np.where(better, lam * 0.1, lam * 10.0)
+        cost = np.where(better, cn, cost)
+        ob = better[body]
+        rw[ob], body_p[ob], Juv[ob] = rwn[ob], bpn[ob], Juvn[ob]
+        if np.all(np.abs(xi[better]) < 1e-12) if better.any() else np.all(lam > 1e8):
+            break
+    return T, cost
+
+
+def refine_points(points: np.ndarray, point: np.ndarray, cam_T_world: np.ndarray, K: np.ndarray,
+                  uv: np.ndarray, S: np.ndarray, iterations: int = 15):
+    """Batched Levenberg-Marquardt of many independent 3-D points seen by known cameras.
+
+    points: (P, 3) initial; point: (n,) index per observation; cam_T_world: (n, 4, 4); K: (n, 3, 3);
+    uv: (n, 2) ideal px; S: (n, 2, 2). Returns refined (P, 3) and per-point cost (P,).
+    """
+    X = points.copy()
+    P = len(X)
+    lam = np.full(P, 1e-4)
+    gsum = _GroupSum(point, P)
+    R = cam_T_world[:, :3, :3]
+
+    def cost_of(Xp):
+        pc = np.einsum("nij,nj->ni", R, Xp[point]) + cam_T_world[:, :3, 3]
+        pred, Juv = project_ideal(pc, K)
+        rw = _whitened(S, pred - uv)
+        return np.bincount(point, (rw**2).sum(1), minlength=P), rw, Juv
+
+    cost, rw, Juv = cost_of(X)
+    for _ in range(iterations):
+        J = S @ Juv @ R
+        H = gsum(np.einsum("nki,nkj->nij", J, J))
+        g = gsum(np.einsum("nki,nk->ni", J, rw))
+        Hd = H + lam[:, None, None] * (np.eye(3) * (np.einsum("pii->pi", H)[:, :, None] + 1e-12))
+        dx = -np.linalg.solve(Hd, g[..., None])[..., 0]
+        Xn = X + dx
+        cn, rwn, Juvn = cost_of(Xn)
+        better = cn < cost
+        X[better] = Xn[better]
+        lam = np.where(better, lam * 0.1, lam * 10.0)
+        cost = np.where(better, cn, cost)
+        ob = better[point]
+        rw[ob], Juv[ob] = rwn[ob], Juvn[ob]
+        if not better.any() and np.all(lam > 1e8):
+            break
+    return X, cost
+
+
+def triangulate_dlt(point: np.ndarray, n_points: int, cam_T_world: np.ndarray, K: np.ndarray, uv: np.ndarray):
+    """Linear (DLT) triangulation in normalised coordinates; (P, 3), nan where < 2 views."""
+    xn = (uv - K[:, :2, 2]) / K[:, [0, 1], [0, 1]]
+    P34 = cam_T_world[:, :3, :]
+    rows = np.concatenate([xn[:, :1] * P34[:, 2] - P34[:, 0], xn[:, 1:] * P34[:, 2] - P34[:, 1]], 0)
+    pid = np.concatenate([point, point])
+    out = np.full((n_points, 3), np.nan)
+    order = np.argsort(pid, kind="stable")
+    rows, pid = rows[order], pid[order]
+    cuts = np.flatnonzero(np.diff(pid)) + 1
+    for grp_rows, p in zip(np.split(rows, cuts), pid[np.r_[0, cuts]] if len(pid) else []):
+        if len(grp_rows) < 4:
+            continue
+        _, _, Vt = np.linalg.svd(grp_rows)
+        h = Vt[-1]
+        if abs(h[3]) > 1e-12:
+            out[p] = h[:3] / h[3]
+    return out
+
+
+def best_pnp(obj_p: np.ndarray, uv: np.ndarray, K: np.ndarray, solvers=PNP_SOLVERS):
+    """cam_T_world (4, 4) from the PnP solver with the lowest reprojection error, and that RMS (ideal px)."""
+    best, best_err = None, np.inf
+    obj_p = np.ascontiguousarray(obj_p, float)
+    img = np.ascontiguousarray(uv, float)
+    for flag in solvers:
+        if flag == cv2.SOLVEPNP_IPPE and len(obj_p) < 4:
+            continue
+        try:
+            ok, rvec, tvec = cv2.solvePnP(obj_p, img, K, None, flags=flag)
+        except cv2.error:
+            continue
+        if not ok or not np.all(np.isfinite(tvec)):
+            continue
+        R, _ = cv2.Rodrigues(rvec)
+        pc = obj_p @ R.T + tvec.ravel()
+        if np.any(pc[:, 2] <= 0):
+            continue
+        pred = project_ideal(pc, K)[0]
+        err = np.sqrt(np.mean(np.sum((pred - img) ** 2, 1)))
+        if err < best_err:
+            best_err = err
+            best = np.eye(4)
+            best[:3, :3], best[:3, 3] = R, tvec.ravel()
+    return best, best_err
+
+
+def _groups(keys: np.ndarray):
+    """Sorted unique keys and, for each, the indices of its rows."""
+    order = np.argsort(keys, kind="stable")
+    k = keys[order]
+    cuts = np.flatnonzero(np.diff(k)) + 1
+    return k[np.r_[0, cuts]] if len(k) else k, np.split(order, cuts) if len(k) else []
+
+
+# --------------------------------------------------------------------------- stages
+def init_static_cameras(scene: Scene, meas: Measurements) -> dict[str, np.ndarray]:
+    st = meas.static
+    board = scene.spec.board_corners_world()
+    out = {}
+    for ci, cname in enumerate(scene.spec.static_cameras):
+        m = (st.cam == ci) & (st.target == BOARD)
+        if m.sum() < 4:
+            raise InitializationError(
+                f"static camera {cname!r}: {int(m.sum())} board corners detected; it must see the board "
+                f"(detections/{cname}.jsonl frames with target 'board') to be placed in the world")
+        wp = np.array([board[t][c] for t, c in zip(st.tag[m], st.corner[m])])
+        K = scene.camera(cname).K
+        cam_T_world, err = best_pnp(wp, st.uv[m], K)
+        if cam_T_world is None:
+            raise InitializationError(f"static camera {cname!r}: PnP from the board failed")
+        n = int(m.sum())
+        T, _ = refine_poses(inv_T(cam_T_world)[None], np.zeros(n, int), np.broadcast_to(np.eye(4), (n, 4, 4)),
+                            np.broadcast_to(K, (n, 3, 3)), wp, st.uv[m], st.sqrt_info[m])
+        out[cname] = T[0]
+    return out
+
+
+def init_markers(scene: Scene, meas: Measurements, world_T_static: dict[str, np.ndarray]):
+    """Triangulated marker corners (tag -> (4, 3)), their square fits, and markers left unused."""
+    st = meas.static
+    m = st.target == MARKERS
+    names = scene.spec.static_cameras
+    cam_T_world = np.array([inv_T(world_T_static[n]) for n in names])
+    Ks = np.array([scene.camera(n).K for n in names])
+    tags = np.unique(st.tag[m])
+    corners, squares, unused = {}, {}, {}
+    for t in scene.spec.markers:
+        if t not in tags:
+            unused[int(t)] = "seen by no static camera"
+    pid = st.tag[m] * 4 + st.corner[m]
+    cams = st.cam[m]
+    # markers seen by >= 2 static cameras: triangulate; by exactly one: IPPE_SQUARE from it
+    n_cams = {int(t): len(np.unique(cams[st.tag[m] == t])) for t in tags}
+    uid, inv = np.unique(pid, return_inverse=True)
+    X = triangulate_dlt(inv, len(uid), cam_T_world[cams], Ks[cams], st.uv[m])
+    single = [t for t, k in n_cams.items() if k == 1]
+    for t in single:
+        sel = np.flatnonzero(st.tag[m] == t)
+        sel = sel[np.argsort(st.corner[m][sel])]
+        ci = cams[sel[0]]
+        local = tag_corners_local(scene.spec.markers[t])
+        ok, rvec, tvec = cv2.solvePnP(local, st.uv[m][sel], Ks[ci], None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        R, _ = cv2.Rodrigues(rvec)
+        world = transform_points(world_T_static[names[ci]], (local @ R.T + tvec.ravel())[None])[0]
+        for c in range(4):
+            X[np.searchsorted(uid, t * 4 + c)] = world[c]
+    good = np.all(np.isfinite(X), 1)
+    X[good], _ = refine_points(X[good], np.searchsorted(np.flatnonzero(good), inv[good[inv]]),
+                               cam_T_world[cams][good[inv]], Ks[cams][good[inv]], st.uv[m][good[inv]],
+                               st.sqrt_info[m][good[inv]]) if good.any() else (X[good], None)
+    for t in tags:
+        idx = [np.searchsorted(uid, t * 4 + c) for c in range(4)]
+        if any(i >= len(uid) or uid[i] != t * 4 + c for c, i in enumerate(idx)) or not np.all(np.isfinite(X[idx])):
+            unused[int(t)] = "not all four corners triangulated from the static cameras"
+            continue
+        corners[int(t)] = X[idx]
+        squares[int(t)] = kabsch(tag_corners_local(scene.spec.markers[t]), X[idx])
+    return corners, squares, unused
+
+
+def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarray]):
+    """world_T_left (F, 4, 4) for the valid frames that PnP can pose; frames; left-out list."""
+    rc = meas.rig
+    usable = np.isin(rc.tag, list(marker_world))
+    frame, view, tag, corner = rc.frame[usable], rc.view[usable], rc.tag[usable], rc.corner[usable]
+    uv, S = rc.uv[usable], rc.sqrt_info[usable]
+    wp_table = {t: c for t, c in marker_world.items()}
+    wp = np.array([wp_table[t][c] for t, c in zip(tag, corner)]).reshape(-1, 3)
+    rig = scene.spec.rig
+    K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
+    cam_T_left2 = np.array([np.eye(4), inv_T(rig.left_T_right)])
+    frames, groups = _groups(frame)
+    left_out = []
+    poses, kept = [], []
+    prev = None
+    for f, idx in zip(frames, groups):
+        # PnP in the view with more corners, with the fast solvers; the previous frame's pose competes too
+        n_left = int(np.sum(view[idx] == LEFT))
+        v = LEFT if n_left * 2 >= len(idx) else RIGHT
+        sv = idx[view[idx] == v]
+        cands = [] if prev is None else [prev]
+        if len(sv) >= 4:
+            c_T_w, _ = best_pnp(wp[sv], uv[sv], K2[v], solvers=RIG_PNP_SOLVERS)
+            if c_T_w is not None:
+                cands.append(c_T_w if v == LEFT else rig.left_T_right @ c_T_w)   # left_T_world
+        if not cands:
+            left_out.append({"frame": int(f), "reason": "PnP failed in both views"})
+            continue
+        Kv = K2[v]
+        C = cam_T_left2[v]
+        errs = []
+        for c in cands:   # reprojection error in the PnP view (cheap, inline)
+            A = C @ c
+            pc = wp[sv] @ A[:3, :3].T + A[:3, 3]
+            if np.any(pc[:, 2] <= 0):
+                errs.append(np.inf)
+                continue
+            pred = pc[:, :2] / pc[:, 2:] * Kv[[0, 1], [0, 1]] + Kv[:2, 2]
+            errs.append(np.sum((pred - uv[sv]) ** 2))
+        if not np.isfinite(min(errs)):
+            left_out.append({"frame": int(f), "reason": "PnP put markers behind the camera"})
+            continue
+        prev = cands[int(np.argmin(errs))]
+        poses.append(inv_T(prev))
+        kept.append(f)
+    kept = np.array(kept, np.int64)
+    if len(kept) == 0:
+        return np.zeros((0, 4, 4)), kept, left_out
+    keep_rows = np.isin(frame, kept)
+    body = np.searchsorted(kept, frame[keep_rows])
+    T, cost = refine_poses(np.array(poses), body, cam_T_left2[view[keep_rows]], K2[view[keep_rows]],
+                           wp[keep_rows], uv[keep_rows], S[keep_rows])
+    n_obs = np.bincount(body, minlength=len(kept))
+    sig = np.bincount(body, rc.sigma_px[usable][keep_rows], minlength=len(kept)) / np.maximum(n_obs, 1)
+    rms_px = np.sqrt(cost / np.maximum(2 * n_obs, 1)) * sig
+    bad = rms_px > MAX_FRAME_RMS_PX
+    for f, r in zip(kept[bad], rms_px[bad]):
+        left_out.append({"frame": int(f), "reason": f"no consistent pose (reprojection RMS {r:.1f} px)"})
+    return T[~bad], kept[~bad], left_out
+
+
+def triangulate_keypoints(scene: Scene, meas: Measurements, frames: np.ndarray, world_T_left: np.ndarray,
+                          clicks=None):
+    """object name -> (n_kp, 3) world keypoints (nan where fewer than 2 usable views)."""
+    ck = meas.clicks if clicks is None else clicks
+    rig = scene.spec.rig
+    K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
+    cam_T_left2 = np.array([np.eye(4), inv_T(rig.left_T_right)])
+    posed = np.isin(ck.frame, frames)
+    names = list(scene.spec.objects)
+    out = {n: np.full((len(o.keypoints), 3), np.nan) for n, o in scene.spec.objects.items()}
+    if not posed.any():
+        return out
+    fi = np.searchsorted(frames, ck.frame[posed])
+    cam_T_world = cam_T_left2[ck.view[posed]] @ inv_T(world_T_left[fi])
+    Kv = K2[ck.view[posed]]
+    pid_raw = ck.obj[posed] * 100000 + ck.keypoint[posed]
+    uid, inv = np.unique(pid_raw, return_inverse=True)
+    X = triangulate_dlt(inv, len(uid), cam_T_world, Kv, ck.uv[posed])
+    good = np.all(np.isfinite(X), 1)
+    if good.any():
+        rows = good[inv]
+        X[good], _ = refine_points(X[good], np.searchsorted(np.flatnonzero(good), inv[rows]), cam_T_world[rows],
+                                   Kv[rows], ck.uv[posed][rows], ck.sqrt_info[posed][rows])
+    for u, x in zip(uid, X):
+        out[names[u // 100000]][u % 100000] = x
+    return out
+
+
+def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    out = {}
+    for name, obj in scene.spec.objects.items():
+        kw = keypoints_world[name]
+        ok = np.all(np.isfinite(kw), 1)
+        if ok.sum() < 3:
+            raise InitializationError(
+                f"object {name!r}: only {int(ok.sum())} keypoints are clicked in two or more views of posed "
+                f"frames; Procrustes needs 3 (click more keypoints, or the same ones in another frame)")
+        out[name] = kabsch(obj.keypoints[ok], kw[ok])
+    return out
+
+
+def sequential_pipeline(scene: Scene, meas: Measurements) -> Initialization:
+    """Run the paper's five stages; returns :class:`Initialization`."""
+    tm = {}
+    t0 = time.perf_counter()
+    statics = init_static_cameras(scene, meas)
+    tm["static_pnp"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    corners, squares, unused = init_markers(scene, meas, statics)
+    if not corners:
+        raise InitializationError("no marker could be triangulated from the static cameras (marker-phase frames)")
+    tm["marker_triangulation"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    world_T_left, frames, left_out = init_rig(scene, meas, corners)
+    tm["rig_pnp"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    kw = triangulate_keypoints(scene, meas, frames, world_T_left)
+    objects = fit_objects(scene, kw)
+    tm["object_triangulation_procrustes"] = time.perf_counter() - t0
+    est = SceneEstimate(statics, corners, objects, frames, world_T_left, {})
+    return Initialization(est, squares, kw, left_out, unused, tm)

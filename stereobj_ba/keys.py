@@ -1,0 +1,88 @@
+"""Every GTSAM symbol family in one table, and key_label() for messages.
+
+=====  ==========================================  ===========
+char   variable                                     index
+=====  ==========================================  ===========
+c      static camera pose world_T_camera (Pose3)   position in scene.static_cameras
+x      rig frame pose world_T_left (Pose3)          rig frame number
+b      board corner, world (Point3, known)          4 * tag + corner
+m      marker pose world_T_marker (Pose3)           tag id
+n      marker corner, world (Point3)                4 * tag + corner
+a      marker corner, marker frame (Point3, known)  4 * tag + corner
+o      object pose world_T_object (Pose3)           position in scene.objects
+k      object keypoint, world (Point3)              KP_STRIDE * object + keypoint
+p      object keypoint, object frame (CAD, known)   KP_STRIDE * object + keypoint
+=====  ==========================================  ===========
+"""
+from __future__ import annotations
+
+import gtsam
+
+KP_STRIDE = 100000
+
+STATIC, RIG, BOARD_PT, MARKER, MARKER_PT, MARKER_LOCAL, OBJECT, KEYPOINT, KEYPOINT_CAD = "cxbmnaokp"
+
+
+def C(i: int) -> int:
+    return gtsam.symbol(STATIC, i)
+
+
+def X(frame: int) -> int:
+    return gtsam.symbol(RIG, frame)
+
+
+def B(tag: int, corner: int) -> int:
+    return gtsam.symbol(BOARD_PT, 4 * tag + corner)
+
+
+def M(tag: int) -> int:
+    return gtsam.symbol(MARKER, tag)
+
+
+def N(tag: int, corner: int) -> int:
+    return gtsam.symbol(MARKER_PT, 4 * tag + corner)
+
+
+def A(tag: int, corner: int) -> int:
+    return gtsam.symbol(MARKER_LOCAL, 4 * tag + corner)
+
+
+def O(obj: int) -> int:
+    return gtsam.symbol(OBJECT, obj)
+
+
+def K(obj: int, kp: int) -> int:
+    return gtsam.symbol(KEYPOINT, KP_STRIDE * obj + kp)
+
+
+def P(obj: int, kp: int) -> int:
+    return gtsam.symbol(KEYPOINT_CAD, KP_STRIDE * obj + kp)
+
+
+def key_label(key: int, static_names=(), object_names=()) -> str:
+    """A human name for a graph key, e.g. 'rig frame 120' or "object 'hammer' keypoint 3"."""
+    s = gtsam.Symbol(key)
+    ch, i = chr(s.chr()), s.index()
+
+    def name(seq, j):
+        return repr(seq[j]) if j < len(seq) else f"#{j}"
+
+    if ch == STATIC:
+        return f"static camera {name(static_names, i)}"
+    if ch == RIG:
+        return f"rig frame {i}"
+    if ch == BOARD_PT:
+        return f"board tag {i // 4} corner {i % 4}"
+    if ch == MARKER:
+        return f"marker {i}"
+    if ch == MARKER_PT:
+        return f"marker {i // 4} corner {i % 4}"
+    if ch == MARKER_LOCAL:
+        return f"marker {i // 4} corner {i % 4} (tag frame)"
+    if ch == OBJECT:
+        return f"object {name(object_names, i)}"
+    if ch == KEYPOINT:
+        return f"object {name(object_names, i // KP_STRIDE)} keypoint {i % KP_STRIDE}"
+    if ch == KEYPOINT_CAD:
+        return f"object {name(object_names, i // KP_STRIDE)} keypoint {i % KP_STRIDE} (CAD)"
+    return gtsam.DefaultKeyFormatter(key)

@@ -1,0 +1,204 @@
+"""Scene observations -> measurement tables in ideal pixels (numpy only).
+
+This is the one place raw pixels meet the lens: every corner and click is
+mapped through :meth:`CameraModel.to_ideal` once, and gets a (2, 2)
+square-root information carrying the raw-pixel sigma through the lens
+Jacobian. Builders (graph/) and the sequential pipeline (initialize.py) read
+these tables and never touch distortion again.
+
+Static cameras: a still camera sees the same pixels in every frame, so its
+corner errors are mostly a per-corner bias that does not average away. We
+average each (camera, target, tag, corner) over its frames and give that one
+measurement sigma = sqrt(bias^2 + jitter^2 / n_frames) (docs/CONVENTIONS.md,
+"static cameras"). Treating n frames as n independent measurements would
+shrink the camera covariance by sqrt(n) and lie.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .camera import CameraModel, ideal_sqrt_information
+from .recipe import GraphRecipe
+from .scene import BOARD, LEFT, MARKERS, RIGHT, Scene
+
+
+@dataclass(frozen=True)
+class StaticCorners:
+    """Averaged static-camera corners, one row per (camera, target, tag, corner).
+
+    cam: (n,) index into scene.spec.static_cameras; target: BOARD/MARKERS; tag, corner: (n,);
+    uv_raw: (n, 2) mean raw px; uv: (n, 2) ideal px; n_frames: (n,); sigma_px: (n,);
+    sqrt_info: (n, 2, 2) in ideal px.
+    """
+
+    cam: np.ndarray
+    target: np.ndarray
+    tag: np.ndarray
+    corner: np.ndarray
+    uv_raw: np.ndarray
+    uv: np.ndarray
+    n_frames: np.ndarray
+    sigma_px: np.ndarray
+    sqrt_info: np.ndarray
+
+
+@dataclass(frozen=True)
+class RigCorners:
+    """Rig tag corners in valid frames: frame, view (LEFT/RIGHT), tag, corner: (n,);
+    uv_raw, uv: (n, 2); sigma_px: (n,); sqrt_info: (n, 2, 2); line: (n,) rig.jsonl line."""
+
+    frame: np.ndarray
+    view: np.ndarray
+    tag: np.ndarray
+    corner: np.ndarray
+    uv_raw: np.ndarray
+    uv: np.ndarray
+    sigma_px: np.ndarray
+    sqrt_info: np.ndarray
+    line: np.ndarray
+
+
+@dataclass(frozen=True)
+class Clicks:
+    """Keypoint clicks: obj (index into scene.spec.objects), keypoint, frame, view: (n,);
+    uv_raw, uv: (n, 2); sigma_px: (n,); sqrt_info: (n, 2, 2); line: (n,) annotations.jsonl line;
+    row: (n,) index into scene.annotations."""
+
+    obj: np.ndarray
+    keypoint: np.ndarray
+    frame: np.ndarray
+    view: np.ndarray
+    uv_raw: np.ndarray
+    uv: np.ndarray
+    sigma_px: np.ndarray
+    sqrt_info: np.ndarray
+    line: np.ndarray
+    row: np.ndarray
+
+    def __len__(self):
+        return len(self.obj)
+
+    def select(self, mask) -> "Clicks":
+        return Clicks(*(getattr(self, f)[mask] for f in self.__dataclass_fields__))
+
+
+@dataclass(frozen=True)
+class Measurements:
+    static: StaticCorners
+    rig: RigCorners
+    clicks: Clicks
+    valid_frames: np.ndarray                     # (m,) sorted rig frames passing the rule
+    left_out: list[dict] = field(default_factory=list)   # [{"frame", "reason"}] frames failing it
+    ignored: dict[str, int] = field(default_factory=dict)  # unknown tag ids etc., counted
+
+
+def _ideal(camera: CameraModel, uv_raw: np.ndarray, sigma: np.ndarray):
+    uv = camera.to_ideal(uv_raw)
+    return uv, ideal_sqrt_information(camera, uv, sigma)
+
+
+def static_corners(scene: Scene, recipe: GraphRecipe, ignored: dict) -> StaticCorners:
+    cols = {k: [] for k in ("cam", "target", "tag", "corner", "uv_raw", "uv", "n", "sigma", "S")}
+    nz = recipe.noise
+    for ci, cname in enumerate(scene.spec.static_cameras):
+        det = scene.static[cname]
+        if len(det.tag) == 0:
+            continue
+        known = np.where(det.target == BOARD, np.isin(det.tag, list(scene.spec.board)),
+                         np.isin(det.tag, list(scene.spec.markers)))
+        n_unknown = int((~known).sum())
+        if n_unknown:
+            ignored[f"{cname}: unknown tag ids"] = n_unknown
+        t, tag, corners = det.target[known], det.tag[known], det.corners[known]
+        # one group per (target, tag); average the corners over frames
+        gkey = t.astype(np.int64) * 10**9 + tag
+        uniq, inv, counts = np.unique(gkey, return_inverse=True, return_counts=True)
+        sums = np.zeros((len(uniq), 4, 2))
+        np.add.at(sums, inv, corners)
+        mean = sums / counts[:, None, None]
+        g_target = (uniq // 10**9).astype(np.int8)
+        g_tag = uniq % 10**9
+        n = np.repeat(counts, 4)
+        sigma = np.sqrt(nz.static_bias_px**2 + nz.static_jitter_px**2 / n)
+        uv_raw = mean.reshape(-1, 2)
+        uv, S = _ideal(scene.camera(cname), uv_raw, sigma)
+        cols["cam"].append(np.full(len(n), ci))
+        cols["target"].append(np.repeat(g_target, 4))
+        cols["tag"].append(np.repeat(g_tag, 4))
+        cols["corner"].append(np.tile(np.arange(4), len(uniq)))
+        cols["uv_raw"].append(uv_raw)
+        cols["uv"].append(uv)
+        cols["n"].append(n)
+        cols["sigma"].append(sigma)
+        cols["S"].append(S)
+    if not cols["cam"]:
+        z = np.zeros(0, np.int64)
+        return StaticCorners(z, z.astype(np.int8), z, z, np.zeros((0, 2)), np.zeros((0, 2)), z, np.zeros(0),
+                             np.zeros((0, 2, 2)))
+    c = {k: np.concatenate(v) for k, v in cols.items()}
+    return StaticCorners(c["cam"], c["target"], c["tag"], c["corner"], c["uv_raw"], c["uv"], c["n"], c["sigma"], c["S"])
+
+
+def valid_rig_frames(scene: Scene, recipe: GraphRecipe, known: np.ndarray):
+    """Apply the valid-frame rule. Returns (valid frames (m,), left-out list)."""
+    det = scene.rig
+    vf = recipe.valid_frames
+    frames = np.unique(np.concatenate([det.frame_numbers, det.frame]))
+    fi = np.searchsorted(frames, det.frame[known])
+    tags = det.tag[known]
+    # distinct markers per frame over both views, and corners over both views
+    pair = np.unique(fi.astype(np.int64) * 10**9 + tags)
+    n_markers = np.bincount(pair // 10**9, minlength=len(frames))
+    n_corners = 4 * np.bincount(fi, minlength=len(frames))
+    ok = (n_markers >= vf.min_markers) | (n_corners >= vf.min_corners)
+    left_out = [{"frame": int(f), "reason": f"{int(m)} marker{'s' if m != 1 else ''}, {int(c)} corners "
+                 f"(needs {vf.min_markers} markers or {vf.min_corners} corners)"}
+                for f, m, c in zip(frames[~ok], n_markers[~ok], n_corners[~ok])]
+    return frames[ok], left_out
+
+
+def rig_corners(scene: Scene, recipe: GraphRecipe, ignored: dict):
+    det = scene.rig
+    known = np.isin(det.tag, list(scene.spec.markers))
+    if (~known).any():
+        ignored["rig: unknown tag ids"] = int((~known).sum())
+    valid, left_out = valid_rig_frames(scene, recipe, known)
+    keep = known & np.isin(det.frame, valid)
+    frame = np.repeat(det.frame[keep], 4)
+    view = np.repeat(det.view[keep], 4)
+    tag = np.repeat(det.tag[keep], 4)
+    corner = np.tile(np.arange(4), int(keep.sum()))
+    line = np.repeat(det.line[keep], 4)
+    uv_raw = det.corners[keep].reshape(-1, 2)
+    sigma = np.full(len(frame), recipe.noise.rig_corner_px)
+    uv = np.zeros_like(uv_raw)
+    S = np.zeros((len(frame), 2, 2))
+    for v, cname in ((LEFT, scene.spec.rig.left), (RIGHT, scene.spec.rig.right)):
+        m = view == v
+        uv[m], S[m] = _ideal(scene.camera(cname), uv_raw[m], sigma[m])
+    return RigCorners(frame, view, tag, corner, uv_raw, uv, sigma, S, line), valid, left_out
+
+
+def clicks(scene: Scene, recipe: GraphRecipe) -> Clicks:
+    ann = scene.annotations
+    names = list(scene.spec.objects)
+    obj = np.array([names.index(o) for o in ann.object], np.int64) if len(ann) else np.zeros(0, np.int64)
+    sigma = np.where(np.isnan(ann.sigma_px), recipe.noise.click_px, ann.sigma_px)
+    uv = np.zeros_like(ann.uv)
+    S = np.zeros((len(ann), 2, 2))
+    for v, cname in ((LEFT, scene.spec.rig.left), (RIGHT, scene.spec.rig.right)):
+        m = ann.view == v
+        if m.any():
+            uv[m], S[m] = _ideal(scene.camera(cname), ann.uv[m], sigma[m])
+    return Clicks(obj, ann.keypoint.copy(), ann.frame.copy(), ann.view.copy(), ann.uv.copy(), uv, sigma, S,
+                  ann.line.copy(), np.arange(len(ann)))
+
+
+def build_measurements(scene: Scene, recipe: GraphRecipe) -> Measurements:
+    """All measurement tables of a scene under a recipe's noise and valid-frame rule."""
+    ignored: dict[str, int] = {}
+    st = static_corners(scene, recipe, ignored)
+    rc, valid, left_out = rig_corners(scene, recipe, ignored)
+    return Measurements(st, rc, clicks(scene, recipe), valid, left_out, ignored)

@@ -1,0 +1,157 @@
+"""Graph recipes: graphs/*.toml parsed into a frozen :class:`GraphRecipe`.
+
+A recipe is data: noise sigmas in pixels, a robust kernel per measurement
+family, which variables are free, the valid-frame rule and the optimiser's
+settings. ``load_recipe("default")`` finds a shipped recipe by name;
+``load_recipe("my.toml")`` reads a file. graphs/README.md documents every key.
+"""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from importlib import resources
+from pathlib import Path
+
+from .errors import RecipeError
+
+FAMILIES = ("static_corners", "rig_corners", "clicks")
+KERNELS = ("none", "huber", "cauchy", "tukey", "geman_mcclure")
+MODES = ("joint", "sequential")
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Measurement noise (1-sigma). Pixels are raw image pixels."""
+
+    static_bias_px: float = 0.25     # a static camera's per-corner error that repeats in every frame
+    static_jitter_px: float = 0.05   # its frame-to-frame part, averaged away over the frames
+    rig_corner_px: float = 0.3
+    click_px: float = 1.0
+    board_corner_m: float = 1e-6     # board corner positions (caliper-measured): known
+    rigid_m: float = 1e-6            # keypoint / tag corner to its rigid body (CAD exact)
+
+
+@dataclass(frozen=True)
+class Kernel:
+    """A robust kernel: name in KERNELS and its parameter in sigmas."""
+
+    name: str = "none"
+    k: float = 1.345
+
+
+@dataclass(frozen=True)
+class Free:
+    """Which variable families are optimised (False: held at the initial value)."""
+
+    static_cameras: bool = True
+    markers: bool = True
+    rig: bool = True
+    objects: bool = True
+
+
+@dataclass(frozen=True)
+class ValidFrames:
+    """The paper's rule for usable rig frames: at least min_markers tags or min_corners corners in a view."""
+
+    min_markers: int = 2
+    min_corners: int = 8
+
+
+@dataclass(frozen=True)
+class Optimizer:
+    max_iterations: int = 100
+    relative_error_tol: float = 1e-10
+    absolute_error_tol: float = 1e-10
+    lambda_upper_bound: float = 1e12   # GTSAM's 1e5 default stalls at iteration 0 with tight rigid sigmas
+    lambda_initial: float = 1e-5
+
+
+@dataclass(frozen=True)
+class GraphRecipe:
+    name: str
+    description: str = ""
+    mode: str = "joint"
+    noise: Noise = field(default_factory=Noise)
+    robust: dict[str, Kernel] = field(default_factory=lambda: {f: Kernel() for f in FAMILIES})
+    free: Free = field(default_factory=Free)
+    valid_frames: ValidFrames = field(default_factory=ValidFrames)
+    optimizer: Optimizer = field(default_factory=Optimizer)
+    source: str = ""
+
+    def with_noise(self, **kw) -> "GraphRecipe":
+        return replace(self, noise=replace(self.noise, **kw))
+
+
+def _section(cls, data, where: str):
+    if not isinstance(data, dict):
+        raise RecipeError(f"{where}: expected a table")
+    names = {f.name: f for f in fields(cls)}
+    out = {}
+    for k, v in data.items():
+        if k not in names:
+            raise RecipeError(f"{where}: unknown key '{k}' (known: {', '.join(names)})")
+        default = names[k].default
+        want = type(default)
+        if want is float and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if not isinstance(v, want) or (want is not bool and isinstance(v, bool)):
+            raise RecipeError(f"{where}.{k}: expected {want.__name__}, got {type(v).__name__}")
+        if want in (int, float) and v <= 0:
+            raise RecipeError(f"{where}.{k}: must be positive, got {v}")
+        out[k] = v
+    return cls(**out)
+
+
+def parse_recipe(data: dict, source: str = "<recipe>") -> GraphRecipe:
+    known = {"name", "description", "mode", "noise", "robust", "free", "valid_frames", "optimizer"}
+    for k in data:
+        if k not in known:
+            raise RecipeError(f"{source}: unknown key '{k}' (known: {', '.join(sorted(known))})")
+    mode = data.get("mode", "joint")
+    if mode not in MODES:
+        raise RecipeError(f"{source}: mode: must be one of {MODES}, got {mode!r}")
+    robust = {f: Kernel() for f in FAMILIES}
+    for fam, kd in data.get("robust", {}).items():
+        if fam not in FAMILIES:
+            raise RecipeError(f"{source}: robust.{fam}: unknown family (known: {', '.join(FAMILIES)})")
+        kern = _section(Kernel, kd, f"{source}: robust.{fam}")
+        if kern.name not in KERNELS:
+            raise RecipeError(f"{source}: robust.{fam}.name: unknown kernel {kern.name!r} (known: {', '.join(KERNELS)})")
+        robust[fam] = kern
+    return GraphRecipe(
+        name=str(data.get("name", Path(source).stem)),
+        description=str(data.get("description", "")),
+        mode=mode,
+        noise=_section(Noise, data.get("noise", {}), f"{source}: noise"),
+        robust=robust,
+        free=_section(Free, data.get("free", {}), f"{source}: free"),
+        valid_frames=_section(ValidFrames, data.get("valid_frames", {}), f"{source}: valid_frames"),
+        optimizer=_section(Optimizer, data.get("optimizer", {}), f"{source}: optimizer"),
+        source=source,
+    )
+
+
+def shipped_recipes() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("stereobj_ba.graphs").iterdir() if p.name.endswith(".toml"))
+
+
+def load_recipe(name_or_path: str | Path = "default") -> GraphRecipe:
+    """A shipped recipe by name ("default", "sequential") or a TOML file by path."""
+    s = str(name_or_path)
+    if s.endswith(".toml") or "/" in s or Path(s).exists():
+        p = Path(s)
+        if not p.is_file():
+            raise RecipeError(f"{p}: recipe file not found")
+        text = p.read_text(encoding="utf-8")
+        source = str(p)
+    else:
+        res = resources.files("stereobj_ba.graphs") / f"{s}.toml"
+        if not res.is_file():
+            raise RecipeError(f"no recipe named {s!r} (shipped: {', '.join(shipped_recipes())}; or give a .toml path)")
+        text = res.read_text(encoding="utf-8")
+        source = f"graphs/{s}.toml"
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise RecipeError(f"{source}: invalid TOML: {e}") from None
+    return parse_recipe(data, source)
