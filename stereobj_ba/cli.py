@@ -1,0 +1,135 @@
+"""The `stereobj-ba` command: a thin click group; each command parses, calls the library, prints.
+
+A user's mistake (a broken file, an unknown recipe, an unsolvable scene) is one
+line on stderr naming the file, line and key, and exit status 2; never a
+traceback.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import click
+
+from .errors import StereoObjBAError
+
+EXIT_USER_ERROR = 2
+
+
+class _Group(click.Group):
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except StereoObjBAError as e:
+            click.echo(f"stereobj-ba: error: {e}", err=True)
+            sys.exit(EXIT_USER_ERROR)
+
+
+@click.group(cls=_Group)
+@click.version_option(package_name="stereobj-ba")
+def main():
+    """stereobj-ba: one joint GTSAM graph per scene for 6D object-pose labels.
+
+    Example: stereobj-ba solve data_samples/small && stereobj-ba evaluate data_samples/small
+    """
+
+
+def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
+    lines = [f"solved {out / 'solution.json'} with recipe '{s['recipe']}': {s['status']} ({s['reason']})"]
+    lines.append(f"{'family':<16}{'count':>8}{'RMS px':>9}{'max px':>9}")
+    for fam, r in s["residuals"].items():
+        lines.append(f"{fam:<16}{r['count']:>8}{r['rms_px']:>9.3f}{r['max_px']:>9.3f}")
+    t = s["timings_s"]
+    stages = [k for k in t if "." not in k]
+    lines.append("time: " + ", ".join(f"{k} {t[k]:.2f} s" for k in stages) + f"; wall {wall:.2f} s")
+    lo = s["frames_left_out"]
+    lines.append(f"rig frames: {s['frames_solved']} solved, {len(lo)} left out" +
+                 (": " + ", ".join(f"{d['frame']} ({d['reason']})" for d in lo[:5]) + (" ..." if len(lo) > 5 else "")
+                  if lo else ""))
+    if s.get("unused_markers"):
+        lines.append("markers not used: " + ", ".join(f"{k} ({v})" for k, v in s["unused_markers"].items()))
+    if s.get("ignored"):
+        lines.append("ignored: " + ", ".join(f"{v} {k}" for k, v in s["ignored"].items()))
+    if io.get("previous_kept"):
+        lines.append(f"the earlier solution (other inputs) was kept in {out / 'previous'}")
+    return "\n".join(lines)
+
+
+@main.command()
+@click.argument("scene", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--graph", "graph", default="default", show_default=True,
+              help="Recipe: a shipped name (default, sequential) or a .toml path.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Output directory (default: SCENE/solution).")
+def solve(scene, graph, out):
+    """Solve SCENE: write solution/solution.json, poses.jsonl and flags.json.
+
+    Example: stereobj-ba solve data_samples/small --graph sequential
+    """
+    t0 = time.perf_counter()
+    from .io.outputs import write_solution
+    from .io.scene_io import load_scene
+    from .recipe import load_recipe
+    from .solve import solve as run
+
+    recipe = load_recipe(graph)
+    sc = load_scene(scene)
+    t_load = time.perf_counter() - t0
+    result = run(sc, recipe)
+    out = out or scene / "solution"
+    t1 = time.perf_counter()
+    result.summary["timings_s"]["load"] = round(t_load, 4)
+    io = write_solution(result, out)
+    result.summary["timings_s"]["write"] = round(time.perf_counter() - t1, 4)
+    click.echo(_format_summary(result.summary, time.perf_counter() - t0, out, io))
+
+
+@main.command()
+@click.argument("scene", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--solution", "solution_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Directory holding solution.json (default: SCENE/solution).")
+@click.option("--json", "as_json", is_flag=True, help="Print the evaluation as JSON.")
+def evaluate(scene, solution_dir, as_json):
+    """Compare SCENE's solution with its ground_truth.json.
+
+    Example: stereobj-ba evaluate data_samples/small
+    """
+    import json
+
+    from .evaluate import evaluate as run, format_evaluation
+    from .io.scene_io import load_ground_truth, load_scene, load_solution
+
+    sc = load_scene(scene)
+    sol = load_solution((solution_dir or scene / "solution") / "solution.json")
+    gt = load_ground_truth(scene / "ground_truth.json")
+    ev = run(sc, sol, gt)
+    click.echo(json.dumps(ev, indent=1) if as_json else format_evaluation(ev))
+
+
+@main.command()
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--preset", type=click.Choice(["small", "paperlike"]), default="small", show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--noise-scale", type=float, default=1.0, show_default=True,
+              help="Multiply every pixel noise level of the preset.")
+@click.option("--noiseless", is_flag=True, help="Exact measurements (checks the solver recovers the truth).")
+@click.option("--frames", "n_frames", type=int, default=None, help="Override the number of rig frames.")
+def simulate(out, preset, seed, noise_scale, noiseless, n_frames):
+    """Write a synthetic scene with ground_truth.json to OUT.
+
+    Example: stereobj-ba simulate /tmp/scene --preset paperlike --seed 1
+    """
+    from .simulate import SimNoise, simulate as run, write_scene
+
+    noise = SimNoise.noiseless() if noiseless else SimNoise().scaled(noise_scale)
+    t0 = time.perf_counter()
+    sim = run(preset, seed, noise, n_frames=n_frames)
+    write_scene(sim, out)
+    sc = sim.scene
+    click.echo(f"wrote {out}: {len(sc.rig.frame_numbers)} rig frames, {len(sc.spec.objects)} objects, "
+               f"{len(sc.annotations)} clicks, {len(sc.spec.markers)} markers ({time.perf_counter() - t0:.1f} s)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,143 @@
+"""Score a solution against ground truth (simulated scenes).
+
+Per object: rotation error (deg), translation error (mm), keypoint RMSE (mm,
+world frame), ADD (ADD-S for symmetric objects, mm) over the CAD mesh's
+vertices; for a symmetric object the closest symmetric twin of the truth
+counts. Rig poses: error percentiles. Labels: left_T_object error per frame.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .frames import inv_T, kabsch, make_T, rodrigues, rotation_angle, transform_points
+from .scene import ObjectModel, Scene, SceneEstimate
+
+
+def symmetry_transforms(obj: ObjectModel) -> list[np.ndarray]:
+    """The object's discrete symmetries S (object frame, 4x4), identity first."""
+    out = [np.eye(4)]
+    if obj.symmetry.type == "discrete":
+        for perm in obj.symmetry.keypoint_permutations:
+            out.append(kabsch(obj.keypoints, obj.keypoints[perm]))   # S kp[i] = kp[p[i]]
+    return out
+
+
+def _axis_rotation(obj: ObjectModel, theta: float) -> np.ndarray:
+    a, p = obj.symmetry.axis, obj.symmetry.point
+    R = rodrigues(a * theta)
+    return make_T(R, p - R @ p)
+
+
+def closest_twin(obj: ObjectModel, world_T_est: np.ndarray, world_T_true: np.ndarray) -> np.ndarray:
+    """The symmetric twin of the true pose closest to the estimate (keypoint distance)."""
+    kp = obj.keypoints
+    est = transform_points(world_T_est, kp[None])[0]
+
+    def err(T):
+        return np.sum((transform_points(T, kp[None])[0] - est) ** 2)
+
+    if obj.symmetry.type == "continuous":
+        th = np.linspace(-np.pi, np.pi, 721)
+        best = min(th, key=lambda t: err(world_T_true @ _axis_rotation(obj, t)))
+        for step in (1e-2, 1e-3, 1e-4, 1e-5):
+            cand = best + np.linspace(-step, step, 21)
+            best = min(cand, key=lambda t: err(world_T_true @ _axis_rotation(obj, t)))
+        return world_T_true @ _axis_rotation(obj, best)
+    return min((world_T_true @ S for S in symmetry_transforms(obj)), key=err)
+
+
+def _mesh_points(scene: Scene, obj: ObjectModel, n: int = 2000) -> np.ndarray | None:
+    path = Path(scene.root) / obj.model
+    if not path.exists():
+        return None
+    import trimesh
+    mesh = trimesh.load(path, force="mesh")
+    v = np.asarray(mesh.vertices, float)
+    if len(v) > n:
+        v = v[np.random.default_rng(0).choice(len(v), n, replace=False)]
+    return v
+
+
+def _percentiles(x: np.ndarray) -> dict:
+    if len(x) == 0:
+        return {}
+    return {"median": float(np.median(x)), "p90": float(np.percentile(x, 90)), "p99": float(np.percentile(x, 99)),
+            "max": float(np.max(x))}
+
+
+def evaluate(scene: Scene, est: SceneEstimate, truth: SceneEstimate) -> dict:
+    """Errors of ``est`` against ``truth``: a plain dict (see module docstring)."""
+    out = {"objects": {}, "rig": {}, "static_cameras": {}, "markers": {}}
+    for name, obj in scene.spec.objects.items():
+        if name not in est.world_T_object:
+            out["objects"][name] = {"solved": False}
+            continue
+        T = est.world_T_object[name]
+        Tt = closest_twin(obj, T, truth.world_T_object[name])
+        d = inv_T(Tt) @ T
+        kp_e = transform_points(T, obj.keypoints[None])[0]
+        kp_t = transform_points(Tt, obj.keypoints[None])[0]
+        row = {
+            "rotation_deg": float(np.degrees(rotation_angle(d[:3, :3]))),
+            "translation_mm": float(np.linalg.norm(T[:3, 3] - Tt[:3, 3]) * 1e3),
+            "keypoint_rmse_mm": float(np.sqrt(np.mean(np.sum((kp_e - kp_t) ** 2, 1))) * 1e3),
+        }
+        pts = _mesh_points(scene, obj)
+        if pts is not None:
+            pe = transform_points(T, pts[None])[0]
+            pt = transform_points(Tt, pts[None])[0]
+            if obj.symmetry.type == "none":
+                row["add_mm"] = float(np.mean(np.linalg.norm(pe - pt, axis=1)) * 1e3)
+            else:
+                row["adds_mm"] = float(np.mean(cKDTree(pt).query(pe)[0]) * 1e3)
+        # the labels a network sees: left_T_object in every frame solved in both
+        common, ie, it = np.intersect1d(est.rig_frames, truth.rig_frames, return_indices=True)
+        if len(common):
+            Le = inv_T(est.world_T_left[ie]) @ T
+            Lt = inv_T(truth.world_T_left[it]) @ Tt
+            ke = transform_points(Le, obj.keypoints[None])
+            kt = transform_points(Lt, obj.keypoints[None])
+            row["label_keypoint_rmse_mm"] = float(np.sqrt(np.mean(np.sum((ke - kt) ** 2, -1))) * 1e3)
+        out["objects"][name] = row
+    common, ie, it = np.intersect1d(est.rig_frames, truth.rig_frames, return_indices=True)
+    d = inv_T(truth.world_T_left[it]) @ est.world_T_left[ie]
+    out["rig"] = {"frames_compared": int(len(common)), "frames_in_truth": int(len(truth.rig_frames)),
+                  "rotation_deg": _percentiles(np.degrees(rotation_angle(d[:, :3, :3]))),
+                  "translation_mm": _percentiles(np.linalg.norm(d[:, :3, 3], axis=1) * 1e3)}
+    for n, T in est.world_T_static.items():
+        if n in truth.world_T_static:
+            d = inv_T(truth.world_T_static[n]) @ T
+            out["static_cameras"][n] = {"rotation_deg": float(np.degrees(rotation_angle(d[:3, :3]))),
+                                        "translation_mm": float(np.linalg.norm(d[:3, 3]) * 1e3)}
+    for t, c in est.marker_corners_world.items():
+        if t in truth.marker_corners_world:
+            out["markers"][str(t)] = {"corner_rmse_mm": float(np.sqrt(np.mean(np.sum(
+                (c - truth.marker_corners_world[t]) ** 2, 1))) * 1e3)}
+    kr = [r["keypoint_rmse_mm"] for r in out["objects"].values() if "keypoint_rmse_mm" in r]
+    out["mean_keypoint_rmse_mm"] = float(np.mean(kr)) if kr else None
+    return out
+
+
+def format_evaluation(ev: dict) -> str:
+    lines = [f"{'object':<16}{'rot deg':>9}{'trans mm':>10}{'kp RMSE mm':>12}{'ADD(-S) mm':>12}{'label kp mm':>13}"]
+    for n, r in ev["objects"].items():
+        if not r.get("solved", True):
+            lines.append(f"{n:<16}  not solved")
+            continue
+        add = r.get("add_mm", r.get("adds_mm"))
+        lines.append(f"{n:<16}{r['rotation_deg']:>9.3f}{r['translation_mm']:>10.3f}{r['keypoint_rmse_mm']:>12.3f}"
+                     f"{(f'{add:.3f}' if add is not None else '-'):>12}{r.get('label_keypoint_rmse_mm', float('nan')):>13.3f}")
+    if ev["mean_keypoint_rmse_mm"] is not None:
+        lines.append(f"mean keypoint RMSE: {ev['mean_keypoint_rmse_mm']:.3f} mm")
+    rg = ev["rig"]
+    if rg.get("rotation_deg"):
+        lines.append(f"rig frames: {rg['frames_compared']} of {rg['frames_in_truth']} compared; translation mm "
+                     f"median {rg['translation_mm']['median']:.2f} p90 {rg['translation_mm']['p90']:.2f} "
+                     f"max {rg['translation_mm']['max']:.2f}; rotation deg median {rg['rotation_deg']['median']:.3f} "
+                     f"p90 {rg['rotation_deg']['p90']:.3f}")
+    for n, r in ev["static_cameras"].items():
+        lines.append(f"static camera {n}: {r['rotation_deg']:.4f} deg, {r['translation_mm']:.3f} mm")
+    return "\n".join(lines)
