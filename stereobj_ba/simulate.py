@@ -528,8 +528,8 @@ def _trajectory(rng, n: int) -> np.ndarray:
 
     sweep = rng.uniform(1.7, 2.3) * np.pi * rng.choice([-1, 1])
     phi = rng.uniform(-np.pi, np.pi) + sweep * s + slow(0.12)
-    radius = np.clip(rng.uniform(0.58, 0.7) + slow(0.1) + slow(0.04), 0.45, 0.9)
-    height = np.clip(rng.uniform(0.4, 0.48) + slow(0.07) + slow(0.03), 0.3, 0.6)
+    radius = np.clip(rng.uniform(0.56, 0.72) + slow(0.12) + slow(0.04), 0.46, 0.9)
+    height = np.clip(rng.uniform(0.38, 0.5) + slow(0.08) + slow(0.03), 0.31, 0.6)
     eye = np.stack([radius * np.cos(phi), radius * np.sin(phi), height], -1)
     eye += np.stack([shake(0.003) for _ in range(3)], -1) + rng.normal(0, 0.0002, (n, 3))
     target = np.stack([slow(0.04), slow(0.04), 0.02 + slow(0.02)], -1)
