@@ -50,8 +50,6 @@ Example:
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -60,6 +58,7 @@ import trimesh
 
 from .camera import CameraModel
 from .frames import inv_T, make_T, rodrigues, tag_corners_local, transform_points
+from .io.atomic import write_bytes_atomic
 from .io.scene_io import save_ground_truth, save_scene
 from .scene import (
     Annotations,
@@ -86,6 +85,7 @@ MIN_SIDE_PX = 12.0              # shortest projected tag side
 KEYPOINT_HIT_TOL = 0.002        # m: a keypoint is visible if the first mesh hit is this close to it
 WELL_IN_VIEW_FRACTION = 0.6     # of an object's keypoints visible in the left view
 MIN_VALID_RIG_FRACTION = 0.85   # trajectories are redrawn until this many frames see >= 2 markers
+CONTINUOUS_PHASE_STEPS = 64     # annotator phase of a body of revolution: a multiple of 2 pi / 64 (its mesh's sections)
 
 BOARD_COLS, BOARD_ROWS, BOARD_PITCH, BOARD_TAG_SIZE = 6, 4, 0.10, 0.0703
 
@@ -614,8 +614,17 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
     is, so the click labelled i is at the pixel of true keypoint p[i] (it is
     clicked iff true keypoint p[i] is visible). Both views of a swapped frame
     are swapped. They are listed in ``noise["swapped_sets"]`` as
-    ``{"object", "frame", "permutation": p}`` (the scene.json row, i.e.
-    the permutation a solver should report in flags.json "relabels").
+    ``{"object", "frame", "permutation": p}`` (the scene.json row; p is an
+    involution, so p == p^-1 and the direction of the relabelling is not
+    ambiguous; it is what a solver should report in flags.json "relabels").
+
+    Continuous symmetry: an annotator cannot tell one rim point of a body of
+    revolution from another, so each annotated frame of the ``cup`` (both
+    views) is labelled by ``world_T_object @ R_axis(phi_f)`` with phi_f a
+    random multiple of 2 pi / 64 (which keeps the points on the 64-gon mesh);
+    ``noise["continuous_phase"] = {object: {"frame": phi_f}}``.
+
+    Clicks are written sorted by object (scene order), frame, view, keypoint.
     """
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r} (known: {sorted(PRESETS)})")
@@ -709,9 +718,10 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
     # ---- clicks
     rig_views = {"left": (views["left"], world_T_left), "right": (views["right"], world_T_right)}
 
-    def kp_visible(obj: str, vname: str, f: int):
+    def kp_visible(obj: str, vname: str, f: int, world_T_obj: np.ndarray):
+        """Raw pixels and visibility of the object's keypoints under pose world_T_obj in one rig view."""
         view, Ts = rig_views[vname]
-        kw = transform_points(world_T_object[obj], keypoints[obj])
+        kw = transform_points(world_T_obj, keypoints[obj])
         uv, inside = view.project(transform_points(inv_T(Ts[f]), kw))
         vis = inside.copy()
         if vis.any():
@@ -719,41 +729,52 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
         return uv, vis
 
     click_rows = []          # (object, frame, view, label, uv_true)
-    annotated, swapped_sets = {}, []
+    annotated, swapped_sets, continuous_phase = {}, [], {}
     positions = world_T_left[:, :3, 3]
     for obj in names:
         n_kp = len(keypoints[obj])
-        centre_w = transform_points(world_T_object[obj], meshes[obj].bounds.mean(0)[None])[0]
-        kw = transform_points(world_T_object[obj], keypoints[obj])
+        T_true = world_T_object[obj]
+        sym = symmetries[obj]
+        centre_w = transform_points(T_true, meshes[obj].bounds.mean(0)[None])[0]
+        kw = transform_points(T_true, keypoints[obj])
         _, c_in = views["left"].project(transform_points(inv_T(world_T_left), centre_w[None]))
         _, k_in = views["left"].project(transform_points(inv_T(world_T_left), kw))
         cand = np.flatnonzero(valid & c_in[:, 0] & (k_in.sum(1) >= WELL_IN_VIEW_FRACTION * n_kp))
         cache = {}
 
-        def well_in_view(i, obj=obj, n_kp=n_kp, cache=cache, cand=cand):
+        def well_in_view(i, obj=obj, n_kp=n_kp, cache=cache, cand=cand, T_true=T_true):
             f = int(cand[i])
-            cache[f] = kp_visible(obj, "left", f)
+            cache[f] = kp_visible(obj, "left", f, T_true)
             return cache[f][1].sum() >= WELL_IN_VIEW_FRACTION * n_kp
 
         picked = _lazy_fps(g_click, positions[cand], P.n_annotated, well_in_view)
         chosen = sorted(int(cand[i]) for i in picked)
         annotated[obj] = chosen
         right_draw = g_click.uniform(size=len(chosen)) < RIGHT_CLICK_P
-        perm = None
-        swapped = set()
-        if symmetries[obj].type == "discrete" and chosen:
-            perm = symmetries[obj].keypoint_permutations[0]
+        # the pose the annotator labels by, per frame: the truth, its symmetric twin, or a turn about the axis
+        annot_T = {f: T_true for f in chosen}
+        if sym.type == "discrete" and chosen:
             k = int(round(noise.swapped_symmetric_fraction * len(chosen)))
-            swapped = set(int(f) for f in g_swap.choice(chosen, size=k, replace=False)) if k else set()
-        inv_perm = None if perm is None else np.argsort(perm)
+            for f in sorted(int(f) for f in g_swap.choice(chosen, size=k, replace=False)) if k else []:
+                annot_T[f] = T_true @ symmetry_transform(sym)
+                swapped_sets.append({"object": obj, "frame": f,
+                                     "permutation": [int(x) for x in sym.keypoint_permutations[0]]})
+        if sym.type == "continuous" and chosen:
+            steps = g_click.integers(0, CONTINUOUS_PHASE_STEPS, size=len(chosen))
+            continuous_phase[obj] = {}
+            for f, st in zip(chosen, steps):
+                phi = 2 * np.pi * int(st) / CONTINUOUS_PHASE_STEPS
+                R = rodrigues(sym.axis * phi)
+                annot_T[f] = T_true @ make_T(R, sym.point - R @ sym.point)
+                continuous_phase[obj][str(f)] = float(phi)
         for f, do_right in zip(chosen, right_draw):
             for vname in ("left", "right") if do_right else ("left",):
-                uv, vis = cache[f] if vname == "left" else kp_visible(obj, vname, f)
-                rows = [(int(inv_perm[j]) if f in swapped else int(j), uv[j]) for j in np.flatnonzero(vis)]
-                for label, u in sorted(rows, key=lambda r: r[0]):
-                    click_rows.append((obj, f, 0 if vname == "left" else 1, label, u))
-            if f in swapped:
-                swapped_sets.append({"object": obj, "frame": f, "permutation": [int(x) for x in perm]})
+                if vname == "left" and annot_T[f] is T_true:
+                    uv, vis = cache[f]
+                else:
+                    uv, vis = kp_visible(obj, vname, f, annot_T[f])
+                for j in np.flatnonzero(vis):
+                    click_rows.append((obj, f, 0 if vname == "left" else 1, int(j), uv[j]))
 
     n_clicks = len(click_rows)
     if n_clicks:
@@ -791,6 +812,7 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
         "outlier_clicks": float(noise.outlier_click_fraction), "outlier_px": [float(x) for x in noise.outlier_px],
         "outlier_lines": [int(i) + 1 for i in out_idx],
         "swapped_symmetric": float(noise.swapped_symmetric_fraction), "swapped_sets": swapped_sets,
+        "continuous_phase": continuous_phase,
         "annotated_frames": annotated,
         "n_rig_frames": int(n_rig), "valid_rig_frames": int(valid.sum()),
         "continuous_object": bool(continuous_object),
@@ -835,23 +857,6 @@ def _lazy_fps(rng, positions: np.ndarray, k: int, accept) -> list[int]:
 
 
 # --------------------------------------------------------------------------- writing
-def _write_bytes_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
 def write_scene(sim: SimulatedScene, out_dir) -> Path:
     """Write scene.json, detections/*.jsonl, annotations.jsonl, ground_truth.json and models/*.ply.
 
@@ -862,5 +867,5 @@ def write_scene(sim: SimulatedScene, out_dir) -> Path:
     save_scene(sim.scene, out)
     save_ground_truth(sim.truth, out / "ground_truth.json")
     for name, obj in sim.scene.spec.objects.items():
-        _write_bytes_atomic(out / obj.model, sim.meshes[name].export(file_type="ply"))
+        write_bytes_atomic(out / obj.model, sim.meshes[name].export(file_type="ply"))
     return out

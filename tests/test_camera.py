@@ -1,0 +1,157 @@
+"""CameraModel against OpenCV: every coefficient count, exact inverse, lens Jacobian, whitening."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from stereobj_ba.camera import VALID_DIST_LENGTHS, CameraModel, ideal_sqrt_information
+
+K = np.array([[1400.0, 0.0, 960.3], [0.0, 1402.5, 540.7], [0.0, 0.0, 1.0]])
+W, H = 1920, 1080
+
+
+def realistic_dist(n: int, rng) -> np.ndarray:
+    """Coefficients in OpenCV order k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4 tauX tauY, plausible magnitudes."""
+    d = np.concatenate([
+        [rng.uniform(-0.3, 0.1), rng.uniform(-0.1, 0.15), rng.uniform(-2e-3, 2e-3), rng.uniform(-2e-3, 2e-3),
+         rng.uniform(-0.05, 0.05)],
+        rng.uniform(-0.05, 0.05, 3),          # rational k4 k5 k6
+        rng.uniform(-2e-3, 2e-3, 4),          # thin prism
+        rng.uniform(-0.02, 0.02, 2),          # tilt (rad)
+    ])
+    return d[:n]
+
+
+def camera(n, seed):
+    rng = np.random.default_rng(seed)
+    return CameraModel("c", W, H, K, realistic_dist(n, rng)), rng
+
+
+def in_view_normalized(rng, n=300):
+    """Normalised coordinates covering the whole image (corners included)."""
+    return rng.uniform([-0.68, -0.385], [0.68, 0.385], (n, 2))
+
+
+CASES = [(n, seed) for n in VALID_DIST_LENGTHS for seed in range(3)]
+
+
+def test_valid_lengths_are_the_contracts():
+    assert tuple(VALID_DIST_LENGTHS) == (0, 4, 5, 8, 12, 14)
+
+
+@pytest.mark.parametrize("n,seed", CASES)
+def test_project_matches_cv2(n, seed):
+    cam, rng = camera(n, seed)
+    world = np.c_[in_view_normalized(rng) * 3.0, np.full(300, 3.0)] + rng.normal(0, 0.05, (300, 3))
+    rvec, tvec = rng.normal(0, 0.05, 3), rng.normal(0, 0.05, 3)
+    R, _ = cv2.Rodrigues(rvec)
+    cam_p = world @ R.T + tvec
+    expected, _ = cv2.projectPoints(world, rvec, tvec, K, cam.dist if n else None)
+    got = cam.project(cam_p)
+    assert got.shape == (300, 2)
+    np.testing.assert_allclose(got, expected.reshape(-1, 2), atol=1e-8, rtol=0)
+
+
+def test_distortion_actually_matters():
+    """Guard for the test above: the coefficient sets are not negligible, and each block changes pixels."""
+    rng = np.random.default_rng(0)
+    d14 = realistic_dist(14, rng)
+    xy = in_view_normalized(rng)
+    base = CameraModel("c", W, H, K, np.zeros(0)).project_normalized(xy)
+    prev = base
+    for n in (4, 5, 8, 12, 14):
+        uv = CameraModel("c", W, H, K, d14[:n]).project_normalized(xy)
+        assert np.abs(uv - prev).max() > 0.05, n       # every extra block moves some pixel
+        prev = uv
+    assert np.abs(prev - base).max() > 10
+
+
+def test_zero_coefficients_are_pinhole():
+    rng = np.random.default_rng(5)
+    p = np.c_[rng.uniform(-1, 1, (20, 2)), rng.uniform(1, 4, 20)]
+    pin = p[:, :2] / p[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+    for d in (np.zeros(0), np.zeros(5), np.zeros(14)):
+        cam = CameraModel("c", W, H, K, d)
+        assert not cam.has_distortion
+        np.testing.assert_allclose(cam.project(p), pin, atol=1e-9)
+        np.testing.assert_allclose(cam.to_ideal(pin), pin, atol=1e-9)
+
+
+@pytest.mark.parametrize("n,seed", CASES)
+def test_normalize_is_exact_inverse(n, seed):
+    cam, rng = camera(n, seed)
+    xy = in_view_normalized(rng)
+    uv = cam.project_normalized(xy)
+    back = cam.normalize(uv)
+    # in pixels: re-projecting the normalised point gives the raw pixel back, and the point itself is right
+    assert np.abs(cam.project_normalized(back) - uv).max() < 1e-9
+    assert np.abs((back - xy) * [K[0, 0], K[1, 1]]).max() < 1e-9
+
+
+@pytest.mark.parametrize("n,seed", CASES)
+def test_to_ideal_is_pinhole_of_same_K(n, seed):
+    cam, rng = camera(n, seed)
+    p = np.c_[in_view_normalized(rng, 50) * 2.0, np.full(50, 2.0)]
+    ideal = p[:, :2] / p[:, 2:] @ np.diag([K[0, 0], K[1, 1]]) + K[:2, 2]
+    np.testing.assert_allclose(cam.to_ideal(cam.project(p)), ideal, atol=1e-9, rtol=0)
+
+
+def test_empty_inputs():
+    cam, _ = camera(5, 0)
+    assert cam.project(np.zeros((0, 3))).shape == (0, 2)
+    assert cam.normalize(np.zeros((0, 2))).shape == (0, 2)
+
+
+def _raw_of_ideal(cam, ideal):
+    return cam.project_normalized((ideal - K[:2, 2]) / [K[0, 0], K[1, 1]])
+
+
+@pytest.mark.parametrize("n,seed", CASES)
+def test_raw_from_ideal_jacobian_vs_finite_differences(n, seed):
+    cam, rng = camera(n, seed)
+    ideal = in_view_normalized(rng, 40) * [K[0, 0], K[1, 1]] + K[:2, 2]
+    J = cam.raw_from_ideal_jacobian(ideal)
+    assert J.shape == (40, 2, 2)
+    h = 1e-3     # px
+    fd = np.stack([(_raw_of_ideal(cam, ideal + e) - _raw_of_ideal(cam, ideal - e)) / (2 * h)
+                   for e in (np.array([h, 0.0]), np.array([0.0, h]))], -1)
+    np.testing.assert_allclose(J, fd, atol=1e-6, rtol=0)
+    if n:
+        assert np.abs(J - np.eye(2)).max() > 1e-3     # the lens is not the identity here
+
+
+@pytest.mark.parametrize("n,seed", [(5, 0), (8, 1), (14, 2), (14, 7)])
+def test_whitened_ideal_residual_equals_raw_residual_over_sigma(n, seed):
+    cam, rng = camera(n, seed)
+    m = 200
+    ideal_true = in_view_normalized(rng, m) * [K[0, 0], K[1, 1]] + K[:2, 2]
+    raw_true = _raw_of_ideal(cam, ideal_true)
+    sigma = rng.uniform(0.2, 2.0, m)
+    noise = rng.normal(size=(m, 2)) * sigma[:, None] * 0.05          # small pixel noise
+    raw_meas = raw_true + noise
+    ideal_meas = cam.to_ideal(raw_meas)
+    L = ideal_sqrt_information(cam, ideal_true, sigma)
+    assert L.shape == (m, 2, 2)
+    whitened = np.einsum("nij,nj->ni", L, ideal_meas - ideal_true)
+    expected = noise / sigma[:, None]
+    np.testing.assert_allclose(whitened, expected, atol=2e-4 * np.abs(expected).max(), rtol=0)
+    # and it is not trivially so: the unwhitened ideal residual differs from the raw one
+    assert np.abs((ideal_meas - ideal_true) - noise).max() > 1e-3 * np.abs(noise).max()
+    # information form: L^T L = J^T J / sigma^2 is the inverse covariance of the ideal measurement
+    J = cam.raw_from_ideal_jacobian(ideal_true)
+    np.testing.assert_allclose(np.einsum("nki,nkj->nij", L, L),
+                               np.einsum("nki,nkj->nij", J, J) / sigma[:, None, None] ** 2, rtol=1e-12)
+
+
+def test_sqrt_information_without_distortion_is_isotropic():
+    cam = CameraModel("c", W, H, K, np.zeros(0))
+    L = ideal_sqrt_information(cam, np.array([[10.0, 20.0], [500.0, 500.0]]), np.array([0.5, 2.0]))
+    np.testing.assert_allclose(L, [np.eye(2) / 0.5, np.eye(2) / 2.0])
+
+
+def test_camera_equality():
+    a = CameraModel("c", W, H, K, np.array([0.1, 0.0, 0.0, 0.0]))
+    assert a == CameraModel("c", W, H, K.copy(), np.array([0.1, 0.0, 0.0, 0.0]))
+    assert a != CameraModel("c", W, H, K, np.array([0.1, 0.0, 0.0, 0.0, 0.0]))
+    assert a != CameraModel("d", W, H, K, a.dist)

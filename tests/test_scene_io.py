@@ -1,0 +1,727 @@
+"""Readers/writers of the scene contract: round trips, rejection of bad files, atomic writes."""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from conftest import tiny_scene_files, write_scene
+from stereobj_ba.errors import SceneFormatError
+from stereobj_ba.frames import make_T, rodrigues, tag_corners_local, transform_points
+from stereobj_ba.io import atomic
+from stereobj_ba.io import scene_io as sio
+from stereobj_ba.scene import (
+    BOARD,
+    LEFT,
+    MARKERS,
+    RIGHT,
+    Annotations,
+    Flags,
+    PoseLabels,
+    RigDetections,
+    SceneEstimate,
+    StaticDetections,
+)
+
+RNG = np.random.default_rng(1234)
+
+
+def rand_T(rng=RNG, scale=1.0):
+    return make_T(rodrigues(rng.normal(size=3)), rng.normal(size=3) * scale)
+
+
+def corners(rng=RNG, n=1):
+    return rng.uniform(0, 1000, (n, 4, 2))
+
+
+# =========================================================================== round trips
+def test_scene_spec_round_trip(tmp_path, scene_files):
+    root = write_scene(tmp_path / "a", scene_files)
+    spec = sio.load_scene_spec(root / "scene.json")
+    assert spec.static_cameras == ("static_1", "static_2")
+    assert set(spec.cameras) == {"static_1", "static_2", "left", "right"}
+    assert len(spec.cameras["left"].dist) == 8 and len(spec.cameras["static_2"].dist) == 0
+    assert spec.board[3].size == 0.08 and np.allclose(spec.board[3].world_T_tag[:3, 3], [0.1, 0.1, 0])
+    assert spec.markers == {3: 0.045, 4: 0.045, 5: 0.03}
+    assert spec.objects["plate"].symmetry.type == "discrete"
+    assert spec.objects["plate"].symmetry.keypoint_permutations.tolist() == [[1, 0, 3, 2]]
+    assert spec.objects["hammer"].symmetry.type == "none"
+    sio.save_scene_spec(spec, tmp_path / "b" / "scene.json")
+    again = sio.load_scene_spec(tmp_path / "b" / "scene.json")
+    assert again == spec
+    # and what is written is, as JSON, what was read (nothing renamed, dropped or reinterpreted)
+    assert json.loads((tmp_path / "b" / "scene.json").read_text()) == scene_files["scene.json"]
+
+
+def test_scene_spec_keeps_unknown_optional_keys(tmp_path, scene_files):
+    scene_files["scene.json"]["capture"] = {"date": "2021-06-01", "operator": "x"}
+    root = write_scene(tmp_path / "a", scene_files)
+    spec = sio.load_scene_spec(root / "scene.json")
+    sio.save_scene_spec(spec, tmp_path / "b.json")
+    assert json.loads((tmp_path / "b.json").read_text())["capture"] == {"date": "2021-06-01", "operator": "x"}
+    assert sio.load_scene_spec(tmp_path / "b.json") == spec
+
+
+def test_scene_spec_continuous_symmetry_loads(tmp_path, scene_files):
+    scene_files["scene.json"]["objects"]["can"] = {
+        "model": "models/can.ply", "keypoints": [[0, 0, 0], [0, 0, 0.1], [0.03, 0, 0.05]],
+        "symmetry": {"type": "continuous", "axis": [0, 0, 2.0], "point": [0.0, 0.0, 0.0]}}
+    spec = sio.load_scene_spec(write_scene(tmp_path, scene_files) / "scene.json")
+    s = spec.objects["can"].symmetry
+    assert s.type == "continuous"
+    assert np.allclose(s.axis, [0, 0, 1]) and np.allclose(s.point, 0)
+
+
+@pytest.mark.xfail(reason="BUG: load_scene_spec normalises a continuous symmetry axis on every load, "
+                          "so load(save(load(x))) differs from load(x) in the last bit (axis [0, 0.9, -0.7])",
+                   strict=True)
+def test_scene_spec_round_trip_continuous_axis_exact(tmp_path, scene_files):
+    scene_files["scene.json"]["objects"]["can"] = {
+        "model": "models/can.ply", "keypoints": [[0, 0, 0], [0, 0, 0.1], [0.03, 0, 0.05]],
+        "symmetry": {"type": "continuous", "axis": [0.0, 0.9, -0.7], "point": [0.0, 0.0, 0.01]}}
+    spec = sio.load_scene_spec(write_scene(tmp_path / "a", scene_files) / "scene.json")
+    sio.save_scene_spec(spec, tmp_path / "b.json")
+    assert sio.load_scene_spec(tmp_path / "b.json") == spec
+
+
+def test_static_detections_round_trip(tmp_path):
+    c = corners(n=5)
+    det = StaticDetections(
+        camera="static_1",
+        frame_numbers=np.array([4, 0, 9, 12], np.int64),          # file order, not sorted, 9 has no tags
+        frame_targets=np.array([BOARD, BOARD, MARKERS, MARKERS], np.int8),
+        frame=np.array([4, 4, 0, 12, 12], np.int64),
+        target=np.array([BOARD, BOARD, BOARD, MARKERS, MARKERS], np.int8),
+        tag=np.array([2, 0, 1, 3, 0], np.int64),
+        corners=c,
+        line=np.array([1, 1, 2, 4, 4], np.int64),
+    )
+    p = tmp_path / "detections" / "static_1.jsonl"
+    sio.save_static_detections(det, p)
+    back = sio.load_static_detections(p)
+    assert back == det
+    rows = [json.loads(x) for x in p.read_text().splitlines()]
+    assert [r["frame"] for r in rows] == [4, 0, 9, 12]
+    assert rows[2] == {"frame": 9, "target": "markers", "tags": {}}
+    assert rows[0]["tags"]["2"] == c[0].tolist()
+
+
+def _rig(stamps):
+    c = corners(n=6)
+    return RigDetections(
+        frame_numbers=np.array([120, 7, 300, 301], np.int64),
+        stamps=np.array(stamps, float),
+        frame=np.array([120, 120, 120, 7, 301, 301], np.int64),
+        view=np.array([LEFT, LEFT, RIGHT, RIGHT, LEFT, RIGHT], np.int8),
+        tag=np.array([3, 4, 3, 5, 4, 4], np.int64),
+        corners=c,
+        line=np.array([1, 1, 1, 2, 4, 4], np.int64),
+    )
+
+
+@pytest.mark.parametrize("stamps", [[8.0, 0.25, 9.5, 9.55], [np.nan] * 4, [8.0, np.nan, np.nan, 9.55]],
+                         ids=["stamped", "no-stamps", "mixed"])
+def test_rig_detections_round_trip(tmp_path, stamps):
+    det = _rig(stamps)
+    p = tmp_path / "rig.jsonl"
+    sio.save_rig_detections(det, p)
+    back = sio.load_rig_detections(p)
+    assert back == det
+    rows = [json.loads(x) for x in p.read_text().splitlines()]
+    assert [("stamp" in r) for r in rows] == [not math.isnan(s) for s in stamps]
+    assert rows[2]["frame"] == 300 and not rows[2].get("left") and not rows[2].get("right")   # empty views kept
+
+
+def test_rig_detections_empty_file(tmp_path):
+    p = tmp_path / "rig.jsonl"
+    p.write_text("")
+    det = sio.load_rig_detections(p)
+    assert det.frame_numbers.shape == (0,) and det.corners.shape == (0, 4, 2)
+    sio.save_rig_detections(det, tmp_path / "b.jsonl")
+    assert sio.load_rig_detections(tmp_path / "b.jsonl") == det
+
+
+_corner = st.lists(st.floats(-100, 5000, allow_nan=False, width=64), min_size=2, max_size=2)
+_tags = st.dictionaries(st.integers(0, 586).map(str), st.lists(_corner, min_size=4, max_size=4), max_size=3)
+_row = st.fixed_dictionaries({"stamp": st.one_of(st.none(), st.floats(0, 1e4)), "left": _tags, "right": _tags})
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(frames=st.lists(st.integers(0, 10**6), unique=True, max_size=6), data=st.data())
+def test_rig_detections_round_trip_random(tmp_path, frames, data):
+    rows = []
+    for f in frames:
+        r = data.draw(_row)
+        row = {"frame": f, **({"stamp": r["stamp"]} if r["stamp"] is not None else {}),
+               "left": r["left"], "right": r["right"]}
+        rows.append(row)
+    p = tmp_path / "in.jsonl"
+    p.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    det = sio.load_rig_detections(p)
+    n = sum(len(r["left"]) + len(r["right"]) for r in rows)
+    assert det.corners.shape == (n, 4, 2) and det.frame_numbers.tolist() == frames
+    sio.save_rig_detections(det, tmp_path / "out.jsonl")
+    assert sio.load_rig_detections(tmp_path / "out.jsonl") == det
+    assert [json.loads(x) for x in (tmp_path / "out.jsonl").read_text().splitlines()] == rows
+
+
+def test_annotations_round_trip(tmp_path):
+    ann = Annotations(
+        object=np.array(["hammer", "plate", "hammer"]),
+        frame=np.array([120, 120, 3], np.int64),
+        view=np.array([LEFT, RIGHT, RIGHT], np.int8),
+        keypoint=np.array([3, 0, 1], np.int64),
+        uv=np.array([[10.5, 20.25], [1919.0, 0.0], [-0.5, 3.0]]),
+        sigma_px=np.array([np.nan, 2.0, 0.5]),
+        line=np.array([1, 2, 3], np.int64),
+    )
+    p = tmp_path / "annotations.jsonl"
+    sio.save_annotations(ann, p)
+    assert sio.load_annotations(p) == ann
+    rows = [json.loads(x) for x in p.read_text().splitlines()]
+    assert "sigma_px" not in rows[0] and rows[1]["sigma_px"] == 2.0
+    assert rows[0] == {"object": "hammer", "frame": 120, "view": "left", "keypoint": 3, "uv": [10.5, 20.25]}
+
+
+def test_annotations_blank_lines_keep_line_numbers(tmp_path):
+    p = tmp_path / "annotations.jsonl"
+    row = {"object": "hammer", "frame": 1, "view": "left", "keypoint": 0, "uv": [1.0, 2.0]}
+    p.write_text(json.dumps(row) + "\n\n" + json.dumps(row) + "\n")
+    assert sio.load_annotations(p).line.tolist() == [1, 3]
+
+
+def _estimate(extra):
+    frames = np.array([3, 10, 120], np.int64)
+    return SceneEstimate(
+        world_T_static={"static_1": rand_T(), "static_2": rand_T()},
+        marker_corners_world={3: transform_points(rand_T(), tag_corners_local(0.045)), 4: RNG.normal(size=(4, 3))},
+        world_T_object={"hammer": rand_T(), "plate": rand_T()},
+        rig_frames=frames,
+        world_T_left=np.stack([rand_T() for _ in frames]),
+        extra=extra,
+    )
+
+
+def test_solution_round_trip(tmp_path):
+    est = _estimate({"summary": {"iterations": 12, "final_error": 0.5,
+                                 "frames_left_out": [{"frame": 88, "reason": "2 corners"}]}})
+    p = tmp_path / "solution" / "solution.json"
+    sio.save_solution(est, p)
+    back = sio.load_solution(p)
+    assert back == est
+    d = json.loads(p.read_text())
+    assert d["format"] == "stereobj-ba.solution/1"
+    assert set(d["rig"]["world_T_left"]) == {"3", "10", "120"}
+    assert d["summary"]["iterations"] == 12
+    assert np.array_equal(back.rig_pose(10), est.world_T_left[1]) and back.rig_pose(11) is None
+
+
+def test_solution_rig_frames_come_back_sorted(tmp_path):
+    est = _estimate({"summary": {}})
+    d = sio.estimate_to_json(est)
+    d["rig"]["world_T_left"] = dict(reversed(list(d["rig"]["world_T_left"].items())))
+    p = tmp_path / "solution.json"
+    p.write_text(json.dumps(d))
+    back = sio.load_solution(p)
+    assert back.rig_frames.tolist() == [3, 10, 120]
+    assert back == est
+
+
+def test_ground_truth_round_trip(tmp_path):
+    est = _estimate({"noise": {"click_px": 1.0, "rig_corner_px": 0.3, "outliers": [1, 5]}, "seed": 7})
+    p = tmp_path / "ground_truth.json"
+    sio.save_ground_truth(est, p)
+    back = sio.load_ground_truth(p)
+    assert back == est
+    d = json.loads(p.read_text())
+    assert d["format"] == "stereobj-ba.ground_truth/1" and d["noise"]["outliers"] == [1, 5]
+    with pytest.raises(SceneFormatError, match="format"):
+        sio.load_solution(p)           # a ground truth is not a solution
+
+
+def test_poses_round_trip(tmp_path):
+    labels = PoseLabels(np.array([100, 101, 250], np.int64),
+                        {"hammer": np.stack([rand_T() for _ in range(3)]),
+                         "plate": np.stack([rand_T() for _ in range(3)])})
+    p = tmp_path / "poses.jsonl"
+    sio.save_poses(labels, p)
+    assert sio.load_poses(p) == labels
+    rows = [json.loads(x) for x in p.read_text().splitlines()]
+    assert [r["frame"] for r in rows] == [100, 101, 250]
+    assert all(set(r["left_T_object"]) == {"hammer", "plate"} for r in rows)
+
+
+def test_flags_round_trip(tmp_path):
+    flags = Flags(
+        clicks=[{"line": 17, "object": "hammer", "frame": 120, "view": "left", "keypoint": 3,
+                 "residual_px": 41.7, "action": "dropped"},
+                {"line": 2, "object": "plate", "frame": 3, "view": "right", "keypoint": 0,
+                 "residual_px": 6.5, "action": "downweighted"}],
+        relabels=[{"object": "plate", "frame": 300, "permutation": [1, 0, 3, 2]}],
+        frames=[{"frame": 88, "reason": "2 corners"}],
+    )
+    p = tmp_path / "flags.json"
+    sio.save_flags(flags, p)
+    assert sio.load_flags(p) == flags
+    assert json.loads(p.read_text())["format"] == "stereobj-ba.flags/1"
+    sio.save_flags(Flags(), p)
+    assert sio.load_flags(p) == Flags()
+
+
+def test_load_scene_save_scene_load_again(tmp_path, scene_dir):
+    scene = sio.load_scene(scene_dir)
+    assert set(scene.static) == {"static_1", "static_2"}
+    assert scene.static["static_1"].frame_numbers.tolist() == [0, 1, 10]
+    assert scene.static["static_1"].target.tolist() == [BOARD] * 8 + [MARKERS] * 2
+    assert scene.static["static_2"].frame_numbers.tolist() == [3, 7, 8]      # frame 8 has no tags
+    assert scene.rig.frame_numbers.tolist() == [100, 101, 105, 106]
+    assert np.isnan(scene.rig.stamps[1]) and scene.rig.stamps[0] == 3.25
+    assert len(scene.rig.tag) == 11 and scene.rig.line.tolist() == [1] * 5 + [2, 3] + [4] * 4
+    assert len(scene.annotations) == 5 and scene.annotations.sigma_px[2] == 2.5
+    first = tiny_scene_files()["detections/rig.jsonl"][0]["left"]["3"]
+    assert scene.rig.corners[0].tolist() == first
+    sio.save_scene(scene, tmp_path / "copy")
+    again = sio.load_scene(tmp_path / "copy")
+    assert again.root == tmp_path / "copy"
+    assert replace(again, root=scene.root) == scene
+
+
+def test_load_scene_tolerates_missing_optional_files(tmp_path, scene_files):
+    del scene_files["annotations.jsonl"]
+    del scene_files["detections/static_2.jsonl"]
+    scene = sio.load_scene(write_scene(tmp_path, scene_files))
+    assert len(scene.annotations) == 0
+    assert scene.static["static_2"].corners.shape == (0, 4, 2)
+
+
+def test_load_scene_requires_rig_detections(tmp_path, scene_files):
+    del scene_files["detections/rig.jsonl"]
+    with pytest.raises(SceneFormatError, match="rig.jsonl"):
+        sio.load_scene(write_scene(tmp_path, scene_files))
+
+
+def test_unknown_detected_tag_ids_are_not_load_errors(tmp_path, scene_files):
+    scene_files["detections/static_1.jsonl"][0]["tags"]["17"] = [[1, 2], [3, 2], [3, 4], [1, 4]]
+    scene_files["detections/static_2.jsonl"][1]["tags"]["300"] = [[1, 2], [3, 2], [3, 4], [1, 4]]
+    scene_files["detections/rig.jsonl"][1]["right"]["42"] = [[1, 2], [3, 2], [3, 4], [1, 4]]
+    scene = sio.load_scene(write_scene(tmp_path, scene_files))
+    assert 17 in scene.static["static_1"].tag.tolist()
+    assert 300 in scene.static["static_2"].tag.tolist()
+    assert 42 in scene.rig.tag[scene.rig.frame == 101].tolist()
+
+
+def test_board_and_markers_may_share_ids(tmp_path, scene_files):
+    spec = sio.load_scene_spec(write_scene(tmp_path, scene_files) / "scene.json")
+    assert 3 in spec.board and 3 in spec.markers
+    assert np.allclose(spec.marker_corners_local(3), tag_corners_local(0.045))
+    assert np.allclose(spec.board_corners_world()[1][0], [0.1 - 0.04, 0.04, 0.0])
+
+
+# =========================================================================== bad files
+def _set(path, value):
+    """Mutation: set a dotted path ('cameras.left.K'); list indices as ints."""
+    def f(d):
+        *head, last = path
+        for k in head:
+            d = d[k]
+        d[last] = value
+    return f
+
+
+def _del(path):
+    def f(d):
+        *head, last = path
+        for k in head:
+            d = d[k]
+        del d[last]
+    return f
+
+
+_scaled = [[1.01, 0, 0, 0.12], [0, 1.01, 0, 0], [0, 0, 1.01, 0], [0, 0, 0, 1]]
+_reflect = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, -1, 0], [0, 0, 0, 1]]
+_nan, _inf = float("nan"), float("inf")
+
+SCENE_JSON_CASES = {
+    "wrong-version": (_set(["format"], "stereobj-ba.scene/2"), "format", "unsupported version"),
+    "not-a-scene": (_set(["format"], "stereobj-ba.solution/1"), "format", ""),
+    "missing-tag_family": (_del(["tag_family"]), "tag_family", "missing"),
+    "missing-K": (_del(["cameras", "left", "K"]), "cameras.left.K", "missing"),
+    "width-string": (_set(["cameras", "static_1", "width"], "1920"), "cameras.static_1.width", "integer"),
+    "width-bool": (_set(["cameras", "static_1", "height"], True), "cameras.static_1.height", ""),
+    "width-negative": (_set(["cameras", "right", "width"], -1280), "cameras.right.width", "positive"),
+    "K-2x3": (_set(["cameras", "static_2", "K"], [[1000, 0, 960], [0, 1000, 540]]), "cameras.static_2.K", "shape"),
+    "K-string": (_set(["cameras", "static_2", "K", 0, 0], "1000"), "cameras.static_2.K", ""),
+    "K-skew": (_set(["cameras", "static_2", "K", 0, 1], 0.5), "cameras.static_2.K", ""),
+    "K-nan": (_set(["cameras", "static_2", "K", 0, 0], _nan), "cameras.static_2.K", "NaN"),
+    "K-infinity": (_set(["cameras", "left", "K", 1, 2], _inf), "cameras.left.K", ""),
+    "dist-3": (_set(["cameras", "left", "dist"], [0.1, 0.01, 0.001]), "cameras.left.dist", "3 coefficients"),
+    "dist-nan": (_set(["cameras", "right", "dist", 1], _nan), "cameras.right.dist", ""),
+    "static-unknown": (_set(["static_cameras", 1], "static_9"), "static_cameras[1]", ""),
+    "static-twice": (_set(["static_cameras"], ["static_1", "static_1"]), "static_cameras", ""),
+    "rig-left-unknown": (_set(["rig", "left"], "lefty"), "rig.left", ""),
+    "rig-static": (_set(["rig", "right"], "static_2"), "rig.right", ""),
+    "left_T_right-scaled": (_set(["rig", "left_T_right"], _scaled), "rig.left_T_right", "rigid"),
+    "left_T_right-reflection": (_set(["rig", "left_T_right"], _reflect), "rig.left_T_right", "rigid"),
+    "left_T_right-bad-last-row": (_set(["rig", "left_T_right", 3], [0, 0, 0.1, 1]), "rig.left_T_right", "rigid"),
+    "world_T_tag-3x4": (_set(["board", "tags", "2", "world_T_tag"], [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]),
+                        "board.tags.2.world_T_tag", "shape"),
+    "world_T_tag-scaled": (_set(["board", "tags", "1", "world_T_tag"], _scaled), "board.tags.1.world_T_tag", "rigid"),
+    "board-size-negative": (_set(["board", "tags", "0", "size"], -0.08), "board.tags.0.size", "positive"),
+    "board-size-zero": (_set(["board", "tags", "0", "size"], 0), "board.tags.0.size", "positive"),
+    "board-size-string": (_set(["board", "tags", "0", "size"], "0.08"), "board.tags.0.size", "number"),
+    "board-tag-id": (_set(["board", "tags", "x7"], {"size": 0.08, "world_T_tag": np.eye(4).tolist()}),
+                     "board.tags.x7", ""),
+    "board-empty": (_set(["board", "tags"], {}), "board.tags", ""),
+    "marker-size-negative": (_set(["markers", "4", "size"], -0.045), "markers.4.size", "positive"),
+    "marker-size-nan": (_set(["markers", "3", "size"], _nan), "markers.3.size", "finite"),
+    "marker-size-infinity": (_set(["markers", "5", "size"], _inf), "markers.5.size", "finite"),
+    "marker-missing-size": (_set(["markers", "5"], {}), "markers.5.size", "missing"),
+    "keypoints-2d": (_set(["objects", "hammer", "keypoints"], [[0, 0], [1, 0], [0, 1]]),
+                     "objects.hammer.keypoints", "shape"),
+    "keypoints-nan": (_set(["objects", "hammer", "keypoints", 1, 2], _nan), "objects.hammer.keypoints", ""),
+    "model-missing": (_del(["objects", "plate", "model"]), "objects.plate.model", "missing"),
+    "symmetry-type": (_set(["objects", "plate", "symmetry", "type"], "mirror"), "objects.plate.symmetry.type", ""),
+    "permutation-not": (_set(["objects", "plate", "symmetry", "keypoint_permutations"], [[1, 1, 3, 2]]),
+                        "objects.plate.symmetry.keypoint_permutations[0]", "permutation"),
+    "permutation-short": (_set(["objects", "plate", "symmetry", "keypoint_permutations"], [[1, 0]]),
+                          "objects.plate.symmetry.keypoint_permutations[0]", ""),
+    "permutation-float": (_set(["objects", "plate", "symmetry", "keypoint_permutations"], [[1.0, 0, 3, 2]]),
+                          "objects.plate.symmetry.keypoint_permutations[0]", ""),
+    "continuous-zero-axis": (_set(["objects", "plate", "symmetry"], {"type": "continuous", "axis": [0, 0, 0]}),
+                             "objects.plate.symmetry.axis", ""),
+    "cameras-list": (_set(["cameras"], []), "cameras", ""),
+}
+
+
+# _Ctx.array builds np.array(value, dtype=float), and numpy converts numeric *strings*.
+_STRING_BUG = pytest.mark.xfail(
+    reason="BUG: scene_io._Ctx.array accepts numeric strings ('1000') inside arrays because "
+           "np.array(value, dtype=float) converts them; it should reject non-number leaves like it rejects booleans",
+    strict=True)
+_KNOWN_BUGS = {"K-string": _STRING_BUG, "ann-uv-string": _STRING_BUG, "marker-corner-string": _STRING_BUG}
+
+
+def _params(cases):
+    return [pytest.param(c, marks=_KNOWN_BUGS[c]) if c in _KNOWN_BUGS else c for c in cases]
+
+
+@pytest.mark.parametrize("case", _params(SCENE_JSON_CASES))
+def test_bad_scene_json(tmp_path, scene_files, case):
+    mutate, key, words = SCENE_JSON_CASES[case]
+    mutate(scene_files["scene.json"])
+    root = write_scene(tmp_path, scene_files)
+    with pytest.raises(SceneFormatError) as ei:
+        sio.load_scene(root)
+    msg = str(ei.value)
+    assert "scene.json" in msg
+    assert f"'{key}'" in msg, msg
+    assert words in msg, msg
+    assert ei.value.key == key
+
+
+def test_bad_scene_json_truncated(tmp_path, scene_files):
+    text = json.dumps(scene_files["scene.json"], indent=1)
+    scene_files["scene.json"] = text[: len(text) // 2]
+    with pytest.raises(SceneFormatError) as ei:
+        sio.load_scene(write_scene(tmp_path, scene_files))
+    assert "scene.json" in str(ei.value) and "invalid JSON" in str(ei.value)
+
+
+def test_bad_scene_json_not_an_object(tmp_path, scene_files):
+    scene_files["scene.json"] = "[1, 2]"
+    with pytest.raises(SceneFormatError, match="scene.json"):
+        sio.load_scene(write_scene(tmp_path, scene_files))
+
+
+# ---------------------------------------------------------------- .jsonl files: (file, line index, mutation, key, words)
+def _row_set(i, path, value):
+    def f(rows):
+        _set(path, value)(rows[i])
+    return f
+
+
+def _row_del(i, path):
+    def f(rows):
+        _del(path)(rows[i])
+    return f
+
+
+def _row_raw(i, text):
+    def f(rows):
+        rows[i] = text
+    return f
+
+
+S1, S2, RIG, ANN = "detections/static_1.jsonl", "detections/static_2.jsonl", "detections/rig.jsonl", "annotations.jsonl"
+_3c = [[1.0, 2.0], [3.0, 2.0], [3.0, 4.0]]
+
+JSONL_CASES = {
+    # static detections
+    "static-truncated": (S1, 1, _row_raw(1, '{"frame": 1, "target": "board", "tags": {"0": [[1, 2], [3'), None, "invalid JSON"),
+    "static-frame-string": (S1, 2, _row_set(2, ["frame"], "10"), "frame", "integer"),
+    "static-frame-float": (S1, 2, _row_set(2, ["frame"], 10.5), "frame", "integer"),
+    "static-frame-negative": (S2, 0, _row_set(0, ["frame"], -3), "frame", ""),
+    "static-missing-frame": (S1, 0, _row_del(0, ["frame"]), "frame", "missing"),
+    "static-missing-target": (S2, 1, _row_del(1, ["target"]), "target", "missing"),
+    "static-missing-tags": (S2, 1, _row_del(1, ["tags"]), "tags", "missing"),
+    "static-target-wall": (S1, 2, _row_set(2, ["target"], "wall"), "target", "wall"),
+    "static-three-corners": (S1, 0, _row_set(0, ["tags", "2"], _3c), "tags.2", "4 corners"),
+    "static-corner-string": (S1, 1, _row_set(1, ["tags", "1", 2, 0], "809.5"), "tags.1", "number"),
+    "static-corner-nan": (S2, 0, _row_set(0, ["tags", "2", 3, 1], _nan), "tags.2", "finite"),
+    "static-corner-infinity": (S2, 0, _row_set(0, ["tags", "0", 0, 0], -_inf), "tags.0", "finite"),
+    "static-corner-3-coords": (S2, 1, _row_set(1, ["tags", "5", 0], [1.0, 2.0, 3.0]), "tags.5", ""),
+    "static-tag-id": (S2, 1, _row_set(1, ["tags", "five"], [[1, 2], [3, 2], [3, 4], [1, 4]]), "tags.five", ""),
+    "static-duplicate-frame": (S1, 2, _row_set(2, ["frame"], 0), "frame", "twice"),
+    "static-not-object": (S2, 2, _row_raw(2, "[8, 9]"), None, "object"),
+    # rig detections
+    "rig-truncated": (RIG, 2, _row_raw(2, '{"frame": 105, "stamp": 3.5, "right": {"5": [[1, 2], '), None, "invalid JSON"),
+    "rig-frame-string": (RIG, 3, _row_set(3, ["frame"], "106"), "frame", "integer"),
+    "rig-missing-frame": (RIG, 1, _row_del(1, ["frame"]), "frame", "missing"),
+    "rig-duplicate-frame": (RIG, 3, _row_set(3, ["frame"], 100), "frame", "twice"),
+    "rig-stamp-string": (RIG, 0, _row_set(0, ["stamp"], "3.25"), "stamp", "number"),
+    "rig-stamp-nan": (RIG, 2, _row_set(2, ["stamp"], _nan), "stamp", "finite"),
+    "rig-three-corners": (RIG, 3, _row_set(3, ["right", "5"], _3c), "right.5", "4 corners"),
+    "rig-five-corners": (RIG, 0, _row_set(0, ["left", "3"], _3c + _3c[:2]), "left.3", "4 corners"),
+    "rig-corner-string": (RIG, 0, _row_set(0, ["left", "4", 1, 1], "x"), "left.4", ""),
+    "rig-corner-infinity": (RIG, 1, _row_set(1, ["left", "3", 0, 1], _inf), "left.3", "finite"),
+    "rig-view-list": (RIG, 1, _row_set(1, ["left"], []), "left", ""),
+    "rig-static-keys": (RIG, 1, _row_set(1, ["tags"], {}), "tags", ""),
+    # annotations
+    "ann-truncated": (ANN, 3, _row_raw(3, '{"object": "plate", "frame": 106, "view": "ri'), None, "invalid JSON"),
+    "ann-view-middle": (ANN, 1, _row_set(1, ["view"], "middle"), "view", "middle"),
+    "ann-unknown-object": (ANN, 2, _row_set(2, ["object"], "teapot"), "object", "teapot"),
+    "ann-keypoint-out-of-range": (ANN, 4, _row_set(4, ["keypoint"], 4), "keypoint", ""),
+    "ann-keypoint-negative": (ANN, 0, _row_set(0, ["keypoint"], -1), "keypoint", ""),
+    "ann-keypoint-string": (ANN, 0, _row_set(0, ["keypoint"], "2"), "keypoint", "integer"),
+    "ann-frame-string": (ANN, 3, _row_set(3, ["frame"], "106"), "frame", "integer"),
+    "ann-missing-uv": (ANN, 1, _row_del(1, ["uv"]), "uv", "missing"),
+    "ann-missing-object": (ANN, 1, _row_del(1, ["object"]), "object", "missing"),
+    "ann-uv-3": (ANN, 2, _row_set(2, ["uv"], [1.0, 2.0, 3.0]), "uv", "shape"),
+    "ann-uv-string": (ANN, 2, _row_set(2, ["uv"], ["500", 300.0]), "uv", ""),
+    "ann-uv-nan": (ANN, 0, _row_set(0, ["uv", 1], _nan), "uv", "NaN"),
+    "ann-uv-bool": (ANN, 0, _row_set(0, ["uv", 1], True), "uv", ""),
+    "ann-sigma-negative": (ANN, 2, _row_set(2, ["sigma_px"], -2.5), "sigma_px", "positive"),
+    "ann-sigma-string": (ANN, 2, _row_set(2, ["sigma_px"], "2.5"), "sigma_px", "number"),
+    "ann-sigma-infinity": (ANN, 4, _row_set(4, ["sigma_px"], _inf), "sigma_px", "finite"),
+}
+
+
+@pytest.mark.parametrize("case", _params(JSONL_CASES))
+def test_bad_jsonl(tmp_path, scene_files, case):
+    rel, i, mutate, key, words = JSONL_CASES[case]
+    mutate(scene_files[rel])
+    root = write_scene(tmp_path, scene_files)
+    with pytest.raises(SceneFormatError) as ei:
+        sio.load_scene(root)
+    msg = str(ei.value)
+    assert f"{Path(rel).name}:{i + 1}" in msg, msg
+    if key is not None:
+        assert f"'{key}'" in msg, msg
+        assert ei.value.key == key
+    assert words in msg, msg
+    assert ei.value.line == i + 1
+
+
+def test_annotations_without_spec_skip_object_check(tmp_path, scene_files):
+    scene_files[ANN][0]["object"] = "teapot"
+    root = write_scene(tmp_path, scene_files)
+    ann = sio.load_annotations(root / ANN)          # no spec: nothing to check the name against
+    assert ann.object[0] == "teapot"
+    spec = sio.load_scene_spec(root / "scene.json")
+    with pytest.raises(SceneFormatError, match=r"annotations.jsonl:1:.*'object'"):
+        sio.load_annotations(root / ANN, spec)
+
+
+def test_missing_file_names_the_file(tmp_path):
+    with pytest.raises(SceneFormatError, match="nope.json"):
+        sio.load_solution(tmp_path / "nope.json")
+    with pytest.raises(SceneFormatError, match="not a scene directory"):
+        sio.load_scene(tmp_path / "absent")
+
+
+# ---------------------------------------------------------------- solution / ground truth / poses / flags
+def _solution_dict():
+    return sio.estimate_to_json(_estimate({"summary": {"iterations": 3}}))
+
+
+ESTIMATE_CASES = {
+    "version": (_set(["format"], "stereobj-ba.solution/2"), "format", "unsupported version"),
+    "missing-objects": (_del(["objects"]), "objects", "missing"),
+    "static-3x4": (_set(["static_cameras", "static_1", "world_T_camera"], np.eye(4)[:3].tolist()),
+                   "static_cameras.static_1.world_T_camera", "shape"),
+    "object-scaled": (_set(["objects", "plate", "world_T_object"], _scaled), "objects.plate.world_T_object", "rigid"),
+    "object-nan": (_set(["objects", "plate", "world_T_object", 0, 3], _nan), "objects.plate.world_T_object", ""),
+    "marker-3-corners": (_set(["markers", "4", "corners_world"], [[0, 0, 0]] * 3), "markers.4.corners_world", "shape"),
+    "marker-corner-string": (_set(["markers", "3", "corners_world", 0, 0], "0.1"), "markers.3.corners_world", ""),
+    "marker-id": (_set(["markers", "four"], {"corners_world": [[0, 0, 0]] * 4}), "markers.four", ""),
+    "rig-frame-key": (_set(["rig", "world_T_left", "ten"], np.eye(4).tolist()), "rig.world_T_left.ten", ""),
+    "rig-duplicate": (_set(["rig", "world_T_left", "010"], np.eye(4).tolist()), "rig.world_T_left", "twice"),
+    "rig-pose-string": (_set(["rig", "world_T_left", "3"], "identity"), "rig.world_T_left.3", ""),
+}
+
+
+@pytest.mark.parametrize("case", _params(ESTIMATE_CASES))
+def test_bad_solution(tmp_path, case):
+    mutate, key, words = ESTIMATE_CASES[case]
+    d = _solution_dict()
+    mutate(d)
+    p = tmp_path / "solution.json"
+    p.write_text(json.dumps(d))
+    with pytest.raises(SceneFormatError) as ei:
+        sio.load_solution(p)
+    msg = str(ei.value)
+    assert "solution.json" in msg and f"'{key}'" in msg and words in msg, msg
+
+
+def test_bad_poses(tmp_path):
+    labels = PoseLabels(np.array([1, 2, 3]), {"hammer": np.stack([np.eye(4)] * 3), "plate": np.stack([np.eye(4)] * 3)})
+    p = tmp_path / "poses.jsonl"
+    sio.save_poses(labels, p)
+    good = p.read_text().splitlines()
+    cases = [
+        (2, json.dumps({"frame": 3, "left_T_object": {"hammer": np.eye(4).tolist()}}), "left_T_object"),
+        (2, json.dumps({"frame": 3, "left_T_object": {"hammer": _scaled, "plate": np.eye(4).tolist()}}),
+         "left_T_object.hammer"),
+        (1, json.dumps({"frame": "2", "left_T_object": {}}), "frame"),
+        (3, good[0][:-7], None),
+    ]
+    for i, line, key in cases:
+        lines = list(good) + ([] if i < 3 else [""])
+        lines[i] = line
+        p.write_text("\n".join(lines) + "\n")
+        with pytest.raises(SceneFormatError) as ei:
+            sio.load_poses(p)
+        assert f"poses.jsonl:{i + 1}" in str(ei.value)
+        if key:
+            assert f"'{key}'" in str(ei.value), str(ei.value)
+
+
+@pytest.mark.xfail(reason="BUG: load_poses accepts a frame listed twice (contract: one line per solved rig frame)",
+                   strict=True)
+def test_poses_duplicate_frame_rejected(tmp_path):
+    row = {"frame": 5, "left_T_object": {"hammer": np.eye(4).tolist()}}
+    p = tmp_path / "poses.jsonl"
+    p.write_text(json.dumps(row) + "\n" + json.dumps(row) + "\n")
+    with pytest.raises(SceneFormatError, match=r"poses.jsonl:2:.*'frame'"):
+        sio.load_poses(p)
+
+
+def test_bad_flags(tmp_path):
+    p = tmp_path / "flags.json"
+    for d, key in [({"format": "stereobj-ba.flags/9", "clicks": [], "relabels": [], "frames": []}, "format"),
+                   ({"format": "stereobj-ba.flags/1", "clicks": [], "frames": []}, "relabels"),
+                   ({"format": "stereobj-ba.flags/1", "clicks": {}, "relabels": [], "frames": []}, "clicks")]:
+        p.write_text(json.dumps(d))
+        with pytest.raises(SceneFormatError) as ei:
+            sio.load_flags(p)
+        assert "flags.json" in str(ei.value) and f"'{key}'" in str(ei.value)
+
+
+@pytest.mark.xfail(reason="BUG: load_flags does not validate entries: a click with action 'deleted' "
+                          "(contract: 'dropped' or 'downweighted') is accepted", strict=True)
+def test_flags_bad_action_rejected(tmp_path):
+    p = tmp_path / "flags.json"
+    p.write_text(json.dumps({"format": "stereobj-ba.flags/1", "relabels": [], "frames": [],
+                             "clicks": [{"line": 1, "object": "hammer", "frame": 1, "view": "left",
+                                         "keypoint": 0, "residual_px": 9.0, "action": "deleted"}]}))
+    with pytest.raises(SceneFormatError, match="action"):
+        sio.load_flags(p)
+
+
+# =========================================================================== atomic writes
+def _leftovers(d: Path):
+    return sorted(x.name for x in d.iterdir() if x.name.endswith(".tmp"))
+
+
+def _old_then_fail(tmp_path, monkeypatch, patch):
+    """Write a solution, patch something, try to write another one; return (path, old text)."""
+    p = tmp_path / "solution" / "solution.json"
+    sio.save_solution(_estimate({"summary": {"n": 1}}), p)
+    old = p.read_text()
+    patch(monkeypatch)
+    with pytest.raises(Exception):
+        sio.save_solution(_estimate({"summary": {"n": 2}}), p)
+    monkeypatch.undo()
+    return p, old
+
+
+def test_atomic_write_dumps_fails(tmp_path, monkeypatch):
+    def boom(*a, **k):
+        raise RuntimeError("disk on fire")
+    p, old = _old_then_fail(tmp_path, monkeypatch, lambda m: m.setattr(atomic.json, "dumps", boom))
+    assert p.read_text() == old and _leftovers(p.parent) == []
+    assert sio.load_solution(p).extra == {"summary": {"n": 1}}
+
+
+def test_atomic_write_fails_mid_write(tmp_path, monkeypatch):
+    real_fdopen = os.fdopen
+
+    class HalfWriter:
+        def __init__(self, f):
+            self.f = f
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+        def write(self, text):
+            self.f.write(text[: len(text) // 2])
+            self.f.flush()
+            raise OSError(28, "No space left on device")
+
+        def __getattr__(self, name):
+            return getattr(self.f, name)
+
+    p, old = _old_then_fail(tmp_path, monkeypatch,
+                            lambda m: m.setattr(atomic.os, "fdopen", lambda *a, **k: HalfWriter(real_fdopen(*a, **k))))
+    assert p.read_text() == old and _leftovers(p.parent) == []
+
+
+@pytest.mark.parametrize("where", ["fsync", "replace"])
+def test_atomic_write_fails_before_rename(tmp_path, monkeypatch, where):
+    def boom(*a, **k):
+        raise OSError(5, "I/O error")
+    p, old = _old_then_fail(tmp_path, monkeypatch, lambda m: m.setattr(atomic.os, where, boom))
+    assert p.read_text() == old and _leftovers(p.parent) == []
+
+
+def test_atomic_write_interrupted(tmp_path, monkeypatch):
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+    p = tmp_path / "poses.jsonl"
+    labels = PoseLabels(np.array([1]), {"hammer": np.eye(4)[None]})
+    sio.save_poses(labels, p)
+    old = p.read_text()
+    monkeypatch.setattr(atomic.os, "fsync", boom)
+    with pytest.raises(KeyboardInterrupt):
+        sio.save_poses(PoseLabels(np.array([2]), {"hammer": np.eye(4)[None]}), p)
+    assert p.read_text() == old and _leftovers(tmp_path) == []
+
+
+def test_nan_is_refused_on_write_and_old_file_kept(tmp_path):
+    p = tmp_path / "solution.json"
+    good = _estimate({"summary": {}})
+    sio.save_solution(good, p)
+    old = p.read_text()
+    bad = replace(good, world_T_object={"hammer": np.full((4, 4), np.nan)})
+    with pytest.raises(ValueError):
+        sio.save_solution(bad, p)
+    assert p.read_text() == old and _leftovers(tmp_path) == []
+
+
+def test_atomic_write_success_leaves_no_temp(tmp_path):
+    atomic.write_json_atomic(tmp_path / "sub" / "x.json", {"a": 1})
+    atomic.write_jsonl_atomic(tmp_path / "sub" / "y.jsonl", [{"a": 1}, {"b": 2}])
+    assert json.loads((tmp_path / "sub" / "x.json").read_text()) == {"a": 1}
+    assert (tmp_path / "sub" / "y.jsonl").read_text() == '{"a":1}\n{"b":2}\n'
+    assert _leftovers(tmp_path / "sub") == []
