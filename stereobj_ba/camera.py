@@ -66,14 +66,14 @@ class CameraModel:
         cam_p = np.asarray(cam_p, float).reshape(-1, 3)
         return self.project_normalized(cam_p[:, :2] / cam_p[:, 2:3])
 
-    def normalize(self, uv: np.ndarray, newton_steps: int = 3) -> np.ndarray:
+    def normalize(self, uv: np.ndarray, newton_steps: int = 4) -> np.ndarray:
         """Raw pixels (n, 2) -> normalised image coords (n, 2), exact inverse of project."""
         uv = np.asarray(uv, float).reshape(-1, 2)
         if len(uv) == 0:
             return np.zeros((0, 2))
         if not self.has_distortion:
             return (uv - self.K[:2, 2]) / self.K[[0, 1], [0, 1]]
-        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-12)   # Newton polishes the rest
         xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist, None, None, None, crit).reshape(-1, 2)
         for _ in range(newton_steps):
             f, J = self._forward_and_jacobian(xy)

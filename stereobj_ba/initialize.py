@@ -73,8 +73,8 @@ class _GroupSum:
     """Sum rows into groups fast (np.add.reduceat on a precomputed sort), instead of np.add.at."""
 
     def __init__(self, group: np.ndarray, n_groups: int):
-        self.order = np.argsort(group, kind="stable")
-        g = group[self.order]
+        self.order = None if np.all(np.diff(group) >= 0) else np.argsort(group, kind="stable")
+        g = group if self.order is None else group[self.order]
         self.starts = np.flatnonzero(np.r_[True, np.diff(g) != 0]) if len(g) else np.zeros(0, int)
         self.ids = g[self.starts]
         self.n = n_groups
@@ -82,13 +82,30 @@ class _GroupSum:
     def __call__(self, values: np.ndarray) -> np.ndarray:
         out = np.zeros((self.n,) + values.shape[1:])
         if len(self.starts):
-            out[self.ids] = np.add.reduceat(values[self.order], self.starts, axis=0)
+            v = values if self.order is None else values[self.order]
+            out[self.ids] = np.add.reduceat(v, self.starts, axis=0)
         return out
+
+
+def _gauss_newton_terms(J: np.ndarray, rw: np.ndarray):
+    """Per-row J^T J (n, d, d) and J^T r (n, d) for 2-row Jacobians J (n, 2, d)."""
+    H = J[:, 0, :, None] * J[:, 0, None, :] + J[:, 1, :, None] * J[:, 1, None, :]
+    g = J[:, 0, :] * rw[:, :1] + J[:, 1, :] * rw[:, 1:]
+    return H, g
+
+
+def _converged(cost, new_cost, better, lam):
+    """Per group: an accepted step gained < 1e-9 relative, or damping grew hopeless."""
+    gain = (cost - new_cost) / np.maximum(cost, 1e-300)
+    return np.where(better, gain < 1e-9, lam > 1e4)
 
 
 def refine_poses(world_T_body: np.ndarray, body: np.ndarray, cam_T_body: np.ndarray, K: np.ndarray,
                  world_p: np.ndarray, uv: np.ndarray, S: np.ndarray, iterations: int = 15):
     """Batched Levenberg-Marquardt of many independent body poses (right perturbation).
+
+    Each body stops as soon as it has converged, and only the observations of bodies still
+    moving are evaluated, so a few slow frames cost little.
 
     Args:
         world_T_body: (F, 4, 4) initial poses.
@@ -102,36 +119,41 @@ def refine_poses(world_T_body: np.ndarray, body: np.ndarray, cam_T_body: np.ndar
     T = world_T_body.copy()
     F = len(T)
     lam = np.full(F, 1e-4)
-    gsum = _GroupSum(body, F)
+    K = np.broadcast_to(K, (len(body), 3, 3))
 
-    def cost_of(Tb):
-        body_p = transform_points(inv_T(Tb)[body], world_p[:, None, :])[:, 0]
-        pc = transform_points(cam_T_body, body_p[:, None, :])[:, 0]
-        pred, Juv = project_ideal(pc, K)
-        rw = _whitened(S, pred - uv)
-        c = np.bincount(body, (rw**2).sum(1), minlength=F)
-        return c, rw, body_p, Juv
+    def evaluate(Tb, rows):
+        b = body[rows]
+        R = Tb[b, :3, :3]
+        body_p = np.einsum("nji,nj->ni", R, world_p[rows] - Tb[b, :3, 3])      # R^T (p - t)
+        pc = np.einsum("nij,nj->ni", cam_T_body[rows, :3, :3], body_p) + cam_T_body[rows, :3, 3]
+        pred, Juv = project_ideal(pc, K[rows])
+        rw = _whitened(S[rows], pred - uv[rows])
+        return np.bincount(b, (rw**2).sum(1), minlength=F), rw, body_p, Juv
 
-    cost, rw, body_p, Juv = cost_of(T)
+    rows = np.arange(len(body))
+    cost, rw, body_p, Juv = evaluate(T, rows)
+    active = np.ones(F, bool)
     for _ in range(iterations):
-        dpb = np.zeros((len(body), 3, 6))
-        dpb[:, :, :3] = skew(body_p)
-        dpb[:, :, 3:] = -np.eye(3)
-        J = S @ Juv @ cam_T_body[:, :3, :3] @ dpb                         # (n, 2, 6)
-        H = gsum(np.einsum("nki,nkj->nij", J, J))
-        g = gsum(np.einsum("nki,nk->ni", J, rw))
-        Hd = H + lam[:, None, None] * (np.eye(6) * (np.einsum("fii->fi", H)[:, :, None] + 1e-9))
+        SJR = S[rows] @ Juv @ cam_T_body[rows, :3, :3]                       # (n, 2, 3)
+        J = np.concatenate([SJR @ skew(body_p), -SJR], axis=2)              # (n, 2, 6)
+        Hn, gn = _gauss_newton_terms(J, rw)
+        gsum = _GroupSum(body[rows], F)
+        H, g = gsum(Hn), gsum(gn)
+        diag = np.einsum("fii->fi", H)
+        Hd = H + lam[:, None, None] * (np.eye(6) * (diag[:, :, None] + 1e-9)) + np.eye(6) * (~active)[:, None, None]
         xi = -np.linalg.solve(Hd, g[..., None])[..., 0]
         Tn = T @ se3_exp(xi)
-        cn, rwn, bpn, Juvn = cost_of(Tn)
-        better = cn < cost
+        cn = evaluate(Tn, rows)[0]
+        better = active & (cn < cost)
+        done = _converged(cost, cn, better, lam)
         T[better] = Tn[better]
-        lam = np.where(better, lam * 0.1, lam * 10.0)
         cost = np.where(better, cn, cost)
-        ob = better[body]
-        rw[ob], body_p[ob], Juv[ob] = rwn[ob], bpn[ob], Juvn[ob]
-        if np.all(np.abs(xi[better]) < 1e-12) if better.any() else np.all(lam > 1e8):
+        lam = np.where(better, lam * 0.1, lam * 10.0)
+        active &= ~done
+        if not active.any():
             break
+        rows = np.flatnonzero(active[body])
+        _, rw, body_p, Juv = evaluate(T, rows)
     return T, cost
 
 
@@ -157,19 +179,20 @@ def refine_points(points: np.ndarray, point: np.ndarray, cam_T_world: np.ndarray
     cost, rw, Juv = cost_of(X)
     for _ in range(iterations):
         J = S @ Juv @ R
-        H = gsum(np.einsum("nki,nkj->nij", J, J))
-        g = gsum(np.einsum("nki,nk->ni", J, rw))
+        Hn, gn = _gauss_newton_terms(J, rw)
+        H, g = gsum(Hn), gsum(gn)
         Hd = H + lam[:, None, None] * (np.eye(3) * (np.einsum("pii->pi", H)[:, :, None] + 1e-12))
         dx = -np.linalg.solve(Hd, g[..., None])[..., 0]
         Xn = X + dx
         cn, rwn, Juvn = cost_of(Xn)
         better = cn < cost
+        done = _converged(cost, cn, better, lam)
         X[better] = Xn[better]
         lam = np.where(better, lam * 0.1, lam * 10.0)
         cost = np.where(better, cn, cost)
         ob = better[point]
         rw[ob], Juv[ob] = rwn[ob], Juvn[ob]
-        if not better.any() and np.all(lam > 1e8):
+        if np.all(done):
             break
     return X, cost
 

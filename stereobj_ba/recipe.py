@@ -60,8 +60,8 @@ class ValidFrames:
 @dataclass(frozen=True)
 class Optimizer:
     max_iterations: int = 100
-    relative_error_tol: float = 1e-10
-    absolute_error_tol: float = 1e-10
+    relative_error_tol: float = 1e-7    # a chi2 change of 1e-7 relative is statistically nothing
+    absolute_error_tol: float = 1e-9
     lambda_upper_bound: float = 1e12   # GTSAM's 1e5 default stalls at iteration 0 with tight rigid sigmas
     lambda_initial: float = 1e-5
 

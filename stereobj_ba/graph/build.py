@@ -186,6 +186,21 @@ def initial_values(scene: Scene, est: SceneEstimate, world_T_marker: dict[int, n
     return v
 
 
+# elimination order: known points first, then rig frames (each sees only its markers and
+# clicked keypoints), then the small shared core. COLAMD finds about the same order but
+# costs 0.2 s on a 2,100-frame scene; this costs 2 ms.
+_ELIMINATION_RANK = {keys.BOARD_PT: 0, keys.MARKER_LOCAL: 0, keys.KEYPOINT_CAD: 0, keys.RIG: 1, keys.KEYPOINT: 2,
+                     keys.MARKER_PT: 2, keys.MARKER: 3, keys.OBJECT: 3, keys.STATIC: 4}
+
+
+def elimination_ordering(values: gtsam.Values) -> gtsam.Ordering:
+    ks = sorted(values.keys(), key=lambda k: (_ELIMINATION_RANK.get(chr(gtsam.Symbol(k).chr()), 5), k))
+    o = gtsam.Ordering()
+    for k in ks:
+        o.push_back(k)
+    return o
+
+
 def clicked_keypoints(meas: Measurements, frames, click_rows=None) -> dict[int, np.ndarray]:
     ck = meas.clicks
     rows = np.flatnonzero(np.isin(ck.frame, frames)) if click_rows is None else np.asarray(click_rows, int)
