@@ -1,0 +1,172 @@
+"""Graph recipes: the shipped ones, TOML files, and rejection of malformed recipes."""
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+
+import pytest
+
+from stereobj_ba.errors import RecipeError, StereoObjBAError
+from stereobj_ba.recipe import FAMILIES, KERNELS, GraphRecipe, load_recipe, parse_recipe, shipped_recipes
+
+
+def test_shipped_recipes_are_package_data():
+    graphs = resources.files("stereobj_ba.graphs")
+    names = sorted(p.name for p in graphs.iterdir() if p.name.endswith(".toml"))
+    assert names == ["default.toml", "sequential.toml"]
+    assert shipped_recipes() == ["default", "sequential"]
+    for n in names:
+        data = tomllib.loads((graphs / n).read_text(encoding="utf-8"))
+        assert data["name"] == n[:-5]
+
+
+def test_default_recipe():
+    r = load_recipe()
+    assert r == load_recipe("default")
+    assert isinstance(r, GraphRecipe)
+    assert r.name == "default" and r.mode == "joint" and r.source == "graphs/default.toml"
+    assert r.robust["clicks"].name == "huber" and r.robust["clicks"].k == 1.345
+    assert r.robust["static_corners"].name == "none" and r.robust["rig_corners"].name == "none"
+    assert set(r.robust) == set(FAMILIES)
+    assert r.noise.click_px == 1.0 and r.noise.rig_corner_px == 0.3
+    assert r.free.static_cameras and r.free.markers and r.free.rig and r.free.objects
+    assert (r.valid_frames.min_markers, r.valid_frames.min_corners) == (2, 8)
+    assert r.optimizer.max_iterations == 100 and r.optimizer.lambda_upper_bound == 1e12
+    assert isinstance(r.optimizer.lambda_upper_bound, float)
+
+
+def test_sequential_recipe():
+    r = load_recipe("sequential")
+    assert r.name == "sequential" and r.mode == "sequential"
+    assert r.description.startswith("The StereOBJ-1M paper")
+
+
+def test_recipes_found_from_any_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert load_recipe("sequential").mode == "sequential"
+    assert load_recipe("default").robust["clicks"].name == "huber"
+
+
+@pytest.mark.xfail(reason="BUG: recipe.load_recipe treats any existing path as a file (Path(s).exists()), so a "
+                          "directory named 'default' in the working directory hides the shipped recipe",
+                   strict=True)
+def test_shipped_name_not_shadowed_by_a_directory(tmp_path, monkeypatch):
+    (tmp_path / "default").mkdir()          # e.g. an output folder
+    monkeypatch.chdir(tmp_path)
+    assert load_recipe("default").mode == "joint"
+
+
+def test_toml_path(tmp_path):
+    p = tmp_path / "mine.toml"
+    p.write_text('mode = "sequential"\n[noise]\nclick_px = 2\n[robust]\nrig_corners = { name = "cauchy", k = 2.5 }\n'
+                 '[free]\nstatic_cameras = false\n[valid_frames]\nmin_markers = 3\n')
+    r = load_recipe(p)
+    assert r.name == "mine" and r.mode == "sequential" and r.source == str(p)
+    assert r.noise.click_px == 2.0 and isinstance(r.noise.click_px, float)
+    assert r.noise.rig_corner_px == 0.3                 # unspecified keys keep their defaults
+    assert r.robust["rig_corners"].name == "cauchy" and r.robust["rig_corners"].k == 2.5
+    assert r.robust["clicks"].name == "none"
+    assert r.free.static_cameras is False and r.free.rig is True
+    assert r.valid_frames.min_markers == 3
+    assert load_recipe(str(p)) == r
+
+
+def test_shipped_file_by_path_equals_by_name():
+    path = resources.files("stereobj_ba.graphs") / "default.toml"
+    r = load_recipe(str(path))
+    assert r.noise == load_recipe("default").noise and r.robust == load_recipe("default").robust
+
+
+def test_with_noise():
+    r = load_recipe("default")
+    r2 = r.with_noise(click_px=3.0)
+    assert r2.noise.click_px == 3.0 and r.noise.click_px == 1.0 and r2.robust == r.robust
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_every_kernel_name_accepted(kernel):
+    assert parse_recipe({"robust": {"clicks": {"name": kernel}}}).robust["clicks"].name == kernel
+
+
+BAD = {
+    "unknown-top": ({"nosie": {}}, "nosie"),
+    "unknown-noise": ({"noise": {"click_sigma": 1.0}}, "click_sigma"),
+    "unknown-free": ({"free": {"camera": True}}, "camera"),
+    "unknown-optimizer": ({"optimizer": {"iterations": 5}}, "iterations"),
+    "unknown-kernel-key": ({"robust": {"clicks": {"name": "huber", "c": 1}}}, "robust.clicks"),
+    "unknown-family": ({"robust": {"board": {"name": "huber"}}}, "robust.board"),
+    "unknown-kernel": ({"robust": {"clicks": {"name": "l1"}}}, "robust.clicks.name"),
+    "unknown-mode": ({"mode": "batch"}, "mode"),
+    "sigma-string": ({"noise": {"click_px": "1.0"}}, "noise.click_px"),
+    "sigma-bool": ({"noise": {"click_px": True}}, "noise.click_px"),
+    "sigma-negative": ({"noise": {"rig_corner_px": -0.3}}, "noise.rig_corner_px"),
+    "sigma-zero": ({"noise": {"static_bias_px": 0}}, "noise.static_bias_px"),
+    "kernel-k-negative": ({"robust": {"clicks": {"name": "huber", "k": -1.0}}}, "robust.clicks.k"),
+    "kernel-name-int": ({"robust": {"clicks": {"name": 3}}}, "robust.clicks.name"),
+    "kernel-not-table": ({"robust": {"clicks": "huber"}}, "robust.clicks"),
+    "free-int": ({"free": {"rig": 1}}, "free.rig"),
+    "free-string": ({"free": {"rig": "yes"}}, "free.rig"),
+    "min-markers-float": ({"valid_frames": {"min_markers": 2.5}}, "valid_frames.min_markers"),
+    "min-corners-zero": ({"valid_frames": {"min_corners": 0}}, "valid_frames.min_corners"),
+    "iterations-string": ({"optimizer": {"max_iterations": "100"}}, "optimizer.max_iterations"),
+    "noise-not-table": ({"noise": [1, 2]}, "noise"),
+}
+
+_BUG_NOT_TABLE = pytest.mark.xfail(
+    reason="BUG: recipe.parse_recipe calls data.get('robust', {}).items() unchecked: a non-table 'robust' "
+           "raises AttributeError, not RecipeError", strict=True)
+_BUG_TYPES = pytest.mark.xfail(
+    reason="BUG: recipe.parse_recipe coerces 'name' and 'description' with str() instead of checking the type",
+    strict=True)
+_BUG_FINITE = pytest.mark.xfail(
+    reason="BUG: recipe._section accepts nan/inf (valid TOML floats) as sigmas and parameters: "
+           "'v <= 0' is False for nan and inf passes; should require math.isfinite", strict=True)
+BAD_BUGS = {
+    "robust-not-table": (({"robust": ["huber"]}, "robust"), _BUG_NOT_TABLE),
+    "robust-int": (({"robust": 3}, "robust"), _BUG_NOT_TABLE),
+    "name-int": (({"name": 3}, "name"), _BUG_TYPES),
+    "description-list": (({"description": ["x"]}, "description"), _BUG_TYPES),
+    "sigma-nan": (({"noise": {"click_px": float("nan")}}, "noise.click_px"), _BUG_FINITE),
+    "sigma-inf": (({"noise": {"rig_corner_px": float("inf")}}, "noise.rig_corner_px"), _BUG_FINITE),
+}
+
+
+@pytest.mark.parametrize("data,key", [pytest.param(*v, id=k) for k, v in BAD.items()]
+                         + [pytest.param(*v, marks=m, id=k) for k, (v, m) in BAD_BUGS.items()])
+def test_bad_recipe(data, key):
+    with pytest.raises(RecipeError) as ei:
+        parse_recipe(data, "mine.toml")
+    assert key in str(ei.value) and "mine.toml" in str(ei.value), str(ei.value)
+    assert isinstance(ei.value, StereoObjBAError) and isinstance(ei.value, ValueError)
+
+
+def test_bad_toml_file(tmp_path):
+    p = tmp_path / "broken.toml"
+    p.write_text("[noise\nclick_px = 1\n")
+    with pytest.raises(RecipeError, match="broken.toml.*invalid TOML"):
+        load_recipe(p)
+    p.write_text("[noise]\nclick_px = -2.0\n")
+    with pytest.raises(RecipeError, match=r"broken.toml.*noise.click_px"):
+        load_recipe(p)
+    p.write_text('[robust]\nclicks = { name = "hubber" }\n')
+    with pytest.raises(RecipeError, match=r"robust.clicks.name.*hubber"):
+        load_recipe(p)
+
+
+@_BUG_FINITE
+def test_bad_toml_nan_literal(tmp_path):
+    p = tmp_path / "nan.toml"
+    p.write_text("[noise]\nclick_px = nan\n")
+    with pytest.raises(RecipeError, match="noise.click_px"):
+        load_recipe(p)
+
+
+def test_unknown_recipe_name():
+    with pytest.raises(RecipeError) as ei:
+        load_recipe("fancy")
+    assert "fancy" in str(ei.value) and "default" in str(ei.value) and "sequential" in str(ei.value)
+
+
+def test_missing_recipe_file(tmp_path):
+    with pytest.raises(RecipeError, match="nope.toml"):
+        load_recipe(tmp_path / "nope.toml")
