@@ -148,10 +148,10 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     w, v = xi[..., :3], xi[..., 3:]
     th = np.linalg.norm(w, axis=-1)[..., None, None]
     W = skew(w)
-    small = th < 1e-10
+    small = th < 1e-3          # Taylor series there: the closed forms cancel catastrophically
     ths = np.where(small, 1.0, th)
-    A = np.where(small, 0.5, (1 - np.cos(ths)) / ths**2)
-    Bc = np.where(small, 1.0 / 6.0, (ths - np.sin(ths)) / ths**3)
+    A = np.where(small, 0.5 - th**2 / 24.0, 0.5 * (np.sin(ths / 2) / (ths / 2)) ** 2)
+    Bc = np.where(small, 1.0 / 6.0 - th**2 / 120.0, (ths - np.sin(ths)) / ths**3)
     V = np.eye(3) + A * W + Bc * (W @ W)
     return make_T(rodrigues(w), np.einsum("...ij,...j->...i", V, v))
 
@@ -161,8 +161,8 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     w = log_rotation(T[..., :3, :3])
     th = np.linalg.norm(w, axis=-1)[..., None, None]
     W = skew(w)
-    small = th < 1e-10
+    small = th < 1e-3          # Taylor series there: the closed form cancels catastrophically
     ths = np.where(small, 1.0, th)
-    c = np.where(small, 1.0 / 12.0, (1 - ths * np.sin(ths) / (2 * (1 - np.cos(ths)))) / ths**2)
+    c = np.where(small, 1.0 / 12.0 + th**2 / 720.0, (1 - ths * np.sin(ths) / (2 * (1 - np.cos(ths)))) / ths**2)
     Vinv = np.eye(3) - 0.5 * W + c * (W @ W)
     return np.concatenate([w, np.einsum("...ij,...j->...i", Vinv, T[..., :3, 3])], -1)

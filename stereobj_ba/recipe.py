@@ -7,6 +7,7 @@ settings. ``load_recipe("default")`` finds a shipped recipe by name;
 """
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from importlib import resources
@@ -96,6 +97,8 @@ def _section(cls, data, where: str):
             v = float(v)
         if not isinstance(v, want) or (want is not bool and isinstance(v, bool)):
             raise RecipeError(f"{where}.{k}: expected {want.__name__}, got {type(v).__name__}")
+        if want is float and not math.isfinite(v):
+            raise RecipeError(f"{where}.{k}: must be finite, got {v}")
         if want in (int, float) and v <= 0:
             raise RecipeError(f"{where}.{k}: must be positive, got {v}")
         out[k] = v
@@ -107,6 +110,11 @@ def parse_recipe(data: dict, source: str = "<recipe>") -> GraphRecipe:
     for k in data:
         if k not in known:
             raise RecipeError(f"{source}: unknown key '{k}' (known: {', '.join(sorted(known))})")
+    for k in ("name", "description", "mode"):
+        if k in data and not isinstance(data[k], str):
+            raise RecipeError(f"{source}: {k}: expected a string, got {type(data[k]).__name__}")
+    if "robust" in data and not isinstance(data["robust"], dict):
+        raise RecipeError(f"{source}: robust: expected a table of families")
     mode = data.get("mode", "joint")
     if mode not in MODES:
         raise RecipeError(f"{source}: mode: must be one of {MODES}, got {mode!r}")
@@ -138,7 +146,7 @@ def shipped_recipes() -> list[str]:
 def load_recipe(name_or_path: str | Path = "default") -> GraphRecipe:
     """A shipped recipe by name ("default", "sequential") or a TOML file by path."""
     s = str(name_or_path)
-    if s.endswith(".toml") or "/" in s or Path(s).exists():
+    if s.endswith(".toml") or "/" in s or Path(s).is_file():
         p = Path(s)
         if not p.is_file():
             raise RecipeError(f"{p}: recipe file not found")

@@ -218,19 +218,12 @@ def test_se3_exp_matches_gtsam(xi):
         np.testing.assert_allclose(se3_exp(xi), gtsam.Pose3.Expmap(xi).matrix(), atol=1e-12, rtol=0)
 
 
-@pytest.mark.xfail(reason="BUG (minor): frames.se3_exp computes A=(1-cos th)/th^2 directly down to th=1e-10, "
-                          "losing ~eps/th^2 relative precision; at th=1e-8 it evaluates to 0, so the translation is off "
-                          "by th*|v|/2 (5e-9 m per m)",
-                   strict=True)
 def test_se3_exp_small_angle_precision():
     for th in (1e-9, 1e-8, 3e-8, 1e-7, 1e-6):
         xi = np.r_[0.0, th, 0.0, 0.3, 0.2, 1.0]
         np.testing.assert_allclose(se3_exp(xi), gtsam.Pose3.Expmap(xi).matrix(), atol=1e-12, rtol=0)
 
 
-@pytest.mark.xfail(reason="BUG: frames.se3_log's coefficient c=(1 - th sin th/(2(1-cos th)))/th^2 cancels "
-                          "catastrophically for small th (small-branch only below 1e-10): translation error "
-                          "1.3e-2 m at th=3e-8, 9e-5 m at th=1e-6, NaN at th=1e-9", strict=True)
 @pytest.mark.parametrize("th", [1e-9, 3e-8, 1e-6, 1e-5])
 def test_se3_log_small_angle(th):
     xi = np.r_[0.0, th, 0.0, 0.3, 0.2, 1.0]

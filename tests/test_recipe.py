@@ -47,9 +47,6 @@ def test_recipes_found_from_any_directory(tmp_path, monkeypatch):
     assert load_recipe("default").robust["clicks"].name == "huber"
 
 
-@pytest.mark.xfail(reason="BUG: recipe.load_recipe treats any existing path as a file (Path(s).exists()), so a "
-                          "directory named 'default' in the working directory hides the shipped recipe",
-                   strict=True)
 def test_shipped_name_not_shadowed_by_a_directory(tmp_path, monkeypatch):
     (tmp_path / "default").mkdir()          # e.g. an output folder
     monkeypatch.chdir(tmp_path)
@@ -112,27 +109,18 @@ BAD = {
     "noise-not-table": ({"noise": [1, 2]}, "noise"),
 }
 
-_BUG_NOT_TABLE = pytest.mark.xfail(
-    reason="BUG: recipe.parse_recipe calls data.get('robust', {}).items() unchecked: a non-table 'robust' "
-           "raises AttributeError, not RecipeError", strict=True)
-_BUG_TYPES = pytest.mark.xfail(
-    reason="BUG: recipe.parse_recipe coerces 'name' and 'description' with str() instead of checking the type",
-    strict=True)
-_BUG_FINITE = pytest.mark.xfail(
-    reason="BUG: recipe._section accepts nan/inf (valid TOML floats) as sigmas and parameters: "
-           "'v <= 0' is False for nan and inf passes; should require math.isfinite", strict=True)
-BAD_BUGS = {
-    "robust-not-table": (({"robust": ["huber"]}, "robust"), _BUG_NOT_TABLE),
-    "robust-int": (({"robust": 3}, "robust"), _BUG_NOT_TABLE),
-    "name-int": (({"name": 3}, "name"), _BUG_TYPES),
-    "description-list": (({"description": ["x"]}, "description"), _BUG_TYPES),
-    "sigma-nan": (({"noise": {"click_px": float("nan")}}, "noise.click_px"), _BUG_FINITE),
-    "sigma-inf": (({"noise": {"rig_corner_px": float("inf")}}, "noise.rig_corner_px"), _BUG_FINITE),
+BAD_MORE = {
+    "robust-not-table": (({"robust": ["huber"]}, "robust")),
+    "robust-int": (({"robust": 3}, "robust")),
+    "name-int": (({"name": 3}, "name")),
+    "description-list": (({"description": ["x"]}, "description")),
+    "sigma-nan": (({"noise": {"click_px": float("nan")}}, "noise.click_px")),
+    "sigma-inf": (({"noise": {"rig_corner_px": float("inf")}}, "noise.rig_corner_px")),
 }
 
 
 @pytest.mark.parametrize("data,key", [pytest.param(*v, id=k) for k, v in BAD.items()]
-                         + [pytest.param(*v, marks=m, id=k) for k, (v, m) in BAD_BUGS.items()])
+                         + [pytest.param(*v, id=k) for k, v in BAD_MORE.items()])
 def test_bad_recipe(data, key):
     with pytest.raises(RecipeError) as ei:
         parse_recipe(data, "mine.toml")
@@ -153,7 +141,6 @@ def test_bad_toml_file(tmp_path):
         load_recipe(p)
 
 
-@_BUG_FINITE
 def test_bad_toml_nan_literal(tmp_path):
     p = tmp_path / "nan.toml"
     p.write_text("[noise]\nclick_px = nan\n")

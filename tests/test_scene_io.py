@@ -80,9 +80,6 @@ def test_scene_spec_continuous_symmetry_loads(tmp_path, scene_files):
     assert np.allclose(s.axis, [0, 0, 1]) and np.allclose(s.point, 0)
 
 
-@pytest.mark.xfail(reason="BUG: load_scene_spec normalises a continuous symmetry axis on every load, "
-                          "so load(save(load(x))) differs from load(x) in the last bit (axis [0, 0.9, -0.7])",
-                   strict=True)
 def test_scene_spec_round_trip_continuous_axis_exact(tmp_path, scene_files):
     scene_files["scene.json"]["objects"]["can"] = {
         "model": "models/can.ply", "keypoints": [[0, 0, 0], [0, 0, 0.1], [0.03, 0, 0.05]],
@@ -402,15 +399,10 @@ SCENE_JSON_CASES = {
 
 
 # _Ctx.array builds np.array(value, dtype=float), and numpy converts numeric *strings*.
-_STRING_BUG = pytest.mark.xfail(
-    reason="BUG: scene_io._Ctx.array accepts numeric strings ('1000') inside arrays because "
-           "np.array(value, dtype=float) converts them; it should reject non-number leaves like it rejects booleans",
-    strict=True)
-_KNOWN_BUGS = {"K-string": _STRING_BUG, "ann-uv-string": _STRING_BUG, "marker-corner-string": _STRING_BUG}
 
 
 def _params(cases):
-    return [pytest.param(c, marks=_KNOWN_BUGS[c]) if c in _KNOWN_BUGS else c for c in cases]
+    return list(cases)
 
 
 @pytest.mark.parametrize("case", _params(SCENE_JSON_CASES))
@@ -563,7 +555,8 @@ ESTIMATE_CASES = {
     "marker-corner-string": (_set(["markers", "3", "corners_world", 0, 0], "0.1"), "markers.3.corners_world", ""),
     "marker-id": (_set(["markers", "four"], {"corners_world": [[0, 0, 0]] * 4}), "markers.four", ""),
     "rig-frame-key": (_set(["rig", "world_T_left", "ten"], np.eye(4).tolist()), "rig.world_T_left.ten", ""),
-    "rig-duplicate": (_set(["rig", "world_T_left", "010"], np.eye(4).tolist()), "rig.world_T_left", "twice"),
+    "rig-noncanonical-frame": (_set(["rig", "world_T_left", "010"], np.eye(4).tolist()), "rig.world_T_left.010",
+                               "integer string"),
     "rig-pose-string": (_set(["rig", "world_T_left", "3"], "identity"), "rig.world_T_left.3", ""),
 }
 
@@ -604,8 +597,6 @@ def test_bad_poses(tmp_path):
             assert f"'{key}'" in str(ei.value), str(ei.value)
 
 
-@pytest.mark.xfail(reason="BUG: load_poses accepts a frame listed twice (contract: one line per solved rig frame)",
-                   strict=True)
 def test_poses_duplicate_frame_rejected(tmp_path):
     row = {"frame": 5, "left_T_object": {"hammer": np.eye(4).tolist()}}
     p = tmp_path / "poses.jsonl"
@@ -625,8 +616,6 @@ def test_bad_flags(tmp_path):
         assert "flags.json" in str(ei.value) and f"'{key}'" in str(ei.value)
 
 
-@pytest.mark.xfail(reason="BUG: load_flags does not validate entries: a click with action 'deleted' "
-                          "(contract: 'dropped' or 'downweighted') is accepted", strict=True)
 def test_flags_bad_action_rejected(tmp_path):
     p = tmp_path / "flags.json"
     p.write_text(json.dumps({"format": "stereobj-ba.flags/1", "relabels": [], "frames": [],

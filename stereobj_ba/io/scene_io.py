@@ -94,8 +94,9 @@ class _Ctx:
             raise self.error(name, f"expected a numeric array of shape {_shape_str(shape)}") from None
         if a.ndim != len(shape) or any(s != -1 and s != d for s, d in zip(shape, a.shape)):
             raise self.error(name, f"expected shape {_shape_str(shape)}, got {list(a.shape)}")
-        if _has_bool(value):
-            raise self.error(name, "booleans are not numbers")
+        bad = _non_number_leaf(value)
+        if bad is not None:
+            raise self.error(name, f"expected numbers, found {bad}")
         if not np.all(np.isfinite(a)):
             raise self.error(name, "contains NaN or infinite numbers")
         return a
@@ -112,13 +113,13 @@ class _Ctx:
             raise self.error(name, f"must be positive, got {value}")
         return float(value)
 
-    def tag_id(self, key: str, name: str) -> int:
+    def tag_id(self, key: str, name: str, what: str = "tag id") -> int:
         try:
             i = int(key)
         except (TypeError, ValueError):
-            raise self.error(name, f"tag id {key!r} is not an integer string") from None
+            raise self.error(name, f"{what} {key!r} is not an integer string") from None
         if i < 0 or str(i) != key:
-            raise self.error(name, f"tag id {key!r} must be a non-negative integer string")
+            raise self.error(name, f"{what} {key!r} must be a non-negative integer string like '12'")
         return i
 
 
@@ -131,12 +132,40 @@ def _shape_str(shape) -> str:
     return "[" + ", ".join("n" if s == -1 else str(s) for s in shape) + "]"
 
 
-def _has_bool(v) -> bool:
-    if isinstance(v, bool):
-        return True
+def _non_number_leaf(v) -> str | None:
+    """Describe the first leaf of a nested list that is not an int or float (None if all are)."""
     if isinstance(v, list):
-        return any(_has_bool(x) for x in v)
-    return False
+        for x in v:
+            bad = _non_number_leaf(x)
+            if bad is not None:
+                return bad
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return _jtype(v)
+    return None
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _no_duplicates(pairs):
+    d = {}
+    for k, v in pairs:
+        if k in d:
+            raise _DuplicateKey(k)
+        d[k] = v
+    return d
+
+
+def _loads(text: str, path: Path, line: int | None = None):
+    try:
+        return json.loads(text, object_pairs_hook=_no_duplicates)
+    except _DuplicateKey as e:
+        raise SceneFormatError(str(path), "key given twice in one object", line=line, key=str(e)) from None
+    except json.JSONDecodeError as e:
+        raise SceneFormatError(str(path), f"invalid JSON: {e.msg} (column {e.colno})",
+                               line=line if line is not None else e.lineno) from None
 
 
 def _read_json(path: Path) -> Any:
@@ -147,10 +176,7 @@ def _read_json(path: Path) -> Any:
         raise ctx.error(None, "file not found") from None
     except (OSError, UnicodeDecodeError) as e:
         raise ctx.error(None, f"cannot read: {e}") from None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as e:
-        raise SceneFormatError(str(path), f"invalid JSON: {e.msg} (column {e.colno})", line=e.lineno) from None
+    return _loads(text, path)
 
 
 def _iter_jsonl(path: Path):
@@ -165,10 +191,7 @@ def _iter_jsonl(path: Path):
     for i, raw in enumerate(text.splitlines(), 1):
         if not raw.strip():
             continue
-        try:
-            obj = json.loads(raw)
-        except json.JSONDecodeError as e:
-            raise SceneFormatError(str(path), f"invalid JSON: {e.msg} (column {e.colno})", line=i) from None
+        obj = _loads(raw, path, i)
         if not isinstance(obj, dict):
             raise SceneFormatError(str(path), f"expected a JSON object, got {_jtype(obj)}", line=i)
         yield i, obj
@@ -210,7 +233,7 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
         K = ctx.array(ctx.get(c, "K", path=p), (3, 3), f"{p}.K")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or np.any(K[[0, 1, 2, 2], [1, 0, 0, 1]] != 0) or K[2, 2] != 1:
             raise ctx.error(f"{p}.K", "must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (OpenCV has no skew)")
-        dist = ctx.array(c.get("dist", []), (-1,), f"{p}.dist")
+        dist = ctx.array(ctx.get(c, "dist", path=p), (-1,), f"{p}.dist")
         if len(dist) not in VALID_DIST_LENGTHS:
             raise ctx.error(f"{p}.dist", f"{len(dist)} coefficients; OpenCV takes 0, 4, 5, 8, 12 or 14")
         cameras[cname] = CameraModel(cname, w, h, K, dist)
@@ -226,6 +249,8 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
     r = ctx.get(d, "rig", dict)
     rig = Rig(ctx.get(r, "left", str, "rig"), ctx.get(r, "right", str, "rig"),
               ctx.rigid(ctx.get(r, "left_T_right", path="rig"), "rig.left_T_right"))
+    if rig.left == rig.right:
+        raise ctx.error("rig.right", "the rig's left and right cameras must differ")
     for side in ("left", "right"):
         if getattr(rig, side) not in cameras:
             raise ctx.error(f"rig.{side}", f"camera {getattr(rig, side)!r} is not in 'cameras'")
@@ -287,10 +312,13 @@ def _load_symmetry(ctx: _Ctx, s, n_kp: int, p: str) -> Symmetry:
         return Symmetry("discrete", np.array(rows, np.int64))
     if kind == "continuous":
         axis = ctx.array(ctx.get(s, "axis", path=p), (3,), f"{p}.axis")
-        if np.linalg.norm(axis) < 1e-9:
+        norm = np.linalg.norm(axis)
+        if norm < 1e-9:
             raise ctx.error(f"{p}.axis", "must be a non-zero vector")
+        if abs(norm - 1.0) > 1e-12:   # keep a unit axis exactly as written (round trips)
+            axis = axis / norm
         point = ctx.array(s.get("point", [0, 0, 0]), (3,), f"{p}.point")
-        return Symmetry("continuous", np.zeros((0, n_kp), np.int64), axis / np.linalg.norm(axis), point)
+        return Symmetry("continuous", np.zeros((0, n_kp), np.int64), axis, point)
     raise ctx.error(f"{p}.type", f"unknown symmetry type {kind!r} (none, discrete, continuous)")
 
 
@@ -573,10 +601,7 @@ def _load_estimate(path: str | Path, fmt: str) -> SceneEstimate:
     rig = ctx.get(ctx.get(d, "rig", dict), "world_T_left", dict, "rig")
     frames, poses = [], []
     for key, T in rig.items():
-        try:
-            f = int(key)
-        except ValueError:
-            raise ctx.error(f"rig.world_T_left.{key}", "frame keys must be integer strings") from None
+        f = ctx.tag_id(key, f"rig.world_T_left.{key}", "frame")
         frames.append(f)
         poses.append(ctx.rigid(T, f"rig.world_T_left.{key}"))
     frames = np.array(frames, np.int64)
@@ -623,9 +648,16 @@ def load_poses(path: str | Path) -> PoseLabels:
     ctx = _Ctx(path)
     frames, per = [], {}
     names = None
+    seen = set()
     for ln, o in _iter_jsonl(path):
         ctx.line = ln
-        frames.append(ctx.get(o, "frame", int))
+        f = ctx.get(o, "frame", int)
+        if f < 0:
+            raise ctx.error("frame", f"must be non-negative, got {f}")
+        if f in seen:
+            raise ctx.error("frame", f"frame {f} is listed twice")
+        seen.add(f)
+        frames.append(f)
         lto = ctx.get(o, "left_T_object", dict)
         if names is None:
             names = list(lto)
@@ -653,4 +685,32 @@ def load_flags(path: str | Path) -> Flags:
     if not isinstance(d, dict):
         raise ctx.error(None, f"expected a JSON object, got {_jtype(d)}")
     _check_format(ctx, d, FLAGS_FORMAT)
-    return Flags(list(ctx.get(d, "clicks", list)), list(ctx.get(d, "relabels", list)), list(ctx.get(d, "frames", list)))
+    clicks = ctx.get(d, "clicks", list)
+    for i, c in enumerate(clicks):
+        p = f"clicks[{i}]"
+        ctx.check_type(c, dict, p)
+        for k, kind in (("line", int), ("object", str), ("frame", int), ("view", str), ("keypoint", int),
+                        ("residual_px", float), ("action", str)):
+            ctx.get(c, k, kind, p)
+        if c["line"] < 1:
+            raise ctx.error(f"{p}.line", f"lines are 1-based, got {c['line']}")
+        if c["view"] not in VIEW_NAMES:
+            raise ctx.error(f"{p}.view", f"must be 'left' or 'right', got {c['view']!r}")
+        if c["action"] not in ("dropped", "downweighted"):
+            raise ctx.error(f"{p}.action", f"must be 'dropped' or 'downweighted', got {c['action']!r}")
+    relabels = ctx.get(d, "relabels", list)
+    for i, r in enumerate(relabels):
+        p = f"relabels[{i}]"
+        ctx.check_type(r, dict, p)
+        ctx.get(r, "object", str, p)
+        ctx.get(r, "frame", int, p)
+        perm = ctx.get(r, "permutation", list, p)
+        if sorted(perm) != list(range(len(perm))) or any(isinstance(v, bool) for v in perm):
+            raise ctx.error(f"{p}.permutation", "must be a permutation of 0..n-1")
+    frames = ctx.get(d, "frames", list)
+    for i, f in enumerate(frames):
+        p = f"frames[{i}]"
+        ctx.check_type(f, dict, p)
+        ctx.get(f, "frame", int, p)
+        ctx.get(f, "reason", str, p)
+    return Flags(list(clicks), list(relabels), list(frames))
