@@ -1,0 +1,143 @@
+"""End-to-end solves on small simulated scenes: accuracy, noiseless recovery, left-out frames, failures."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import stereobj_ba as sb
+from stereobj_ba.errors import InitializationError
+from stereobj_ba.frames import inv_T, se3_exp
+from stereobj_ba.graph import build_graph
+from stereobj_ba.measurements import build_measurements
+from stereobj_ba.initialize import sequential_pipeline
+from stereobj_ba.simulate import SimNoise, simulate, write_scene
+from stereobj_ba.solve import extract_estimate, optimize
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    d = tmp_path_factory.mktemp("small")
+    sim = simulate("small", 11, n_frames=80)
+    write_scene(sim, d)
+    return sb.load_scene(d), sim.truth
+
+
+@pytest.fixture(scope="module")
+def noiseless(tmp_path_factory):
+    d = tmp_path_factory.mktemp("noiseless")
+    sim = simulate("small", 5, SimNoise.noiseless(), n_frames=60)
+    write_scene(sim, d)
+    return sb.load_scene(d), sim.truth
+
+
+def test_joint_solve_is_accurate_and_converges(small):
+    scene, truth = small
+    r = sb.solve(scene)
+    assert r.status == "converged" and r.iterations >= 1
+    ev = sb.evaluate(scene, r.estimate, truth)
+    assert ev["mean_keypoint_rmse_mm"] < 1.0            # sub-millimetre labels at paper-like noise
+    assert ev["rig"]["translation_mm"]["median"] < 2.0
+    # residuals are at the simulated noise level (rig 0.3 px per axis -> ~0.42 px per corner)
+    assert 0.2 < r.residuals["rig_corners"]["rms_px"] < 0.7
+    assert 0.7 < r.residuals["clicks"]["rms_px"] < 2.0
+    # every solved frame has every object's label
+    assert set(r.labels.left_T_object) == set(scene.spec.objects)
+    T = r.labels.left_T_object[next(iter(scene.spec.objects))]
+    assert T.shape == (len(r.estimate.rig_frames), 4, 4)
+
+
+def test_labels_are_left_T_object(small):
+    scene, _ = small
+    r = sb.solve(scene)
+    name = next(iter(scene.spec.objects))
+    i = 3
+    expect = inv_T(r.estimate.world_T_left[i]) @ r.estimate.world_T_object[name]
+    np.testing.assert_allclose(r.labels.left_T_object[name][i], expect, atol=1e-12)
+
+
+def test_joint_beats_sequential_on_labels(small):
+    scene, truth = small
+    ev_j = sb.evaluate(scene, sb.solve(scene, "default").estimate, truth)
+    ev_s = sb.evaluate(scene, sb.solve(scene, "sequential").estimate, truth)
+    label = lambda ev: np.mean([o["label_keypoint_rmse_mm"] for o in ev["objects"].values()])
+    assert label(ev_j) < label(ev_s)
+
+
+def test_noiseless_recovers_truth_from_a_perturbed_start(noiseless):
+    """Start LM 5 mm / 0.5 deg away from the truth on every pose: it must come back to 1e-6 m."""
+    scene, truth = noiseless
+    recipe = sb.load_recipe("default")
+    meas = build_measurements(scene, recipe)
+    init = sequential_pipeline(scene, meas)
+    rng = np.random.default_rng(0)
+
+    def jiggle(T):
+        return T @ se3_exp(np.r_[rng.normal(0, 0.009, 3), rng.normal(0, 0.005, 3)])
+
+    i = np.searchsorted(truth.rig_frames, init.estimate.rig_frames)
+    start = replace(init.estimate,
+                    world_T_static={n: jiggle(T) for n, T in init.estimate.world_T_static.items()},
+                    world_T_object={n: jiggle(T) for n, T in init.estimate.world_T_object.items()},
+                    world_T_left=np.array([jiggle(T) for T in truth.world_T_left[i]]))
+    squares = {t: jiggle(T) for t, T in init.world_T_marker.items()}
+    bundle = build_graph(scene, meas, recipe, start, squares)
+    values, it, e0, e1, status = optimize(bundle, recipe, scene)
+    assert it >= 2 and e1 < 1e-6 * e0
+    est = extract_estimate(scene, values, start, sorted(squares))
+    for n, T in est.world_T_object.items():
+        assert np.abs(T[:3, 3] - truth.world_T_object[n][:3, 3]).max() < 1e-6
+        assert np.abs(T[:3, :3] - truth.world_T_object[n][:3, :3]).max() < 1e-6
+    assert np.abs(est.world_T_left[:, :3, 3] - truth.world_T_left[i][:, :3, 3]).max() < 1e-6
+    for n, T in est.world_T_static.items():
+        assert np.abs(T[:3, 3] - truth.world_T_static[n][:3, 3]).max() < 1e-6
+    for t, c in est.marker_corners_world.items():
+        assert np.abs(c - truth.marker_corners_world[t]).max() < 1e-6
+
+
+def test_frames_failing_the_rule_are_left_out_with_reason(small):
+    scene, _ = small
+    # keep only one marker, in the left view only, in frame f (4 corners): it must be left out,
+    # with its reason in flags and summary
+    rig = scene.rig
+    f = int(rig.frame_numbers[10])
+    in_f = rig.frame == f
+    first_tag = rig.tag[in_f][0]
+    keep = ~in_f | ((rig.tag == first_tag) & (rig.view == 0))
+    cut = replace(rig, frame=rig.frame[keep], view=rig.view[keep], tag=rig.tag[keep], corners=rig.corners[keep],
+                  line=rig.line[keep])
+    r = sb.solve(replace(scene, rig=cut))
+    assert f not in r.estimate.rig_frames
+    flagged = {d["frame"]: d["reason"] for d in r.flags.frames}
+    assert f in flagged and "1 marker" in flagged[f]
+    assert any(d["frame"] == f for d in r.summary["frames_left_out"])
+    assert f not in r.labels.frames
+
+
+def test_recipe_valid_frame_rule_is_used(small):
+    scene, _ = small
+    strict = replace(sb.load_recipe("default"), valid_frames=replace(sb.load_recipe("default").valid_frames,
+                                                                    min_markers=50, min_corners=400))
+    with pytest.raises(sb.StereoObjBAError):
+        sb.solve(scene, strict)      # no frame passes: nothing can be triangulated
+
+
+def test_static_camera_without_board_is_named(small):
+    scene, _ = small
+    cam = scene.spec.static_cameras[0]
+    det = scene.static[cam]
+    m = det.target != 0
+    nob = replace(det, frame=det.frame[m], target=det.target[m], tag=det.tag[m], corners=det.corners[m],
+                  line=det.line[m])
+    with pytest.raises(InitializationError, match=cam):
+        sb.solve(replace(scene, static={**scene.static, cam: nob}))
+
+
+def test_unknown_tag_ids_are_counted_and_ignored(small):
+    scene, _ = small
+    rig = scene.rig
+    extra_tag = 400
+    rig2 = replace(rig, tag=np.where(np.arange(len(rig.tag)) % 50 == 0, extra_tag, rig.tag))
+    r = sb.solve(replace(scene, rig=rig2))
+    assert r.summary["ignored"]["rig: unknown tag ids"] == int(np.sum(np.arange(len(rig.tag)) % 50 == 0))
