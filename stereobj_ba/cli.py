@@ -40,6 +40,12 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
     lines.append(f"{'family':<16}{'count':>8}{'RMS px':>9}{'max px':>9}")
     for fam, r in s["residuals"].items():
         lines.append(f"{fam:<16}{r['count']:>8}{r['rms_px']:>9.3f}{r['max_px']:>9.3f}")
+    if s.get("noise"):
+        lines.append("noise (px): " + "; ".join(
+            f"{f} recipe {n['recipe_sigma_px']:.3g} -> estimated {n['estimated_sigma_px']:.3g}"
+            for f, n in s["noise"].items() if n["measurements"]) + (
+            "  (solved with the estimated sigmas)" if any(abs(v - 1) > 1e-12 for v in s["sigma_scales"].values())
+            else ""))
     t = s["timings_s"]
     stages = [k for k in t if "." not in k]
     lines.append("time: " + ", ".join(f"{k} {t[k]:.2f} s" for k in stages) + f"; wall {wall:.2f} s")

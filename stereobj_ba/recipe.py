@@ -30,6 +30,7 @@ class Noise:
     click_px: float = 1.0
     board_corner_m: float = 1e-6     # board corner positions (caliper-measured): known
     rigid_m: float = 1e-6            # keypoint / tag corner to its rigid body (CAD exact)
+    estimate: bool = True            # estimate each family's noise from its residuals and re-solve with it
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,12 @@ from .graph.build import GraphBundle, elimination_ordering
 from .initialize import Initialization, sequential_pipeline
 from .measurements import Measurements, build_measurements
 from .recipe import GraphRecipe, load_recipe
-from .scene import BOARD, LEFT, Flags, PoseLabels, Scene, SceneEstimate
+from .residuals import FAMILIES, residual_summary, residuals, whitened_chi2
+from .variance import counted_redundancy, family_noise, recipe_sigmas
+
+MAX_NOISE_ROUNDS = 4      # LM solves at most, re-weighting by the estimated noise between them
+NOISE_SETTLED = 0.02      # stop re-weighting when no family's sigma moves by more than 2 %
+from .scene import Flags, PoseLabels, Scene, SceneEstimate
 
 
 @dataclass(frozen=True)
@@ -72,77 +77,6 @@ def input_hash(scene: Scene, recipe: GraphRecipe) -> str:
     return h.hexdigest()
 
 
-# --------------------------------------------------------------------------- residuals in raw pixels
-def _project_raw(camera, cam_T_world: np.ndarray, world_p: np.ndarray) -> np.ndarray:
-    pc = np.einsum("nij,nj->ni", cam_T_world[:, :3, :3], world_p) + cam_T_world[:, :3, 3]
-    out = np.full((len(pc), 2), np.nan)
-    ok = pc[:, 2] > 1e-9
-    out[ok] = camera.project(pc[ok])
-    return out
-
-
-def _stats(err: np.ndarray) -> dict:
-    n = np.linalg.norm(err, axis=1) if len(err) else np.zeros(0)
-    n = np.where(np.isfinite(n), n, np.inf)
-    return {"count": int(len(n)), "rms_px": float(np.sqrt(np.mean(n**2))) if len(n) else 0.0,
-            "max_px": float(n.max()) if len(n) else 0.0}
-
-
-def residuals(scene: Scene, meas: Measurements, est: SceneEstimate, click_rows=None) -> dict:
-    """Per family raw-pixel reprojection residuals: dict of arrays (n, 2) (nan where a point is behind)."""
-    out = {}
-    st = meas.static
-    names = scene.spec.static_cameras
-    board = scene.spec.board_corners_world()
-    res = np.full((len(st.cam), 2), np.nan)
-    for ci, n in enumerate(names):
-        if n not in est.world_T_static:
-            continue
-        for target in (0, 1):
-            m = (st.cam == ci) & (st.target == target)
-            if target == BOARD:
-                wp = np.array([board[t][c] for t, c in zip(st.tag[m], st.corner[m])]).reshape(-1, 3)
-            else:
-                m &= np.isin(st.tag, list(est.marker_corners_world))
-                wp = np.array([est.marker_corners_world[t][c] for t, c in zip(st.tag[m], st.corner[m])]).reshape(-1, 3)
-            cTw = np.broadcast_to(inv_T(est.world_T_static[n]), (int(m.sum()), 4, 4))
-            res[m] = _project_raw(scene.camera(n), cTw, wp) - st.uv_raw[m]
-    used = (st.target == BOARD) | np.isin(st.tag, list(est.marker_corners_world))
-    out["static_corners"] = res[used]
-    rig = scene.spec.rig
-    cam_T_left = [np.eye(4), inv_T(rig.left_T_right)]
-    rc = meas.rig
-    m = np.isin(rc.frame, est.rig_frames) & np.isin(rc.tag, list(est.marker_corners_world))
-    res = np.zeros((int(m.sum()), 2))
-    fi = np.searchsorted(est.rig_frames, rc.frame[m])
-    wp = np.array([est.marker_corners_world[t][c] for t, c in zip(rc.tag[m], rc.corner[m])]).reshape(-1, 3)
-    for v, cname in enumerate((rig.left, rig.right)):
-        sel = rc.view[m] == v
-        cTw = cam_T_left[v] @ inv_T(est.world_T_left[fi[sel]])
-        res[sel] = _project_raw(scene.camera(cname), cTw, wp[sel]) - rc.uv_raw[m][sel]
-    out["rig_corners"] = res
-    ck = meas.clicks
-    rows = np.flatnonzero(np.isin(ck.frame, est.rig_frames)) if click_rows is None else np.asarray(click_rows, int)
-    res = np.zeros((len(rows), 2))
-    objs = list(scene.spec.objects.values())
-    fi = np.searchsorted(est.rig_frames, ck.frame[rows])
-    wp = np.zeros((len(rows), 3))
-    for oi, o in enumerate(objs):
-        sel = ck.obj[rows] == oi
-        if sel.any() and o.name in est.world_T_object:
-            wp[sel] = transform_points(est.world_T_object[o.name], o.keypoints[ck.keypoint[rows][sel]][None])[0]
-    for v, cname in enumerate((rig.left, rig.right)):
-        sel = ck.view[rows] == v
-        cTw = cam_T_left[v] @ inv_T(est.world_T_left[fi[sel]])
-        res[sel] = _project_raw(scene.camera(cname), cTw, wp[sel]) - ck.uv_raw[rows][sel]
-    out["clicks"] = res
-    return out
-
-
-def residual_summary(res: dict) -> dict:
-    return {k: _stats(v) for k, v in res.items()}
-
-
 # --------------------------------------------------------------------------- joint optimisation
 _SYMBOL_RE = re.compile(r"Symbol:\s*([a-zA-Z])(\d+)|variable\s+([a-zA-Z])(\d+)")
 
@@ -176,7 +110,9 @@ def check_cheirality(scene: Scene, meas: Measurements, est: SceneEstimate, click
         raise SolveError("a marker corner lies behind a rig camera at the initial estimate")
 
 
-def optimize(bundle: GraphBundle, recipe: GraphRecipe, scene: Scene):
+def optimize(bundle: GraphBundle, recipe: GraphRecipe, scene: Scene, warm: bool = False):
+    """Levenberg-Marquardt on a bundle. ``warm``: the start is already an optimum (of other weights),
+    so ending without a step is not a failure."""
     p = gtsam.LevenbergMarquardtParams()
     o = recipe.optimizer
     p.setMaxIterations(o.max_iterations)
@@ -195,7 +131,7 @@ def optimize(bundle: GraphBundle, recipe: GraphRecipe, scene: Scene):
         raise _wrap_gtsam_error(e, scene) from None
     it = opt.iterations()
     n_meas = sum(f.graph.size() for f in bundle.fragments if f.family in ("static_corners", "rig_corners", "clicks"))
-    if it == 0 and e0 > 1e-12 * max(n_meas, 1) and e1 >= e0:
+    if not warm and it == 0 and e0 > 1e-12 * max(n_meas, 1) and e1 >= e0:
         raise SolveError(f"Levenberg-Marquardt made no step from error {e0:.6g} (lambda reached its upper bound "
                          f"{o.lambda_upper_bound:g}: check the recipe's sigmas and optimizer.lambda_upper_bound)")
     status = "converged" if it < o.max_iterations else "max_iterations"
@@ -234,6 +170,48 @@ def pose_labels(est: SceneEstimate, object_names) -> PoseLabels:
 
 
 # --------------------------------------------------------------------------- the whole solve
+def _noise_estimate(scene, meas, est, res=None) -> dict:
+    chi2 = whitened_chi2(scene, meas, est, res=res)
+    red = counted_redundancy({f: chi2[f][1] for f in FAMILIES}, len(est.world_T_static), len(est.rig_frames),
+                             len(est.marker_corners_world), len(est.world_T_object))
+    return family_noise(chi2, red, recipe_sigmas(meas))
+
+
+def _joint(scene, meas, recipe, init, tm):
+    """Joint LM; with noise.estimate, re-weighted by variance components until they settle."""
+    t0 = time.perf_counter()
+    check_cheirality(scene, meas, init.estimate)
+    bundle = build_graph(scene, meas, recipe, init.estimate, init.world_T_marker)
+    tm["build"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    values, it, e0, e1, status = optimize(bundle, recipe, scene)
+    tm["optimize"] = time.perf_counter() - t0
+    markers = sorted(init.world_T_marker)
+    est = extract_estimate(scene, values, init.estimate, markers)
+    scales = {f: 1.0 for f in FAMILIES}
+    noise = _noise_estimate(scene, meas, est)
+    rounds = 1
+    while recipe.noise.estimate and rounds < MAX_NOISE_ROUNDS:
+        moved = {f: noise[f].sigma_scale for f in FAMILIES if abs(noise[f].sigma_scale / scales[f] - 1) >= NOISE_SETTLED}
+        if not moved:
+            break
+        scales = {**scales, **moved}        # only the families that moved are rebuilt
+        t0 = time.perf_counter()
+        bundle = bundle.with_sigma_scales(scales)
+        bundle.values = values
+        tm["build"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        values, it2, _, e1, status = optimize(bundle, recipe, scene, warm=True)
+        tm["optimize"] += time.perf_counter() - t0
+        it += it2
+        rounds += 1
+        est = extract_estimate(scene, values, init.estimate, markers)
+        noise = _noise_estimate(scene, meas, est)
+    reason = (f"Levenberg-Marquardt, {it} iterations" + (f" in {rounds} noise rounds" if rounds > 1 else "")
+              + f", error {e0:.6g} -> {e1:.6g}")
+    return est, values, bundle, status, reason, it, e0, e1, noise, scales
+
+
 def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
     """Solve a scene with a recipe (name, path or GraphRecipe). See module docstring."""
     if not isinstance(recipe, GraphRecipe):
@@ -252,16 +230,9 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
         est = init.estimate
         status, reason, it, e0, e1, bundle, values = "sequential", "the paper's pipeline, no joint optimisation", 0, \
             float("nan"), float("nan"), None, None
+        noise, scales = _noise_estimate(scene, meas, est), {f: 1.0 for f in FAMILIES}
     else:
-        t0 = time.perf_counter()
-        check_cheirality(scene, meas, init.estimate)
-        bundle = build_graph(scene, meas, recipe, init.estimate, init.world_T_marker)
-        tm["build"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        values, it, e0, e1, status = optimize(bundle, recipe, scene)
-        tm["optimize"] = time.perf_counter() - t0
-        est = extract_estimate(scene, values, init.estimate, sorted(init.world_T_marker))
-        reason = f"Levenberg-Marquardt, {it} iterations, error {e0:.6g} -> {e1:.6g}"
+        est, values, bundle, status, reason, it, e0, e1, noise, scales = _joint(scene, meas, recipe, init, tm)
     t0 = time.perf_counter()
     res = residual_summary(residuals(scene, meas, est))
     labels = pose_labels(est, scene.spec.objects)
@@ -275,6 +246,8 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
         "initial_error": e0 if np.isfinite(e0) else None,
         "final_error": e1 if np.isfinite(e1) else None,
         "residuals": res,
+        "noise": {f: n.as_dict() for f, n in noise.items()},
+        "sigma_scales": scales,
         "frames_solved": int(len(est.rig_frames)),
         "frames_left_out": [{"frame": d["frame"], "reason": d["reason"]} for d in left_out],
         "unused_markers": {str(k): v for k, v in init.unused_markers.items()},

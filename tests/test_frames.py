@@ -239,9 +239,11 @@ _log_tangents = st.builds(lambda a, th, v: np.r_[a / np.linalg.norm(a) * th, v],
 @given(xi=_log_tangents)                 # small non-zero angles: see test_se3_log_small_angle
 def test_se3_log_matches_gtsam(xi):
     T = gtsam.Pose3.Expmap(xi).matrix()
-    expected = gtsam.Pose3.Logmap(gtsam.Pose3(T))
     got = se3_log(T)
-    np.testing.assert_allclose(got, expected, atol=1e-8)
+    # the exact answer is xi itself (angles below pi); near pi GTSAM's own Logmap loses ~1e-8,
+    # so it is only a looser cross-check
+    np.testing.assert_allclose(got, xi, atol=1e-8)
+    np.testing.assert_allclose(got, gtsam.Pose3.Logmap(gtsam.Pose3(T)), atol=1e-6)
     np.testing.assert_allclose(got, xi, atol=1e-8)
 
 

@@ -26,10 +26,32 @@ class Fragment:
 
 @dataclass
 class GraphBundle:
+    """A composed graph, its values, its fragments, and how to rebuild a measurement family
+    with other sigmas (``with_sigma_scales``) without touching the others."""
+
     graph: gtsam.NonlinearFactorGraph
     values: gtsam.Values
     fragments: list[Fragment]
     offsets: dict[str, int] = field(default_factory=dict)   # family -> index of its first factor in graph
+    builders: dict = field(default_factory=dict, repr=False)  # family -> sigma_scale -> Fragment
+    sigma_scales: dict = field(default_factory=dict)
+
+    def with_sigma_scales(self, scales: dict[str, float]) -> "GraphBundle":
+        frags = [self.builders[f.family](scales[f.family])
+                 if f.family in self.builders and scales.get(f.family, 1.0) != self.sigma_scales.get(f.family, 1.0)
+                 else f for f in self.fragments]
+        graph, offsets = compose(frags)
+        return GraphBundle(graph, self.values, frags, offsets, self.builders,
+                           {**self.sigma_scales, **{k: scales[k] for k in self.builders if k in scales}})
+
+
+def compose(fragments: list[Fragment]):
+    graph = gtsam.NonlinearFactorGraph()
+    offsets = {}
+    for f in fragments:
+        offsets[f.family] = graph.size()
+        graph.push_back(f.graph)
+    return graph, offsets
 
 
 def _kernel(k: Kernel):
@@ -39,13 +61,13 @@ def _kernel(k: Kernel):
     return {"huber": m.Huber, "cauchy": m.Cauchy, "tukey": m.Tukey, "geman_mcclure": m.GemanMcClure}[k.name].Create(k.k)
 
 
-def noise_models(sqrt_info: np.ndarray, kernel: Kernel, scale: float = 1.0) -> list:
-    """One Gaussian (optionally robust) 2-D model per row of sqrt_info (n, 2, 2); scale divides sigma."""
+def noise_models(sqrt_info: np.ndarray, kernel: Kernel, sigma_scale: float = 1.0) -> list:
+    """One Gaussian (optionally robust) 2-D model per row of sqrt_info (n, 2, 2); sigma_scale multiplies sigma."""
     robust = _kernel(kernel)
     out = []
     SqrtInfo = gtsam.noiseModel.Gaussian.SqrtInformation
     Robust = gtsam.noiseModel.Robust.Create
-    for S in sqrt_info * scale:
+    for S in sqrt_info / sigma_scale:
         nm = SqrtInfo(S)
         out.append(Robust(robust, nm) if robust is not None else nm)
     return out
@@ -56,13 +78,13 @@ def _cal(K: np.ndarray) -> gtsam.Cal3_S2:
 
 
 # --------------------------------------------------------------------------- fragments
-def static_fragment(scene: Scene, meas: Measurements, recipe: GraphRecipe, marker_tags, scale: float = 1.0) -> Fragment:
+def static_fragment(scene: Scene, meas: Measurements, recipe: GraphRecipe, marker_tags, sigma_scale: float = 1.0) -> Fragment:
     """Static cameras: averaged board corners (to known board points) and marker corners."""
     st = meas.static
     keep = (st.target == BOARD) | np.isin(st.tag, list(marker_tags))
     rows = np.flatnonzero(keep)
     cals = [_cal(scene.camera(n).K) for n in scene.spec.static_cameras]
-    nms = noise_models(st.sqrt_info[rows], recipe.robust["static_corners"], scale)
+    nms = noise_models(st.sqrt_info[rows], recipe.robust["static_corners"], sigma_scale)
     g = gtsam.NonlinearFactorGraph()
     Factor = gtsam.GenericProjectionFactorCal3_S2
     for r, nm in zip(rows, nms):
@@ -101,12 +123,12 @@ def markers_fragment(scene: Scene, recipe: GraphRecipe, marker_tags) -> Fragment
     return Fragment("markers", g, np.full(g.size(), -1))
 
 
-def rig_fragment(scene: Scene, meas: Measurements, recipe: GraphRecipe, frames, marker_tags, scale: float = 1.0) -> Fragment:
+def rig_fragment(scene: Scene, meas: Measurements, recipe: GraphRecipe, frames, marker_tags, sigma_scale: float = 1.0) -> Fragment:
     """Rig tag corners: left camera = world_T_left, right camera through left_T_right."""
     rc = meas.rig
     rows = np.flatnonzero(np.isin(rc.frame, frames) & np.isin(rc.tag, list(marker_tags)))
     return _rig_projection_fragment("rig_corners", scene, rc.frame[rows], rc.view[rows], rc.uv[rows],
-                                    noise_models(rc.sqrt_info[rows], recipe.robust["rig_corners"], scale),
+                                    noise_models(rc.sqrt_info[rows], recipe.robust["rig_corners"], sigma_scale),
                                     [keys.N(t, c) for t, c in zip(rc.tag[rows], rc.corner[rows])], rows)
 
 
@@ -125,12 +147,12 @@ def _rig_projection_fragment(family, scene, frame, view, uv, nms, point_keys, ro
 
 
 def clicks_fragment(scene: Scene, meas: Measurements, recipe: GraphRecipe, frames, click_rows=None,
-                    scale: float = 1.0) -> Fragment:
+                    sigma_scale: float = 1.0) -> Fragment:
     """Keypoint clicks: projection of the keypoint's world point into the clicked view."""
     ck = meas.clicks
     rows = np.flatnonzero(np.isin(ck.frame, frames)) if click_rows is None else np.asarray(click_rows)
     return _rig_projection_fragment("clicks", scene, ck.frame[rows], ck.view[rows], ck.uv[rows],
-                                    noise_models(ck.sqrt_info[rows], recipe.robust["clicks"], scale),
+                                    noise_models(ck.sqrt_info[rows], recipe.robust["clicks"], sigma_scale),
                                     [keys.K(int(o), int(k)) for o, k in zip(ck.obj[rows], ck.keypoint[rows])], rows)
 
 
@@ -211,26 +233,32 @@ def clicked_keypoints(meas: Measurements, frames, click_rows=None) -> dict[int, 
 
 
 def build_graph(scene: Scene, meas: Measurements, recipe: GraphRecipe, est: SceneEstimate,
-                world_T_marker: dict[int, np.ndarray], click_rows=None, scales: dict[str, float] | None = None
+                world_T_marker: dict[int, np.ndarray], click_rows=None, sigma_scales: dict[str, float] | None = None
                 ) -> GraphBundle:
     """The joint graph of a scene around an estimate (usually the sequential pipeline's).
 
     Args:
         click_rows: rows of meas.clicks to use (default: all in posed frames).
-        scales: family -> factor dividing that family's sigmas (variance-component estimates).
+        sigma_scales: family -> factor multiplying that family's sigmas (variance-component estimates).
     """
-    scales = scales or {}
+    scales = sigma_scales or {}
     frames = est.rig_frames
     marker_tags = sorted(world_T_marker)
     clicked = clicked_keypoints(meas, frames, click_rows)
     st = meas.static
     board_points = sorted({(int(t), int(c)) for t, c, tg in zip(st.tag, st.corner, st.target) if tg == BOARD})
     values = initial_values(scene, est, world_T_marker, clicked, board_points)
+    builders = {
+        "static_corners": lambda sc: static_fragment(scene, meas, recipe, marker_tags, sc),
+        "rig_corners": lambda sc: rig_fragment(scene, meas, recipe, frames, marker_tags, sc),
+        "clicks": lambda sc: clicks_fragment(scene, meas, recipe, frames, click_rows, sc),
+    }
+    used = {f: scales.get(f, 1.0) for f in builders}
     frags = [
-        static_fragment(scene, meas, recipe, marker_tags, scales.get("static_corners", 1.0)),
+        builders["static_corners"](used["static_corners"]),
         markers_fragment(scene, recipe, marker_tags),
-        rig_fragment(scene, meas, recipe, frames, marker_tags, scales.get("rig_corners", 1.0)),
-        clicks_fragment(scene, meas, recipe, frames, click_rows, scales.get("clicks", 1.0)),
+        builders["rig_corners"](used["rig_corners"]),
+        builders["clicks"](used["clicks"]),
         objects_fragment(scene, recipe, clicked),
     ]
     fixed = []
@@ -245,9 +273,5 @@ def build_graph(scene: Scene, meas: Measurements, recipe: GraphRecipe, est: Scen
         fixed += [keys.O(o) for o in clicked]
     if fixed:
         frags.append(fixed_fragment(values, fixed))
-    graph = gtsam.NonlinearFactorGraph()
-    offsets = {}
-    for f in frags:
-        offsets[f.family] = graph.size()
-        graph.push_back(f.graph)
-    return GraphBundle(graph, values, frags, offsets)
+    graph, offsets = compose(frags)
+    return GraphBundle(graph, values, frags, offsets, builders, used)

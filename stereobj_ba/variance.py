@@ -1,0 +1,65 @@
+"""Variance components: each measurement family's noise estimated from its own residuals.
+
+Nobody knows a capture's true noise; the recipe's sigmas are guesses. For
+family f with recipe sigmas, chi2_f = sum of squared residuals / sigma^2 and
+redundancy r_f = (number of scalar measurements) - (the part of the unknowns
+that family determines). The a-posteriori scale is s_f = sqrt(chi2_f / r_f):
+the family's real sigma is s_f times the recipe's.
+
+Two redundancy estimates:
+- :func:`counted_redundancy` (fast, used inside ``solve``): static corners own
+  the static camera poses, clicks own the object poses, rig corners own the
+  rig poses and the marker poses (the rig sees the markers thousands of times
+  from close by; the static cameras a few dozen times from afar).
+- the exact leverages (trace of each factor's hat matrix), computed by
+  ``covariance`` from the marginals, which reports both.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .residuals import FAMILIES
+
+
+@dataclass(frozen=True)
+class FamilyNoise:
+    """One family's noise estimate. sigma_scale multiplies the recipe's sigmas."""
+
+    family: str
+    measurements: int       # scalar rows (2 per corner or click)
+    chi2: float             # with the recipe's sigmas
+    redundancy: float
+    recipe_sigma_px: float  # median recipe sigma of that family (the static one is per averaged corner)
+
+    @property
+    def sigma_scale(self) -> float:
+        if self.redundancy <= 0 or self.measurements == 0:
+            return 1.0
+        return float(np.sqrt(self.chi2 / self.redundancy))
+
+    @property
+    def estimated_sigma_px(self) -> float:
+        return self.recipe_sigma_px * self.sigma_scale
+
+    def as_dict(self) -> dict:
+        return {"measurements": self.measurements, "chi2": self.chi2, "redundancy": self.redundancy,
+                "recipe_sigma_px": self.recipe_sigma_px, "estimated_sigma_px": self.estimated_sigma_px,
+                "sigma_scale": self.sigma_scale}
+
+
+def counted_redundancy(counts: dict, n_static: int, n_frames: int, n_markers: int, n_objects: int) -> dict:
+    """family -> redundancy from parameter ownership (see module docstring)."""
+    own = {"static_corners": 6 * n_static, "rig_corners": 6 * (n_frames + n_markers), "clicks": 6 * n_objects}
+    return {f: max(counts[f] - own[f], 0) for f in FAMILIES}
+
+
+def family_noise(chi2: dict, redundancy: dict, recipe_sigma: dict) -> dict[str, FamilyNoise]:
+    return {f: FamilyNoise(f, chi2[f][1], chi2[f][0], float(redundancy[f]), float(recipe_sigma[f])) for f in FAMILIES}
+
+
+def recipe_sigmas(meas) -> dict:
+    med = lambda a: float(np.median(a)) if len(a) else float("nan")
+    return {"static_corners": med(meas.static.sigma_px), "rig_corners": med(meas.rig.sigma_px),
+            "clicks": med(meas.clicks.sigma_px)}
