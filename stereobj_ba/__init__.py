@@ -8,6 +8,7 @@ Example:
 """
 from .errors import (InitializationError, RecipeError, SceneFormatError, SolveError, StereoObjBAError,
                      UnderconstrainedError)
+from .covariance import CovarianceReport, covariance
 from .evaluate import evaluate
 from .io.outputs import write_solution
 from .io.scene_io import (load_annotations, load_flags, load_ground_truth, load_poses, load_rig_detections,
@@ -21,7 +22,7 @@ from .solve import SolveResult, solve
 __version__ = "0.1.0"
 
 __all__ = [
-    "Annotations", "Flags", "GraphRecipe", "InitializationError", "PoseLabels", "RecipeError", "RigDetections",
+    "CovarianceReport", "covariance", "Annotations", "Flags", "GraphRecipe", "InitializationError", "PoseLabels", "RecipeError", "RigDetections",
     "Scene", "SceneEstimate", "SceneFormatError", "SceneSpec", "SolveError", "SolveResult", "StaticDetections",
     "StereoObjBAError", "UnderconstrainedError", "evaluate", "load_annotations", "load_flags", "load_ground_truth",
     "load_poses", "load_recipe", "load_rig_detections", "load_scene", "load_scene_spec", "load_solution",

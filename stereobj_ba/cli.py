@@ -113,6 +113,67 @@ def evaluate(scene, solution_dir, as_json):
     click.echo(json.dumps(ev, indent=1) if as_json else format_evaluation(ev))
 
 
+def _parse_frames(value):
+    if value is None:
+        return None
+    if value == "all":
+        return "all"
+    try:
+        return [int(x) for x in value.split(",") if x.strip()]
+    except ValueError:
+        raise click.BadParameter("give 'all' or comma-separated frame numbers, e.g. 120,300") from None
+
+
+@main.command()
+@click.argument("scene", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--solution", "solution_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Directory holding solution.json (default: SCENE/solution); covariance.json is written there.")
+@click.option("--fixed-sigmas", is_flag=True, help="Use the recipe's sigmas, not the ones estimated from the residuals.")
+@click.option("--frames", "frames", default=None, metavar="all|F1,F2,...",
+              help="Also report each listed frame's camera-relative label uncertainty.")
+@click.option("--html", "html_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write a self-contained HTML report with plots.")
+@click.option("--monte-carlo", "mc", type=click.IntRange(min=1), default=None, metavar="N",
+              help="Re-solve N re-sampled scenes and print the Monte Carlo keypoint RMSE beside the analytic one.")
+@click.option("--workers", type=click.IntRange(min=1), default=2, show_default=True, help="Processes for --monte-carlo.")
+def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers):
+    """Labeling error of SCENE's solution from the joint graph's marginal covariances.
+
+    Writes covariance.json beside solution.json and prints, per object, the expected keypoint RMSE
+    and ADD, the 1-sigma rotation and translation, the worst direction and the camera/clicks shares.
+
+    Example: stereobj-ba covariance data_samples/small --html /tmp/report.html --monte-carlo 50
+    """
+    from .covariance import covariance as run, report_to_json
+    from .io.atomic import write_json_atomic, write_text_atomic
+    from .io.scene_io import load_scene, load_solution
+    from .report import format_report
+
+    frames = _parse_frames(frames)
+    sol_dir = solution_dir or scene / "solution"
+    sc = load_scene(scene)
+    sol = load_solution(sol_dir / "solution.json")
+    rep = run(sc, sol, fixed_sigmas=fixed_sigmas, frames=frames, rig_sigmas=html_path is not None)
+    if mc:
+        from dataclasses import replace
+
+        from .montecarlo import monte_carlo
+        t0 = time.perf_counter()
+        rep = replace(rep, monte_carlo=monte_carlo(sc, sol, rep, mc, workers=workers))
+        rep.timings["monte_carlo"] = time.perf_counter() - t0
+    write_json_atomic(sol_dir / "covariance.json", report_to_json(rep), indent=None)
+    click.echo(format_report(rep, sc))
+    if html_path:
+        from .measurements import build_measurements
+        from .recipe import load_recipe
+        from .report import html_report
+        from .residuals import residuals
+        meas = build_measurements(sc, load_recipe(sol.extra.get("summary", {}).get("recipe", "default")))
+        write_text_atomic(html_path, html_report(rep, sc, sol, residuals(sc, meas, sol)))
+        click.echo(f"wrote {html_path}")
+    click.echo(f"wrote {sol_dir / 'covariance.json'}")
+
+
 @main.command()
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--preset", type=click.Choice(["small", "paperlike"]), default="small", show_default=True)

@@ -1,39 +1,114 @@
-"""Marginal covariances of the joint graph: object poses and keypoints.
+"""Labeling error from the joint graph's marginal covariances.
 
 Pose covariances are GTSAM's: body frame, tangent [rx, ry, rz, tx, ty, tz] of a
 right perturbation, world_T_true = world_T_est * Exp(xi). A keypoint's world
 covariance follows through d(world_T_object * p) / d xi = R [-[p]x, I].
+
+How the numbers are kept honest (docs/covariance.md):
+- static cameras: one averaged factor per corner (measurements.py);
+- noise levels: each family's sigma is re-estimated from its residuals with
+  exact leverages (the trace of each factor's hat matrix) and the covariance
+  uses those estimates unless ``fixed_sigmas``;
+- unobservable directions (e.g. rotation about a continuous-symmetry axis) are
+  found in the data's marginal information of each object and reported, with
+  the covariance of the observable rest (zero along them).
+
+Example:
+    >>> import stereobj_ba as sb
+    >>> scene = sb.load_scene("data_samples/small")                       # doctest: +SKIP
+    >>> report = sb.covariance(scene, sb.load_solution("data_samples/small/solution/solution.json"))  # doctest: +SKIP
+    >>> report.objects["hammer"].keypoint_rmse_m                          # doctest: +SKIP
+    0.00021
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import re
+import time
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
 
 from . import keys
 from .errors import UnderconstrainedError
-from .frames import kabsch, skew, tag_corners_local
+from .frames import inv_T, kabsch, skew, tag_corners_local, transform_points
 from .graph import build_graph
-from .measurements import build_measurements
-from .recipe import GraphRecipe, Kernel
-from .scene import Scene, SceneEstimate
+from .graph.build import GraphBundle
+from .initialize import project_ideal
+from .measurements import Measurements, build_measurements
+from .recipe import GraphRecipe, Kernel, load_recipe
+from .residuals import FAMILIES, residuals, whitened_chi2
+from .scene import BOARD, LEFT, Scene, SceneEstimate
+from .variance import FamilyNoise, family_noise, recipe_sigmas
+
+WEAK_PRIOR_SIGMA = 100.0      # rad / m on every object pose: keeps elimination defined, invisible to the data
+UNOBSERVABLE_REL = 1e-9       # information eigenvalue / largest one below this = unobservable
+RESCALE_TOL = 0.03            # re-linearise with the estimated sigmas if they moved by more than this
 
 
 @dataclass(frozen=True)
 class ObjectCovariance:
-    """pose: (6, 6) body-frame covariance; keypoints: (n_kp, 3, 3) world-frame covariances (m^2)."""
+    """One object's labeling error.
+
+    pose: (6, 6) covariance of world_T_object (observable part; zero along unobservable).
+    keypoints: (n_kp, 3, 3) world-frame covariances (m^2).
+    unobservable: (k, 6) unit tangent directions the data cannot determine.
+    click_share: fraction of the keypoint variance that remains if the cameras and markers
+        were perfectly known (the clicks' own share); 1 - click_share comes from the camera side.
+    expected_add_m: expected ADD (mean over mesh vertices of the expected displacement).
+    """
 
     name: str
     pose: np.ndarray
     keypoints: np.ndarray
+    unobservable: np.ndarray
+    click_share: float
+    expected_add_m: float | None = None
 
     @property
     def keypoint_rmse_m(self) -> float:
         """sqrt(mean_k trace(Sigma_k)): the expected keypoint RMSE."""
         return float(np.sqrt(np.mean(np.trace(self.keypoints, axis1=1, axis2=2))))
 
+    @property
+    def sigma_rotation_deg(self) -> np.ndarray:
+        return np.degrees(np.sqrt(np.clip(np.diag(self.pose)[:3], 0, None)))
 
+    @property
+    def sigma_translation_mm(self) -> np.ndarray:
+        return np.sqrt(np.clip(np.diag(self.pose)[3:], 0, None)) * 1e3
+
+    def worst_direction(self) -> tuple[np.ndarray, float]:
+        """World direction (3,) in which the keypoints are least certain, and its 1-sigma (m)."""
+        w, V = np.linalg.eigh(np.mean(self.keypoints, axis=0))
+        v = V[:, -1] * (1 if V[np.argmax(np.abs(V[:, -1])), -1] > 0 else -1)
+        return v, float(np.sqrt(max(w[-1], 0.0)))
+
+
+@dataclass(frozen=True)
+class FrameCovariance:
+    """Camera-relative label uncertainty in one rig frame: object -> (6, 6) covariance of
+    left_T_object and its expected keypoint RMSE (m) in the left camera."""
+
+    frame: int
+    left_T_object: dict[str, np.ndarray]
+    keypoint_rmse_m: dict[str, float]
+
+
+@dataclass(frozen=True)
+class CovarianceReport:
+    objects: dict[str, ObjectCovariance]
+    static_cameras: dict[str, np.ndarray]                # camera -> (6, 6)
+    noise: dict[str, FamilyNoise]                        # exact-leverage estimates
+    sigma_scales: dict[str, float]                       # used for the covariance (x recipe sigma)
+    fixed_sigmas: bool
+    frames: list[FrameCovariance] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    monte_carlo: dict | None = None
+    rig_translation_sigma_m: dict[int, float] = field(default_factory=dict)   # for plots (on request)
+
+
+# --------------------------------------------------------------------------- helpers
 def keypoint_jacobian(world_T_object: np.ndarray, object_p: np.ndarray) -> np.ndarray:
     """(n, 3, 6) d world point / d xi for object points (n, 3) under a right perturbation."""
     R = world_T_object[:3, :3]
@@ -48,41 +123,379 @@ def keypoint_covariances(world_T_object: np.ndarray, object_p: np.ndarray, pose_
     return J @ pose_cov @ np.swapaxes(J, 1, 2)
 
 
-def _marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, scene: Scene) -> gtsam.Marginals:
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """(6, 6) adjoint of a pose in GTSAM's [rotation, translation] tangent order."""
+    R, t = T[:3, :3], T[:3, 3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, 3:] = R
+    A[3:, :3] = skew(t) @ R
+    return A
+
+
+def symmetry_direction(obj) -> np.ndarray | None:
+    """Unit tangent of a rotation about a continuous-symmetry axis (object frame), or None."""
+    if obj.symmetry.type != "continuous":
+        return None
+    a, p = obj.symmetry.axis, obj.symmetry.point
+    d = np.r_[a, np.cross(p, a)]
+    return d / np.linalg.norm(d)
+
+
+def _label(key, scene):
+    return keys.key_label(key, scene.spec.static_cameras, list(scene.spec.objects))
+
+
+def _wrap(e: RuntimeError, scene: Scene) -> UnderconstrainedError:
+    m = re.search(r"Symbol:\s*([a-zA-Z])(\d+)", str(e)) or re.search(r"variable\s+([a-zA-Z])(\d+)", str(e))
+    label = _label(gtsam.symbol(m.group(1), int(m.group(2))), scene) if m else "a variable"
+    return UnderconstrainedError(label, "the data does not determine it (GTSAM: indeterminant linear system); "
+                                        "it needs more observations")
+
+
+def observable_covariance(cov_with_prior: np.ndarray, prior_sigma: float, radius: float):
+    """Split a 6x6 pose marginal (weak prior included) into the observable covariance and the
+    unobservable directions.
+
+    The data's marginal information is the inverse marginal minus the weak prior. Its eigenvectors
+    are taken in metric units (rotation times the object's radius vs translation), so "small" means
+    the same for both; directions with eigenvalue below UNOBSERVABLE_REL of the largest are
+    unobservable. Returns (covariance, zero along them; (k, 6) unit tangent directions).
+    """
+    info = np.linalg.inv(cov_with_prior) - np.eye(6) / prior_sigma**2
+    M = np.diag([radius] * 3 + [1.0] * 3)                 # xi_metric = M xi
+    Mi = np.linalg.inv(M)
+    info_m = Mi.T @ ((info + info.T) / 2) @ Mi
+    w, V = np.linalg.eigh(info_m)
+    bad = w < UNOBSERVABLE_REL * max(w[-1], 1e-300)
+    Vg = V[:, ~bad]
+    cov = Mi @ ((Vg / w[~bad]) @ Vg.T) @ Mi.T
+    dirs = (Mi @ V[:, bad]).T
+    dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True) if len(dirs) else np.zeros((0, 6))
+    return (cov + cov.T) / 2, dirs
+
+
+# --------------------------------------------------------------------------- the graph at a solution
+def _graph_at(scene: Scene, meas: Measurements, recipe: GraphRecipe, sol: SceneEstimate, scales: dict,
+              click_rows=None) -> GraphBundle:
+    squares = {t: kabsch(tag_corners_local(scene.spec.markers[t]), c) for t, c in sol.marker_corners_world.items()}
+    bundle = build_graph(scene, meas, recipe, sol, squares, click_rows=click_rows, sigma_scales=scales)
+    weak = gtsam.noiseModel.Isotropic.Sigma(6, WEAK_PRIOR_SIGMA)
+    for oi in range(len(scene.spec.objects)):
+        if bundle.values.exists(keys.O(oi)):
+            bundle.graph.add(gtsam.PriorFactorPose3(keys.O(oi), bundle.values.atPose3(keys.O(oi)), weak))
+    return bundle
+
+
+def _root_keys(scene: Scene, values: gtsam.Values) -> list[int]:
+    root = [keys.C(i) for i in range(len(scene.spec.static_cameras)) if values.exists(keys.C(i))]
+    root += [k for k in values.keys() if chr(gtsam.Symbol(k).chr()) == keys.MARKER_PT]
+    root += [keys.O(i) for i in range(len(scene.spec.objects)) if values.exists(keys.O(i))]
+    return root
+
+
+def _eliminate(bundle: GraphBundle, scene: Scene, root: list[int]):
+    from .graph.build import _ELIMINATION_RANK
+    rs = set(root)
+    rest = sorted((k for k in bundle.values.keys() if k not in rs),
+                  key=lambda k: (_ELIMINATION_RANK.get(chr(gtsam.Symbol(k).chr()), 5), k))
+    order = gtsam.Ordering()
+    for k in rest + root:
+        order.push_back(k)
+    gfg = bundle.graph.linearize(bundle.values)
     try:
-        return gtsam.Marginals(graph, values)
+        return gfg, gfg.eliminateMultifrontal(order)
     except RuntimeError as e:
-        import re
-        m = re.search(r"Symbol:\s*([a-zA-Z])(\d+)", str(e))
-        label = keys.key_label(gtsam.symbol(m.group(1), int(m.group(2))), scene.spec.static_cameras,
-                               list(scene.spec.objects)) if m else "a variable"
-        raise UnderconstrainedError(label, "the data does not determine it (indeterminant linear system)") from None
+        raise _wrap(e, scene) from None
 
 
-def object_covariances(scene: Scene, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> dict[str, ObjectCovariance]:
-    """Marginal pose and keypoint covariances of every object in the graph."""
-    marg = _marginals(graph, values, scene)
-    out = {}
-    for oi, (name, obj) in enumerate(scene.spec.objects.items()):
-        k = keys.O(oi)
-        if not values.exists(k):
-            continue
-        P = np.asarray(marg.marginalCovariance(k))
-        T = values.atPose3(k).matrix()
-        out[name] = ObjectCovariance(name, P, keypoint_covariances(T, obj.keypoints, P))
+def _joint(bt, ks: list[int], dims: list[int]) -> np.ndarray:
+    jm = bt.jointMarginalCovariance(gtsam.KeyVector(ks))
+    n = sum(dims)
+    out = np.zeros((n, n))
+    off = np.cumsum([0] + dims)
+    for i, a in enumerate(ks):
+        for j, b in enumerate(ks):
+            if j >= i:
+                blk = np.asarray(jm.at(a, b))
+                out[off[i]:off[i + 1], off[j]:off[j + 1]] = blk
+                out[off[j]:off[j + 1], off[i]:off[i + 1]] = blk.T
     return out
 
 
+def _dims(k: int) -> int:
+    return 6 if chr(gtsam.Symbol(k).chr()) in (keys.STATIC, keys.RIG, keys.MARKER, keys.OBJECT) else 3
+
+
+# --------------------------------------------------------------------------- leverages -> variance components
+def _leverages(bundle: GraphBundle, gfg, root: list[int], root_cov: np.ndarray, obj_cov_kp: dict) -> dict:
+    """Sum of hat-matrix diagonals per family (static exact; clicks through the object marginal;
+    rig corners the rest of the unknowns)."""
+    pos, off = {}, 0
+    for k in root:
+        pos[k] = (off, off + _dims(k))
+        off += _dims(k)
+    lev = {f: 0.0 for f in FAMILIES}
+    for frag in bundle.fragments:
+        if frag.family not in ("static_corners", "clicks"):
+            continue
+        start = bundle.offsets[frag.family]
+        for i in range(frag.graph.size()):
+            if frag.rows[i] < 0:
+                continue
+            f = gfg.at(start + i)
+            A, _ = f.jacobian()
+            ks = list(f.keys())
+            if frag.family == "static_corners":
+                cols, blocks = [], []
+                c0 = 0
+                for k in ks:
+                    d = _dims(k)
+                    if k in pos:
+                        cols.append((c0, c0 + d))
+                        blocks.append(pos[k])
+                    c0 += d
+                if not cols:
+                    continue
+                Ac = np.concatenate([A[:, a:b] for a, b in cols], 1)
+                idx = np.concatenate([np.arange(a, b) for a, b in blocks])
+                lev["static_corners"] += float(np.trace(Ac @ root_cov[np.ix_(idx, idx)] @ Ac.T))
+            else:
+                kk = ks[1]                                   # (rig frame, keypoint point)
+                if kk in obj_cov_kp:
+                    Ak = A[:, 6:9]
+                    lev["clicks"] += float(np.trace(Ak @ obj_cov_kp[kk] @ Ak.T))
+    return lev
+
+
+# --------------------------------------------------------------------------- click share
+def _clicks_only_covariance(scene: Scene, meas: Measurements, sol: SceneEstimate, oi: int, scale: float,
+                            rows: np.ndarray) -> np.ndarray:
+    """Information of one object's pose from its clicks alone, with cameras taken as exact."""
+    ck = meas.clicks
+    name, obj = list(scene.spec.objects.items())[oi]
+    r = rows[(ck.obj[rows] == oi) & np.isin(ck.frame[rows], sol.rig_frames)]
+    if len(r) == 0:
+        return np.zeros((6, 6))
+    T = sol.world_T_object[name]
+    rig = scene.spec.rig
+    K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
+    cam_T_left = np.array([np.eye(4), inv_T(rig.left_T_right)])
+    fi = np.searchsorted(sol.rig_frames, ck.frame[r])
+    cTw = cam_T_left[ck.view[r]] @ inv_T(sol.world_T_left[fi])
+    p_o = obj.keypoints[ck.keypoint[r]]
+    pw = transform_points(T, p_o[:, None, :])[:, 0]
+    pc = np.einsum("nij,nj->ni", cTw[:, :3, :3], pw) + cTw[:, :3, 3]
+    _, Juv = project_ideal(pc, K2[ck.view[r]])
+    J = (ck.sqrt_info[r] / scale) @ Juv @ cTw[:, :3, :3] @ keypoint_jacobian(T, p_o)     # (n, 2, 6)
+    return np.einsum("nki,nkj->ij", J, J)
+
+
+# --------------------------------------------------------------------------- the report
+def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str | None = None, *,
+               fixed_sigmas: bool = False, frames=None, rig_sigmas: bool = False) -> CovarianceReport:
+    """Marginal covariances of a solved scene (see module docstring).
+
+    Args:
+        recipe: the recipe the solution was made with (default: the one named in its summary).
+        fixed_sigmas: keep the recipe's sigmas instead of the ones estimated from the residuals.
+        frames: rig frames (iterable of ints, or "all") for camera-relative label covariances.
+        rig_sigmas: also compute every rig frame's translation sigma (for plots).
+    """
+    tm = {}
+    t0 = time.perf_counter()
+    summary = solution.extra.get("summary", {})
+    if recipe is None:
+        recipe = summary.get("recipe", "default")
+        recipe = "default" if recipe == "sequential" else recipe
+    if not isinstance(recipe, GraphRecipe):
+        recipe = load_recipe(recipe)
+    meas = build_measurements(scene, recipe)
+    click_rows = _click_rows(meas, solution, summary)
+    solved_scales = {f: float(summary.get("sigma_scales", {}).get(f, 1.0)) for f in FAMILIES}
+    res = residuals(scene, meas, solution, click_rows)
+    chi2 = whitened_chi2(scene, meas, solution, click_rows, res=res)
+    scales = {f: 1.0 for f in FAMILIES} if fixed_sigmas else solved_scales
+    tm["measurements"] = time.perf_counter() - t0
+
+    for attempt in range(3):
+        t0 = time.perf_counter()
+        bundle = _graph_at(scene, meas, recipe, solution, scales, click_rows)
+        tm["build"] = tm.get("build", 0) + time.perf_counter() - t0
+        t0 = time.perf_counter()
+        root = _root_keys(scene, bundle.values)
+        gfg, bt = _eliminate(bundle, scene, root)
+        dims = [_dims(k) for k in root]
+        root_cov = _joint(bt, root, dims)
+        tm["marginals"] = tm.get("marginals", 0) + time.perf_counter() - t0
+        objects, kp_cov_by_key, n_unobs = _objects(scene, meas, solution, bundle, root, dims, root_cov, scales,
+                                                  click_rows)
+        lev = _leverages(bundle, gfg, root, root_cov, kp_cov_by_key)
+        n_free = 6 * (len(solution.world_T_static) + len(solution.rig_frames) + len(solution.marker_corners_world)
+                      + len(objects)) - n_unobs
+        red = {"static_corners": chi2["static_corners"][1] - lev["static_corners"],
+               "clicks": chi2["clicks"][1] - lev["clicks"]}
+        red["rig_corners"] = chi2["rig_corners"][1] - (n_free - lev["static_corners"] - lev["clicks"])
+        noise = family_noise(chi2, red, recipe_sigmas(meas))
+        if fixed_sigmas:
+            break
+        want = {f: noise[f].sigma_scale for f in FAMILIES}
+        if all(abs(want[f] / scales[f] - 1) <= RESCALE_TOL for f in FAMILIES):
+            break
+        scales = want
+
+    statics = {}
+    off = np.cumsum([0] + dims)
+    for i, n in enumerate(scene.spec.static_cameras):
+        k = keys.C(i)
+        if k in root:
+            j = root.index(k)
+            statics[n] = root_cov[off[j]:off[j + 1], off[j]:off[j + 1]]
+    frame_covs = []
+    if frames is not None:
+        t0 = time.perf_counter()
+        frame_covs = _frame_covariances(scene, solution, bt, objects, frames)
+        tm["frames"] = time.perf_counter() - t0
+    rig_sig = {}
+    if rig_sigmas:
+        t0 = time.perf_counter()
+        for f in solution.rig_frames:
+            rig_sig[int(f)] = float(np.sqrt(np.trace(np.asarray(bt.marginalCovariance(keys.X(int(f))))[3:, 3:])))
+        tm["rig_sigmas"] = time.perf_counter() - t0
+    return CovarianceReport(objects, statics, noise, scales, fixed_sigmas, frame_covs, tm, None, rig_sig)
+
+
+def _click_rows(meas: Measurements, sol: SceneEstimate, summary: dict):
+    """Clicks the solve used: in solved frames, minus those it dropped (flags)."""
+    ck = meas.clicks
+    rows = np.flatnonzero(np.isin(ck.frame, sol.rig_frames))
+    dropped = {c["line"] for c in summary.get("flagged_clicks", []) if c.get("action") == "dropped"}
+    if dropped:
+        rows = rows[~np.isin(ck.line[rows], list(dropped))]
+    return rows
+
+
+def _objects(scene, meas, sol, bundle, root, dims, root_cov, scales, click_rows):
+    off = np.cumsum([0] + dims)
+    objects, kp_by_key = {}, {}
+    n_unobs = 0
+    for oi, (name, obj) in enumerate(scene.spec.objects.items()):
+        k = keys.O(oi)
+        if k not in root:
+            continue
+        j = root.index(k)
+        P_prior = root_cov[off[j]:off[j + 1], off[j]:off[j + 1]]
+        radius = max(float(np.max(np.linalg.norm(obj.keypoints - obj.keypoints.mean(0), axis=1))), 1e-3)
+        P, unobs = observable_covariance(P_prior, WEAK_PRIOR_SIGMA, radius)
+        sym = symmetry_direction(obj)
+        if sym is not None and not any(abs(u @ sym) > 0.99 for u in unobs):
+            # the gauge about the axis is arbitrary by definition: report it even if clicks pinned it
+            Q = np.eye(6) - np.outer(sym, sym)
+            P = Q @ P @ Q
+            unobs = np.vstack([unobs, sym[None]]) if len(unobs) else sym[None]
+        n_unobs += len(unobs)
+        T = sol.world_T_object[name]
+        kp = keypoint_covariances(T, obj.keypoints, P)
+        # the clicks' own share: the keypoint variance left if every camera were exact
+        H = _clicks_only_covariance(scene, meas, sol, oi, scales["clicks"], click_rows)
+        Pc, _ = observable_covariance(np.linalg.inv(H + np.eye(6) / WEAK_PRIOR_SIGMA**2), WEAK_PRIOR_SIGMA, radius)
+        if sym is not None:
+            Q = np.eye(6) - np.outer(sym, sym)
+            Pc = Q @ Pc @ Q
+        kpc = keypoint_covariances(T, obj.keypoints, Pc)
+        total = np.trace(kp, axis1=1, axis2=2).sum()
+        share = float(np.clip(np.trace(kpc, axis1=1, axis2=2).sum() / total, 0, 1)) if total > 0 else 0.0
+        objects[name] = ObjectCovariance(name, P, kp, unobs, share, _expected_add(scene, obj, T, P))
+        for kk in range(len(obj.keypoints)):
+            kp_by_key[keys.K(oi, kk)] = kp[kk]
+    return objects, kp_by_key, n_unobs
+
+
+def _expected_add(scene, obj, T, P, n_samples: int = 256) -> float | None:
+    from .evaluate import _mesh_points
+    pts = _mesh_points(scene, obj, 500)
+    if pts is None:
+        pts = obj.keypoints
+    J = keypoint_jacobian(T, pts)                                           # (v, 3, 6)
+    w, V = np.linalg.eigh((P + P.T) / 2)
+    L = V * np.sqrt(np.clip(w, 0, None))
+    xi = np.random.default_rng(0).standard_normal((n_samples, 6)) @ L.T     # samples of the pose error
+    d = np.einsum("vij,sj->svi", J, xi)
+    return float(np.mean(np.linalg.norm(d, axis=2)))
+
+
+def _frame_covariances(scene, sol, bt, objects, frames) -> list[FrameCovariance]:
+    if isinstance(frames, str) and frames == "all":
+        frames = sol.rig_frames
+    names = [n for n in scene.spec.objects if n in objects]
+    okeys = [keys.O(list(scene.spec.objects).index(n)) for n in names]
+    out = []
+    for f in frames:
+        f = int(f)
+        Tl = sol.rig_pose(f)
+        if Tl is None:
+            continue
+        J = _joint(bt, [keys.X(f)] + okeys, [6] * (1 + len(okeys)))
+        covs, rmse = {}, {}
+        for i, n in enumerate(names):
+            L = inv_T(Tl) @ sol.world_T_object[n]
+            # left_T_object = X^-1 O:  xi_L = xi_O - Ad(L^-1) xi_X
+            A = np.zeros((6, 6 * (1 + len(okeys))))
+            A[:, :6] = -adjoint(inv_T(L))
+            A[:, 6 * (1 + i):6 * (2 + i)] = np.eye(6)
+            S = A @ J @ A.T
+            u = objects[n].unobservable
+            if len(u):
+                Q = np.eye(6) - u.T @ np.linalg.pinv(u @ u.T) @ u
+                S = Q @ S @ Q.T
+            covs[n] = (S + S.T) / 2
+            kp = keypoint_covariances(L, scene.spec.objects[n].keypoints, covs[n])
+            rmse[n] = float(np.sqrt(np.mean(np.trace(kp, axis1=1, axis2=2))))
+        out.append(FrameCovariance(f, covs, rmse))
+    return out
+
+
+# --------------------------------------------------------------------------- JSON (contract + documented extras)
+def report_to_json(rep: CovarianceReport) -> dict:
+    d = {"format": "stereobj-ba.covariance/1", "objects": {}}
+    for n, o in rep.objects.items():
+        d["objects"][n] = {
+            "pose_covariance": o.pose.tolist(),
+            "keypoint_rmse_m": o.keypoint_rmse_m,
+            "keypoints": [{"covariance_world": c.tolist()} for c in o.keypoints],
+            "unobservable_directions": o.unobservable.tolist(),
+            # optional extras (docs/covariance.md)
+            "expected_add_m": o.expected_add_m,
+            "click_share": o.click_share,
+        }
+    d["static_cameras"] = {n: {"pose_covariance": c.tolist()} for n, c in rep.static_cameras.items()}
+    d["noise"] = {f: {**n.as_dict(), "sigma_scale_used": rep.sigma_scales[f]} for f, n in rep.noise.items()}
+    d["fixed_sigmas"] = rep.fixed_sigmas
+    if rep.frames:
+        d["frames"] = {str(fc.frame): {n: {"left_T_object_covariance": c.tolist(),
+                                           "keypoint_rmse_m": fc.keypoint_rmse_m[n]}
+                                       for n, c in fc.left_T_object.items()} for fc in rep.frames}
+    if rep.monte_carlo:
+        d["monte_carlo"] = rep.monte_carlo
+    return d
+
+
+# --------------------------------------------------------------------------- Cramer-Rao (bench)
 def covariance_at(scene: Scene, recipe: GraphRecipe, estimate: SceneEstimate, *, robust: bool = False,
                   meas=None) -> dict[str, ObjectCovariance]:
-    """Object covariances of the recipe's graph linearised at ``estimate``.
+    """Object covariances of the recipe's graph linearised at ``estimate`` with the recipe's sigmas.
 
     With ``estimate`` = the ground truth and the recipe's noise = the true noise, this is the
-    Cramer-Rao bound of the joint model (used by bench/bench_solve.py).
+    Cramer-Rao bound of the joint model (bench/bench_solve.py).
     """
     if not robust:
         recipe = replace(recipe, robust={f: Kernel() for f in recipe.robust})
     meas = meas or build_measurements(scene, recipe)
-    squares = {t: kabsch(tag_corners_local(scene.spec.markers[t]), c) for t, c in estimate.marker_corners_world.items()}
-    bundle = build_graph(scene, meas, recipe, estimate, squares)
-    return object_covariances(scene, bundle.graph, bundle.values)
+    scales = {f: 1.0 for f in FAMILIES}
+    bundle = _graph_at(scene, meas, recipe, estimate, scales)
+    root = _root_keys(scene, bundle.values)
+    _, bt = _eliminate(bundle, scene, root)
+    dims = [_dims(k) for k in root]
+    objects, _, _ = _objects(scene, meas, estimate, bundle, root, dims, _joint(bt, root, dims), scales,
+                             np.flatnonzero(np.isin(meas.clicks.frame, estimate.rig_frames)))
+    return objects

@@ -1,0 +1,130 @@
+"""Monte Carlo check of the analytic covariance (the paper's method, extended to tag corners).
+
+Measurements are re-sampled from the solved model: every static corner, rig
+corner and click is replaced by its prediction at the solution plus noise of
+the sigma the covariance used (recipe sigma x estimated scale, through the
+lens Jacobian). Each sample is re-solved by the same joint graph; the spread
+of the re-solved keypoints around the solution is the Monte Carlo keypoint
+RMSE. Samples run in parallel on ``workers`` processes.
+"""
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+import multiprocessing as mp
+
+import numpy as np
+
+from .covariance import CovarianceReport, _click_rows, _graph_at
+from .frames import inv_T, se3_log, transform_points
+from .initialize import project_ideal
+from .measurements import build_measurements
+from .recipe import load_recipe
+from .residuals import residual_rows
+from .scene import BOARD, Scene, SceneEstimate
+
+
+def predicted_ideal(scene: Scene, meas, sol: SceneEstimate, click_rows) -> dict:
+    """family -> (rows, (n, 2) ideal-pixel predictions at the solution)."""
+    rows = residual_rows(meas, sol, click_rows)
+    out = {}
+    st = meas.static
+    r = rows["static_corners"]
+    board = scene.spec.board_corners_world()
+    wp = np.array([board[t][c] if tg == BOARD else sol.marker_corners_world[t][c]
+                   for t, c, tg in zip(st.tag[r], st.corner[r], st.target[r])]).reshape(-1, 3)
+    names = scene.spec.static_cameras
+    cTw = np.array([inv_T(sol.world_T_static[names[i]]) for i in st.cam[r]]).reshape(-1, 4, 4)
+    K = np.array([scene.camera(names[i]).K for i in st.cam[r]]).reshape(-1, 3, 3)
+    out["static_corners"] = (r, _proj(cTw, wp, K))
+    rig = scene.spec.rig
+    K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
+    c_T_l = np.array([np.eye(4), inv_T(rig.left_T_right)])
+    rc = meas.rig
+    r = rows["rig_corners"]
+    fi = np.searchsorted(sol.rig_frames, rc.frame[r])
+    wp = np.array([sol.marker_corners_world[t][c] for t, c in zip(rc.tag[r], rc.corner[r])]).reshape(-1, 3)
+    out["rig_corners"] = (r, _proj(c_T_l[rc.view[r]] @ inv_T(sol.world_T_left[fi]), wp, K2[rc.view[r]]))
+    ck = meas.clicks
+    r = rows["clicks"]
+    objs = list(scene.spec.objects.values())
+    wp = np.array([transform_points(sol.world_T_object[objs[o].name], objs[o].keypoints[k][None, None])[0, 0]
+                   for o, k in zip(ck.obj[r], ck.keypoint[r])]).reshape(-1, 3)
+    fi = np.searchsorted(sol.rig_frames, ck.frame[r])
+    out["clicks"] = (r, _proj(c_T_l[ck.view[r]] @ inv_T(sol.world_T_left[fi]), wp, K2[ck.view[r]]))
+    return out
+
+
+def _proj(cTw, wp, K):
+    pc = np.einsum("nij,nj->ni", cTw[:, :3, :3], wp) + cTw[:, :3, 3]
+    return project_ideal(pc, K)[0]
+
+
+def _sample(meas, pred: dict, scales: dict, rng) -> object:
+    tables = {"static_corners": meas.static, "rig_corners": meas.rig, "clicks": meas.clicks}
+    new = {}
+    for fam, tab in tables.items():
+        rows, uv = pred[fam]
+        z = rng.standard_normal((len(rows), 2))
+        noise = np.linalg.solve(tab.sqrt_info[rows], z[..., None])[..., 0] * scales[fam]
+        uvn = tab.uv.copy()
+        uvn[rows] = uv + noise
+        new[fam] = replace(tab, uv=uvn)
+    return replace(meas, static=new["static_corners"], rig=new["rig_corners"], clicks=new["clicks"])
+
+
+_STATE = {}
+
+
+def _init_worker(scene, sol, recipe, scales, click_rows, pred):
+    _STATE.update(scene=scene, sol=sol, recipe=recipe, scales=scales, click_rows=click_rows, pred=pred,
+                  meas=build_measurements(scene, recipe))
+
+
+def _run(seed: int) -> dict:
+    from .solve import extract_estimate, optimize
+    s = _STATE
+    meas = _sample(s["meas"], s["pred"], s["scales"], np.random.default_rng(seed))
+    bundle = _graph_at(s["scene"], meas, s["recipe"], s["sol"], s["scales"], s["click_rows"])
+    values, *_ = optimize(bundle, s["recipe"], s["scene"], warm=True)
+    est = extract_estimate(s["scene"], values, s["sol"], sorted(s["sol"].marker_corners_world))
+    return {n: se3_log(inv_T(s["sol"].world_T_object[n]) @ T) for n, T in est.world_T_object.items()}
+
+
+def monte_carlo(scene: Scene, solution: SceneEstimate, report: CovarianceReport, n: int, *, workers: int = 2,
+                seed: int = 0) -> dict:
+    """Re-solve ``n`` re-sampled scenes; per object the Monte Carlo keypoint RMSE beside the analytic one."""
+    summary = solution.extra.get("summary", {})
+    name = summary.get("recipe", "default")
+    recipe = load_recipe("default" if name == "sequential" else name)
+    meas = build_measurements(scene, recipe)
+    click_rows = _click_rows(meas, solution, summary)
+    pred = predicted_ideal(scene, meas, solution, click_rows)
+    args = (scene, solution, recipe, report.sigma_scales, click_rows, pred)
+    seeds = [seed * 100003 + i for i in range(n)]
+    workers = max(1, min(workers, os.cpu_count() or 1, n))
+    if workers == 1:
+        _init_worker(*args)
+        runs = [_run(s) for s in seeds]
+    else:
+        ctx = mp.get_context("fork")
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=args) as ex:
+            runs = list(ex.map(_run, seeds, chunksize=max(1, n // (4 * workers))))
+    out = {"samples": n, "objects": {}}
+    for oname, oc in report.objects.items():
+        xi = np.array([r[oname] for r in runs if oname in r])
+        if len(oc.unobservable):                       # compare the observable part only
+            U = oc.unobservable
+            xi = xi - (xi @ U.T) @ np.linalg.pinv(U @ U.T) @ U
+        from .covariance import keypoint_jacobian
+        J = keypoint_jacobian(solution.world_T_object[oname], scene.spec.objects[oname].keypoints)
+        d = np.einsum("kij,sj->ski", J, xi)
+        mc = float(np.sqrt(np.mean(np.sum(d**2, -1))))
+        out["objects"][oname] = {"keypoint_rmse_m": mc, "analytic_keypoint_rmse_m": oc.keypoint_rmse_m,
+                                 "ratio": mc / oc.keypoint_rmse_m if oc.keypoint_rmse_m > 0 else None}
+    mcs = [v["keypoint_rmse_m"] for v in out["objects"].values()]
+    ans = [v["analytic_keypoint_rmse_m"] for v in out["objects"].values()]
+    out["mean_keypoint_rmse_m"] = float(np.mean(mcs)) if mcs else None
+    out["mean_analytic_keypoint_rmse_m"] = float(np.mean(ans)) if ans else None
+    return out
