@@ -41,7 +41,9 @@ from .residuals import FAMILIES, residuals, whitened_chi2
 from .scene import BOARD, LEFT, Scene, SceneEstimate
 from .variance import FamilyNoise, family_noise, recipe_sigmas
 
-WEAK_PRIOR_SIGMA = 100.0      # rad / m on every object pose: keeps elimination defined, invisible to the data
+WEAK_PRIOR_SIGMA = 1.0        # rad / m on every object pose: keeps elimination defined (a weaker one makes
+                              # the factorisation ill-conditioned next to the 1e-6 m rigid ties); invisible
+                              # to the data, whose information is ~1e6 times larger, and subtracted again
 UNOBSERVABLE_REL = 1e-9       # information eigenvalue / largest one below this = unobservable
 RESCALE_TOL = 0.03            # re-linearise with the estimated sigmas if they moved by more than this
 

@@ -1,0 +1,165 @@
+"""The labeling error: contract output, honesty (static frames, noise estimation, unobservable
+directions), the Monte Carlo check, NEES over a few scenes, the CLI."""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import stereobj_ba as sb
+from stereobj_ba.cli import main
+from stereobj_ba.covariance import keypoint_covariances, keypoint_jacobian, report_to_json
+from stereobj_ba.evaluate import closest_twin
+from stereobj_ba.frames import inv_T, se3_exp, se3_log, transform_points
+from stereobj_ba.montecarlo import monte_carlo
+from stereobj_ba.simulate import SimNoise, simulate, write_scene
+
+
+def _scene(tmp_path_factory, name, seed, noise=None, n_frames=80):
+    d = tmp_path_factory.mktemp(name)
+    sim = simulate("small", seed, noise, n_frames=n_frames)
+    write_scene(sim, d)
+    return sb.load_scene(d), sim.truth
+
+
+@pytest.fixture(scope="module")
+def solved(tmp_path_factory):
+    scene, truth = _scene(tmp_path_factory, "cov", 21)
+    return scene, truth, sb.solve(scene).estimate
+
+
+def test_contract_output(solved):
+    scene, _, sol = solved
+    rep = sb.covariance(scene, sol)
+    d = report_to_json(rep)
+    assert d["format"] == "stereobj-ba.covariance/1"
+    for name, obj in scene.spec.objects.items():
+        o = d["objects"][name]
+        P = np.array(o["pose_covariance"])
+        assert P.shape == (6, 6) and np.allclose(P, P.T) and np.all(np.linalg.eigvalsh(P) > 0)
+        kc = np.array([k["covariance_world"] for k in o["keypoints"]])
+        assert kc.shape == (len(obj.keypoints), 3, 3)
+        assert o["keypoint_rmse_m"] == pytest.approx(np.sqrt(np.mean(np.trace(kc, axis1=1, axis2=2))))
+        assert 2e-5 < o["keypoint_rmse_m"] < 2e-3          # tens of microns to a couple of mm
+        assert o["unobservable_directions"] == []
+    json.dumps(d, allow_nan=False)
+
+
+def test_keypoint_covariance_follows_the_right_perturbation():
+    """Sigma_k = J Sigma J^T with J from world_T_object * Exp(xi): check against sampling."""
+    rng = np.random.default_rng(3)
+    T = se3_exp(rng.normal(0, 1, 6))
+    p = rng.normal(0, 0.1, (4, 3))
+    A = rng.normal(0, 1e-3, (6, 6))
+    P = A @ A.T
+    xi = rng.multivariate_normal(np.zeros(6), P, 20000)
+    pts = np.array([transform_points(T @ se3_exp(x), p[None])[0] for x in xi[:4000]])
+    emp = np.array([np.cov(pts[:, k].T) for k in range(4)])
+    np.testing.assert_allclose(keypoint_covariances(T, p, P), emp, rtol=0.12, atol=1e-12)
+    J = keypoint_jacobian(T, p)
+    h = 1e-7
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = h
+        fd = (transform_points(T @ se3_exp(d), p[None])[0] - transform_points(T @ se3_exp(-d), p[None])[0]) / (2 * h)
+        np.testing.assert_allclose(J[:, :, i], fd, atol=1e-7)
+
+
+def test_repeated_static_frames_do_not_shrink_the_static_covariance(solved):
+    """A still camera seeing the same pixels twice as often learns nothing new about its bias."""
+    scene, _, sol = solved
+    rep1 = sb.covariance(scene, sol, fixed_sigmas=True)
+    doubled = {}
+    for cam, det in scene.static.items():
+        off = int(det.frame_numbers.max()) + 1
+        doubled[cam] = replace(det, frame_numbers=np.r_[det.frame_numbers, det.frame_numbers + off],
+                               frame_targets=np.r_[det.frame_targets, det.frame_targets],
+                               frame=np.r_[det.frame, det.frame + off], target=np.r_[det.target, det.target],
+                               tag=np.r_[det.tag, det.tag], corners=np.r_[det.corners, det.corners],
+                               line=np.r_[det.line, det.line])
+    rep2 = sb.covariance(replace(scene, static=doubled), sol, fixed_sigmas=True)
+    for cam in scene.static:
+        t1 = np.trace(rep1.static_cameras[cam][3:, 3:])
+        t2 = np.trace(rep2.static_cameras[cam][3:, 3:])
+        assert t2 > 0.95 * t1, (cam, t1, t2)        # independent frames would give t2 ~ t1 / 2
+
+
+def test_noise_is_estimated_per_family(tmp_path_factory):
+    """True clicks 2x, rig corners 0.5x the recipe's: the estimates find it, and the covariance follows."""
+    noise = replace(SimNoise(), click_px=2.0, rig_corner_px=0.15)
+    scene, truth = _scene(tmp_path_factory, "noisy", 22, noise)
+    sol = sb.solve(scene).estimate
+    rep = sb.covariance(scene, sol)
+    assert rep.noise["clicks"].estimated_sigma_px == pytest.approx(2.0, rel=0.12)
+    assert rep.noise["rig_corners"].estimated_sigma_px == pytest.approx(0.15, rel=0.05)
+    fixed = sb.covariance(scene, sol, fixed_sigmas=True)
+    assert fixed.sigma_scales["clicks"] == 1.0
+    for n in rep.objects:       # with 2x click noise the honest error is larger than the recipe's claim
+        assert rep.objects[n].keypoint_rmse_m > 1.2 * fixed.objects[n].keypoint_rmse_m
+
+
+def test_unobservable_direction_is_reported_not_crashed(solved):
+    """Clicks on two keypoints only: the rotation about the line through them is unobservable."""
+    scene, _, sol = solved
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "none")
+    ann = scene.annotations
+    oi = ann.object == name
+    keep = ~oi | (oi & np.isin(ann.keypoint, [0, 1]))
+    rep = sb.covariance(replace(scene, annotations=ann.select(keep)), sol)
+    o = rep.objects[name]
+    assert len(o.unobservable) == 1
+    kp = scene.spec.objects[name].keypoints
+    axis = (kp[1] - kp[0]) / np.linalg.norm(kp[1] - kp[0])
+    u = o.unobservable[0]
+    assert abs(u[:3] @ axis) / np.linalg.norm(u[:3]) > 0.999          # rotation about that line
+    assert np.allclose(o.pose @ u, 0, atol=1e-12)                      # zero along it
+    assert np.all(np.isfinite(o.pose)) and np.max(np.abs(o.pose)) < 1e-2   # no silent 1e6 numbers
+
+
+def test_monte_carlo_agrees_with_the_analytic_covariance(solved):
+    scene, _, sol = solved
+    rep = sb.covariance(scene, sol)
+    mc = monte_carlo(scene, sol, rep, 40, workers=2)
+    ratio = mc["mean_keypoint_rmse_m"] / mc["mean_analytic_keypoint_rmse_m"]
+    assert 0.8 < ratio < 1.25, mc
+
+
+def test_nees_and_coverage_on_a_few_scenes(tmp_path_factory):
+    """A regression guard for honesty (the full check is bench/bench_covariance.py)."""
+    rng = np.random.default_rng(7)
+    nees = []
+    for i in range(10):
+        f = np.exp(rng.uniform(np.log(0.5), np.log(2.0), 3))
+        noise = SimNoise(static_bias_px=0.25 * f[0], static_jitter_px=0.05 * f[0], rig_corner_px=0.3 * f[1],
+                         click_px=1.0 * f[2])
+        scene, truth = _scene(tmp_path_factory, f"nees{i}", 300 + i, noise, n_frames=60)
+        sol = sb.solve(scene).estimate
+        rep = sb.covariance(scene, sol)
+        for n, o in rep.objects.items():
+            Tt = closest_twin(scene.spec.objects[n], sol.world_T_object[n], truth.world_T_object[n])
+            xi = se3_log(inv_T(sol.world_T_object[n]) @ Tt)
+            nees.append(xi @ np.linalg.solve(o.pose, xi))
+    nees = np.array(nees)
+    assert 4.0 < nees.mean() < 8.5, nees
+    assert np.mean(nees < 12.59) > 0.8, nees
+
+
+def test_cli_covariance_writes_json_and_html(solved, tmp_path):
+    scene, _, _ = solved
+    d = tmp_path / "s"
+    import shutil
+    shutil.copytree(scene.root, d)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    html = tmp_path / "r.html"
+    r = CliRunner().invoke(main, ["covariance", str(d), "--html", str(html), "--frames", "3,10"])
+    assert r.exit_code == 0, r.output
+    assert "kp RMSE mm" in r.output and "camera : clicks" in r.output and "per frame" in r.output
+    cov = json.loads((d / "solution" / "covariance.json").read_text())
+    assert set(cov["objects"]) == set(scene.spec.objects) and "3" in cov["frames"]
+    text = html.read_text()
+    assert text.count("<img src='data:image/png;base64,") >= 4
+    r = CliRunner().invoke(main, ["covariance", str(tmp_path / "nowhere")])
+    assert r.exit_code == 2 and "Traceback" not in r.output
