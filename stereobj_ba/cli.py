@@ -53,6 +53,15 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
     lines.append(f"rig frames: {s['frames_solved']} solved, {len(lo)} left out" +
                  (": " + ", ".join(f"{d['frame']} ({d['reason']})" for d in lo[:5]) + (" ..." if len(lo) > 5 else "")
                   if lo else ""))
+    fc = s.get("flagged_clicks", [])
+    if fc:
+        lines.append(f"clicks flagged by the outlier test ({len(fc)}, {fc[0]['action']}): " + ", ".join(
+            f"line {c['line']} ({c['object']} kp {c['keypoint']} frame {c['frame']} {c['view']}: {c['residual_px']:.1f} px)"
+            for c in fc[:8]) + (" ..." if len(fc) > 8 else ""))
+    rl = s.get("relabels", [])
+    if rl:
+        lines.append(f"symmetric click sets read with a permutation ({len(rl)}): " + ", ".join(
+            f"{r['object']} frame {r['frame']}" for r in rl[:8]) + (" ..." if len(rl) > 8 else ""))
     if s.get("unused_markers"):
         lines.append("markers not used: " + ", ".join(f"{k} ({v})" for k, v in s["unused_markers"].items()))
     if s.get("ignored"):

@@ -47,6 +47,7 @@ class Initialization:
     left_out: list[dict] = field(default_factory=list)
     unused_markers: dict[int, str] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
+    relabels: dict = field(default_factory=dict)      # (object index, frame) -> keypoint permutation
 
 
 # --------------------------------------------------------------------------- projection helpers
@@ -379,48 +380,155 @@ def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarra
     return T[~bad], kept[~bad], left_out
 
 
-def triangulate_keypoints(scene: Scene, meas: Measurements, frames: np.ndarray, world_T_left: np.ndarray,
-                          clicks=None):
-    """object name -> (n_kp, 3) world keypoints (nan where fewer than 2 usable views)."""
-    ck = meas.clicks if clicks is None else clicks
+TRIM_SIGMAS = 4.0      # a click farther than this many robust sigmas from its triangulated point is not used to seed it
+
+
+def _click_cameras(scene: Scene, ck, rows, frames, world_T_left):
     rig = scene.spec.rig
     K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
     cam_T_left2 = np.array([np.eye(4), inv_T(rig.left_T_right)])
-    posed = np.isin(ck.frame, frames)
+    fi = np.searchsorted(frames, ck.frame[rows])
+    return cam_T_left2[ck.view[rows]] @ inv_T(world_T_left[fi]), K2[ck.view[rows]]
+
+
+def triangulate_keypoints(scene: Scene, meas: Measurements, frames: np.ndarray, world_T_left: np.ndarray,
+                          clicks=None):
+    """object name -> (n_kp, 3) world keypoints (nan where fewer than 2 usable views).
+
+    DLT, then batched LM, then the clicks farther than TRIM_SIGMAS robust sigmas from their
+    point (gross mis-clicks, symmetric swaps) are set aside and the point is fitted again.
+    """
+    ck = meas.clicks if clicks is None else clicks
     names = list(scene.spec.objects)
     out = {n: np.full((len(o.keypoints), 3), np.nan) for n, o in scene.spec.objects.items()}
-    if not posed.any():
+    rows = np.flatnonzero(np.isin(ck.frame, frames))
+    if len(rows) == 0:
         return out
-    fi = np.searchsorted(frames, ck.frame[posed])
-    cam_T_world = cam_T_left2[ck.view[posed]] @ inv_T(world_T_left[fi])
-    Kv = K2[ck.view[posed]]
-    pid_raw = ck.obj[posed] * 100000 + ck.keypoint[posed]
-    uid, inv = np.unique(pid_raw, return_inverse=True)
-    X = triangulate_dlt(inv, len(uid), cam_T_world, Kv, ck.uv[posed])
-    good = np.all(np.isfinite(X), 1)
-    if good.any():
-        rows = good[inv]
-        X[good], _ = refine_points(X[good], np.searchsorted(np.flatnonzero(good), inv[rows]), cam_T_world[rows],
-                                   Kv[rows], ck.uv[posed][rows], ck.sqrt_info[posed][rows])
+    cam_T_world, Kv = _click_cameras(scene, ck, rows, frames, world_T_left)
+    uid, inv = np.unique(ck.obj[rows] * 100000 + ck.keypoint[rows], return_inverse=True)
+    use = np.ones(len(rows), bool)
+    for _ in range(3):
+        X = triangulate_dlt(inv[use], len(uid), cam_T_world[use], Kv[use], ck.uv[rows][use])
+        good = np.all(np.isfinite(X), 1)
+        sel = use & good[inv]
+        if sel.any():
+            X[good], _ = refine_points(X[good], np.searchsorted(np.flatnonzero(good), inv[sel]), cam_T_world[sel],
+                                       Kv[sel], ck.uv[rows][sel], ck.sqrt_info[rows][sel])
+        # whitened residual of every click against its point; robust scale over all of them
+        ok = good[inv]
+        e = np.full(len(rows), np.inf)
+        if ok.any():
+            pc = np.einsum("nij,nj->ni", cam_T_world[ok, :3, :3], X[inv[ok]]) + cam_T_world[ok, :3, 3]
+            front = pc[:, 2] > 0
+            pred = np.full((int(ok.sum()), 2), np.nan)
+            pred[front] = project_ideal(pc[front], Kv[ok][front])[0]
+            e[ok] = np.linalg.norm(_whitened(ck.sqrt_info[rows][ok], pred - ck.uv[rows][ok]), axis=1)
+        e = np.where(np.isfinite(e), e, np.inf)
+        fin = np.isfinite(e)
+        scale = np.sqrt(np.median(e[fin] ** 2) / 1.386) if fin.any() else 1.0
+        new_use = e < TRIM_SIGMAS * max(scale, 1e-9)
+        new_use |= ~ok          # points not triangulated keep all their clicks for the next try
+        if np.array_equal(new_use, use):
+            break
+        use = new_use
     for u, x in zip(uid, X):
         out[names[u // 100000]][u % 100000] = x
     return out
 
 
-def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+def object_frame_poses(scene: Scene, ck, frames: np.ndarray, world_T_left: np.ndarray, oi: int) -> dict:
+    """frame -> world_T_object from that frame's clicks alone (PnP in the view with most clicks,
+    refined on both views); frames with fewer than 4 clicks in every view are skipped."""
+    obj = list(scene.spec.objects.values())[oi]
+    rows = np.flatnonzero((ck.obj == oi) & np.isin(ck.frame, frames))
     out = {}
-    for name, obj in scene.spec.objects.items():
-        kw = keypoints_world[name]
-        ok = np.all(np.isfinite(kw), 1)
-        if ok.sum() < 3:
-            raise InitializationError(
-                f"object {name!r}: only {int(ok.sum())} keypoints are clicked in two or more views of posed "
-                f"frames; Procrustes needs 3 (click more keypoints, or the same ones in another frame)")
-        out[name] = kabsch(obj.keypoints[ok], kw[ok])
+    if len(rows) == 0:
+        return out
+    cam_T_world, Kv = _click_cameras(scene, ck, rows, frames, world_T_left)
+    init_T, fr = [], []
+    for f in np.unique(ck.frame[rows]):
+        mf = ck.frame[rows] == f
+        counts = [int(np.sum(mf & (ck.view[rows] == v))) for v in (LEFT, RIGHT)]
+        v = int(np.argmax(counts))
+        if counts[v] < 4:
+            continue
+        sel = np.flatnonzero(mf & (ck.view[rows] == v))
+        c_T_o, _ = best_pnp(obj.keypoints[ck.keypoint[rows][sel]], ck.uv[rows][sel], Kv[sel[0]],
+                            solvers=PNP_SOLVERS[1:])
+        if c_T_o is None:
+            continue
+        init_T.append(inv_T(cam_T_world[sel[0]]) @ c_T_o)
+        fr.append(f)
+    if not fr:
+        return out
+    fr = np.array(fr)
+    m = np.isin(ck.frame[rows], fr)
+    body = np.searchsorted(fr, ck.frame[rows][m])
+    # refine on both views of its frame. refine_poses fits world_T_body for known points seen by cameras
+    # fixed to the body; taking body = the world seen from the object (world_T_body := object_T_world),
+    # the "known points" are the CAD points and the cameras' cam_T_body is cam_T_world.
+    obj_p = obj.keypoints[ck.keypoint[rows][m]]
+    T, _ = refine_poses(inv_T(np.array(init_T)), body, cam_T_world[m], Kv[m], obj_p, ck.uv[rows][m],
+                        ck.sqrt_info[rows][m])
+    T = inv_T(T)
+    for f, Tf in zip(fr, T):
+        out[int(f)] = Tf
     return out
 
 
-def sequential_pipeline(scene: Scene, meas: Measurements) -> Initialization:
+def resolve_symmetric_labels(scene: Scene, ck, frames: np.ndarray, world_T_left: np.ndarray) -> dict:
+    """(object index, frame) -> permutation, for discretely symmetric objects, before triangulation.
+
+    Per-frame PnP poses vote: the frame pose closest to all others modulo the symmetries (the
+    medoid) is the reference, and every frame's click set is read with the permutation that
+    fits the reference best.
+    """
+    from .robust import best_permutations, permutations
+    out = {}
+    for oi, obj in enumerate(scene.spec.objects.values()):
+        if obj.symmetry.type != "discrete":
+            continue
+        poses = object_frame_poses(scene, ck, frames, world_T_left, oi)
+        if not poses:
+            continue
+        perms = permutations(obj)
+        kp = obj.keypoints
+        P = np.array([transform_points(T, kp[None])[0] for T in poses.values()])          # (F, n, 3)
+        # d[f, g] = min over symmetries of the RMS distance between frame f's twin and frame g
+        d = np.min(np.stack([np.sqrt(np.mean(np.sum((P[:, None, p, :] - P[None, :, :, :]) ** 2, -1), -1))
+                             for p in perms]), 0)
+        ref = list(poses.values())[int(np.argmin(np.sum(np.minimum(d, 0.05), 1)))]
+        est = SceneEstimate({}, {}, {obj.name: ref}, frames, world_T_left)
+        rows = np.flatnonzero((ck.obj == oi) & np.isin(ck.frame, frames))
+        out.update(best_permutations(scene, est, ck, rows, world_T_object={obj.name: ref}))
+    return out
+
+
+def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, frames=None,
+                world_T_left=None) -> dict[str, np.ndarray]:
+    """Procrustes of the CAD keypoints to the triangulated ones; with fewer than 3, the pose from
+    the frame whose clicks alone give one (PnP), if any."""
+    out = {}
+    for oi, (name, obj) in enumerate(scene.spec.objects.items()):
+        kw = keypoints_world[name]
+        ok = np.all(np.isfinite(kw), 1)
+        if ok.sum() >= 3:
+            out[name] = kabsch(obj.keypoints[ok], kw[ok])
+            continue
+        poses = object_frame_poses(scene, ck, frames, world_T_left, oi) if ck is not None else {}
+        if poses:
+            counts = {f: int(np.sum((ck.obj == oi) & (ck.frame == f))) for f in poses}
+            out[name] = poses[max(counts, key=counts.get)]
+            continue
+        n_clicks = int(np.sum(ck.obj == oi)) if ck is not None else 0
+        raise InitializationError(
+            f"object {name!r}: cannot be placed: {n_clicks} clicks, {int(ok.sum())} keypoints clicked in two or "
+            f"more views of posed frames and no view with 4 clicked keypoints (Procrustes needs 3 triangulated "
+            f"keypoints, PnP 4 clicks in one view)")
+    return out
+
+
+def sequential_pipeline(scene: Scene, meas: Measurements, resolve_symmetry: bool = True) -> Initialization:
     """Run the paper's five stages; returns :class:`Initialization`."""
     tm = {}
     t0 = time.perf_counter()
@@ -435,8 +543,11 @@ def sequential_pipeline(scene: Scene, meas: Measurements) -> Initialization:
     world_T_left, frames, left_out = init_rig(scene, meas, corners)
     tm["rig_pnp"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    kw = triangulate_keypoints(scene, meas, frames, world_T_left)
-    objects = fit_objects(scene, kw)
+    relabels = resolve_symmetric_labels(scene, meas.clicks, frames, world_T_left) if resolve_symmetry else {}
+    from .robust import apply_permutations
+    ck = apply_permutations(meas.clicks, relabels)
+    kw = triangulate_keypoints(scene, meas, frames, world_T_left, ck)
+    objects = fit_objects(scene, kw, ck, frames, world_T_left)
     tm["object_triangulation_procrustes"] = time.perf_counter() - t0
     est = SceneEstimate(statics, corners, objects, frames, world_T_left, {})
-    return Initialization(est, squares, kw, left_out, unused, tm)
+    return Initialization(est, squares, kw, left_out, unused, tm, relabels)

@@ -60,6 +60,27 @@ class ValidFrames:
 
 
 @dataclass(frozen=True)
+class Outliers:
+    """The click outlier test: chi-square of each click's whitened residual (2 dof) at `confidence`.
+
+    action: "dropped" (the click leaves the graph) or "downweighted" (its sigma times `downweight`).
+    """
+
+    enabled: bool = True
+    confidence: float = 0.999
+    action: str = "dropped"
+    downweight: float = 10.0
+
+
+@dataclass(frozen=True)
+class Symmetry:
+    """resolve: pick, per (object, frame), the keypoint permutation of a discretely symmetric object
+    that fits best, and report it (flags.json relabels)."""
+
+    resolve: bool = True
+
+
+@dataclass(frozen=True)
 class Optimizer:
     max_iterations: int = 100
     relative_error_tol: float = 1e-7    # a chi2 change of 1e-7 relative is statistically nothing
@@ -77,6 +98,8 @@ class GraphRecipe:
     robust: dict[str, Kernel] = field(default_factory=lambda: {f: Kernel() for f in FAMILIES})
     free: Free = field(default_factory=Free)
     valid_frames: ValidFrames = field(default_factory=ValidFrames)
+    outliers: Outliers = field(default_factory=Outliers)
+    symmetry: Symmetry = field(default_factory=Symmetry)
     optimizer: Optimizer = field(default_factory=Optimizer)
     source: str = ""
 
@@ -107,7 +130,8 @@ def _section(cls, data, where: str):
 
 
 def parse_recipe(data: dict, source: str = "<recipe>") -> GraphRecipe:
-    known = {"name", "description", "mode", "noise", "robust", "free", "valid_frames", "optimizer"}
+    known = {"name", "description", "mode", "noise", "robust", "free", "valid_frames", "outliers", "symmetry",
+             "optimizer"}
     for k in data:
         if k not in known:
             raise RecipeError(f"{source}: unknown key '{k}' (known: {', '.join(sorted(known))})")
@@ -135,9 +159,20 @@ def parse_recipe(data: dict, source: str = "<recipe>") -> GraphRecipe:
         robust=robust,
         free=_section(Free, data.get("free", {}), f"{source}: free"),
         valid_frames=_section(ValidFrames, data.get("valid_frames", {}), f"{source}: valid_frames"),
+        outliers=_outliers(data.get("outliers", {}), source),
+        symmetry=_section(Symmetry, data.get("symmetry", {}), f"{source}: symmetry"),
         optimizer=_section(Optimizer, data.get("optimizer", {}), f"{source}: optimizer"),
         source=source,
     )
+
+
+def _outliers(data, source) -> Outliers:
+    o = _section(Outliers, data, f"{source}: outliers")
+    if not 0.5 < o.confidence < 1.0:
+        raise RecipeError(f"{source}: outliers.confidence: must be between 0.5 and 1, got {o.confidence}")
+    if o.action not in ("dropped", "downweighted"):
+        raise RecipeError(f"{source}: outliers.action: must be 'dropped' or 'downweighted', got {o.action!r}")
+    return o
 
 
 def shipped_recipes() -> list[str]:

@@ -28,7 +28,7 @@ from .recipe import GraphRecipe, load_recipe
 from .residuals import FAMILIES, residual_summary, residuals, whitened_chi2
 from .variance import counted_redundancy, family_noise, recipe_sigmas
 
-MAX_NOISE_ROUNDS = 4      # LM solves at most, re-weighting by the estimated noise between them
+MAX_ROUNDS = 6            # LM solves at most, re-reading clicks and re-weighting between them
 NOISE_SETTLED = 0.02      # stop re-weighting when no family's sigma moves by more than 2 %
 from .scene import Flags, PoseLabels, Scene, SceneEstimate
 
@@ -170,15 +170,44 @@ def pose_labels(est: SceneEstimate, object_names) -> PoseLabels:
 
 
 # --------------------------------------------------------------------------- the whole solve
-def _noise_estimate(scene, meas, est, res=None) -> dict:
-    chi2 = whitened_chi2(scene, meas, est, res=res)
+def _noise_of(scene, meas, est, click_rows):
+    chi2 = whitened_chi2(scene, meas, est, click_rows)
     red = counted_redundancy({f: chi2[f][1] for f in FAMILIES}, len(est.world_T_static), len(est.rig_frames),
                              len(est.marker_corners_world), len(est.world_T_object))
     return family_noise(chi2, red, recipe_sigmas(meas))
 
 
-def _joint(scene, meas, recipe, init, tm):
-    """Joint LM; with noise.estimate, re-weighted by variance components until they settle."""
+@dataclass
+class _ClickState:
+    """What the solve currently believes about the clicks."""
+
+    labels: dict                 # (object index, frame) -> permutation (relative to the file's labels)
+    flagged: np.ndarray          # rows of meas.clicks flagged by the outlier test
+    residual: dict               # row -> whitened residual (sigmas) when flagged
+
+    def used_rows(self, meas, frames, action):
+        rows = np.flatnonzero(np.isin(meas.clicks.frame, frames))
+        if action == "dropped":
+            rows = rows[~np.isin(rows, self.flagged)]
+        return rows
+
+    def row_sigma(self, rows, action, factor):
+        if action != "downweighted" or len(self.flagged) == 0:
+            return None
+        return np.where(np.isin(rows, self.flagged), factor, 1.0)
+
+
+def _joint(scene, meas0, recipe, init, tm):
+    """Joint LM, then until nothing changes: re-read symmetric click sets, test every click,
+    re-estimate each family's noise; rebuild only what changed and re-solve from where it is."""
+    from .graph.build import clicks_fragment
+    from .robust import apply_permutations, best_permutations, click_outliers, compose
+
+    n_kp = {i: len(o.keypoints) for i, o in enumerate(scene.spec.objects.values())}
+    state = _ClickState(dict(init.relabels), np.zeros(0, int), {})
+    meas = replace(meas0, clicks=apply_permutations(meas0.clicks, state.labels))
+    frames = init.estimate.rig_frames
+    out = recipe.outliers
     t0 = time.perf_counter()
     check_cheirality(scene, meas, init.estimate)
     bundle = build_graph(scene, meas, recipe, init.estimate, init.world_T_marker)
@@ -189,15 +218,37 @@ def _joint(scene, meas, recipe, init, tm):
     markers = sorted(init.world_T_marker)
     est = extract_estimate(scene, values, init.estimate, markers)
     scales = {f: 1.0 for f in FAMILIES}
-    noise = _noise_estimate(scene, meas, est)
     rounds = 1
-    while recipe.noise.estimate and rounds < MAX_NOISE_ROUNDS:
-        moved = {f: noise[f].sigma_scale for f in FAMILIES if abs(noise[f].sigma_scale / scales[f] - 1) >= NOISE_SETTLED}
-        if not moved:
+    for _ in range(MAX_ROUNDS - 1):
+        changed_clicks = False
+        rows_all = np.flatnonzero(np.isin(meas.clicks.frame, frames))
+        if recipe.symmetry.resolve:
+            new = best_permutations(scene, est, meas.clicks, rows_all, scales["clicks"])
+            if new:
+                state.labels = compose(state.labels, new, n_kp)
+                meas = replace(meas0, clicks=apply_permutations(meas0.clicks, state.labels))
+                changed_clicks = True
+        if out.enabled and len(rows_all):
+            flag, e, _ = click_outliers(scene, est, meas.clicks, rows_all, out.confidence)
+            flagged = rows_all[flag]
+            if not np.array_equal(flagged, state.flagged):
+                state.flagged = flagged
+                changed_clicks = True
+            state.residual = {int(r): float(np.sqrt(x)) for r, x in zip(rows_all[flag], e[flag])}
+        used = state.used_rows(meas, frames, out.action if out.enabled else "none")
+        noise = _noise_of(scene, meas, est, np.setdiff1d(used, state.flagged))
+        moved = {}
+        if recipe.noise.estimate:
+            moved = {f: noise[f].sigma_scale for f in FAMILIES
+                     if abs(noise[f].sigma_scale / scales[f] - 1) >= NOISE_SETTLED}
+        if not changed_clicks and not moved:
             break
-        scales = {**scales, **moved}        # only the families that moved are rebuilt
         t0 = time.perf_counter()
-        bundle = bundle.with_sigma_scales(scales)
+        scales = {**scales, **moved}
+        rs = state.row_sigma(used, out.action, out.downweight)
+        bundle.builders["clicks"] = (lambda m, u, r: lambda sc: clicks_fragment(scene, m, recipe, frames, u, sc, r))(
+            meas, used, rs)
+        bundle = bundle.with_sigma_scales(scales, force=("clicks",) if changed_clicks else ())
         bundle.values = values
         tm["build"] += time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -206,10 +257,29 @@ def _joint(scene, meas, recipe, init, tm):
         it += it2
         rounds += 1
         est = extract_estimate(scene, values, init.estimate, markers)
-        noise = _noise_estimate(scene, meas, est)
-    reason = (f"Levenberg-Marquardt, {it} iterations" + (f" in {rounds} noise rounds" if rounds > 1 else "")
+    used = state.used_rows(meas, frames, out.action if out.enabled else "none")
+    noise = _noise_of(scene, meas, est, np.setdiff1d(used, state.flagged))
+    reason = (f"Levenberg-Marquardt, {it} iterations" + (f" in {rounds} rounds" if rounds > 1 else "")
               + f", error {e0:.6g} -> {e1:.6g}")
-    return est, values, bundle, status, reason, it, e0, e1, noise, scales
+    return est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used
+
+
+def _flags(scene, meas, est, state: _ClickState, recipe, left_out) -> Flags:
+    from .residuals import residuals as raw_residuals
+    ck = meas.clicks
+    names = list(scene.spec.objects)
+    clicks = []
+    if len(state.flagged):
+        raw = raw_residuals(scene, meas, est, state.flagged)["clicks"]
+        for r, d in zip(state.flagged, raw):
+            clicks.append({"line": int(ck.line[r]), "object": names[ck.obj[r]], "frame": int(ck.frame[r]),
+                           "view": ("left", "right")[ck.view[r]], "keypoint": int(scene.annotations.keypoint[r]),
+                           "residual_px": round(float(np.linalg.norm(d)), 3), "action": recipe.outliers.action,
+                           "residual_sigmas": round(state.residual.get(int(r), float("nan")), 2)})
+    relabels = [{"object": names[o], "frame": int(f), "permutation": [int(x) for x in p]}
+                for (o, f), p in sorted(state.labels.items())]
+    return Flags(clicks=clicks, relabels=relabels,
+                 frames=[{"frame": d["frame"], "reason": d["reason"]} for d in left_out])
 
 
 def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
@@ -221,7 +291,7 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
     meas = build_measurements(scene, recipe)
     tm["measurements"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    init = sequential_pipeline(scene, meas)
+    init = sequential_pipeline(scene, meas, resolve_symmetry=recipe.symmetry.resolve)
     tm["initialize"] = time.perf_counter() - t0
     tm.update({f"initialize.{k}": v for k, v in init.timings.items()})
     left_out = sorted(meas.left_out + init.left_out, key=lambda d: d["frame"])
@@ -230,14 +300,19 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
         est = init.estimate
         status, reason, it, e0, e1, bundle, values = "sequential", "the paper's pipeline, no joint optimisation", 0, \
             float("nan"), float("nan"), None, None
-        noise, scales = _noise_estimate(scene, meas, est), {f: 1.0 for f in FAMILIES}
+        noise, scales = _noise_of(scene, meas, est, None), {f: 1.0 for f in FAMILIES}
+        from .robust import apply_permutations
+        state = _ClickState(dict(init.relabels), np.zeros(0, int), {})
+        meas = replace(meas, clicks=apply_permutations(meas.clicks, state.labels))
+        used = np.flatnonzero(np.isin(meas.clicks.frame, est.rig_frames))
     else:
-        est, values, bundle, status, reason, it, e0, e1, noise, scales = _joint(scene, meas, recipe, init, tm)
+        est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used = \
+            _joint(scene, meas, recipe, init, tm)
     t0 = time.perf_counter()
-    res = residual_summary(residuals(scene, meas, est))
+    res = residual_summary(residuals(scene, meas, est, np.setdiff1d(used, state.flagged)))
     labels = pose_labels(est, scene.spec.objects)
     tm["residuals"] = time.perf_counter() - t0
-    flags = Flags(clicks=[], relabels=[], frames=[{"frame": d["frame"], "reason": d["reason"]} for d in left_out])
+    flags = _flags(scene, meas, est, state, recipe, left_out)
     summary = {
         "recipe": recipe.name,
         "status": status,
@@ -248,6 +323,8 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
         "residuals": res,
         "noise": {f: n.as_dict() for f, n in noise.items()},
         "sigma_scales": scales,
+        "flagged_clicks": flags.clicks,
+        "relabels": flags.relabels,
         "frames_solved": int(len(est.rig_frames)),
         "frames_left_out": [{"frame": d["frame"], "reason": d["reason"]} for d in left_out],
         "unused_markers": {str(k): v for k, v in init.unused_markers.items()},

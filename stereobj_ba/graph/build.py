@@ -36,9 +36,17 @@ class GraphBundle:
     builders: dict = field(default_factory=dict, repr=False)  # family -> sigma_scale -> Fragment
     sigma_scales: dict = field(default_factory=dict)
 
-    def with_sigma_scales(self, scales: dict[str, float]) -> "GraphBundle":
-        frags = [self.builders[f.family](scales[f.family])
-                 if f.family in self.builders and scales.get(f.family, 1.0) != self.sigma_scales.get(f.family, 1.0)
+    def with_fragment(self, frag: Fragment) -> "GraphBundle":
+        """The same bundle with one family's fragment replaced (e.g. clicks relabelled or dropped)."""
+        frags = [frag if f.family == frag.family else f for f in self.fragments]
+        graph, offsets = compose(frags)
+        return GraphBundle(graph, self.values, frags, offsets, self.builders, self.sigma_scales)
+
+    def with_sigma_scales(self, scales: dict[str, float], force=()) -> "GraphBundle":
+        """Rebuild the families whose sigma scale changed (and those in ``force``)."""
+        frags = [self.builders[f.family](scales.get(f.family, 1.0))
+                 if f.family in self.builders and (f.family in force or
+                                                   scales.get(f.family, 1.0) != self.sigma_scales.get(f.family, 1.0))
                  else f for f in self.fragments]
         graph, offsets = compose(frags)
         return GraphBundle(graph, self.values, frags, offsets, self.builders,
@@ -147,12 +155,16 @@ def _rig_projection_fragment(family, scene, frame, view, uv, nms, point_keys, ro
 
 
 def clicks_fragment(scene: Scene, meas: Measurements, recipe: GraphRecipe, frames, click_rows=None,
-                    sigma_scale: float = 1.0) -> Fragment:
-    """Keypoint clicks: projection of the keypoint's world point into the clicked view."""
+                    sigma_scale: float = 1.0, row_sigma: np.ndarray | None = None) -> Fragment:
+    """Keypoint clicks: projection of the keypoint's world point into the clicked view.
+
+    row_sigma: optional (len(click_rows),) extra sigma factor per click (downweighted clicks).
+    """
     ck = meas.clicks
-    rows = np.flatnonzero(np.isin(ck.frame, frames)) if click_rows is None else np.asarray(click_rows)
+    rows = np.flatnonzero(np.isin(ck.frame, frames)) if click_rows is None else np.asarray(click_rows, int)
+    S = ck.sqrt_info[rows] if row_sigma is None else ck.sqrt_info[rows] / np.asarray(row_sigma)[:, None, None]
     return _rig_projection_fragment("clicks", scene, ck.frame[rows], ck.view[rows], ck.uv[rows],
-                                    noise_models(ck.sqrt_info[rows], recipe.robust["clicks"], sigma_scale),
+                                    noise_models(S, recipe.robust["clicks"], sigma_scale),
                                     [keys.K(int(o), int(k)) for o, k in zip(ck.obj[rows], ck.keypoint[rows])], rows)
 
 
@@ -223,13 +235,15 @@ def elimination_ordering(values: gtsam.Values) -> gtsam.Ordering:
     return o
 
 
-def clicked_keypoints(meas: Measurements, frames, click_rows=None) -> dict[int, np.ndarray]:
+def clicked_keypoints(scene: Scene, meas: Measurements, frames, click_rows=None) -> dict[int, np.ndarray]:
+    """object index -> every keypoint id, for each object with a click in a posed frame.
+
+    All keypoints (not only the clicked ones) get a world Point3, so relabelling a click set
+    never needs a new variable."""
     ck = meas.clicks
     rows = np.flatnonzero(np.isin(ck.frame, frames)) if click_rows is None else np.asarray(click_rows, int)
-    out = {}
-    for o in np.unique(ck.obj[rows]):
-        out[int(o)] = np.unique(ck.keypoint[rows][ck.obj[rows] == o])
-    return out
+    objs = list(scene.spec.objects.values())
+    return {int(o): np.arange(len(objs[int(o)].keypoints)) for o in np.unique(ck.obj[rows])}
 
 
 def build_graph(scene: Scene, meas: Measurements, recipe: GraphRecipe, est: SceneEstimate,
@@ -244,7 +258,7 @@ def build_graph(scene: Scene, meas: Measurements, recipe: GraphRecipe, est: Scen
     scales = sigma_scales or {}
     frames = est.rig_frames
     marker_tags = sorted(world_T_marker)
-    clicked = clicked_keypoints(meas, frames, click_rows)
+    clicked = clicked_keypoints(scene, meas, frames, click_rows)
     st = meas.static
     board_points = sorted({(int(t), int(c)) for t, c, tg in zip(st.tag, st.corner, st.target) if tg == BOARD})
     values = initial_values(scene, est, world_T_marker, clicked, board_points)

@@ -1,0 +1,130 @@
+"""Keeping the solve's head: symmetric relabelling of click sets and the click outlier test.
+
+numpy only. Both work on the ideal-pixel click table (measurements.Clicks) and
+a current estimate:
+
+- :func:`best_permutations`: for every (object, frame) click set of a
+  discretely symmetric object, the keypoint permutation under which the clicks
+  fit the current pose best. The contract: under world_T_object * S the point
+  labelled i appears where keypoint p[i] was, so an annotator who labelled the
+  symmetric twin wrote label i at true keypoint p[i]; reading label i as
+  keypoint p[i] undoes it.
+- :func:`click_outliers`: the chi-square test of every click's whitened
+  residual at a stated confidence, with the click family's scale estimated
+  robustly (median) so that the outliers themselves do not inflate it.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+from scipy.stats import chi2 as chi2_dist
+
+from .frames import inv_T, transform_points
+from .initialize import project_ideal
+from .measurements import Clicks
+from .scene import Scene, SceneEstimate
+
+RELABEL_MIN_GAIN = 9.0      # whitened chi-square a permutation must gain over the current labels (3 sigma)
+
+
+def permutations(obj) -> np.ndarray:
+    """(s + 1, n) the identity and the object's listed keypoint permutations."""
+    n = len(obj.keypoints)
+    perms = [np.arange(n)]
+    if obj.symmetry.type == "discrete":
+        perms += [np.asarray(p) for p in obj.symmetry.keypoint_permutations]
+    return np.array(perms)
+
+
+def predict_clicks(scene: Scene, est: SceneEstimate, ck: Clicks, rows: np.ndarray, keypoint: np.ndarray,
+                   world_T_object: dict | None = None) -> np.ndarray:
+    """Ideal-pixel predictions (n, 2) of the given keypoint ids for click rows (nan if behind/unposed)."""
+    objs = list(scene.spec.objects.values())
+    Tobj = world_T_object or est.world_T_object
+    rig = scene.spec.rig
+    K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
+    c_T_l = np.array([np.eye(4), inv_T(rig.left_T_right)])
+    out = np.full((len(rows), 2), np.nan)
+    fi = np.searchsorted(est.rig_frames, ck.frame[rows])
+    posed = (fi < len(est.rig_frames)) & (est.rig_frames[np.minimum(fi, len(est.rig_frames) - 1)] == ck.frame[rows])
+    wp = np.full((len(rows), 3), np.nan)
+    for oi, o in enumerate(objs):
+        m = (ck.obj[rows] == oi) & posed
+        if m.any() and o.name in Tobj:
+            wp[m] = transform_points(Tobj[o.name], o.keypoints[keypoint[m]][None])[0]
+    ok = posed & np.all(np.isfinite(wp), 1)
+    if ok.any():
+        cTw = c_T_l[ck.view[rows][ok]] @ inv_T(est.world_T_left[fi[ok]])
+        pc = np.einsum("nij,nj->ni", cTw[:, :3, :3], wp[ok]) + cTw[:, :3, 3]
+        front = pc[:, 2] > 1e-6
+        pred = np.full((int(ok.sum()), 2), np.nan)
+        pred[front] = project_ideal(pc[front], K2[ck.view[rows][ok][front]])[0]
+        out[ok] = pred
+    return out
+
+
+def _whitened_sq(ck: Clicks, rows, pred, scale: float):
+    r = np.einsum("nij,nj->ni", ck.sqrt_info[rows] / scale, pred - ck.uv[rows])
+    e = np.sum(r**2, 1)
+    return np.where(np.isfinite(e), e, 1e12)
+
+
+def best_permutations(scene: Scene, est: SceneEstimate, ck: Clicks, rows: np.ndarray, scale: float = 1.0,
+                      world_T_object: dict | None = None, min_gain: float = RELABEL_MIN_GAIN) -> dict:
+    """(object index, frame) -> permutation to apply to the *current* labels (only where it helps)."""
+    out = {}
+    for oi, obj in enumerate(scene.spec.objects.values()):
+        if obj.symmetry.type != "discrete":
+            continue
+        r = rows[ck.obj[rows] == oi]
+        if len(r) == 0:
+            continue
+        perms = permutations(obj)
+        frames, inv = np.unique(ck.frame[r], return_inverse=True)
+        cost = np.zeros((len(perms), len(frames)))
+        for j, p in enumerate(perms):
+            e = _whitened_sq(ck, r, predict_clicks(scene, est, ck, r, p[ck.keypoint[r]], world_T_object), scale)
+            cost[j] = np.bincount(inv, e, minlength=len(frames))
+        best = np.argmin(cost, 0)
+        for fi, f in enumerate(frames):
+            if best[fi] != 0 and cost[0, fi] - cost[best[fi], fi] > min_gain:
+                out[(oi, int(f))] = perms[best[fi]]
+    return out
+
+
+def apply_permutations(ck: Clicks, relabels: dict) -> Clicks:
+    """Read each relabelled (object, frame) click set's label i as keypoint p[i]."""
+    if not relabels:
+        return ck
+    kp = ck.keypoint.copy()
+    for (oi, f), p in relabels.items():
+        m = (ck.obj == oi) & (ck.frame == f)
+        kp[m] = np.asarray(p)[kp[m]]
+    return replace(ck, keypoint=kp)
+
+
+def compose(total: dict, new: dict, n_kp: dict) -> dict:
+    """Accumulate permutations relative to the file's labels: label i -> total[i], then -> new[total[i]]."""
+    out = dict(total)
+    for key, p in new.items():
+        base = out.get(key, np.arange(n_kp[key[0]]))
+        out[key] = np.asarray(p)[base]
+    return {k: v for k, v in out.items() if not np.array_equal(v, np.arange(len(v)))}
+
+
+def click_outliers(scene: Scene, est: SceneEstimate, ck: Clicks, rows: np.ndarray, confidence: float,
+                   scale: float | None = None):
+    """Chi-square test of each click's whitened residual.
+
+    Returns (flagged mask over rows, whitened squared residuals, robust click scale used).
+    The scale (x the recipe's sigmas) is, unless given, sqrt(median(e) / median(chi2_2)), so a
+    tenth of gross errors does not inflate it.
+    """
+    pred = predict_clicks(scene, est, ck, rows, ck.keypoint[rows])
+    e = _whitened_sq(ck, rows, pred, 1.0)
+    if scale is None:
+        scale = float(np.sqrt(np.median(e) / chi2_dist.median(2))) if len(e) else 1.0
+        scale = max(scale, 1e-6)
+    e = e / scale**2
+    return e > chi2_dist.ppf(confidence, 2), e, scale
