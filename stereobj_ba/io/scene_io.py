@@ -438,7 +438,7 @@ def load_rig_detections(path: str | Path) -> RigDetections:
             raise ctx.error("frame", f"frame {f} is listed twice")
         seen.add(f)
         stamp = obj.get("stamp")
-        if stamp is not None:
+        if "stamp" in obj:                       # optional, but a number when given
             ctx.check_type(stamp, float, "stamp")
         fnums.append(f)
         stamps.append(np.nan if stamp is None else float(stamp))
@@ -497,7 +497,7 @@ def load_annotations(path: str | Path, spec: SceneSpec | None = None) -> Annotat
             raise ctx.error("keypoint", f"must be non-negative, got {k}")
         p = ctx.array(ctx.get(o, "uv"), (2,), "uv")
         s = o.get("sigma_px")
-        if s is not None:
+        if "sigma_px" in o:                      # optional, but a positive number when given
             s = ctx.positive(s, "sigma_px")
         obj_.append(name)
         frame.append(f)
