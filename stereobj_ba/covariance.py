@@ -226,7 +226,7 @@ def _joint(bt, ks: list[int], dims: list[int]) -> np.ndarray:
 
 
 def _dims(k: int) -> int:
-    return 6 if chr(gtsam.Symbol(k).chr()) in (keys.STATIC, keys.RIG, keys.MARKER, keys.OBJECT) else 3
+    return 6 if chr(gtsam.Symbol(k).chr()) in (keys.STATIC, keys.RIG, keys.MARKER, keys.OBJECT, keys.PHASED) else 3
 
 
 # --------------------------------------------------------------------------- leverages -> variance components
@@ -334,7 +334,7 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
                                                   click_rows)
         lev = _leverages(bundle, gfg, root, root_cov, kp_cov_by_key)
         n_free = 6 * (len(solution.world_T_static) + len(solution.rig_frames) + len(solution.marker_corners_world)
-                      + len(objects)) - n_unobs
+                      + len(objects)) - n_unobs + sum(len(p) for p in solution.phases.values())
         red = {"static_corners": chi2["static_corners"][1] - lev["static_corners"],
                "clicks": chi2["clicks"][1] - lev["clicks"]}
         red["rig_corners"] = chi2["rig_corners"][1] - (n_free - lev["static_corners"] - lev["clicks"])
@@ -410,6 +410,10 @@ def _objects(scene, meas, sol, bundle, root, dims, root_cov, scales, click_rows)
         objects[name] = ObjectCovariance(name, P, kp, unobs, share, _expected_add(scene, obj, T, P))
         for kk in range(len(obj.keypoints)):
             kp_by_key[keys.K(oi, kk)] = kp[kk]
+        for f in sol.phases.get(name, {}):        # continuous symmetry: each frame's own keypoints
+            kpf = keypoint_covariances(obj.pose_in_frame(T, sol.phases[name], f), obj.keypoints, P)
+            for kk in range(len(obj.keypoints)):
+                kp_by_key[keys.R(oi, f, kk)] = kpf[kk]
     return objects, kp_by_key, n_unobs
 
 

@@ -14,13 +14,13 @@ estimate of the joint graph. numpy + OpenCV only; no gtsam here.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
 
 from .errors import InitializationError
-from .frames import inv_T, kabsch, se3_exp, skew, tag_corners_local, transform_points
+from .frames import inv_T, kabsch, se3_exp, se3_log, skew, tag_corners_local, transform_points
 from .measurements import Measurements
 from .scene import BOARD, LEFT, MARKERS, RIGHT, Scene, SceneEstimate
 
@@ -504,12 +504,56 @@ def resolve_symmetric_labels(scene: Scene, ck, frames: np.ndarray, world_T_left:
     return out
 
 
+def init_continuous(scene: Scene, ck, frames: np.ndarray, world_T_left: np.ndarray, oi: int):
+    """world_T_object and per-frame phases of a continuous-symmetry object.
+
+    Its labels agree only within a frame (rim points cannot be told apart around the axis), so
+    keypoints are not triangulated across frames: each frame's clicks give that frame's pose by PnP;
+    the best-supported frame is the object's pose, and every frame's phase is its rotation about
+    the axis from there (frames without a PnP pose: the phase that reprojects best, on a 1-degree grid).
+    """
+    from .robust import predict_clicks
+    obj = list(scene.spec.objects.values())[oi]
+    tw = obj.symmetry_twist
+    poses = object_frame_poses(scene, ck, frames, world_T_left, oi)
+    rows = np.flatnonzero((ck.obj == oi) & np.isin(ck.frame, frames))
+    if not poses:
+        return None, {}
+    counts = {f: int(np.sum(ck.frame[rows] == f)) for f in poses}
+    T = poses[max(counts, key=counts.get)]
+    phases = {}
+    est = SceneEstimate({}, {}, {obj.name: T}, frames, world_T_left)
+    grid = np.radians(np.arange(-180, 180, 1.0))
+    for f in np.unique(ck.frame[rows]):
+        f = int(f)
+        if f in poses:
+            xi = se3_log(inv_T(T) @ poses[f])
+            phases[f] = float(xi @ tw / (tw @ tw))
+            continue
+        r = rows[ck.frame[rows] == f]
+        cost = []
+        for phi in grid:
+            pred = predict_clicks(scene, replace(est, phases={obj.name: {f: phi}}), ck, r, ck.keypoint[r])
+            e = np.einsum("nij,nj->ni", ck.sqrt_info[r], pred - ck.uv[r])
+            cost.append(np.nansum(e**2))
+        phases[f] = float(grid[int(np.argmin(cost))])
+    return T, phases
+
+
 def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, frames=None,
-                world_T_left=None) -> dict[str, np.ndarray]:
+                world_T_left=None, phases_out: dict | None = None) -> dict[str, np.ndarray]:
     """Procrustes of the CAD keypoints to the triangulated ones; with fewer than 3, the pose from
-    the frame whose clicks alone give one (PnP), if any."""
+    the frame whose clicks alone give one (PnP), if any. Continuous-symmetry objects: see
+    :func:`init_continuous` (their phases go to ``phases_out``)."""
     out = {}
     for oi, (name, obj) in enumerate(scene.spec.objects.items()):
+        if obj.symmetry.type == "continuous" and ck is not None:
+            T, ph = init_continuous(scene, ck, frames, world_T_left, oi)
+            if T is not None:
+                out[name] = T
+                if phases_out is not None:
+                    phases_out[name] = ph
+                continue
         kw = keypoints_world[name]
         ok = np.all(np.isfinite(kw), 1)
         if ok.sum() >= 3:
@@ -547,7 +591,8 @@ def sequential_pipeline(scene: Scene, meas: Measurements, resolve_symmetry: bool
     from .robust import apply_permutations
     ck = apply_permutations(meas.clicks, relabels)
     kw = triangulate_keypoints(scene, meas, frames, world_T_left, ck)
-    objects = fit_objects(scene, kw, ck, frames, world_T_left)
+    phases = {}
+    objects = fit_objects(scene, kw, ck, frames, world_T_left, phases)
     tm["object_triangulation_procrustes"] = time.perf_counter() - t0
-    est = SceneEstimate(statics, corners, objects, frames, world_T_left, {})
+    est = SceneEstimate(statics, corners, objects, frames, world_T_left, {}, phases)
     return Initialization(est, squares, kw, left_out, unused, tm, relabels)

@@ -12,6 +12,9 @@ a      marker corner, marker frame (Point3, known)  4 * tag + corner
 o      object pose world_T_object (Pose3)           position in scene.objects
 k      object keypoint, world (Point3)              KP_STRIDE * object + keypoint
 p      object keypoint, object frame (CAD, known)   KP_STRIDE * object + keypoint
+q      continuous-symmetry object as labelled in    FRAME_STRIDE * object + frame
+       one frame, world_T_object * Exp(phi d)
+r      its keypoint in that frame, world (Point3)   KP_STRIDE * (FRAME_STRIDE * object + frame) + kp
 =====  ==========================================  ===========
 """
 from __future__ import annotations
@@ -19,8 +22,9 @@ from __future__ import annotations
 import gtsam
 
 KP_STRIDE = 100000
+FRAME_STRIDE = 10_000_000
 
-STATIC, RIG, BOARD_PT, MARKER, MARKER_PT, MARKER_LOCAL, OBJECT, KEYPOINT, KEYPOINT_CAD = "cxbmnaokp"
+STATIC, RIG, BOARD_PT, MARKER, MARKER_PT, MARKER_LOCAL, OBJECT, KEYPOINT, KEYPOINT_CAD, PHASED, PHASED_KP = "cxbmnaokpqr"
 
 
 def C(i: int) -> int:
@@ -59,6 +63,14 @@ def P(obj: int, kp: int) -> int:
     return gtsam.symbol(KEYPOINT_CAD, KP_STRIDE * obj + kp)
 
 
+def Q(obj: int, frame: int) -> int:
+    return gtsam.symbol(PHASED, FRAME_STRIDE * obj + frame)
+
+
+def R(obj: int, frame: int, kp: int) -> int:
+    return gtsam.symbol(PHASED_KP, KP_STRIDE * (FRAME_STRIDE * obj + frame) + kp)
+
+
 def key_label(key: int, static_names=(), object_names=()) -> str:
     """A human name for a graph key, e.g. 'rig frame 120' or "object 'hammer' keypoint 3"."""
     s = gtsam.Symbol(key)
@@ -83,6 +95,11 @@ def key_label(key: int, static_names=(), object_names=()) -> str:
         return f"object {name(object_names, i)}"
     if ch == KEYPOINT:
         return f"object {name(object_names, i // KP_STRIDE)} keypoint {i % KP_STRIDE}"
+    if ch == PHASED:
+        return f"object {name(object_names, i // FRAME_STRIDE)} as labelled in frame {i % FRAME_STRIDE}"
+    if ch == PHASED_KP:
+        of, kp = divmod(i, KP_STRIDE)
+        return f"object {name(object_names, of // FRAME_STRIDE)} keypoint {kp} in frame {of % FRAME_STRIDE}"
     if ch == KEYPOINT_CAD:
         return f"object {name(object_names, i // KP_STRIDE)} keypoint {i % KP_STRIDE} (CAD)"
     return gtsam.DefaultKeyFormatter(key)

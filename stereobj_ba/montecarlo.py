@@ -16,6 +16,7 @@ import multiprocessing as mp
 
 import numpy as np
 
+from .clickgeom import click_cameras, click_world_points
 from .covariance import CovarianceReport, _click_rows, _graph_at
 from .frames import inv_T, se3_log, transform_points
 from .initialize import project_ideal
@@ -48,11 +49,8 @@ def predicted_ideal(scene: Scene, meas, sol: SceneEstimate, click_rows) -> dict:
     out["rig_corners"] = (r, _proj(c_T_l[rc.view[r]] @ inv_T(sol.world_T_left[fi]), wp, K2[rc.view[r]]))
     ck = meas.clicks
     r = rows["clicks"]
-    objs = list(scene.spec.objects.values())
-    wp = np.array([transform_points(sol.world_T_object[objs[o].name], objs[o].keypoints[k][None, None])[0, 0]
-                   for o, k in zip(ck.obj[r], ck.keypoint[r])]).reshape(-1, 3)
-    fi = np.searchsorted(sol.rig_frames, ck.frame[r])
-    out["clicks"] = (r, _proj(c_T_l[ck.view[r]] @ inv_T(sol.world_T_left[fi]), wp, K2[ck.view[r]]))
+    cTw, Kc, _ = click_cameras(scene, sol, ck, r)
+    out["clicks"] = (r, _proj(cTw, click_world_points(scene, sol, ck, r), Kc))
     return out
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .clickgeom import click_cameras, click_world_points
 from .frames import inv_T, transform_points
 from .measurements import Measurements
 from .scene import BOARD, Scene, SceneEstimate
@@ -64,18 +65,12 @@ def residuals(scene: Scene, meas: Measurements, est: SceneEstimate, click_rows=N
     out["rig_corners"] = res
     ck = meas.clicks
     rows = np.flatnonzero(np.isin(ck.frame, est.rig_frames)) if click_rows is None else np.asarray(click_rows, int)
-    res = np.zeros((len(rows), 2))
-    objs = list(scene.spec.objects.values())
-    fi = np.searchsorted(est.rig_frames, ck.frame[rows])
-    wp = np.zeros((len(rows), 3))
-    for oi, o in enumerate(objs):
-        sel = ck.obj[rows] == oi
-        if sel.any() and o.name in est.world_T_object:
-            wp[sel] = transform_points(est.world_T_object[o.name], o.keypoints[ck.keypoint[rows][sel]][None])[0]
+    res = np.full((len(rows), 2), np.nan)
+    wp = click_world_points(scene, est, ck, rows)
+    cTw, _, posed = click_cameras(scene, est, ck, rows)
     for v, cname in enumerate((rig.left, rig.right)):
-        sel = ck.view[rows] == v
-        cTw = cam_T_left[v] @ inv_T(est.world_T_left[fi[sel]])
-        res[sel] = _project_raw(scene.camera(cname), cTw, wp[sel]) - ck.uv_raw[rows][sel]
+        sel = (ck.view[rows] == v) & posed & np.all(np.isfinite(wp), 1)
+        res[sel] = _project_raw(scene.camera(cname), cTw[sel], wp[sel]) - ck.uv_raw[rows][sel]
     out["clicks"] = res
     return out
 

@@ -20,7 +20,7 @@ from dataclasses import replace
 import numpy as np
 from scipy.stats import chi2 as chi2_dist
 
-from .frames import inv_T, transform_points
+from .clickgeom import click_cameras, click_world_points
 from .initialize import project_ideal
 from .measurements import Clicks
 from .scene import Scene, SceneEstimate
@@ -40,27 +40,13 @@ def permutations(obj) -> np.ndarray:
 def predict_clicks(scene: Scene, est: SceneEstimate, ck: Clicks, rows: np.ndarray, keypoint: np.ndarray,
                    world_T_object: dict | None = None) -> np.ndarray:
     """Ideal-pixel predictions (n, 2) of the given keypoint ids for click rows (nan if behind/unposed)."""
-    objs = list(scene.spec.objects.values())
-    Tobj = world_T_object or est.world_T_object
-    rig = scene.spec.rig
-    K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
-    c_T_l = np.array([np.eye(4), inv_T(rig.left_T_right)])
+    wp = click_world_points(scene, est, ck, rows, keypoint, world_T_object)
+    cTw, K, posed = click_cameras(scene, est, ck, rows)
     out = np.full((len(rows), 2), np.nan)
-    fi = np.searchsorted(est.rig_frames, ck.frame[rows])
-    posed = (fi < len(est.rig_frames)) & (est.rig_frames[np.minimum(fi, len(est.rig_frames) - 1)] == ck.frame[rows])
-    wp = np.full((len(rows), 3), np.nan)
-    for oi, o in enumerate(objs):
-        m = (ck.obj[rows] == oi) & posed
-        if m.any() and o.name in Tobj:
-            wp[m] = transform_points(Tobj[o.name], o.keypoints[keypoint[m]][None])[0]
-    ok = posed & np.all(np.isfinite(wp), 1)
+    pc = np.einsum("nij,nj->ni", cTw[:, :3, :3], wp) + cTw[:, :3, 3]
+    ok = posed & np.all(np.isfinite(pc), 1) & (pc[:, 2] > 1e-6)
     if ok.any():
-        cTw = c_T_l[ck.view[rows][ok]] @ inv_T(est.world_T_left[fi[ok]])
-        pc = np.einsum("nij,nj->ni", cTw[:, :3, :3], wp[ok]) + cTw[:, :3, 3]
-        front = pc[:, 2] > 1e-6
-        pred = np.full((int(ok.sum()), 2), np.nan)
-        pred[front] = project_ideal(pc[front], K2[ck.view[rows][ok][front]])[0]
-        out[ok] = pred
+        out[ok] = project_ideal(pc[ok], K[ok])[0]
     return out
 
 

@@ -92,6 +92,21 @@ class ObjectModel(_ArrayEq):
     keypoints: np.ndarray
     symmetry: Symmetry = field(default_factory=Symmetry)
 
+    @property
+    def symmetry_twist(self) -> np.ndarray | None:
+        """(6,) [a, p x a] for a continuous symmetry: Exp(phi * twist) rotates by phi about the axis."""
+        if self.symmetry.type != "continuous":
+            return None
+        a, p = self.symmetry.axis, self.symmetry.point
+        return np.r_[a, np.cross(p, a)]
+
+    def pose_in_frame(self, world_T_object: np.ndarray, phases: dict | None, frame: int) -> np.ndarray:
+        """The pose the labels of ``frame`` fit (differs from world_T_object only for continuous symmetry)."""
+        if self.symmetry.type != "continuous" or not phases or frame not in phases:
+            return world_T_object
+        from .frames import se3_exp
+        return world_T_object @ se3_exp(phases[frame] * self.symmetry_twist)
+
 
 @dataclass(frozen=True, eq=False)
 class SceneSpec(_ArrayEq):
@@ -205,6 +220,9 @@ class SceneEstimate(_ArrayEq):
     world_T_static: camera -> (4, 4); marker_corners_world: tag -> (4, 3);
     world_T_object: object -> (4, 4); rig_frames: (m,) sorted; world_T_left: (m, 4, 4).
     extra: the free-form rest (solution "summary"; ground truth "noise", ...).
+    phases: continuous-symmetry object -> {frame: phi}: the annotator's labels in that frame fit
+        world_T_object * Exp(phi * symmetry_twist) (a rotation by phi about the axis). Stored in
+        solution.json as summary["continuous_phases"].
     """
 
     world_T_static: dict[str, np.ndarray]
@@ -213,6 +231,7 @@ class SceneEstimate(_ArrayEq):
     rig_frames: np.ndarray
     world_T_left: np.ndarray
     extra: dict[str, Any] = field(default_factory=dict)
+    phases: dict[str, dict[int, float]] = field(default_factory=dict)
 
     def rig_pose(self, frame: int) -> np.ndarray | None:
         i = np.searchsorted(self.rig_frames, frame)

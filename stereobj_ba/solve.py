@@ -146,6 +146,17 @@ def extract_estimate(scene: Scene, values: gtsam.Values, init: SceneEstimate, ma
     for oi, n in enumerate(scene.spec.objects):
         if values.exists(keys.O(oi)):
             objects[n] = values.atPose3(keys.O(oi)).matrix()
+    phases = {}
+    for oi, (n, obj) in enumerate(scene.spec.objects.items()):
+        if obj.symmetry.type == "continuous" and values.exists(keys.O(oi)):
+            tw = obj.symmetry_twist
+            O = values.atPose3(keys.O(oi))
+            ph = {}
+            for f in init.rig_frames:
+                if values.exists(keys.Q(oi, int(f))):
+                    xi = gtsam.Pose3.Logmap(O.between(values.atPose3(keys.Q(oi, int(f)))))
+                    ph[int(f)] = float(xi @ tw / (tw @ tw))
+            phases[n] = ph
     frames = init.rig_frames
     poses = gtsam.utilities.extractPose3(values)   # (n, 12) in key order, all Pose3 values
     pose_keys = [k for k in values.keys() if _is_pose_key(k)]
@@ -156,11 +167,11 @@ def extract_estimate(scene: Scene, values: gtsam.Values, init: SceneEstimate, ma
     T[:, :3, :3] = P[:, :9].reshape(-1, 3, 3)
     T[:, :3, 3] = P[:, 9:]
     T[:, 3, 3] = 1.0
-    return SceneEstimate(statics, markers, objects, frames.copy(), T, {})
+    return SceneEstimate(statics, markers, objects, frames.copy(), T, {}, phases)
 
 
 def _is_pose_key(k: int) -> bool:
-    return chr(gtsam.Symbol(k).chr()) in (keys.STATIC, keys.RIG, keys.MARKER, keys.OBJECT)
+    return chr(gtsam.Symbol(k).chr()) in (keys.STATIC, keys.RIG, keys.MARKER, keys.OBJECT, keys.PHASED)
 
 
 def pose_labels(est: SceneEstimate, object_names) -> PoseLabels:

@@ -163,21 +163,86 @@ def clicks_fragment(scene: Scene, meas: Measurements, recipe: GraphRecipe, frame
     ck = meas.clicks
     rows = np.flatnonzero(np.isin(ck.frame, frames)) if click_rows is None else np.asarray(click_rows, int)
     S = ck.sqrt_info[rows] if row_sigma is None else ck.sqrt_info[rows] / np.asarray(row_sigma)[:, None, None]
+    cont = [o.symmetry.type == "continuous" for o in scene.spec.objects.values()]
+    pts = [keys.R(int(o), int(f), int(k)) if cont[o] else keys.K(int(o), int(k))
+           for o, f, k in zip(ck.obj[rows], ck.frame[rows], ck.keypoint[rows])]
     return _rig_projection_fragment("clicks", scene, ck.frame[rows], ck.view[rows], ck.uv[rows],
-                                    noise_models(S, recipe.robust["clicks"], sigma_scale),
-                                    [keys.K(int(o), int(k)) for o, k in zip(ck.obj[rows], ck.keypoint[rows])], rows)
+                                    noise_models(S, recipe.robust["clicks"], sigma_scale), pts, rows)
 
 
-def objects_fragment(scene: Scene, recipe: GraphRecipe, clicked: dict[int, np.ndarray]) -> Fragment:
-    """Each object: its clicked keypoints tied rigidly to world_T_object by the CAD model."""
+FREE_SIGMA = 1e3   # sigma (rad / m) along a direction a factor leaves free
+
+
+def _along(d: np.ndarray, sigma_along: float, sigma_across: float):
+    """A 6-D Gaussian with sigma_along along direction d and sigma_across across it.
+
+    Built from its square-root information in an orthonormal basis whose first vector is d, so no
+    Cholesky of a 1e18-conditioned information matrix is ever taken."""
+    d = d / np.linalg.norm(d)
+    B, _ = np.linalg.qr(np.c_[d, np.eye(6)])          # B[:, 0] = +-d, orthonormal
+    R = np.diag([1.0 / sigma_along] + [1.0 / sigma_across] * 5) @ B[:, :6].T
+    return gtsam.noiseModel.Gaussian.SqrtInformation(R)
+
+
+def objects_fragment(scene: Scene, recipe: GraphRecipe, clicked: dict[int, np.ndarray],
+                     phased: dict[int, np.ndarray] | None = None) -> Fragment:
+    """Each object: its keypoints tied rigidly to world_T_object by the CAD model.
+
+    A continuous-symmetry object (clicks on rims cannot be told apart around the axis) gets, per
+    annotated frame f, its own pose Q_f as that frame's labels say, tied to world_T_object by a
+    factor that is rigid except along the rotation about the axis (Log(O^-1 Q_f) = phi_f * twist);
+    the gauge about the axis of world_T_object itself is fixed by a prior along that direction only.
+    """
     g = gtsam.NonlinearFactorGraph()
     objs = list(scene.spec.objects.values())
+    phased = phased or {}
+    rigid = gtsam.noiseModel.Isotropic.Sigma(3, recipe.noise.rigid_m)
     for oi, kps in clicked.items():
-        cad = objs[oi].keypoints[kps]
-        fr = rigid_fragment("objects", keys.O(oi), [keys.K(oi, int(k)) for k in kps],
-                            [keys.P(oi, int(k)) for k in kps], cad, recipe.noise.rigid_m)
-        g.push_back(fr.graph)
+        obj = objs[oi]
+        cad = obj.keypoints[kps]
+        if obj.symmetry.type != "continuous":
+            fr = rigid_fragment("objects", keys.O(oi), [keys.K(oi, int(k)) for k in kps],
+                                [keys.P(oi, int(k)) for k in kps], cad, recipe.noise.rigid_m)
+            g.push_back(fr.graph)
+            continue
+        twist = obj.symmetry_twist
+        for k, lp in zip(kps, cad):
+            g.add(gtsam.PriorFactorPoint3(keys.P(oi, int(k)), lp, rigid))
+        tie = _along(twist, FREE_SIGMA, recipe.noise.rigid_m)
+        for f in phased.get(oi, []):
+            g.add(gtsam.BetweenFactorPose3(keys.O(oi), keys.Q(oi, int(f)), gtsam.Pose3(), tie))
+            for k in kps:
+                g.add(gtsam.ReferenceFrameFactorPoint3Pose3(keys.P(oi, int(k)), keys.Q(oi, int(f)),
+                                                            keys.R(oi, int(f), int(k)), rigid))
     return Fragment("objects", g, np.full(g.size(), -1))
+
+
+PHASE_PRIOR_SIGMA = 1.0   # rad: a frame's phase that its clicks cannot fix (e.g. only on-axis points) stays put
+
+
+def gauge_fragment(scene: Scene, recipe: GraphRecipe, values: gtsam.Values, clicked, phased=None) -> Fragment:
+    """Fix the arbitrary rotation of each continuous-symmetry object about its axis (at its value),
+    and hold each frame's phase weakly (its clicks, when they can, outweigh this a millionfold)."""
+    g = gtsam.NonlinearFactorGraph()
+    objs = list(scene.spec.objects.values())
+    for oi in clicked:
+        if objs[oi].symmetry.type == "continuous":
+            tw = objs[oi].symmetry_twist
+            g.add(gtsam.PriorFactorPose3(keys.O(oi), values.atPose3(keys.O(oi)), _along(tw, recipe.noise.rigid_m,
+                                                                                      FREE_SIGMA)))
+            weak = _along(tw, PHASE_PRIOR_SIGMA, FREE_SIGMA)
+            for f in (phased or {}).get(oi, []):
+                g.add(gtsam.PriorFactorPose3(keys.Q(oi, int(f)), values.atPose3(keys.Q(oi, int(f))), weak))
+    return Fragment("gauge", g, np.full(g.size(), -1))
+
+
+def phased_frames(scene: Scene, meas: Measurements, frames, click_rows=None) -> dict[int, np.ndarray]:
+    """continuous-symmetry object index -> its annotated (posed) frames."""
+    ck = meas.clicks
+    rows = np.flatnonzero(np.isin(ck.frame, frames)) if click_rows is None else np.asarray(click_rows, int)
+    objs = list(scene.spec.objects.values())
+    return {oi: np.unique(ck.frame[rows][ck.obj[rows] == oi]) for oi, o in enumerate(objs)
+            if o.symmetry.type == "continuous" and np.any(ck.obj[rows] == oi)}
 
 
 def fixed_fragment(values: gtsam.Values, pose_keys) -> Fragment:
@@ -191,7 +256,7 @@ def fixed_fragment(values: gtsam.Values, pose_keys) -> Fragment:
 
 # --------------------------------------------------------------------------- values and composition
 def initial_values(scene: Scene, est: SceneEstimate, world_T_marker: dict[int, np.ndarray],
-                   clicked: dict[int, np.ndarray], board_points) -> gtsam.Values:
+                   clicked: dict[int, np.ndarray], board_points, phased=None) -> gtsam.Values:
     v = gtsam.Values()
     for i, n in enumerate(scene.spec.static_cameras):
         if n in est.world_T_static:
@@ -212,19 +277,31 @@ def initial_values(scene: Scene, est: SceneEstimate, world_T_marker: dict[int, n
     for oi, kps in clicked.items():
         name, obj = objs[oi]
         T = est.world_T_object[name]
-        world = transform_points(T, obj.keypoints[kps][None])[0]
         v.insert(keys.O(oi), gtsam.Pose3(T))
-        for k, pw, pl in zip(kps, world, obj.keypoints[kps]):
-            v.insert(keys.K(oi, int(k)), pw)
+        for k, pl in zip(kps, obj.keypoints[kps]):
             v.insert(keys.P(oi, int(k)), pl)
+        if obj.symmetry.type != "continuous":
+            world = transform_points(T, obj.keypoints[kps][None])[0]
+            for k, pw in zip(kps, world):
+                v.insert(keys.K(oi, int(k)), pw)
+            continue
+        for f in (phased or {}).get(oi, []):
+            Tf = obj.pose_in_frame(T, est.phases.get(name), int(f))
+            v.insert(keys.Q(oi, int(f)), gtsam.Pose3(Tf))
+            for k, pw in zip(kps, transform_points(Tf, obj.keypoints[kps][None])[0]):
+                v.insert(keys.R(oi, int(f), int(k)), pw)
     return v
 
 
 # elimination order: known points first, then rig frames (each sees only its markers and
 # clicked keypoints), then the small shared core. COLAMD finds about the same order but
 # costs 0.2 s on a 2,100-frame scene; this costs 2 ms.
-_ELIMINATION_RANK = {keys.BOARD_PT: 0, keys.MARKER_LOCAL: 0, keys.KEYPOINT_CAD: 0, keys.RIG: 1, keys.KEYPOINT: 2,
-                     keys.MARKER_PT: 2, keys.MARKER: 3, keys.OBJECT: 3, keys.STATIC: 4}
+# A continuous-symmetry object's per-frame keypoints and poses go before the rig frames (with the CAD
+# points first and the per-frame poses after them, the 1e12-scaled rigid ties cancel badly and GTSAM
+# reports an indeterminant system).
+_ELIMINATION_RANK = {keys.PHASED_KP: 0, keys.BOARD_PT: 0.5, keys.MARKER_LOCAL: 0.5, keys.KEYPOINT_CAD: 0.5,
+                     keys.PHASED: 0.7, keys.RIG: 1, keys.KEYPOINT: 2, keys.MARKER_PT: 2, keys.MARKER: 3,
+                     keys.OBJECT: 3, keys.STATIC: 4}
 
 
 def elimination_ordering(values: gtsam.Values) -> gtsam.Ordering:
@@ -261,7 +338,8 @@ def build_graph(scene: Scene, meas: Measurements, recipe: GraphRecipe, est: Scen
     clicked = clicked_keypoints(scene, meas, frames, click_rows)
     st = meas.static
     board_points = sorted({(int(t), int(c)) for t, c, tg in zip(st.tag, st.corner, st.target) if tg == BOARD})
-    values = initial_values(scene, est, world_T_marker, clicked, board_points)
+    phased = phased_frames(scene, meas, frames, click_rows)
+    values = initial_values(scene, est, world_T_marker, clicked, board_points, phased)
     builders = {
         "static_corners": lambda sc: static_fragment(scene, meas, recipe, marker_tags, sc),
         "rig_corners": lambda sc: rig_fragment(scene, meas, recipe, frames, marker_tags, sc),
@@ -273,7 +351,8 @@ def build_graph(scene: Scene, meas: Measurements, recipe: GraphRecipe, est: Scen
         markers_fragment(scene, recipe, marker_tags),
         builders["rig_corners"](used["rig_corners"]),
         builders["clicks"](used["clicks"]),
-        objects_fragment(scene, recipe, clicked),
+        objects_fragment(scene, recipe, clicked, phased),
+        gauge_fragment(scene, recipe, values, clicked, phased),
     ]
     fixed = []
     fr = recipe.free

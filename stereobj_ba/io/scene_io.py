@@ -573,7 +573,10 @@ def estimate_to_json(est: SceneEstimate, fmt: str = SOLUTION_FORMAT) -> dict:
         "rig": {"world_T_left": {str(int(f)): _mat(T) for f, T in zip(est.rig_frames, est.world_T_left)}},
     }
     if fmt == SOLUTION_FORMAT:
-        d["summary"] = est.extra.get("summary", {})
+        d["summary"] = dict(est.extra.get("summary", {}))
+        if est.phases:
+            d["summary"]["continuous_phases"] = {n: {str(int(f)): float(v) for f, v in ph.items()}
+                                                 for n, ph in est.phases.items()}
         d.update({k: v for k, v in est.extra.items() if k != "summary"})
     else:
         d.update(est.extra)
@@ -611,7 +614,20 @@ def _load_estimate(path: str | Path, fmt: str) -> SceneEstimate:
     poses = np.array(poses, float).reshape(-1, 4, 4)[order]
     known = {"format", "static_cameras", "markers", "objects", "rig"}
     extra = {k: v for k, v in d.items() if k not in known}
-    return SceneEstimate(statics, markers, objects, frames[order], poses, extra)
+    phases = {}
+    summary = d.get("summary")
+    if isinstance(summary, dict) and "continuous_phases" in summary:
+        cp = summary["continuous_phases"]
+        ctx.check_type(cp, dict, "summary.continuous_phases")
+        for n, ph in cp.items():
+            ctx.check_type(ph, dict, f"summary.continuous_phases.{n}")
+            phases[n] = {}
+            for f, v in ph.items():
+                key = f"summary.continuous_phases.{n}.{f}"
+                ctx.check_type(v, float, key)
+                phases[n][ctx.tag_id(f, key, "frame")] = float(v)
+        extra["summary"] = {k: v for k, v in summary.items() if k != "continuous_phases"}
+    return SceneEstimate(statics, markers, objects, frames[order], poses, extra, phases)
 
 
 def load_solution(path: str | Path) -> SceneEstimate:
