@@ -1,0 +1,164 @@
+"""Bad clicks, symmetric objects and degenerate data: the solve keeps its head and says what it did."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import stereobj_ba as sb
+from stereobj_ba.errors import InitializationError, SolveError
+from stereobj_ba.frames import make_T
+from stereobj_ba.measurements import build_measurements
+from stereobj_ba.simulate import SimNoise, simulate, write_scene
+from stereobj_ba.solve import check_cheirality
+
+
+def _make(tmp_path_factory, name, seed, noise=None, **kw):
+    d = tmp_path_factory.mktemp(name)
+    sim = simulate("small", seed, noise, **kw)
+    write_scene(sim, d)
+    return sb.load_scene(d), sim.truth
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory):
+    return _make(tmp_path_factory, "clean", 41)
+
+
+def test_gross_misclicks_are_flagged_dropped_and_harmless(tmp_path_factory, clean):
+    scene, truth = _make(tmp_path_factory, "outl", 41, replace(SimNoise(), outlier_click_fraction=0.1))
+    bad = set(truth.extra["noise"]["outlier_lines"])
+    assert len(bad) > 10
+    r = sb.solve(scene)
+    flagged = {c["line"] for c in r.flags.clicks}
+    assert len(bad & flagged) >= 0.95 * len(bad)
+    assert len(flagged - bad) <= 0.01 * (len(scene.annotations) - len(bad)) + 1
+    c = r.flags.clicks[0]
+    assert set(c) >= {"line", "object", "frame", "view", "keypoint", "residual_px", "action"}
+    assert c["action"] == "dropped" and c["residual_px"] > 5
+    # the flagged click's line really is that click in annotations.jsonl
+    row = int(np.flatnonzero(scene.annotations.line == c["line"])[0])
+    assert scene.annotations.frame[row] == c["frame"] and scene.annotations.keypoint[row] == c["keypoint"]
+    ev = sb.evaluate(scene, r.estimate, truth)
+    ev0 = sb.evaluate(clean[0], sb.solve(clean[0]).estimate, clean[1])
+    assert ev["mean_keypoint_rmse_mm"] < 1.25 * ev0["mean_keypoint_rmse_mm"]
+    assert r.summary["flagged_clicks"] == r.flags.clicks
+
+
+def test_downweighting_is_a_recipe_choice(tmp_path_factory):
+    scene, truth = _make(tmp_path_factory, "outl2", 42, replace(SimNoise(), outlier_click_fraction=0.1))
+    recipe = sb.load_recipe("default")
+    recipe = replace(recipe, outliers=replace(recipe.outliers, action="downweighted"))
+    r = sb.solve(scene, recipe)
+    assert r.flags.clicks and all(c["action"] == "downweighted" for c in r.flags.clicks)
+    assert sb.evaluate(scene, r.estimate, truth)["mean_keypoint_rmse_mm"] < 1.0
+
+
+def test_symmetric_swaps_are_resolved_and_reported(tmp_path_factory, clean):
+    scene, truth = _make(tmp_path_factory, "swap", 41, replace(SimNoise(), swapped_symmetric_fraction=0.3))
+    nz = truth.extra["noise"]
+    true_sets = {(s["object"], s["frame"]) for s in nz["swapped_sets"]}
+    assert true_sets
+    r = sb.solve(scene)
+    found = {(x["object"], x["frame"]) for x in r.flags.relabels}
+    sym = next(iter(true_sets))[0]
+    annotated = {(sym, f) for f in nz["annotated_frames"][sym]}
+    # the solve may settle on the symmetric twin as a whole: then it relabels the complement
+    assert found == true_sets or found == annotated - true_sets
+    for x in r.flags.relabels:
+        perm = scene.spec.objects[x["object"]].symmetry.keypoint_permutations[0].tolist()
+        assert x["permutation"] == perm
+    ev = sb.evaluate(scene, r.estimate, truth)
+    ev0 = sb.evaluate(clean[0], sb.solve(clean[0]).estimate, clean[1])
+    assert ev["objects"][sym]["keypoint_rmse_mm"] < 1.3 * ev0["objects"][sym]["keypoint_rmse_mm"]
+
+
+def test_continuous_symmetry_solves_and_reports_the_free_direction(tmp_path_factory):
+    scene, truth = _make(tmp_path_factory, "cup", 43, continuous_object=True)
+    r = sb.solve(scene)
+    ev = sb.evaluate(scene, r.estimate, truth)
+    assert ev["objects"]["cup"]["keypoint_rmse_mm"] < 1.0
+    assert set(r.estimate.phases["cup"]) == set(truth.extra["noise"]["annotated_frames"]["cup"])
+    rep = sb.covariance(scene, r.estimate)
+    u = rep.objects["cup"].unobservable
+    assert len(u) == 1 and abs(u[0] @ np.r_[0, 0, 1, 0, 0, 0]) > 0.999
+    assert np.allclose(rep.objects["cup"].pose @ u[0], 0, atol=1e-12)
+    # the solution round-trips the phases
+    sb.save_solution(r.estimate, scene.root / "sol.json")
+    back = sb.load_solution(scene.root / "sol.json")
+    assert back.phases["cup"].keys() == r.estimate.phases["cup"].keys()
+
+
+def _subset_clicks(scene, keep):
+    return replace(scene, annotations=scene.annotations.select(keep))
+
+
+def test_keypoint_clicked_in_a_single_view_is_used(clean):
+    scene, truth = clean
+    ann = scene.annotations
+    name = ann.object[0]
+    # keypoint 0 of that object: keep only its first click
+    m = (ann.object == name) & (ann.keypoint == 0)
+    keep = ~m
+    keep[np.flatnonzero(m)[0]] = True
+    r = sb.solve(_subset_clicks(scene, keep))
+    assert np.isnan(r.initialization.keypoints_world[name][0]).all()   # not triangulable
+    assert r.residuals["clicks"]["count"] == int(keep.sum())             # but its click is in the graph
+
+
+def test_object_clicked_in_one_frame_and_one_view_uses_pnp(clean):
+    scene, truth = clean
+    ann = scene.annotations
+    name = ann.object[0]
+    m = ann.object == name
+    f = ann.frame[m & (ann.view == 0)][0]
+    keep = ~m | (m & (ann.frame == f) & (ann.view == 0))
+    assert (m & keep).sum() >= 4
+    r = sb.solve(_subset_clicks(scene, keep))
+    ev = sb.evaluate(scene, r.estimate, truth)
+    assert ev["objects"][name]["keypoint_rmse_mm"] < 10.0                 # one view: depth is weak, but placed
+
+
+def test_object_with_too_few_clicks_is_named(clean):
+    scene, _ = clean
+    ann = scene.annotations
+    name = ann.object[0]
+    m = ann.object == name
+    keep = ~m
+    keep[np.flatnonzero(m)[:2]] = True
+    with pytest.raises(InitializationError, match=f"object '{name}'"):
+        sb.solve(_subset_clicks(scene, keep))
+
+
+def test_marker_seen_by_one_static_camera_or_none(clean):
+    scene, truth = clean
+    cam2 = scene.spec.static_cameras[1]
+    det = scene.static[cam2]
+    t1, t2 = sorted(scene.spec.markers)[:2]
+    m = ~((det.target == 1) & (det.tag == t1))
+    one = replace(det, frame=det.frame[m], target=det.target[m], tag=det.tag[m], corners=det.corners[m], line=det.line[m])
+    r = sb.solve(replace(scene, static={**scene.static, cam2: one}))
+    assert t1 in r.estimate.marker_corners_world                         # placed from one camera (IPPE)
+    err = np.abs(r.estimate.marker_corners_world[t1] - truth.marker_corners_world[t1]).max()
+    assert err < 2e-3
+    # and seen by none: reported, not used, the solve goes on
+    statics = {}
+    for cam, d in scene.static.items():
+        k = ~((d.target == 1) & (d.tag == t2))
+        statics[cam] = replace(d, frame=d.frame[k], target=d.target[k], tag=d.tag[k], corners=d.corners[k], line=d.line[k])
+    r = sb.solve(replace(scene, static=statics))
+    assert str(t2) in r.summary["unused_markers"] and t2 not in r.estimate.marker_corners_world
+
+
+def test_point_behind_a_camera_at_the_start_is_refused(clean):
+    scene, _ = clean
+    recipe = sb.load_recipe("default")
+    meas = build_measurements(scene, recipe)
+    r = sb.solve(scene, "sequential")
+    est = r.estimate
+    name = next(iter(est.world_T_object))
+    far = make_T(np.eye(3), est.world_T_left[0][:3, 3] - 5.0 * est.world_T_left[0][:3, 2])   # 5 m behind frame 0
+    bad = replace(est, world_T_object={**est.world_T_object, name: far})
+    with pytest.raises(SolveError, match="annotations.jsonl:[0-9]+: .* behind the"):
+        check_cheirality(scene, meas, bad)
