@@ -1,0 +1,50 @@
+"""Full-size and many-scene checks (marked slow: `python -m pytest -m slow`; .ci/run runs them)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import stereobj_ba as sb
+from stereobj_ba.evaluate import closest_twin
+from stereobj_ba.frames import inv_T, se3_log
+from stereobj_ba.simulate import SimNoise, simulate, write_scene
+
+pytestmark = pytest.mark.slow
+
+
+def test_paperlike_joint_beats_sequential_and_reports_honestly(tmp_path):
+    sim = simulate("paperlike", 7)
+    write_scene(sim, tmp_path)
+    scene = sb.load_scene(tmp_path)
+    joint = sb.solve(scene)
+    seq = sb.solve(scene, "sequential")
+    ev_j = sb.evaluate(scene, joint.estimate, sim.truth)
+    ev_s = sb.evaluate(scene, seq.estimate, sim.truth)
+    assert joint.status == "converged" and len(joint.estimate.rig_frames) > 2000
+    assert ev_j["mean_keypoint_rmse_mm"] < ev_s["mean_keypoint_rmse_mm"]
+    rep = sb.covariance(scene, joint.estimate)
+    pred = np.mean([o.keypoint_rmse_m for o in rep.objects.values()])
+    actual = ev_j["mean_keypoint_rmse_mm"] / 1e3
+    assert 0.5 < pred / actual < 2.0
+
+
+def test_nees_over_twenty_scenes(tmp_path_factory):
+    rng = np.random.default_rng(11)
+    nees = []
+    for i in range(20):
+        f = np.exp(rng.uniform(np.log(0.5), np.log(2.0), 3))
+        noise = SimNoise(static_bias_px=0.25 * f[0], static_jitter_px=0.05 * f[0], rig_corner_px=0.3 * f[1],
+                         click_px=1.0 * f[2])
+        d = tmp_path_factory.mktemp(f"n{i}")
+        sim = simulate("small", 900 + i, noise)
+        write_scene(sim, d)
+        scene = sb.load_scene(d)
+        sol = sb.solve(scene).estimate
+        rep = sb.covariance(scene, sol)
+        for n, o in rep.objects.items():
+            Tt = closest_twin(scene.spec.objects[n], sol.world_T_object[n], sim.truth.world_T_object[n])
+            xi = se3_log(inv_T(sol.world_T_object[n]) @ Tt)
+            nees.append(xi @ np.linalg.solve(o.pose, xi))
+    nees = np.array(nees)
+    assert 4.5 < nees.mean() < 7.5, nees.mean()
+    assert 0.88 < np.mean(nees < 12.59) <= 1.0
