@@ -57,6 +57,7 @@ import numpy as np
 import trimesh
 
 from .camera import CameraModel
+from .visibility import KEYPOINT_HIT_TOL, ImageView, Occluder
 from .frames import inv_T, make_T, rodrigues, tag_corners_local, transform_points
 from .io.atomic import write_bytes_atomic
 from .io.scene_io import save_ground_truth, save_scene
@@ -78,11 +79,8 @@ __all__ = ["SimNoise", "SimulatedScene", "simulate", "write_scene", "PRESETS", "
 FPS = 15.0                      # rig frame rate; stamp = frame / FPS
 RIGHT_CLICK_P = 0.6             # probability the right view of an annotated frame is clicked too
 PX_DECIMALS = 6                 # pixels are rounded to 1e-6 px
-MIN_Z = 0.05                    # m, in front of the camera
-IMAGE_MARGIN_PX = 2.0
 MAX_VIEW_ANGLE_DEG = 75.0       # tag normal vs direction to the camera
 MIN_SIDE_PX = 12.0              # shortest projected tag side
-KEYPOINT_HIT_TOL = 0.002        # m: a keypoint is visible if the first mesh hit is this close to it
 WELL_IN_VIEW_FRACTION = 0.6     # of an object's keypoints visible in the left view
 MIN_VALID_RIG_FRACTION = 0.85   # trajectories are redrawn until this many frames see >= 2 markers
 CONTINUOUS_PHASE_STEPS = 64     # annotator phase of a body of revolution: a multiple of 2 pi / 64 (its mesh's sections)
@@ -168,83 +166,8 @@ def _radial_monotonic(dist, r_max: float) -> bool:
     return bool(np.all(1 + 3 * k1 * r**2 + 5 * k2 * r**4 + 7 * k3 * r**6 > 0.2))
 
 
-class _View:
-    """A camera with a guard against OpenCV's distortion folding far-off points back into the image."""
-
-    def __init__(self, cam: CameraModel):
-        self.cam = cam
-        w, h = cam.width, cam.height
-        corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
-        self.r_lim = 1.1 * float(np.max(np.linalg.norm(cam.normalize(corners), axis=1)))
-
-    def project(self, cam_p: np.ndarray):
-        """Camera-frame points (..., 3) -> raw pixels (..., 2) (nan where not projectable), inside mask (...)."""
-        shape = cam_p.shape[:-1]
-        flat = cam_p.reshape(-1, 3)
-        uv = np.full((len(flat), 2), np.nan)
-        z = flat[:, 2]
-        ok = z > MIN_Z
-        zs = np.where(ok, z, 1.0)
-        ok &= np.hypot(flat[:, 0] / zs, flat[:, 1] / zs) <= self.r_lim
-        if ok.any():
-            uv[ok] = self.cam.project(flat[ok])
-        m = IMAGE_MARGIN_PX
-        with np.errstate(invalid="ignore"):
-            inside = ok & (uv[:, 0] >= m) & (uv[:, 0] <= self.cam.width - 1 - m) \
-                & (uv[:, 1] >= m) & (uv[:, 1] <= self.cam.height - 1 - m)
-        return uv.reshape(shape + (2,)), inside.reshape(shape)
-
-
-class _Occluder:
-    """Ray casts against every object mesh placed in the world (Moller-Trumbore, sphere-culled)."""
-
-    def __init__(self, world_meshes: list[trimesh.Trimesh]):
-        self.tris = [np.asarray(m.triangles, float) for m in world_meshes]
-        self.centres = [m.bounds.mean(0) for m in world_meshes]
-        self.radii = [float(np.max(np.linalg.norm(m.vertices - c, axis=1))) + 1e-3
-                      for m, c in zip(world_meshes, self.centres)]
-
-    def first_hit(self, origins: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Distance to the first mesh hit along origin->target (inf if none) and |target - origin|."""
-        origins = np.broadcast_to(origins, targets.shape)
-        d = targets - origins
-        L = np.linalg.norm(d, axis=1)
-        u = d / L[:, None]
-        tmin = np.full(len(L), np.inf)
-        for tri, c, rho in zip(self.tris, self.centres, self.radii):
-            w = c - origins
-            s = np.clip(np.einsum("ij,ij->i", w, u), 0.0, L)
-            cand = np.flatnonzero(np.sum((w - s[:, None] * u) ** 2, axis=1) < rho**2)
-            if len(cand) == 0:
-                continue
-            v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-            step = max(1, 400_000 // len(tri))
-            for a in range(0, len(cand), step):
-                idx = cand[a:a + step]
-                tmin[idx] = np.minimum(tmin[idx], _ray_triangles(origins[idx], u[idx], v0, e1, e2))
-        return tmin, L
-
-    def visible(self, origins: np.ndarray, targets: np.ndarray, tol: float) -> np.ndarray:
-        """(n,) True where nothing is hit before |target - origin| - tol."""
-        if len(targets) == 0:
-            return np.zeros(0, bool)
-        tmin, L = self.first_hit(origins, targets)
-        return tmin >= L - tol
-
-
-def _ray_triangles(o, u, v0, e1, e2) -> np.ndarray:
-    """Nearest positive hit distance of rays (r, 3) with triangles (f, 3) each; inf if none."""
-    p = np.cross(u[:, None, :], e2[None])
-    det = np.einsum("fk,rfk->rf", e1, p)
-    good = np.abs(det) > 1e-14
-    inv = np.where(good, 1.0 / np.where(good, det, 1.0), 0.0)
-    s = o[:, None, :] - v0[None]
-    bu = np.einsum("rfk,rfk->rf", s, p) * inv
-    q = np.cross(s, e1[None])
-    bv = np.einsum("rk,rfk->rf", u, q) * inv
-    t = np.einsum("fk,rfk->rf", e2, q) * inv
-    hit = good & (bu >= 0) & (bv >= 0) & (bu + bv <= 1) & (t > 1e-9)
-    return np.where(hit, t, np.inf).min(axis=1)
+_View = ImageView          # moved to visibility.py (shared with suggest-frames)
+_Occluder = Occluder
 
 
 # --------------------------------------------------------------------------- cameras, board, rig
@@ -869,3 +792,38 @@ def write_scene(sim: SimulatedScene, out_dir) -> Path:
     for name, obj in sim.scene.spec.objects.items():
         write_bytes_atomic(out / obj.model, sim.meshes[name].export(file_type="ply"))
     return out
+
+
+def annotate(sim: SimulatedScene, obj: str, frames, rng: np.random.Generator, click_px: float | None = None,
+             right_p: float = RIGHT_CLICK_P) -> Annotations:
+    """A simulated annotator: clicks every visible keypoint of ``obj`` in the left view of each frame
+    (and the right view with probability ``right_p``), true projection + N(0, click_px).
+
+    Used to measure frame-suggestion methods (bench/bench_suggest.py). Line numbers are 0 (unset).
+    """
+    spec = sim.scene.spec
+    truth = sim.truth
+    click_px = sim.truth.extra.get("noise", {}).get("click_px", 1.0) if click_px is None else click_px
+    views = {"left": ImageView(spec.cameras[spec.rig.left]), "right": ImageView(spec.cameras[spec.rig.right])}
+    occ = Occluder([m.copy().apply_transform(truth.world_T_object[n]) for n, m in sim.meshes.items()])
+    kp = spec.objects[obj].keypoints
+    kw = transform_points(truth.world_T_object[obj], kp)
+    rows = []
+    for f in frames:
+        i = int(np.searchsorted(truth.rig_frames, f))
+        Tl = truth.world_T_left[i]
+        for v, vname in enumerate(("left", "right")):
+            if v == 1 and rng.uniform() >= right_p:
+                continue
+            Tc = Tl if v == 0 else Tl @ spec.rig.left_T_right
+            uv, inside = views[vname].project(transform_points(inv_T(Tc), kw))
+            vis = inside.copy()
+            if vis.any():
+                vis[vis] = occ.visible(Tc[:3, 3][None], kw[vis], KEYPOINT_HIT_TOL)
+            for k in np.flatnonzero(vis):
+                rows.append((int(f), v, int(k), uv[k] + click_px * rng.standard_normal(2)))
+    n = len(rows)
+    return Annotations(np.full(n, obj, dtype=f"U{max(len(obj), 1)}"), np.array([r[0] for r in rows], np.int64),
+                       np.array([r[1] for r in rows], np.int8), np.array([r[2] for r in rows], np.int64),
+                       _round_px(np.array([r[3] for r in rows]).reshape(-1, 2)), np.full(n, np.nan),
+                       np.zeros(n, np.int64))
