@@ -108,6 +108,7 @@ class CovarianceReport:
     timings: dict[str, float] = field(default_factory=dict)
     monte_carlo: dict | None = None
     rig_translation_sigma_m: dict[int, float] = field(default_factory=dict)   # for plots (on request)
+    bayes_tree: object = field(default=None, repr=False, compare=False)       # gtsam.GaussianBayesTree (library use)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -209,6 +210,11 @@ def _eliminate(bundle: GraphBundle, scene: Scene, root: list[int]):
         return gfg, gfg.eliminateMultifrontal(order)
     except RuntimeError as e:
         raise _wrap(e, scene) from None
+
+
+def joint_marginal(report: CovarianceReport, ks: list[int]) -> np.ndarray:
+    """Joint marginal covariance of graph keys (e.g. [keys.X(f), keys.O(i)]) from a report's Bayes tree."""
+    return _joint(report.bayes_tree, ks, [_dims(k) for k in ks])
 
 
 def _joint(bt, ks: list[int], dims: list[int]) -> np.ndarray:
@@ -364,7 +370,7 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
         for f in solution.rig_frames:
             rig_sig[int(f)] = float(np.sqrt(np.trace(np.asarray(bt.marginalCovariance(keys.X(int(f))))[3:, 3:])))
         tm["rig_sigmas"] = time.perf_counter() - t0
-    return CovarianceReport(objects, statics, noise, scales, fixed_sigmas, frame_covs, tm, None, rig_sig)
+    return CovarianceReport(objects, statics, noise, scales, fixed_sigmas, frame_covs, tm, None, rig_sig, bt)
 
 
 def _click_rows(meas: Measurements, sol: SceneEstimate, summary: dict):

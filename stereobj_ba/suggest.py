@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import ideal_sqrt_information
-from .covariance import CovarianceReport, _clicks_only_covariance, _click_rows, keypoint_jacobian
+from .covariance import CovarianceReport, keypoint_jacobian
 from .errors import StereoObjBAError
 from .frames import inv_T, skew, transform_points
 from .initialize import project_ideal
@@ -101,8 +101,8 @@ def _dX(wp, world_T_left, cam_T_left, K, S):
 
 def frame_information(scene: Scene, meas, sol: SceneEstimate, name: str, frames: np.ndarray, click_sigma_px: float,
                       right_p: float = RIGHT_VIEW_P):
-    """Expected information (F, 6, 6) about world_T_object from clicking each frame's visible keypoints,
-    the frame's rig pose marginalised out; and the left-view visible keypoint counts (F,)."""
+    """Expected information blocks (F, 6, 6) of clicking each frame's visible keypoints, about
+    [world_T_object, that frame's world_T_left]: H_OO, H_OX, H_XX; and the left-view visible counts (F,)."""
     obj = scene.spec.objects[name]
     T = sol.world_T_object[name]
     rig = scene.spec.rig
@@ -136,10 +136,7 @@ def frame_information(scene: Scene, meas, sol: SceneEstimate, name: str, frames:
         np.add.at(HOO, f_i, weight * np.einsum("nki,nkj->nij", JO, JO))
         np.add.at(HOX, f_i, weight * np.einsum("nki,nkj->nij", JO, JX))
         np.add.at(HXX, f_i, weight * np.einsum("nki,nkj->nij", JX, JX))
-    prior_X = _frame_rig_information(scene, meas, sol, frames, 1.0)
-    A = HXX + prior_X + 1e-12 * np.eye(6)
-    Heff = HOO - HOX @ np.linalg.solve(A, np.swapaxes(HOX, 1, 2))
-    return (Heff + np.swapaxes(Heff, 1, 2)) / 2, n_left
+    return HOO, HOX, HXX, n_left
 
 
 def _rmse(Jkp, Sigma):
@@ -182,47 +179,71 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
     cand = frames[(vis.sum(1) >= WELL_IN_VIEW * n_kp) & ~np.isin(frames, done)]
     if len(cand) == 0:
         return []
-    if report is None:
+    if report is None or report.bayes_tree is None:
         from .covariance import covariance
         report = covariance(scene, solution)
     recipe = load_recipe(solution.extra.get("summary", {}).get("recipe", "default").replace("sequential", "default"))
     meas = build_measurements(scene, recipe)
     oc = report.objects[name]
     scale = report.sigma_scales["clicks"]
-    oi = list(scene.spec.objects).index(name)
-    Hc = _clicks_only_covariance(scene, meas, solution, oi, scale, _click_rows(meas, solution, solution.extra.get(
-        "summary", {})))
-    Sigma = oc.pose
-    Sigma_cam = Sigma - np.linalg.pinv(Hc) if np.linalg.matrix_rank(Hc) == 6 else np.zeros((6, 6))
-    w, V = np.linalg.eigh((Sigma_cam + Sigma_cam.T) / 2)
-    Sigma_cam = (V * np.clip(w, 0, None)) @ V.T
     sigma_px = float(np.median(meas.clicks.sigma_px)) * scale if len(meas.clicks) else recipe.noise.click_px * scale
-    H, n_left = frame_information(scene, meas, solution, name, cand, sigma_px, right_p)
+    HOO, HOX, HXX, n_left = frame_information(scene, meas, solution, name, cand, sigma_px, right_p)
     Jkp = keypoint_jacobian(solution.world_T_object[name], scene.spec.objects[name].keypoints)
     U = oc.unobservable
     Q = np.eye(6) - (U.T @ np.linalg.pinv(U @ U.T) @ U if len(U) else 0)
-    reg = 1e-12 * np.eye(6)
+    oi = list(scene.spec.objects).index(name)
+    # the current joint marginal of (world_T_object, world_T_left of each candidate frame)
+    from . import keys
+    from .covariance import joint_marginal
+    SOO = oc.pose
+    SOX = np.zeros((len(cand), 6, 6))
+    SXX = np.zeros((len(cand), 6, 6))
+    for i, f in enumerate(cand):
+        J = joint_marginal(report, [keys.O(oi), keys.X(int(f))])
+        SOO_full = J[:6, :6]
+        SOX[i], SXX[i] = J[:6, 6:], J[6:, 6:]
+    # express X's covariance relative to the observable O (the report's pose covariance is projected)
+    reg = 1e-12 * np.eye(12)
 
-    def after(Hsum):
-        S = Sigma_cam + np.linalg.inv(Hsum + reg)
-        return Q @ S @ Q.T
+    def predicted(S_OO, S_OX, S_XX, i_sel):
+        """O-block after adding the candidates' click information (exact for one frame)."""
+        Sig = np.zeros((len(i_sel), 12, 12))
+        Sig[:, :6, :6] = S_OO if S_OO.ndim == 3 else S_OO[None]
+        Sig[:, :6, 6:] = S_OX[i_sel]
+        Sig[:, 6:, :6] = np.swapaxes(S_OX[i_sel], 1, 2)
+        Sig[:, 6:, 6:] = S_XX[i_sel]
+        Lam = np.zeros((len(i_sel), 12, 12))
+        Lam[:, :6, :6], Lam[:, :6, 6:], Lam[:, 6:, 6:] = HOO[i_sel], HOX[i_sel], HXX[i_sel]
+        Lam[:, 6:, :6] = np.swapaxes(HOX[i_sel], 1, 2)
+        # (Sig^-1 + Lam)^-1 = Sig - Sig (I + Lam Sig)^-1 Lam Sig, well conditioned for tiny Sig
+        post = Sig - Sig @ np.linalg.solve(np.eye(12) + Lam @ Sig + reg, Lam @ Sig)
+        P = post[:, :6, :6]
+        return Q @ P @ Q.T, post
 
     out = []
-    acc = Hc.copy()
+    idx_all = np.arange(len(cand))
     if method == "fps":
         pos = solution.world_T_left[np.searchsorted(solution.rig_frames, cand), :3, 3]
         seeds = solution.world_T_left[np.searchsorted(solution.rig_frames, done[np.isin(done, solution.rig_frames)]), :3, 3]
-        for i in _fps(pos, seeds, k):
-            acc = acc + H[i]
-            out.append(Suggestion(int(cand[i]), int(n_left[i]), float(_rmse(Jkp, after(acc)))))
-        return out
+        order = _fps(pos, seeds, k)
+    else:
+        order = None
+    S_OO_cur, S_OX_cur, S_XX_cur = SOO_full, SOX.copy(), SXX.copy()
     avail = np.ones(len(cand), bool)
-    for _ in range(min(k, len(cand))):
-        S_all = Sigma_cam[None] + np.linalg.inv(acc[None] + H + reg)
-        S_all = Q @ S_all @ Q.T
-        r = np.where(avail, _rmse(Jkp, S_all), np.inf)
-        i = int(np.argmin(r))
+    for step in range(min(k, len(cand))):
+        P, post = predicted(S_OO_cur, S_OX_cur, S_XX_cur, idx_all)
+        r = _rmse(Jkp, P)
+        if order is not None:
+            i = order[step]
+        else:
+            i = int(np.argmin(np.where(avail, r, np.inf)))
         avail[i] = False
-        acc = acc + H[i]
         out.append(Suggestion(int(cand[i]), int(n_left[i]), float(r[i])))
+        # condition the other candidates on the new O covariance, through their regression on O
+        new_OO = post[i, :6, :6]
+        A = np.linalg.solve(S_OO_cur + 1e-18 * np.eye(6), np.eye(6))
+        B = np.einsum("ij,njk->nik", A, S_OX_cur)                     # regression of X on O
+        S_XX_cur = S_XX_cur - np.einsum("nji,jk,nkl->nil", B, S_OO_cur - new_OO, B)
+        S_OX_cur = np.einsum("ij,njk->nik", new_OO, B)
+        S_OO_cur = new_OO
     return out
