@@ -183,6 +183,38 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
     click.echo(f"wrote {sol_dir / 'covariance.json'}")
 
 
+@main.command("suggest-frames")
+@click.argument("scene", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--object", "name", required=True, help="The object to annotate next.")
+@click.option("-n", "k", type=click.IntRange(min=1), default=5, show_default=True, help="How many frames.")
+@click.option("--method", type=click.Choice(["fps", "information"]), default=None,
+              help="fps: the paper's farthest point sampling of camera positions; information: the frames whose "
+                   "clicks would shrink the object's keypoint covariance most (default once it has clicks in 2 frames).")
+@click.option("--solution", "solution_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Directory holding solution.json (default: SCENE/solution).")
+@click.option("--right-view-p", type=click.FloatRange(0, 1), default=0.6, show_default=True,
+              help="Expected share of suggested frames whose right view you will click too.")
+def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p):
+    """The frames of SCENE to annotate next for one object, with the predicted keypoint RMSE after each.
+
+    Example: stereobj-ba suggest-frames data_samples/small --object hammer -n 5
+    """
+    from .io.scene_io import load_scene, load_solution
+    from .suggest import suggest_frames
+
+    sc = load_scene(scene)
+    sol = load_solution((solution_dir or scene / "solution") / "solution.json")
+    used = method or ("information" if len(set(sc.annotations.frame[sc.annotations.object == name])) >= 2 else "fps")
+    out = suggest_frames(sc, sol, name, k, used, right_p=right_view_p)
+    if not out:
+        click.echo(f"no unannotated solved frame shows {name!r} well (60% of its keypoints visible)")
+        return
+    click.echo(f"next frames for {name!r} (method {used}; predicted keypoint RMSE after clicking each and those above):")
+    click.echo(f"{'frame':>7}{'visible kps (left)':>20}{'kp RMSE mm':>12}")
+    for s_ in out:
+        click.echo(f"{s_.frame:>7}{s_.visible_keypoints:>20}{s_.predicted_keypoint_rmse_m * 1e3:>12.3f}")
+
+
 @main.command()
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--preset", type=click.Choice(["small", "paperlike"]), default="small", show_default=True)
