@@ -113,6 +113,16 @@ class _Ctx:
             raise self.error(name, f"must be positive, got {value}")
         return float(value)
 
+    def unique_frame(self, obj: dict, seen: set) -> int:
+        """The line's "frame": a non-negative integer not seen before in this file."""
+        f = self.get(obj, "frame", int)
+        if f < 0:
+            raise self.error("frame", f"must be non-negative, got {f}")
+        if f in seen:
+            raise self.error("frame", f"frame {f} is listed twice")
+        seen.add(f)
+        return f
+
     def tag_id(self, key: str, name: str, what: str = "tag id") -> int:
         try:
             i = int(key)
@@ -378,12 +388,7 @@ def load_static_detections(path: str | Path, camera: str | None = None) -> Stati
     seen = set()
     for ln, obj in _iter_jsonl(path):
         ctx.line = ln
-        f = ctx.get(obj, "frame", int)
-        if f < 0:
-            raise ctx.error("frame", f"must be non-negative, got {f}")
-        if f in seen:
-            raise ctx.error("frame", f"frame {f} is listed twice")
-        seen.add(f)
+        f = ctx.unique_frame(obj, seen)
         tname = ctx.get(obj, "target", str)
         if tname not in TARGET_NAMES:
             raise ctx.error("target", f"must be 'board' or 'markers', got {tname!r}")
@@ -431,12 +436,7 @@ def load_rig_detections(path: str | Path) -> RigDetections:
     seen = set()
     for ln, obj in _iter_jsonl(path):
         ctx.line = ln
-        f = ctx.get(obj, "frame", int)
-        if f < 0:
-            raise ctx.error("frame", f"must be non-negative, got {f}")
-        if f in seen:
-            raise ctx.error("frame", f"frame {f} is listed twice")
-        seen.add(f)
+        f = ctx.unique_frame(obj, seen)
         stamp = obj.get("stamp")
         if "stamp" in obj:                       # optional, but a number when given
             ctx.check_type(stamp, float, "stamp")
@@ -667,12 +667,7 @@ def load_poses(path: str | Path) -> PoseLabels:
     seen = set()
     for ln, o in _iter_jsonl(path):
         ctx.line = ln
-        f = ctx.get(o, "frame", int)
-        if f < 0:
-            raise ctx.error("frame", f"must be non-negative, got {f}")
-        if f in seen:
-            raise ctx.error("frame", f"frame {f} is listed twice")
-        seen.add(f)
+        f = ctx.unique_frame(o, seen)
         frames.append(f)
         lto = ctx.get(o, "left_T_object", dict)
         if names is None:
