@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-from scipy.stats import chi2 as chi2_dist
 
 from .clickgeom import click_cameras, click_world_points
 from .initialize import project_ideal
@@ -26,6 +25,12 @@ from .measurements import Clicks
 from .scene import Scene, SceneEstimate
 
 RELABEL_MIN_GAIN = 9.0      # whitened chi-square a permutation must gain over the current labels (3 sigma)
+CHI2_2_MEDIAN = 2.0 * np.log(2.0)   # median of the chi-square distribution with 2 degrees of freedom
+
+
+def chi2_2_quantile(p: float) -> float:
+    """Quantile of chi-square with 2 dof (an exponential of mean 2): -2 ln(1 - p)."""
+    return float(-2.0 * np.log1p(-p))
 
 
 def permutations(obj) -> np.ndarray:
@@ -110,7 +115,7 @@ def click_outliers(scene: Scene, est: SceneEstimate, ck: Clicks, rows: np.ndarra
     pred = predict_clicks(scene, est, ck, rows, ck.keypoint[rows])
     e = _whitened_sq(ck, rows, pred, 1.0)
     if scale is None:
-        scale = float(np.sqrt(np.median(e) / chi2_dist.median(2))) if len(e) else 1.0
+        scale = float(np.sqrt(np.median(e) / CHI2_2_MEDIAN)) if len(e) else 1.0
         scale = max(scale, 1e-6)
     e = e / scale**2
-    return e > chi2_dist.ppf(confidence, 2), e, scale
+    return e > chi2_2_quantile(confidence), e, scale
