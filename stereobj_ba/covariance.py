@@ -38,7 +38,7 @@ from .initialize import project_ideal
 from .measurements import Measurements, build_measurements
 from .recipe import GraphRecipe, Kernel, load_recipe
 from .residuals import FAMILIES, residuals, whitened_chi2
-from .scene import BOARD, LEFT, Scene, SceneEstimate
+from .scene import Scene, SceneEstimate
 from .variance import FamilyNoise, family_noise, recipe_sigmas
 
 WEAK_PRIOR_SIGMA = 1.0        # rad / m on every object pose: keeps elimination defined (a weaker one makes
@@ -326,7 +326,7 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
     scales = {f: 1.0 for f in FAMILIES} if fixed_sigmas else solved_scales
     tm["measurements"] = time.perf_counter() - t0
 
-    for attempt in range(3):
+    for _ in range(3):
         t0 = time.perf_counter()
         bundle = _graph_at(scene, meas, recipe, solution, scales, click_rows)
         tm["build"] = tm.get("build", 0) + time.perf_counter() - t0

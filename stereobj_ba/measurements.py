@@ -21,7 +21,7 @@ import numpy as np
 
 from .camera import CameraModel, ideal_sqrt_information
 from .recipe import GraphRecipe
-from .scene import BOARD, LEFT, MARKERS, RIGHT, Scene
+from .scene import BOARD, LEFT, RIGHT, Scene
 
 
 @dataclass(frozen=True)

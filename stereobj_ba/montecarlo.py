@@ -18,7 +18,7 @@ import numpy as np
 
 from .clickgeom import click_cameras, click_world_points
 from .covariance import CovarianceReport, _click_rows, _graph_at
-from .frames import inv_T, se3_log, transform_points
+from .frames import inv_T, se3_log
 from .initialize import project_ideal
 from .measurements import build_measurements
 from .recipe import load_recipe

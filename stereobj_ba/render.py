@@ -68,6 +68,7 @@ FAMILIES = {
 }
 
 RAY_GRID_PX = 4            # exact normalize() every 4 px, bilinear in between (< 1e-3 px)
+COARSE_PX = 8              # grid of the smooth full-image fields (table texture coordinates, illumination)
 NEAR_M = 0.01              # planes / faces closer than this to the camera plane are not drawn
 TAG_SS = 3                 # supersampling of papers and tags (per axis)
 MESH_SS = 2                # supersampling of meshes (per axis)
@@ -150,22 +151,34 @@ def clutter_texture(shape: tuple[int, int], rng: np.random.Generator, px_per_cm:
                                        float(ang)))
                 cv2.fillConvexPoly(img, np.round(inner * 16).astype(np.int32), int(rng.uniform(0.6, 0.9) * 255),
                                    cv2.LINE_AA, 4)
-            if kind == "paper":       # lines of text on the paper
-                R = cv2.getRotationMatrix2D((0, 0), -ang, 1.0)[:, :2]
+            if kind == "paper":       # lines of text, drawn on an upright patch warped with the sheet
+                pw, ph = int(np.ceil(sz[0])) + 2, int(np.ceil(sz[1])) + 2
+                if pw * ph > 4e6:
+                    continue
+                patch = np.zeros((ph, pw), np.uint8)
                 fs = rng.uniform(0.25, 0.6) * u / 10
                 line_h = max(3.0, 30 * fs)
-                n_lines = int(max(1, sz[1] * 0.8 // line_h))
-                tmp = np.zeros((int(sz[1]) + 4, int(sz[0]) + 4), np.uint8)
-                for k in range(n_lines):
+                for k in range(int(max(1, (ph - 2 * line_h) // line_h))):
                     s = "".join(rng.choice(letters, int(rng.integers(8, 40))))
-                    cv2.putText(tmp, s, (int(0.08 * sz[0]), int((k + 1) * line_h)), int(rng.choice(fonts)), fs,
+                    cv2.putText(patch, s, (int(0.08 * pw), int((k + 1.5) * line_h)), int(rng.choice(fonts)), fs,
                                 255, max(1, int(round(fs * 1.5))), cv2.LINE_AA)
-                M = np.zeros((2, 3))
-                M[:, :2] = R.T
-                M[:, 2] = c - R.T @ (np.array(tmp.shape[::-1]) / 2)
-                warped = cv2.warpAffine(tmp, M, (w, h), flags=cv2.INTER_LINEAR)
-                ink = int(rng.uniform(0.05, 0.3) * 255)
-                img = np.where(warped > 0, (img * (1 - warped / 255.0) + ink * warped / 255.0), img).astype(np.uint8)
+                patch[:, int(0.92 * pw):] = 0
+                # boxPoints' corner 1 is the box's top-left of the upright patch (OpenCV >= 4.5.1 convention):
+                # map patch corners to the box corners with an affine fit (any consistent choice will do)
+                src = np.array([[0, ph], [0, 0], [pw, 0]], np.float32)
+                M = cv2.getAffineTransform(src, box[:3].astype(np.float32))
+                x_lo, y_lo = np.floor(box.min(0)).astype(int) - 1
+                x_hi, y_hi = np.ceil(box.max(0)).astype(int) + 2
+                x_lo, y_lo = max(x_lo, 0), max(y_lo, 0)
+                x_hi, y_hi = min(x_hi, w), min(y_hi, h)
+                if x_hi <= x_lo or y_hi <= y_lo:
+                    continue
+                M[:, 2] -= [x_lo, y_lo]
+                warped = cv2.warpAffine(patch, M, (x_hi - x_lo, y_hi - y_lo), flags=cv2.INTER_LINEAR)
+                ink = rng.uniform(0.05, 0.3) * 255
+                a = warped.astype(np.float32) / 255.0
+                roi = img[y_lo:y_hi, x_lo:x_hi]
+                roi[:] = np.clip(roi * (1 - a) + ink * a, 0, 255).astype(np.uint8)
         elif kind in ("pen", "cable"):
             L = rng.uniform(5, 40) * u
             th = max(1, int(rng.uniform(0.3, 1.2) * u))
@@ -227,9 +240,23 @@ class _Cam:
         self.rays = np.ascontiguousarray(big[s * pad:s * pad + H + 2, s * pad:s * pad + W + 2])
         corners = np.array([[-0.5, -0.5], [W - 0.5, -0.5], [W - 0.5, H - 0.5], [-0.5, H - 0.5]])
         self.r_lim = 1.1 * float(np.max(np.linalg.norm(cam.normalize(corners), axis=1)))
-        yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-        r2 = ((xx - cam.K[0, 2]) ** 2 + (yy - cam.K[1, 2]) ** 2) / float((W / 2) ** 2 + (H / 2) ** 2)
-        self.r2 = r2.astype(np.float32)
+        # a coarse grid for smooth full-image fields (table coordinates, illumination): sample i sits at
+        # pixel COARSE * (i - 1) + COARSE / 2 - 0.5, so cv2.resize by COARSE and a crop of COARSE
+        # gives pixel centres
+        c = COARSE_PX
+        self.cw, self.ch = int(np.ceil(W / c)) + 2, int(np.ceil(H / c)) + 2
+        cu = c * (np.arange(self.cw) - 1) + c / 2 - 0.5
+        cv = c * (np.arange(self.ch) - 1) + c / 2 - 0.5
+        CU, CV = np.meshgrid(cu, cv)
+        self.coarse_rays = cam.normalize(np.stack([CU.ravel(), CV.ravel()], 1)).astype(np.float32).reshape(-1, 1, 2)
+        r2 = ((CU - cam.K[0, 2]) ** 2 + (CV - cam.K[1, 2]) ** 2) / float((W / 2) ** 2 + (H / 2) ** 2)
+        self.coarse_r2 = r2.astype(np.float32)
+
+    def upsample(self, coarse: np.ndarray) -> np.ndarray:
+        """A field on the coarse grid (ch, cw[, k]) -> (H, W[, k]) at pixel centres (bilinear)."""
+        c = COARSE_PX
+        big = cv2.resize(coarse, (self.cw * c, self.ch * c), interpolation=cv2.INTER_LINEAR)
+        return big[c:c + self.H, c:c + self.W]
 
     def project(self, cam_p: np.ndarray):
         """Camera-frame points (n, 3) -> raw pixels (n, 2), ok (n,) (in front and inside the lens guard)."""
@@ -334,27 +361,53 @@ def _plane_homography(cam_T_plane: np.ndarray, layer_x0, layer_y1, tx, ty) -> np
     return T @ np.linalg.inv(A)
 
 
+def _projected_bbox(ctx: _Cam, cam_T_plane: np.ndarray, rect, n: int = 12):
+    """Pixel bbox (u0, u1, v0, v1), clipped to the image, of a plane rectangle, or None if it misses the image.
+
+    The boundary is sampled (n per edge); if part of it leaves the lens guard (where OpenCV's distortion
+    is not invertible) a dense grid of the rectangle is sampled instead and the bbox of its guarded
+    samples is grown by their spacing.
+    """
+    x0, x1, y0, y1 = rect
+    t = np.linspace(0.0, 1.0, n + 1)[:-1, None]
+    c4 = np.array([[x0, y1], [x1, y1], [x1, y0], [x0, y0]])
+    ring = np.concatenate([c4[i] + t * (c4[(i + 1) % 4] - c4[i]) for i in range(4)])
+    uv, ok = ctx.project(transform_points(cam_T_plane, np.column_stack([ring, np.zeros(len(ring))])))
+    grow = 2.0
+    if not ok.all():
+        m = 48
+        gx, gy = np.meshgrid(np.linspace(x0, x1, m), np.linspace(y0, y1, m))
+        grid = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(m * m)])
+        uv, ok = ctx.project(transform_points(cam_T_plane, grid))
+        if not ok.any():
+            return None
+        g = uv.reshape(m, m, 2)
+        step = np.nanmax(np.concatenate([np.linalg.norm(np.diff(g, axis=0), axis=2).ravel(),
+                                         np.linalg.norm(np.diff(g, axis=1), axis=2).ravel()]))
+        grow = 2.0 + (float(step) if np.isfinite(step) else 0.0)
+        uv = uv[ok]
+    u0 = max(int(np.floor(uv[:, 0].min() - grow)), 0)
+    u1 = min(int(np.ceil(uv[:, 0].max() + grow)), ctx.W - 1)
+    v0 = max(int(np.floor(uv[:, 1].min() - grow)), 0)
+    v1 = min(int(np.ceil(uv[:, 1].max() + grow)), ctx.H - 1)
+    if u1 < u0 or v1 < v0:
+        return None
+    return u0, u1, v0, v1
+
+
 def _draw_layer(canvas: np.ndarray, ctx: _Cam, cam_T_world: np.ndarray, layer: _Layer, ss: int = TAG_SS):
     cam_T_plane = cam_T_world @ layer.world_T_plane
     n, p0 = cam_T_plane[:3, 2], cam_T_plane[:3, 3]
     if float(n @ (-p0)) <= 1e-9:            # camera behind the printed face (or in its plane)
         return
     x0, x1, y0, y1 = layer.extent
-    t = np.linspace(0.0, 1.0, 13)[:-1, None]
-    c4 = np.array([[x0, y1], [x1, y1], [x1, y0], [x0, y0]])
-    ring = np.concatenate([c4[i] + t * (c4[(i + 1) % 4] - c4[i]) for i in range(4)])
-    pts = np.column_stack([ring, np.zeros(len(ring))])
-    cp = transform_points(cam_T_plane, pts)
-    if np.any(cp[::12, 2] <= NEAR_M):        # a corner (nearly) behind the camera: not drawn
+    c4 = np.array([[x0, y1, 0.0], [x1, y1, 0.0], [x1, y0, 0.0], [x0, y0, 0.0]])
+    if np.any(transform_points(cam_T_plane, c4)[:, 2] <= NEAR_M):   # a corner (nearly) behind the camera
         return
-    uv, ok = ctx.project(cp)
-    if ok.all():
-        u0 = max(int(np.floor(uv[:, 0].min())) - 2, 0)
-        u1 = min(int(np.ceil(uv[:, 0].max())) + 2, ctx.W - 1)
-        v0 = max(int(np.floor(uv[:, 1].min())) - 2, 0)
-        v1 = min(int(np.ceil(uv[:, 1].max())) + 2, ctx.H - 1)
-    else:                                     # part of the boundary outside the lens guard: whole image
-        u0, u1, v0, v1 = 0, ctx.W - 1, 0, ctx.H - 1
+    box = _projected_bbox(ctx, cam_T_plane, (x0, x1, y0, y1))
+    if box is None:
+        return
+    u0, u1, v0, v1 = box
     if u1 < u0 or v1 < v0:
         return
     w, h = u1 - u0 + 1, v1 - v0 + 1
@@ -362,7 +415,7 @@ def _draw_layer(canvas: np.ndarray, ctx: _Cam, cam_T_world: np.ndarray, layer: _
     rs = cv2.resize(crop, ((w + 2) * ss, (h + 2) * ss), interpolation=cv2.INTER_LINEAR)[ss:-ss, ss:-ss]
     Hm = _plane_homography(cam_T_plane, layer.x0, layer.y1, layer.tx, layer.ty)
     tc = cv2.perspectiveTransform(np.ascontiguousarray(rs).reshape(-1, 1, 2), Hm).reshape(h * ss, w * ss, 2)
-    samp = cv2.remap(layer.tex, tc[..., 0], tc[..., 1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+    samp = cv2.remap(layer.tex, tc, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
                      borderValue=(0.0, 0.0, 0.0, 0.0))
     down = cv2.resize(samp, (w, h), interpolation=cv2.INTER_AREA) if ss > 1 else samp
     roi = canvas[v0:v1 + 1, u0:u1 + 1]
@@ -371,35 +424,80 @@ def _draw_layer(canvas: np.ndarray, ctx: _Cam, cam_T_world: np.ndarray, layer: _
 
 
 def _draw_table(ctx: _Cam, cam_T_world: np.ndarray, table: Table) -> np.ndarray:
+    """(H, W) float32 albedo of the table plane (and the floor / walls beyond) seen by the camera.
+
+    Texture coordinates are computed on the coarse grid and interpolated (the background needs no
+    sub-pixel geometry); rays that meet the plane behind the camera see the walls.
+    """
     cam_T_plane = cam_T_world @ table.world_T_table
+    if float(cam_T_plane[:3, 2] @ (-cam_T_plane[:3, 3])) <= 0:        # camera under the table
+        return np.full((ctx.H, ctx.W), table.horizon, np.float32)
     n_tex = table.texture.shape
     tx = table.texel_m
     x0, y1 = -n_tex[1] * tx / 2, n_tex[0] * tx / 2
-    # normalised -> texture pixel coords (no ring here: remap's constant border is the floor)
     A = np.column_stack([cam_T_plane[:3, 0], cam_T_plane[:3, 1], cam_T_plane[:3, 3]])
     T = np.array([[1.0 / tx, 0.0, -x0 / tx - 0.5], [0.0, -1.0 / tx, y1 / tx - 0.5], [0.0, 0.0, 1.0]])
     Hm = T @ np.linalg.inv(A)
-    rays = ctx.rays[1:-1, 1:-1]
-    tc = cv2.perspectiveTransform(rays.reshape(-1, 1, 2), Hm).reshape(ctx.H, ctx.W, 2)
-    above = float(cam_T_plane[:3, 2] @ (-cam_T_plane[:3, 3])) <= 0    # camera under the table
-    img = cv2.remap(table.texture, tc[..., 0], tc[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+    r = ctx.coarse_rays.reshape(-1, 2)
+    w = r @ Hm[2, :2].astype(np.float32) + np.float32(Hm[2, 2])
+    tc = cv2.perspectiveTransform(ctx.coarse_rays, Hm).reshape(ctx.ch, ctx.cw, 2)
+    behind = (w <= 0).reshape(ctx.ch, ctx.cw)
+    far = np.float32(-4.0 * max(n_tex))
+    if behind.any():
+        tc[behind] = far
+    tc = np.clip(tc, far, -far)
+    img = cv2.remap(table.texture, ctx.upsample(tc), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                     borderValue=float(table.outside))
-    # rays that meet the plane behind the camera (above the horizon) see the walls
-    border = np.concatenate([rays[0], rays[-1], rays[:, 0], rays[:, -1]])
-    wsgn = border @ Hm[2, :2] + Hm[2, 2]
-    if above:
-        img[:] = table.horizon
-    elif np.any(wsgn <= 0):
-        wmap = rays[..., 0] * np.float32(Hm[2, 0]) + rays[..., 1] * np.float32(Hm[2, 1]) + np.float32(Hm[2, 2])
-        img[wmap <= 0] = table.horizon
+    if behind.any():
+        wall = ctx.upsample(behind.astype(np.float32))
+        img += (np.float32(table.horizon) - img) * wall
     return img
 
 
 # --------------------------------------------------------------------------- meshes
-def _mesh_arrays(meshes) -> list[tuple[np.ndarray, np.ndarray, float]]:
-    """Normalise the ``meshes`` argument to [(world vertices (n, 3), faces (m, 3), albedo)]."""
+def _convex_polygons(V: np.ndarray, F: np.ndarray, facets) -> tuple[list[np.ndarray], np.ndarray]:
+    """Faces merged into convex planar polygons (vertex index arrays, in order) and their unit normals."""
+    tri_n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    area2 = np.linalg.norm(tri_n, axis=1)
+    used = np.zeros(len(F), bool)
+    polys, normals = [], []
+    for fac in facets:
+        fac = np.asarray(fac, np.int64)
+        if len(fac) < 2 or area2[fac].sum() <= 0:
+            continue
+        n = tri_n[fac].sum(0)
+        n /= np.linalg.norm(n)
+        idx = np.unique(F[fac])
+        e1 = V[idx[1]] - V[idx[0]] if len(idx) > 1 else np.array([1.0, 0.0, 0.0])
+        e1 = e1 - n * (e1 @ n)
+        if np.linalg.norm(e1) < 1e-12:
+            continue
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        q = np.column_stack([(V[idx] - V[idx[0]]) @ e1, (V[idx] - V[idx[0]]) @ e2])
+        hull = cv2.convexHull(q.astype(np.float32), returnPoints=False).ravel()
+        if abs(cv2.contourArea(q[hull].astype(np.float32))) > 1.02 * 0.5 * area2[fac].sum() + 1e-12:
+            continue                           # not convex: keep its triangles
+        ring = idx[hull]
+        # counter-clockwise about n, like the mesh's winding
+        if np.cross(V[ring[1]] - V[ring[0]], V[ring[2]] - V[ring[0]]) @ n < 0:
+            ring = ring[::-1]
+        polys.append(ring)
+        normals.append(n)
+        used[fac] = True
+    for f in np.flatnonzero(~used & (area2 > 0)):
+        polys.append(F[f])
+        normals.append(tri_n[f] / area2[f])
+    return polys, np.array(normals).reshape(-1, 3)
+
+
+def _mesh_arrays(meshes) -> list[tuple[np.ndarray, list, np.ndarray, float]]:
+    """Normalise the ``meshes`` argument to [(world vertices (n, 3), convex polygons, normals (k, 3), albedo)]."""
     out = []
     for i, item in enumerate(meshes or []):
+        if isinstance(item, _MeshData):
+            out.append(item)
+            continue
         albedo = None
         if isinstance(item, tuple):
             mesh, T = item[0], item[1]
@@ -409,61 +507,65 @@ def _mesh_arrays(meshes) -> list[tuple[np.ndarray, np.ndarray, float]]:
             mesh, T = item, None
         if hasattr(mesh, "vertices"):
             V, F = np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)
+            facets = list(mesh.facets)
         else:
             V, F = np.asarray(mesh[0], float), np.asarray(mesh[1], np.int64)
+            facets = []
         if T is not None:
             V = transform_points(np.asarray(T, float), V)
-        out.append((V, F, 0.2 + 0.5 * ((i * 0.618034) % 1.0) if albedo is None else albedo))
+        polys, normals = _convex_polygons(V, F, facets)
+        out.append(_MeshData(V, polys, normals, 0.2 + 0.5 * ((i * 0.618034) % 1.0) if albedo is None else albedo))
     return out
 
 
-def _draw_meshes(canvas: np.ndarray, ctx: _Cam, cam_T_world: np.ndarray, meshes, light_world: np.ndarray,
-                 ss: int = MESH_SS):
-    """Painter's algorithm, back faces culled, flat Lambert shading; anti-aliased by ss x ss supersampling."""
-    polys, shades, depths = [], [], []
+@dataclass(frozen=True, eq=False)
+class _MeshData:
+    """A mesh ready to draw: world vertices (n, 3), convex polygons (index arrays), world normals (k, 3)."""
+
+    V: np.ndarray
+    polys: list
+    normals: np.ndarray
+    albedo: float
+
+
+def _draw_meshes(canvas: np.ndarray, ctx: _Cam, cam_T_world: np.ndarray, meshes: list[_MeshData],
+                 light_world: np.ndarray, ss: int = MESH_SS):
+    """Painter's algorithm over convex polygons, back faces culled, flat Lambert shading, ss x ss anti-aliasing."""
     l_cam = cam_T_world[:3, :3] @ light_world
-    for V, F, albedo in meshes:
-        Vc = transform_points(cam_T_world, V)
-        tri = Vc[F]                                            # (m, 3, 3)
-        nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        nn = np.linalg.norm(nrm, axis=1)
-        good = nn > 1e-15
-        nrm[good] /= nn[good, None]
-        front = good & (np.einsum("ij,ij->i", nrm, tri[:, 0]) < 0) & np.all(tri[:, :, 2] > NEAR_M, axis=1)
-        if not front.any():
-            continue
+    items = []                                     # (depth, uv polygon, shade)
+    for m in meshes:
+        Vc = transform_points(cam_T_world, m.V)
         uv, ok = ctx.project(Vc)
-        fi = np.flatnonzero(front & ok[F].all(axis=1))
-        if len(fi) == 0:
-            continue
-        lam = np.clip(nrm[fi] @ l_cam, 0.0, None)
-        polys.append(uv[F[fi]])
-        shades.append(albedo * (0.35 + 0.75 * lam))
-        depths.append(np.linalg.norm(tri[fi].mean(axis=1), axis=1))
-    if not polys:
+        nc = m.normals @ cam_T_world[:3, :3].T
+        lam = np.clip(nc @ l_cam, 0.0, None)
+        for k, poly in enumerate(m.polys):
+            if not ok[poly].all() or float(nc[k] @ Vc[poly[0]]) >= 0:
+                continue
+            c = Vc[poly[0]] + Vc[poly[len(poly) // 2]]
+            items.append((float(c @ c), uv[poly], m.albedo * (0.35 + 0.75 * lam[k])))
+    if not items:
         return
-    polys = np.concatenate(polys)
-    shades = np.concatenate(shades)
-    order = np.argsort(-np.concatenate(depths), kind="stable")
-    u0 = max(int(np.floor(np.nanmin(polys[..., 0]))) - 1, 0)
-    u1 = min(int(np.ceil(np.nanmax(polys[..., 0]))) + 1, ctx.W - 1)
-    v0 = max(int(np.floor(np.nanmin(polys[..., 1]))) - 1, 0)
-    v1 = min(int(np.ceil(np.nanmax(polys[..., 1]))) + 1, ctx.H - 1)
+    allpts = np.concatenate([it[1] for it in items])
+    u0 = max(int(np.floor(allpts[:, 0].min())) - 1, 0)
+    u1 = min(int(np.ceil(allpts[:, 0].max())) + 1, ctx.W - 1)
+    v0 = max(int(np.floor(allpts[:, 1].min())) - 1, 0)
+    v1 = min(int(np.ceil(allpts[:, 1].max())) + 1, ctx.H - 1)
     if u1 < u0 or v1 < v0:
         return
     w, h = u1 - u0 + 1, v1 - v0 + 1
-    img = np.zeros((h * ss, w * ss), np.float32)
-    mask = np.zeros((h * ss, w * ss), np.float32)
-    sub = np.round(((polys - [u0, v0]) * ss + (ss - 1) / 2) * 16).astype(np.int32)   # 4 fractional bits
-    sub = np.clip(sub, -(1 << 20), 1 << 20)
-    for k in order:
-        cv2.fillConvexPoly(img, sub[k], float(shades[k]), cv2.LINE_8, 4)
-        cv2.fillConvexPoly(mask, sub[k], 1.0, cv2.LINE_8, 4)
+    buf = np.zeros((h * ss, w * ss), np.uint8)         # shade in 1..255 (0 = no mesh)
+    off = np.array([u0, v0], float)
+    items.sort(key=lambda it: -it[0])
+    for _, puv, shade in items:
+        sub = np.clip(np.round(((puv - off) * ss + (ss - 1) / 2) * 16), -(1 << 20), 1 << 20).astype(np.int32)
+        cv2.fillConvexPoly(buf, sub, int(np.clip(round(shade * 255), 1, 255)), cv2.LINE_8, 4)
+    cover = (buf > 0).astype(np.float32)
+    img = buf.astype(np.float32) * np.float32(1.0 / 255.0)
     if ss > 1:
         img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
-        mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_AREA)
+        cover = cv2.resize(cover, (w, h), interpolation=cv2.INTER_AREA)
     roi = canvas[v0:v1 + 1, u0:u1 + 1]
-    roi *= 1.0 - mask
+    roi *= 1.0 - cover
     roi += img
 
 
@@ -475,7 +577,8 @@ def _shadow_factor(ctx: _Cam, cam_T_world: np.ndarray, meshes, light_world: np.n
     hs, ws = (ctx.H + f - 1) // f, (ctx.W + f - 1) // f
     mask = np.zeros((hs, ws), np.uint8)
     drawn = False
-    for V, _, _ in meshes:
+    for m in meshes:
+        V = m.V
         S = V - (V[:, 2:3] / light_world[2]) * light_world[None]
         hull = cv2.convexHull(S[:, :2].astype(np.float32)).reshape(-1, 2).astype(float)
         t = np.linspace(0, 1, 9)[:-1, None]
@@ -526,13 +629,14 @@ def _draw_look(rng: np.random.Generator, blur_px=None, motion_blur_px=None, nois
 
 
 def _gain_field(ctx: _Cam, rng: np.random.Generator, look: _Look) -> np.ndarray:
+    """(H, W) float32 illumination: a smooth random field in [gain_lo, gain_hi], a vignette, the exposure."""
     gh, gw = int(rng.integers(2, 5)), int(rng.integers(3, 6))
     g = rng.uniform(size=(gh, gw)).astype(np.float32)
-    field = cv2.resize(g, (ctx.W, ctx.H), interpolation=cv2.INTER_CUBIC)
+    field = cv2.resize(g, (ctx.cw, ctx.ch), interpolation=cv2.INTER_CUBIC)
     lo, hi = float(field.min()), float(field.max())
     field = (field - lo) * ((look.gain_hi - look.gain_lo) / max(hi - lo, 1e-6)) + look.gain_lo
-    field *= 1.0 - look.vignette * ctx.r2
-    return field
+    field *= (1.0 - look.vignette * ctx.coarse_r2) * look.exposure
+    return ctx.upsample(field.astype(np.float32))
 
 
 def _motion_kernel(length: float, angle: float) -> np.ndarray:
@@ -653,7 +757,7 @@ def render_tag_image(camera: CameraModel, cam_T_world: np.ndarray, tags: list[tu
     layers += [_tag_layer(i, s, T, family, margin_cells, white, black) for i, s, T in tags]
     look = _draw_look(rng, blur_px, motion_blur_px, noise_sigma, gamma, gain_range)
     alb = _albedo_image(ctx, cam_T_world, layers, _mesh_arrays(meshes), light, background, rng, shadow)
-    lin = alb * _gain_field(ctx, rng, look) * np.float32(look.exposure)
+    lin = alb * _gain_field(ctx, rng, look)
     return _sensor(_to_display(_optics(lin, look), look), look, rng, jpeg_quality)
 
 
@@ -684,11 +788,12 @@ class _Job:
     board: list                        # [(id, size, world_T_tag)]
     board_sheets: list                 # [(world_T_sheet, rect)]
     markers: list                      # [(id, size, world_T_marker, margin_cells)]
-    meshes: list                       # [(V_world, F, albedo)]
+    meshes: list                       # [_MeshData]
     light: np.ndarray
     white: float
     black: float
     shadow: float
+    look: dict                         # overrides of the drawn look: gamma, blur_px, noise_sigma, motion_blur
 
 
 _JOB: _Job | None = None
@@ -738,12 +843,14 @@ def _render_static(job: _Job, cam: str, frame: int) -> np.ndarray:
     if key not in _STATIC_CACHE:
         ctx = _cam_ctx(job.cameras[cam])
         g = _rng(job, job.static_index[cam], 1_000_000 + target)
-        look = _draw_look(_rng(job, job.static_index[cam], 2_000_000), blur_px=None)
-        look = replace(look, blur_px=min(look.blur_px, 1.0))
+        look = _draw_look(_rng(job, job.static_index[cam], 2_000_000), gamma=job.look.get("gamma"),
+                          noise_sigma=job.look.get("noise_sigma"))
+        blur = job.look.get("blur_px")
+        look = replace(look, blur_px=min(look.blur_px, 1.0) if blur is None else float(blur))
         meshes = job.meshes if target == 1 else []
         alb = _albedo_image(ctx, job.static_T[cam], _layers_for(job, target), meshes, job.light, _table(job), g,
                             job.shadow)
-        lin = alb * _gain_field(ctx, _rng(job, job.static_index[cam], 3_000_000), look) * np.float32(look.exposure)
+        lin = alb * _gain_field(ctx, _rng(job, job.static_index[cam], 3_000_000), look)
         _STATIC_CACHE[key] = (_to_display(_optics(lin, look), look), look)
     disp, look = _STATIC_CACHE[key]
     g = _rng(job, job.static_index[cam], frame)
@@ -754,15 +861,16 @@ def _render_static(job: _Job, cam: str, frame: int) -> np.ndarray:
 def _render_rig(job: _Job, view: str, frame: int) -> np.ndarray:
     shared = _rng(job, 100, 10_000_000 + frame)            # the two views share exposure time and motion
     moving = shared.uniform() < 0.3
-    motion = float(shared.uniform(1.5, 5.0)) if moving else 0.0
+    motion = float(shared.uniform(1.5, 5.0)) if moving and job.look.get("motion_blur", True) else 0.0
     angle = float(shared.uniform(0, np.pi))
     g = _rng(job, RIG_STREAMS[view], frame)
-    look = _draw_look(g, motion_blur_px=motion)
+    look = _draw_look(g, blur_px=job.look.get("blur_px"), motion_blur_px=motion,
+                      noise_sigma=job.look.get("noise_sigma"), gamma=job.look.get("gamma"))
     look = replace(look, motion_angle=angle)
     ctx = _cam_ctx(job.cameras[job.rig_names[view]])
     T = job.rig_T[view][frame]
     alb = _albedo_image(ctx, T, _layers_for(job, 1), job.meshes, job.light, _table(job), g, job.shadow)
-    lin = alb * _gain_field(ctx, g, look) * np.float32(look.exposure)
+    lin = alb * _gain_field(ctx, g, look)
     return _sensor(_to_display(_optics(lin, look), look), look, g, job.jpeg_quality)
 
 
@@ -814,7 +922,8 @@ def _contiguous_range(frames: np.ndarray, what: str) -> list[int]:
 
 def render_scene_images(sim, out_dir, *, frames: dict | None = None, seed: int = 0, workers: int = 2,
                         ext: str = "png", png_compression: int = 1, jpeg_quality: int | None = None,
-                        chunk: int = 24) -> dict:
+                        gamma: float | None = None, blur_px: float | None = None,
+                        noise_sigma: float | None = None, motion_blur: bool = True, chunk: int = 24) -> dict:
     """Render the images/ directory of a simulated scene (the contract's ``images/`` section).
 
     Writes, under ``out_dir/images/``: ``<static camera>/<frame:06d>.png`` for every static frame
@@ -838,6 +947,11 @@ def render_scene_images(sim, out_dir, *, frames: dict | None = None, seed: int =
         ext: "png" (the contract) or "jpg".
         png_compression: zlib level of the PNGs (1: fast; the noisy images barely compress more).
         jpeg_quality: JPEG round trip inside every image (lossy-camera look), or None.
+        gamma, blur_px, noise_sigma: fix these look parameters for every image (None: drawn per
+            camera / frame: gamma U(2.0, 2.4), blur sigma U(0.5, 1.2) px (static <= 1.0), read
+            noise U(2, 4) grey levels). Note: blur then gamma (as in a real camera) moves every
+            detector's corners inward, see the module docstring.
+        motion_blur: False: no motion blur in rig frames (else 30% of frames, 1.5-5 px).
         chunk: frames per task handed to a worker.
 
     Returns:
@@ -863,8 +977,7 @@ def render_scene_images(sim, out_dir, *, frames: dict | None = None, seed: int =
     for k, name in enumerate(spec.objects):
         if name in sim.meshes and name in truth.world_T_object:
             m = sim.meshes[name]
-            meshes.append((transform_points(truth.world_T_object[name], np.asarray(m.vertices, float)),
-                           np.asarray(m.faces, np.int64), float(look_rng.uniform(0.15, 0.75))))
+            meshes += _mesh_arrays([(m, truth.world_T_object[name], float(look_rng.uniform(0.15, 0.75)))])
     static_T = {c: inv_T(np.asarray(truth.world_T_static[c], float)) for c in statics if c in truth.world_T_static}
     static_targets = {}
     for c in statics:
@@ -882,7 +995,8 @@ def render_scene_images(sim, out_dir, *, frames: dict | None = None, seed: int =
                static_T, {c: k for k, c in enumerate(statics)}, static_targets,
                {"left": spec.rig.left, "right": spec.rig.right}, rig_T, board, sheets, markers, meshes,
                _random_light(look_rng), float(look_rng.uniform(*PAPER_WHITE)), float(look_rng.uniform(*INK_BLACK)),
-               float(look_rng.uniform(0.25, 0.5)))
+               float(look_rng.uniform(0.25, 0.5)),
+               {"gamma": gamma, "blur_px": blur_px, "noise_sigma": noise_sigma, "motion_blur": bool(motion_blur)})
 
     # ---- what to render
     tasks: list[tuple[str, list[int]]] = []
@@ -934,9 +1048,10 @@ def render_scene_images(sim, out_dir, *, frames: dict | None = None, seed: int =
         finally:
             _JOB, _TABLE, _STATIC_CACHE = saved
     else:
-        ctx = mp.get_context("spawn")
-        # static tasks first (their clean images are cached per worker), larger first
-        with ctx.Pool(int(workers), initializer=_init_worker, initargs=(job, 1)) as pool:
+        # fork where there is one: no `if __name__ == "__main__"` guard needed in callers' scripts, and
+        # the workers start at once; each worker keeps OpenCV to one thread
+        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+        with mp.get_context(method).Pool(int(workers), initializer=_init_worker, initargs=(job, 1)) as pool:
             n = sum(pool.imap_unordered(_render_task, tasks))
 
     # ---- targets.json and truth

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from .clickgeom import click_cameras, click_world_points
-from .frames import inv_T, transform_points
+from .frames import inv_T
 from .measurements import Measurements
 from .scene import BOARD, Scene, SceneEstimate
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from . import keys
 from .errors import SolveError
-from .frames import inv_T, transform_points
+from .frames import inv_T
 from .graph import build_graph
 from .graph.build import GraphBundle, elimination_ordering
 from .initialize import Initialization, sequential_pipeline

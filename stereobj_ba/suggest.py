@@ -195,7 +195,7 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
     # the current joint marginal of (world_T_object, world_T_left of each candidate frame)
     from . import keys
     from .covariance import joint_marginal
-    SOO = oc.pose
+
     SOX = np.zeros((len(cand), 6, 6))
     SXX = np.zeros((len(cand), 6, 6))
     for i, f in enumerate(cand):

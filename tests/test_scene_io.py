@@ -1,7 +1,6 @@
 """Readers/writers of the scene contract: round trips, rejection of bad files, atomic writes."""
 from __future__ import annotations
 
-import copy
 import json
 import math
 import os

@@ -10,7 +10,7 @@ from .. import keys
 from ..frames import tag_corners_local, transform_points
 from ..measurements import Measurements
 from ..recipe import GraphRecipe, Kernel
-from ..scene import BOARD, LEFT, MARKERS, Scene, SceneEstimate
+from ..scene import BOARD, LEFT, Scene, SceneEstimate
 
 FIXED_SIGMA = 1e-8   # prior sigma (m, rad) that holds a non-free variable at its initial value
 

@@ -22,10 +22,6 @@ from ..camera import VALID_DIST_LENGTHS, CameraModel
 from ..errors import SceneFormatError
 from ..frames import is_rigid
 from ..scene import (
-    BOARD,
-    LEFT,
-    MARKERS,
-    RIGHT,
     TARGET_NAMES,
     VIEW_NAMES,
     Annotations,
