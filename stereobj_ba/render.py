@@ -36,6 +36,18 @@ blur and, for the hand-held rig, sometimes motion blur; gamma; signal-dependent
 sensor noise; optional JPEG round trip. Draw order: table -> papers and tags ->
 shadows -> meshes.
 
+What detectors make of it (measured, see tests/test_render.py): the render is exact (the area inside a
+rendered black square matches the true distorted outline to < 0.01 px of edge offset; AprilTag 3 corners
+on a gamma-1 render are within ~0.08 px median). But blur in linear light followed by the camera's gamma
+moves every detected corner of a black-bordered tag *inward*, as on real photos: with the default look
+(gamma 2.0-2.4, blur sigma 0.5-1.2 px) OpenCV's SUBPIX corners sit ~0.8 px and AprilTag 3's ~0.55 px
+inside the true corners (gamma 1: ~0.3 px and ~0.08 px). ``gamma=1.0`` gives a linear camera.
+
+Speed (one core, OpenCV single-threaded): ~29 ms per 1280x720 rig image, ~52 ms per 1920x1080 image
+rendered from scratch, ~10 ms per further frame of a tripod camera (its clean image is cached per target);
+PNG encoding adds ~20 / ~44 ms. ``render_tag_image(background=None)`` also draws an image-space table
+each call: pass a :func:`make_table` Table to reuse one.
+
 Randomness: everything is drawn from ``numpy.random.SeedSequence`` streams
 keyed by (seed, stream, frame), so an image depends only on the seed, its
 camera and its frame, not on which other frames are rendered or on the
@@ -43,9 +55,11 @@ number of workers.
 """
 from __future__ import annotations
 
-import json
-import math
-import multiprocessing as mp
+import os
+import pickle
+import subprocess
+import sys
+import tempfile
 from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
@@ -316,6 +330,7 @@ class _Layer:
     y1: float
     tx: float
     ty: float
+    ss: int = TAG_SS                   # supersampling (plain sheets need none: their edges are not measured)
 
     @property
     def extent(self):
@@ -349,7 +364,7 @@ def _tag_layer(tag_id: int, size: float, world_T_tag: np.ndarray, family: str, m
 def _sheet_layer(world_T_sheet: np.ndarray, rect, white: float) -> _Layer:
     x_min, x_max, y_min, y_max = rect
     return _Layer(np.asarray(world_T_sheet, float), _with_ring(np.full((1, 1), white, np.float32)),
-                  x_min, y_max, x_max - x_min, y_max - y_min)
+                  x_min, y_max, x_max - x_min, y_max - y_min, ss=1)
 
 
 def _plane_homography(cam_T_plane: np.ndarray, layer_x0, layer_y1, tx, ty) -> np.ndarray:
@@ -395,7 +410,9 @@ def _projected_bbox(ctx: _Cam, cam_T_plane: np.ndarray, rect, n: int = 12):
     return u0, u1, v0, v1
 
 
-def _draw_layer(canvas: np.ndarray, ctx: _Cam, cam_T_world: np.ndarray, layer: _Layer, ss: int = TAG_SS):
+def _draw_layer(canvas: np.ndarray, ctx: _Cam, cam_T_world: np.ndarray, layer: _Layer):
+    """Composite one textured rectangle over ``canvas`` (inverse mapping, ss x ss box-filtered point samples)."""
+    ss = layer.ss
     cam_T_plane = cam_T_world @ layer.world_T_plane
     n, p0 = cam_T_plane[:3, 2], cam_T_plane[:3, 3]
     if float(n @ (-p0)) <= 1e-9:            # camera behind the printed face (or in its plane)
@@ -678,7 +695,8 @@ def _sensor(display: np.ndarray, look: _Look, rng: np.random.Generator, jpeg_qua
     img = np.rint(out).astype(np.uint8)
     if jpeg_quality:
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-        img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+        if ok:
+            img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
     return img
 
 
@@ -854,7 +872,7 @@ def _render_static(job: _Job, cam: str, frame: int) -> np.ndarray:
         _STATIC_CACHE[key] = (_to_display(_optics(lin, look), look), look)
     disp, look = _STATIC_CACHE[key]
     g = _rng(job, job.static_index[cam], frame)
-    flicker = np.float32(1.0 + 0.01 * g.standard_normal())
+    flicker = np.float32(1.0 + g.uniform(-0.01, 0.01))        # mains / exposure flicker
     return _sensor(disp * flicker, look, g, job.jpeg_quality)
 
 
@@ -888,6 +906,47 @@ def _render_task(task) -> int:
             rel = image_relpath(stream, f, None, job.ext)
         write_bytes_atomic(root / rel, _encode(job, img))
     return len(frames)
+
+
+def _run_workers(job: _Job, tasks: list, workers: int) -> int:
+    """Render ``tasks`` in ``workers`` fresh interpreters (``python -m stereobj_ba.render``), round robin.
+
+    Subprocesses rather than multiprocessing: forking a process whose OpenCV thread pool is alive can
+    deadlock the children, and "spawn" re-runs the caller's unguarded script in every child.
+    """
+    workers = max(1, min(workers, len(tasks)))
+    with tempfile.TemporaryDirectory(prefix="stereobj-render-") as tmp:
+        jobfile = Path(tmp) / "job.pkl"
+        with open(jobfile, "wb") as f:
+            pickle.dump((job, tasks), f, protocol=pickle.HIGHEST_PROTOCOL)
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        procs = [subprocess.Popen([sys.executable, "-m", "stereobj_ba.render", "--worker", str(jobfile), str(k),
+                                   str(workers)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+                 for k in range(workers)]
+        total, errors = 0, []
+        for k, p in enumerate(procs):
+            out, err = p.communicate()
+            if p.returncode != 0:
+                errors.append(f"worker {k} (exit {p.returncode}): {err.decode(errors='replace')[-3000:]}")
+                continue
+            total += int(out.decode().strip().splitlines()[-1])
+        if errors:
+            raise RuntimeError("rendering failed:\n" + "\n".join(errors))
+    return total
+
+
+def _worker_main(argv: list[str]) -> int:
+    """Entry of one worker process: ``--worker JOBFILE K N`` renders tasks K, K+N, K+2N, ... and prints the count."""
+    if len(argv) != 4 or argv[0] != "--worker":
+        print("usage: python -m stereobj_ba.render --worker JOBFILE K N", file=sys.stderr)
+        return 2
+    with open(argv[1], "rb") as f:
+        job, tasks = pickle.load(f)
+    k, n = int(argv[2]), int(argv[3])
+    _init_worker(job, 1)
+    count = sum(_render_task(t) for t in tasks[k::n])
+    print(count, flush=True)
+    return 0
 
 
 def _marker_poses(sim) -> list[tuple[int, float, np.ndarray]]:
@@ -1048,11 +1107,7 @@ def render_scene_images(sim, out_dir, *, frames: dict | None = None, seed: int =
         finally:
             _JOB, _TABLE, _STATIC_CACHE = saved
     else:
-        # fork where there is one: no `if __name__ == "__main__"` guard needed in callers' scripts, and
-        # the workers start at once; each worker keeps OpenCV to one thread
-        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-        with mp.get_context(method).Pool(int(workers), initializer=_init_worker, initargs=(job, 1)) as pool:
-            n = sum(pool.imap_unordered(_render_task, tasks))
+        n = _run_workers(job, tasks, int(workers))
 
     # ---- targets.json and truth
     for c in statics:
@@ -1075,3 +1130,9 @@ def _truth_key(camera: str, frame: int, rig_view: str | None) -> str:
 
 def _jsonable(corners: dict[int, np.ndarray]) -> dict[str, list]:
     return {str(i): [[round(float(u), 6), round(float(v), 6)] for u, v in uv] for i, uv in sorted(corners.items())}
+
+
+if __name__ == "__main__":
+    # run inside the importable module (not __main__), so pickled classes and globals are one and the same
+    from stereobj_ba.render import _worker_main as _main
+    sys.exit(_main(sys.argv[1:]))
