@@ -1,0 +1,988 @@
+"""Tag detection: images (or videos) -> detections/ (the `detect` step).
+
+Three backends, all returning corners in the contract's order (TL, TR, BR, BL
+of the upright tag, as ``cv2.aruco.ArucoDetector`` reports them) and in the
+contract's pixel convention (the centre of the top-left pixel is (0, 0)):
+
+- ``"apriltag3"``: the AprilTag 3 reference library (``pupil_apriltags``) at
+  full resolution (``quad_decimate=1``, ``refine_edges=1``). Best recall on
+  small tags and sub-0.1 px corners (its own edge refit).
+- ``"opencv"``: ``cv2.aruco.ArucoDetector`` with ``DICT_APRILTAG_*`` and the
+  parameters in :data:`OPENCV_TUNED` (documented there, tuned for small,
+  distant, blurred tags). Fast, less recall on tags under ~15 px, corners
+  ~0.3 px.
+- ``"hybrid"`` (:data:`DEFAULT`): AprilTag 3 on the full image, plus OpenCV as
+  a second candidate generator (:data:`HYBRID_OPENCV`): an OpenCV detection
+  that AprilTag 3 did not find (same id, centre within half a side) is
+  re-detected by AprilTag 3 on a 2x (then 3x) upsampled crop around it, and
+  kept with those corners if AprilTag 3's decoder confirms the id. So the
+  hybrid finds every tag AprilTag 3 finds, with the very same corners, plus
+  some small ones, and every tag it reports was decoded by the reference
+  library (keeping the unconfirmed OpenCV tags, ``keep_unverified=True``,
+  added 8 true tags and 2 false ones on the small-tag set below).
+
+Why this default (``python bench/bench_detect.py``, this 2-core machine):
+
+===========================  ==========  ============  ==============  ==========
+set                          opencv def  opencv tuned  apriltag3 qd=1  hybrid
+===========================  ==========  ============  ==============  ==========
+26 real photos: tags         68          68            71              71
+  median px vs apriltag3     0.81        0.48          0               0 (0.71 raw)
+synthetic 11-80 px: found    208/240     213/240       225/240         230/240
+  median / p90 corner px     0.77/1.21   0.31/0.78     0.075/0.21      0.075/0.21
+synthetic 9-25 px: found     331/600     341/600       414/600         438/600
+  median corner px           0.81        0.60          0.13            0.13
+ms per 1280x720 image        11          12            63              70
+===========================  ==========  ============  ==============  ==========
+
+("raw": against the library's own output, whose pixel origin is half a pixel
+off.) quad_decimate 1.5 / 2 found 204 / 158 of the 240 tags (17 / 0 of the 46
+under 15 px) and is not used. cv2.cornerSubPix on AprilTag 3's corners (a
+window of half a cell) made them worse: 0.075 -> 0.30 px, 0.13 -> 0.51 px, so
+the hybrid keeps the library's corners. No backend reported anything on 30
+tag-free clutter images. Throughput with 2 worker processes at 1280x720:
+hybrid 28.5 images/s on the synthetic clutter set, 42 images/s on mosaics of
+the real photos; ``detect_scene`` on 288 PNG files 24.6 images/s (grey PNG)
+and 21.7 images/s (colour PNG; decoding costs 7 and 18 ms per image), worker
+start-up (~1 s) included.
+
+Two conversions make AprilTag 3's output contract-valid (found by rendering
+``cv2.aruco.generateImageMarker`` tags with a known homography, rotated by
+0/90/180/270 degrees and warped; see tests/test_detect.py):
+
+- corner order: contract corner i is the library's corner
+  ``_APRILTAG_TO_CONTRACT[i] = (1, 0, 3, 2)[i]``. The library lists the
+  corners counter-clockwise in its y-up tag frame, starting bottom-left, which
+  on a y-down image is TR, TL, BL, BR of the upright tag. The same holds for
+  tag25h9 and tag16h5.
+- pixel origin: the library puts the top-left pixel's *corner* at (0, 0), so
+  its corners are +0.5 px in u and v against OpenCV's; we subtract 0.5. On the
+  26 real photographs, raw library corners minus OpenCV SUBPIX corners have a
+  median of (+0.53, +0.52) px, which confirms it on real pixels.
+
+The pipeline :func:`detect_scene` reads ``images/`` (and optional videos) as
+docs/scene-format.md says and writes ``detections/<static camera>.jsonl`` and
+``detections/rig.jsonl``. Every frame whose image was read is listed, even
+with no tags (``"tags": {}``, or ``"left": {}``), so a re-run knows it was
+done; a rig view whose image was missing or unreadable is left out of its
+line (the key is absent), so a re-run tries it again. Frames run in parallel
+over all cores, one detector per process.
+
+Example:
+    >>> import cv2                                                   # doctest: +SKIP
+    >>> tags = detect_tags(cv2.imread("frame.png"))                 # doctest: +SKIP
+    >>> tags[0].id, tags[0].corners.shape                           # doctest: +SKIP
+    (3, (4, 2))
+    >>> detect_scene("data_samples/small")["rig_valid_frames"]      # doctest: +SKIP
+    118
+"""
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import multiprocessing
+import os
+import re
+import sys
+import time
+from collections import deque
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from functools import lru_cache, partial
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import SceneFormatError, StereoObjBAError
+
+BACKENDS = ("hybrid", "apriltag3", "opencv")
+DEFAULT = "hybrid"
+
+# tag families both libraries know: name -> cv2.aruco dictionary
+FAMILIES = {
+    "tag36h11": cv2.aruco.DICT_APRILTAG_36h11,
+    "tag25h9": cv2.aruco.DICT_APRILTAG_25h9,
+    "tag16h5": cv2.aruco.DICT_APRILTAG_16h5,
+}
+
+_APRILTAG_TO_CONTRACT = (1, 0, 3, 2)   # contract corner i = AprilTag-library corner [i]
+_APRILTAG_PIXEL_OFFSET = 0.5           # library (0, 0) = top-left corner of the top-left pixel
+
+# AprilTag 3 at full resolution: the reference the hybrid must match.
+# quad_decimate=1: at 1.5 recall on tags under 15 px fell from 32/46 to 17/46, at 2 to 0/46.
+# nthreads=1: frames run in parallel in processes instead (pa nthreads=2 gave only 1.46x).
+APRILTAG3_PARAMS = {"quad_decimate": 1.0, "quad_sigma": 0.0, "refine_edges": 1, "decode_sharpening": 0.25,
+                    "nthreads": 1}
+
+# cv2.aruco.DetectorParameters for small (~11 px), distant, blurred tags; values measured with
+# bench/bench_detect.py and its sweeps (26 real photographs, 240-tag synthetic set; corner error
+# is the median against the exact corners):
+OPENCV_TUNED = {
+    # thresholding windows 3, 13, 23 px (the defaults) straddle 11-80 px tags; a step of 5
+    # (5 windows) found 1 more tag of 240 for 1.7x the time.
+    "adaptiveThreshWinSizeMin": 3,
+    "adaptiveThreshWinSizeMax": 23,
+    "adaptiveThreshWinSizeStep": 10,
+    "adaptiveThreshConstant": 7.0,
+    # minMarkerPerimeterRate is a fraction of the image's larger side; it is set per image from
+    # this absolute side, so small tags pass at any resolution (OpenCV's default 0.03 needs a
+    # side of 10 px at 1280 px wide and 14 px at 1920 px).
+    "min_side_px": 4.0,
+    # a looser polygon fit keeps blurred small tags four-sided; 0.05 lost 3 of the 68 real-photo
+    # tags that 0.03 (the default) and 0.04 find, 0.04 finds 1 more synthetic tag than 0.03.
+    "polygonalApproxAccuracyRate": 0.04,
+    # corners of a small, tilted tag come closer than 5 % of its perimeter (the default).
+    "minCornerDistanceRate": 0.03,
+    # SUBPIX with a window of half a module (cell), at most 5 px: 0.28 px against 0.37 px with
+    # the default 0.3 module; larger windows slide onto the data bits' corners (0.4-0.7 px).
+    # CORNER_REFINE_APRILTAG measured 0.60 px and lost detections; CONTOUR 0.7 px.
+    "cornerRefinementMethod": int(cv2.aruco.CORNER_REFINE_SUBPIX),
+    "relativeCornerRefinmentWinSize": 0.5,
+    "cornerRefinementWinSize": 5,
+    "cornerRefinementMaxIterations": 30,
+    "cornerRefinementMinAccuracy": 0.01,
+}
+
+# The hybrid's OpenCV pass only proposes candidates (AprilTag 3 confirms each on a crop), so it
+# may correct more bits and needs no large window: AprilTag 3 already finds every tag over
+# ~20 px. On 600 small tags (9-25 px, blur 0-1.3 px): AprilTag 3 alone 414, hybrid with these
+# 438 (+6 %) for +9 ms per 1280x720 image; with the 3 windows of OPENCV_TUNED 439 for +12 ms;
+# with errorCorrectionRate 0.6 far fewer (+1 %). No false positive on 30 clutter images.
+HYBRID_OPENCV = {**OPENCV_TUNED, "errorCorrectionRate": 1.0, "adaptiveThreshWinSizeMin": 5,
+                 "adaptiveThreshWinSizeMax": 15}
+
+# hybrid-only parameters
+HYBRID_PARAMS = {
+    "union_opencv": True,       # run OpenCV as a second candidate generator
+    "verify_scales": (2, 3),    # upsampling factors tried for AprilTag 3 on an OpenCV-only candidate
+    "keep_unverified": False,   # keep OpenCV-only tags AprilTag 3 could not confirm (OpenCV corners)
+}
+
+
+@dataclass(frozen=True, eq=False)
+class TagDetection:
+    """One detected tag.
+
+    corners: (4, 2) float64 raw pixels, contract order (TL, TR, BR, BL of the upright tag),
+        OpenCV pixel convention (centre of the top-left pixel = (0, 0)); read-only.
+    backend: "apriltag3", "apriltag3-crop" (confirmed on an upsampled crop) or "opencv".
+    hamming: bits corrected by AprilTag 3's decoder (-1 if OpenCV decoded it).
+    decision_margin: AprilTag 3's decision margin (nan if OpenCV decoded it).
+    """
+
+    id: int
+    corners: np.ndarray
+    backend: str = "apriltag3"
+    hamming: int = -1
+    decision_margin: float = float("nan")
+
+    def __post_init__(self):
+        c = np.array(self.corners, dtype=np.float64).reshape(4, 2)
+        c.setflags(write=False)
+        object.__setattr__(self, "corners", c)
+
+    @property
+    def center(self) -> np.ndarray:
+        """(2,) mean of the corners, px."""
+        return self.corners.mean(axis=0)
+
+    @property
+    def shortest_side_px(self) -> float:
+        return float(np.min(np.linalg.norm(self.corners - np.roll(self.corners, 1, axis=0), axis=1)))
+
+    @property
+    def longest_side_px(self) -> float:
+        return float(np.max(np.linalg.norm(self.corners - np.roll(self.corners, 1, axis=0), axis=1)))
+
+
+# --------------------------------------------------------------------------- detectors
+def _apriltag_class():
+    try:
+        import pupil_apriltags
+    except ImportError as e:   # pragma: no cover - depends on the environment
+        raise ModuleNotFoundError("the apriltag3 and hybrid detectors need pupil-apriltags "
+                                  "(pip install pupil-apriltags)") from e
+
+    class _AprilTagDetector(pupil_apriltags.Detector):
+        """pupil_apriltags.Detector with its destructor fixed.
+
+        pupil-apriltags 1.0.4 frees the tag family before the detector, whose destructor
+        (apriltag_detector_destroy -> apriltag_detector_clear_families -> quick_decode_uninit)
+        then reads the freed family: a use after free, which segfaulted a 26-image script at
+        exit in 8 runs of 8 at one point of this work (and in none later: it depends on the
+        heap). Freeing the detector first is the C library's order.
+        """
+
+        def __del__(self):
+            ptr = getattr(self, "tag_detector_ptr", None)
+            if ptr is None:
+                return
+            self.tag_detector_ptr = None
+            self.libc.apriltag_detector_destroy.restype = None
+            self.libc.apriltag_detector_destroy(ptr)
+            for fam, tf in self.tag_families.items():
+                destroy = getattr(self.libc, f"{fam}_destroy")
+                destroy.restype = None
+                destroy(tf)
+            self.tag_families = {}
+
+    return _AprilTagDetector
+
+
+_APRILTAG_DETECTORS: dict = {}
+
+
+def _apriltag_detector(family: str, params: tuple):
+    """One AprilTag 3 detector per (family, parameters) per process (creating one builds a decode table)."""
+    key = (family, params)
+    det = _APRILTAG_DETECTORS.get(key)
+    if det is None:
+        det = _apriltag_class()(families=family, **dict(params))
+        _APRILTAG_DETECTORS[key] = det
+    return det
+
+
+@lru_cache(maxsize=32)
+def _opencv_detector(family: str, params: tuple, image_max_side: int):
+    p = cv2.aruco.DetectorParameters()
+    for k, v in params:
+        if k == "min_side_px":
+            p.minMarkerPerimeterRate = float(min(4.0 * v / max(image_max_side, 1), 4.0))
+        else:
+            setattr(p, k, type(getattr(p, k))(v))
+    return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(FAMILIES[family]), p)
+
+
+@lru_cache(maxsize=1)
+def _opencv_param_names() -> frozenset[str]:
+    p = cv2.aruco.DetectorParameters()
+    return frozenset({a for a in dir(p) if not a.startswith("_") and not callable(getattr(p, a))} | {"min_side_px"})
+
+
+def _split_params(detector: str, params: dict) -> tuple[tuple, tuple, dict]:
+    """(apriltag params, opencv params, hybrid params) with defaults, checked against the backend."""
+    if detector not in BACKENDS:
+        raise ValueError(f"unknown detector {detector!r} (known: {', '.join(BACKENDS)})")
+    allowed = {"apriltag3": set(APRILTAG3_PARAMS), "opencv": _opencv_param_names(),
+               "hybrid": set(APRILTAG3_PARAMS) | _opencv_param_names() | set(HYBRID_PARAMS)}[detector]
+    unknown = sorted(set(params) - allowed)
+    if unknown:
+        raise TypeError(f"detector {detector!r} has no parameter {', '.join(unknown)}")
+    pa = {**APRILTAG3_PARAMS, **{k: v for k, v in params.items() if k in APRILTAG3_PARAMS}}
+    cv = {**(HYBRID_OPENCV if detector == "hybrid" else OPENCV_TUNED),
+          **{k: v for k, v in params.items() if k in _opencv_param_names()}}
+    hy = {**HYBRID_PARAMS, **{k: v for k, v in params.items() if k in HYBRID_PARAMS}}
+    return tuple(sorted(pa.items())), tuple(sorted(cv.items())), hy
+
+
+def _as_grey(image) -> np.ndarray:
+    a = np.asarray(image)
+    if a.dtype != np.uint8:
+        raise TypeError(f"detect_tags needs a uint8 image, got dtype {a.dtype}")
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[:, :, 0]
+    if a.ndim == 3 and a.shape[2] == 3:
+        a = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
+    elif a.ndim == 3 and a.shape[2] == 4:
+        a = cv2.cvtColor(a, cv2.COLOR_BGRA2GRAY)
+    elif a.ndim != 2:
+        raise ValueError(f"detect_tags needs a grey (H, W) or BGR (H, W, 3) image, got shape {a.shape}")
+    return np.ascontiguousarray(a)
+
+
+def _from_apriltag(t, backend="apriltag3", scale=1, offset=(0.0, 0.0)) -> TagDetection:
+    """A library detection -> contract order and pixels (on an image upsampled by ``scale`` at ``offset``)."""
+    c = np.asarray(t.corners, float)[list(_APRILTAG_TO_CONTRACT)] - _APRILTAG_PIXEL_OFFSET
+    if scale != 1:   # cv2.resize maps pixel centres as x_up = s * x + (s - 1) / 2
+        c = (c - (scale - 1) / 2) / scale
+    return TagDetection(int(t.tag_id), c + np.asarray(offset, float), backend, int(t.hamming),
+                        float(t.decision_margin))
+
+
+def _detect_apriltag3(grey, family, pa) -> list[TagDetection]:
+    return [_from_apriltag(t) for t in _apriltag_detector(family, pa).detect(grey)]
+
+
+def _detect_opencv(grey, family, cv) -> list[TagDetection]:
+    corners, ids, _ = _opencv_detector(family, cv, max(grey.shape)).detectMarkers(grey)
+    if ids is None:
+        return []
+    return [TagDetection(int(i), np.asarray(c, float).reshape(4, 2), "opencv") for c, i in zip(corners, ids.ravel())]
+
+
+def _same_tag(a: TagDetection, b: TagDetection) -> bool:
+    return a.id == b.id and np.linalg.norm(a.center - b.center) < 0.5 * max(a.longest_side_px, b.longest_side_px)
+
+
+def _verify_on_crop(grey, cand: TagDetection, family, pa, scales) -> TagDetection | None:
+    """AprilTag 3 on an upsampled crop around an OpenCV candidate: its detection of the same id, or None."""
+    ctr = cand.center
+    radius = float(np.max(np.linalg.norm(cand.corners - ctr, axis=1)))
+    half = math.ceil(2.0 * radius) + 4
+    h, w = grey.shape
+    x0, y0 = max(round(ctr[0]) - half, 0), max(round(ctr[1]) - half, 0)
+    x1, y1 = min(round(ctr[0]) + half + 1, w), min(round(ctr[1]) + half + 1, h)
+    crop = grey[y0:y1, x0:x1]
+    det = _apriltag_detector(family, pa)
+    for s in scales:
+        up = cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
+        found = [_from_apriltag(t, "apriltag3-crop", s, (x0, y0)) for t in det.detect(up) if t.tag_id == cand.id]
+        found = [d for d in found if np.linalg.norm(d.center - ctr) < radius]
+        if found:
+            return min(found, key=lambda d: np.linalg.norm(d.center - ctr))
+    return None
+
+
+def detect_tags(image: np.ndarray, family: str = "tag36h11", detector: str = DEFAULT, **params) -> list[TagDetection]:
+    """Every tag in one image (several of the same id are all returned).
+
+    Args:
+        image: (H, W) grey or (H, W, 3) BGR (or BGRA) uint8.
+        family: "tag36h11" (also "tag25h9", "tag16h5").
+        detector: "hybrid" (default), "apriltag3" or "opencv" (see the module docstring).
+        **params: overrides of :data:`APRILTAG3_PARAMS` (apriltag3, hybrid), of
+            cv2.aruco.DetectorParameters attributes and ``min_side_px`` (opencv, hybrid; defaults
+            :data:`OPENCV_TUNED`, :data:`HYBRID_OPENCV`), and of :data:`HYBRID_PARAMS` (hybrid).
+
+    Returns:
+        TagDetection list; corners (4, 2) in contract order and OpenCV pixel convention.
+
+    Not thread-safe (one AprilTag 3 detector per process); run frames in processes.
+
+    Example:
+        >>> [(t.id, t.backend) for t in detect_tags(img)]      # doctest: +SKIP
+        [(3, 'apriltag3'), (4, 'apriltag3'), (5, 'apriltag3-crop')]
+    """
+    if family not in FAMILIES:
+        raise ValueError(f"unsupported tag family {family!r} (known: {', '.join(FAMILIES)})")
+    pa, cv, hy = _split_params(detector, params)
+    grey = _as_grey(image)
+    if min(grey.shape) < 8:
+        return []
+    if detector == "apriltag3":
+        return _detect_apriltag3(grey, family, pa)
+    if detector == "opencv":
+        return _detect_opencv(grey, family, cv)
+    found = _detect_apriltag3(grey, family, pa)
+    if not hy["union_opencv"]:
+        return found
+    for cand in _detect_opencv(grey, family, cv):
+        if any(_same_tag(cand, d) for d in found):
+            continue
+        v = _verify_on_crop(grey, cand, family, pa, tuple(hy["verify_scales"]))
+        if v is not None and not any(_same_tag(v, d) for d in found):
+            found.append(v)
+        elif v is None and hy["keep_unverified"]:
+            found.append(cand)
+    return found
+
+
+# --------------------------------------------------------------------------- synthetic images
+def square_homography(center, side_px: float, angle_rad: float = 0.0, tilt=(0.0, 0.0), shear: float = 0.0) -> np.ndarray:
+    """(3, 3) homography from the upright tag's unit square to pixels.
+
+    Unit square: (0, 0) = top-left outer corner of the black border, (1, 0) top-right,
+    (1, 1) bottom-right, (0, 1) bottom-left (x right, y down). The tag, about ``side_px``
+    wide, is rotated by ``angle_rad`` (clockwise on screen) about ``center``; ``tilt``
+    (dimensionless, ~0.3 is strong) adds perspective, ``shear`` an affine skew.
+    """
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    S = np.array([[side_px, shear * side_px, -side_px / 2], [0, side_px, -side_px / 2], [0, 0, 1.0]])
+    P = np.array([[1, 0, 0], [0, 1, 0], [tilt[0] / side_px, tilt[1] / side_px, 1.0]])
+    R = np.array([[c, -s, center[0]], [s, c, center[1]], [0, 0, 1.0]])
+    return R @ P @ S
+
+
+def homography_corners(H: np.ndarray) -> np.ndarray:
+    """(4, 2) pixels of the unit square's corners TL, TR, BR, BL under H (the true contract corners)."""
+    p = np.array([[0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float) @ np.asarray(H, float).T
+    return p[:, :2] / p[:, 2:]
+
+
+@lru_cache(maxsize=256)
+def _marker_image(family: str, tag_id: int, cell: int, quiet: int) -> np.ndarray:
+    d = cv2.aruco.getPredefinedDictionary(FAMILIES[family])
+    cells = d.markerSize + 2                     # data bits + the black border (8 for tag36h11)
+    m = cv2.aruco.generateImageMarker(d, tag_id, cells * cell)
+    m = cv2.copyMakeBorder(m, quiet * cell, quiet * cell, quiet * cell, quiet * cell, cv2.BORDER_CONSTANT, value=255)
+    m = m.astype(np.float32)
+    m.setflags(write=False)
+    return m
+
+
+def render_tags(shape, tags: Iterable, *, background=128.0, black=20.0, white=235.0, blur_px: float = 0.0,
+                noise_std: float = 0.0, rng: np.random.Generator | None = None, family: str = "tag36h11",
+                supersample: int = 4, quiet_cells: int = 1) -> np.ndarray:
+    """A grey uint8 image of tags seen through homographies (for tests and benchmarks).
+
+    Args:
+        shape: (height, width).
+        tags: (tag id, H) pairs, H as from :func:`square_homography`: the unit square is the
+            outer edge of the black border, which a white quiet zone of ``quiet_cells`` cells
+            surrounds; :func:`homography_corners` of H are the exact contract corners.
+        background: a grey level or an (height, width) float image.
+        black, white: grey levels of the tag's print.
+        blur_px: Gaussian blur sigma (px) after area-averaging the ``supersample``-times finer image.
+        noise_std: Gaussian noise (grey levels), from ``rng``.
+    """
+    h, w = shape
+    ss = int(supersample)
+    bg = np.broadcast_to(np.asarray(background, np.float32), (h, w))
+    hi = cv2.resize(np.ascontiguousarray(bg), (w * ss, h * ss), interpolation=cv2.INTER_NEAREST)
+    cells = cv2.aruco.getPredefinedDictionary(FAMILIES[family]).markerSize + 2
+    for tag_id, H in tags:
+        H = np.asarray(H, float)
+        side = float(np.mean(np.linalg.norm(homography_corners(H) - np.roll(homography_corners(H), 1, 0), axis=1)))
+        cell = int(np.clip(round(side * ss / cells), 2, 32))
+        m = _marker_image(family, int(tag_id), cell, quiet_cells)
+        m = black + (white - black) * (m / 255.0)
+        # marker pixel centre x_m -> unit square u = ((x_m + 0.5) / cell - quiet) / cells
+        B = np.array([[1 / (cells * cell), 0, (0.5 / cell - quiet_cells) / cells],
+                      [0, 1 / (cells * cell), (0.5 / cell - quiet_cells) / cells], [0, 0, 1.0]])
+        # low-res pixel centre x -> fine pixel centre ss * x + (ss - 1) / 2
+        A = np.array([[ss, 0, (ss - 1) / 2], [0, ss, (ss - 1) / 2], [0, 0, 1.0]])
+        q = 1 + 2 * quiet_cells / cells
+        outer = homography_corners(H @ np.array([[q, 0, 0.5 - q / 2], [0, q, 0.5 - q / 2], [0, 0, 1.0]]))
+        x0, y0 = np.floor(outer.min(0)).astype(int) - 2
+        x1, y1 = np.ceil(outer.max(0)).astype(int) + 3
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        if x1 <= x0 or y1 <= y0:
+            continue
+        T = np.array([[1, 0, -x0 * ss], [0, 1, -y0 * ss], [0, 0, 1.0]]) @ A @ H @ B
+        roi = (slice(y0 * ss, y1 * ss), slice(x0 * ss, x1 * ss))
+        warped = cv2.warpPerspective(m.astype(np.float32), T, ((x1 - x0) * ss, (y1 - y0) * ss), flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+        inside = warped >= 0
+        hi[roi][inside] = warped[inside]
+    lo = cv2.resize(hi, (w, h), interpolation=cv2.INTER_AREA)
+    if blur_px > 0:
+        lo = cv2.GaussianBlur(lo, (0, 0), blur_px)
+    if noise_std > 0:
+        lo = lo + (rng if rng is not None else np.random.default_rng(0)).normal(0.0, noise_std, lo.shape)
+    return np.clip(np.rint(lo), 0, 255).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------- scene pipeline
+_IMAGE_NAME = re.compile(r"^(\d{6,})\.(png|jpe?g)$", re.IGNORECASE)
+_TARGETS = ("board", "markers")
+CHECKPOINT_S = 30.0          # rewrite the current camera's jsonl at least this often
+
+
+def load_targets(path: str | Path) -> list[tuple[int, int, str]]:
+    """images/<static camera>/targets.json -> [(first, last, target)], inclusive ranges.
+
+    The contract's ``{"board": [first, last], "markers": [first, last]}``; a target may be
+    absent, and (an extension) a list of ranges ``[[first, last], ...]`` is accepted.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SceneFormatError(str(path), "file not found (a static camera's images need it: "
+                               '{"board": [first, last], "markers": [first, last]}, frame ranges, inclusive)')
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as e:
+        raise SceneFormatError(str(path), f"cannot read: {e}") from None
+    except json.JSONDecodeError as e:
+        raise SceneFormatError(str(path), f"invalid JSON: {e.msg} (column {e.colno})", line=e.lineno) from None
+    if not isinstance(d, dict):
+        raise SceneFormatError(str(path), "expected a JSON object")
+    out = []
+    for key, v in d.items():
+        if key not in _TARGETS:
+            raise SceneFormatError(str(path), "unknown target (known: board, markers)", key=key)
+        ranges = v if isinstance(v, list) and v and all(isinstance(r, list) for r in v) else [v]
+        for r in ranges:
+            if not (isinstance(r, list) and len(r) == 2 and all(isinstance(x, int) and not isinstance(x, bool)
+                                                               for x in r)):
+                raise SceneFormatError(str(path), "expected [first, last] (integer frame numbers)", key=key)
+            if r[0] < 0 or r[1] < r[0]:
+                raise SceneFormatError(str(path), f"needs 0 <= first <= last, got {r}", key=key)
+            out.append((r[0], r[1], key))
+    out.sort()
+    for (a0, a1, ta), (b0, b1, tb) in itertools.pairwise(out):
+        if b0 <= a1:
+            raise SceneFormatError(str(path), f"ranges [{a0}, {a1}] ({ta}) and [{b0}, {b1}] ({tb}) overlap", key=tb)
+    return out
+
+
+def _target_of(ranges, frame: int) -> str | None:
+    for first, last, t in ranges:
+        if first <= frame <= last:
+            return t
+    return None
+
+
+# worker state: set by _init_worker in each process (or in-process when workers == 1)
+_WORKER: dict = {}
+
+
+def _init_worker(detector: str, family: str, params: dict, single_thread: bool) -> None:
+    if single_thread:
+        cv2.setNumThreads(1)
+    _WORKER.update(detector=detector, family=family, params=params)
+
+
+def _detect_task(task):
+    """(key, path or image, (width, height)) -> (key, [(id, corners list)] or None, error or None)."""
+    key, src, size = task
+    if isinstance(src, str):
+        try:
+            data = np.fromfile(src, np.uint8)
+        except OSError as e:
+            return key, None, f"cannot read ({e.strerror or e})"
+        img = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE) if data.size else None
+        if img is None:
+            return key, None, "cannot decode (not a PNG/JPEG image, or truncated)"
+    else:
+        img = src
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+        return key, None, (f"image is {img.shape[1]}x{img.shape[0]}, scene.json gives its camera "
+                           f"{size[0]}x{size[1]}")
+    try:
+        dets = detect_tags(img, _WORKER["family"], _WORKER["detector"], **_WORKER["params"])
+    except (cv2.error, ValueError) as e:        # one odd image must not end a long run
+        return key, None, f"the detector failed: {str(e).strip().splitlines()[-1]}"
+    return key, [(d.id, np.round(d.corners, 4).tolist()) for d in dets], None    # 1e-4 px in the files
+
+
+class _Runner:
+    """Runs _detect_task over tasks: in spawned worker processes (fork deadlocks OpenCV's thread
+    pool), started at the first task, or in this process when workers == 1. A worker that dies
+    (a crash in C) is an error naming the images in flight, not a hang."""
+
+    def __init__(self, workers: int, init_args: tuple):
+        self.workers, self.init_args = workers, init_args
+        self.pool = None
+        if workers == 1:
+            _init_worker(*init_args, False)
+
+    def run(self, tasks: Iterable) -> Iterator:
+        """Results in submission order; at most 4 tasks per worker in flight (videos stay lazy)."""
+        if self.workers == 1:
+            for t in tasks:
+                yield _detect_task(t)
+            return
+        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures.process import BrokenProcessPool
+
+        pending = deque()
+        try:
+            for t in tasks:
+                if self.pool is None:
+                    self.pool = ProcessPoolExecutor(self.workers, multiprocessing.get_context("spawn"),
+                                                    _init_worker, (*self.init_args, True))
+                pending.append((t[0][3], self.pool.submit(_detect_task, t)))
+                while len(pending) >= 4 * self.workers:
+                    yield pending.popleft()[1].result()
+            while pending:
+                yield pending.popleft()[1].result()
+        except BrokenProcessPool:
+            names = ", ".join(name for name, _ in pending)
+            raise StereoObjBAError(f"a detector process died while detecting one of: {names}") from None
+
+    def close(self, ok: bool = True) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=ok, cancel_futures=not ok)
+            self.pool = None
+
+
+class _Progress:
+    """A one-line progress bar on stderr: frames, frames/s, ETA (a line every 10 s when not a TTY)."""
+
+    def __init__(self, label: str, total: int | None, enabled: bool, approx: bool = False):
+        self.label, self.total, self.enabled, self.approx = label, total, enabled, approx
+        self.done = 0
+        self.t0 = self.last = time.perf_counter()
+        self.tty = enabled and sys.stderr.isatty()
+
+    def update(self, n: int = 1) -> None:
+        self.done += n
+        now = time.perf_counter()
+        if self.enabled and now - self.last >= (0.2 if self.tty else 10.0):
+            self.last = now
+            self._print(end="\r" if self.tty else "\n")
+
+    def _print(self, end: str) -> None:
+        dt = max(time.perf_counter() - self.t0, 1e-9)
+        rate = self.done / dt
+        total = f"/{'~' if self.approx else ''}{self.total}" if self.total else ""
+        eta = ""
+        if self.total and rate > 0 and self.done < self.total:
+            s = int((self.total - self.done) / rate)
+            eta = f"  ETA {s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+        sys.stderr.write(f"detect {self.label}: {self.done}{total} images  {rate:.1f} images/s{eta}   {end}")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self._print(end="\n")
+
+
+def _list_images(folder: Path, rel: str, skipped: list) -> dict[int, Path]:
+    """frame -> image path of a folder of <frame:06d>.png|.jpg (bad names reported in ``skipped``)."""
+    out: dict[int, Path] = {}
+    names = sorted((p for p in folder.iterdir() if not p.name.startswith(".")),
+                   key=lambda p: (p.stem, p.suffix.lower() != ".png", p.name))
+    for p in names:
+        if p.is_dir() or p.name == "targets.json":
+            continue
+        m = _IMAGE_NAME.match(p.name)
+        if not m:
+            skipped.append({"name": f"{rel}/{p.name}", "reason": "not named <frame:06d>.png or .jpg"})
+            continue
+        f = int(m.group(1))
+        if f in out:
+            skipped.append({"name": f"{rel}/{p.name}", "reason": f"frame {f} is also {out[f].name}; used that one"})
+            continue
+        out[f] = p
+    return out
+
+
+def _video_samples(path: Path, fps: float, done: set, skipped: list, rel: str):
+    """Yield (sampled frame number, video time s, BGR image) at ``fps``; done frames are grabbed, not decoded.
+
+    Sample k is the first video frame at or after k / fps s (every frame when fps >= the video's).
+    """
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise SceneFormatError(str(path), "cannot open the video")
+    native = cap.get(cv2.CAP_PROP_FPS)
+    native = native if native and native > 0 else fps
+    i = k = 0
+    try:
+        while cap.grab():
+            t = i / native
+            i += 1
+            if t + 1e-9 < k / fps:
+                continue
+            if k not in done:
+                ok, img = cap.retrieve()
+                if ok and img is not None:
+                    yield k, t, img
+                else:
+                    skipped.append({"name": f"{rel}#{k}", "reason": "cannot decode this video frame"})
+            k += 1
+    finally:
+        cap.release()
+
+
+def _video_count(path: Path, fps: float) -> int | None:
+    cap = cv2.VideoCapture(str(path))
+    try:
+        n, native = cap.get(cv2.CAP_PROP_FRAME_COUNT), cap.get(cv2.CAP_PROP_FPS)
+    finally:
+        cap.release()
+    if not n or n <= 0:
+        return None
+    return math.ceil(n * min(1.0, fps / native)) if native and native > 0 else int(n)
+
+
+def _normalise_videos(videos, spec) -> dict[tuple[str, str | None], tuple[Path, float]]:
+    """{"left"|"right"|rig camera name|static camera name: (path, fps)} -> {(stream, view): (path, fps)}."""
+    out = {}
+    for key, value in (videos or {}).items():
+        try:
+            path, fps = value
+            fps = float(fps)
+        except (TypeError, ValueError):
+            raise StereoObjBAError(f"video {key!r}: expected (path, fps), got {value!r}") from None
+        if not (math.isfinite(fps) and fps > 0):
+            raise StereoObjBAError(f"video {key!r}: fps must be positive, got {fps}")
+        if key in ("left", spec.rig.left):
+            k = ("rig", "left")
+        elif key in ("right", spec.rig.right):
+            k = ("rig", "right")
+        elif key in spec.static_cameras:
+            k = (key, None)
+        else:
+            raise StereoObjBAError(f"video {key!r}: not a camera of scene.json (static: "
+                                   f"{', '.join(spec.static_cameras)}; rig: left, right)")
+        if k in out:
+            raise StereoObjBAError(f"video {key!r}: that camera has two videos")
+        if not Path(path).is_file():
+            raise SceneFormatError(str(path), "video file not found")
+        out[k] = (Path(path), fps)
+    return out
+
+
+def _read_rows(path: Path, loader) -> dict[int, dict]:
+    """frame -> row of an existing detections file, validated by its scene_io loader first."""
+    loader(path)
+    rows = {}
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if line.strip():
+            o = json.loads(line)
+            rows[o["frame"]] = o
+    return rows
+
+
+def _ordered(row: dict) -> dict:
+    """A row with the contract's keys first, in the contract's order (other keys kept after them)."""
+    first = [k for k in ("frame", "target", "stamp", "left", "right", "tags") if k in row]
+    return {**{k: row[k] for k in first}, **{k: v for k, v in row.items() if k not in first}}
+
+
+def _unique_tags(dets: list, name: str, duplicates: list) -> dict[str, list]:
+    """{str(id): corners}; an id seen twice in one image is ambiguous: dropped and reported."""
+    ids = [i for i, _ in dets]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        duplicates.append({"name": name, "ids": dup})
+    return {str(i): c for i, c in dets if i not in dup}
+
+
+@dataclass
+class _Source:
+    """Where one camera's (or one rig view's) images come from."""
+
+    view: str | None                  # None: a static camera; "left" / "right": a rig view
+    rel: str                          # for reports: "images/static_1", "images/rig/left" or the video path
+    size: tuple[int, int]             # (width, height) scene.json gives the camera
+    files: dict[int, Path] = field(default_factory=dict)
+    video: tuple[Path, float] | None = None
+
+
+@dataclass
+class _Stream:
+    """One detections file: a static camera (with its targets.json ranges) or the rig."""
+
+    name: str
+    sources: list[_Source]
+    ranges: list | None
+    skipped: list
+
+
+def _plan(root: Path, spec, vids: dict, notes: list) -> list[_Stream]:
+    """Every stream with images or a video; targets.json is read (and checked) here, before any detection."""
+    images = root / "images"
+    if images.is_dir():
+        for p in sorted(images.iterdir()):
+            if p.is_dir() and p.name not in set(spec.static_cameras) | {"rig"} and not p.name.startswith("."):
+                notes.append(f"images/{p.name}/: not a static camera of scene.json (ignored)")
+    elif not vids:
+        raise SceneFormatError(str(images), "not found (detect reads images/<camera>/<frame:06d>.png, "
+                               "images/rig/left|right/..., or videos)")
+
+    def source(key, view, folder, rel, cam, skipped):
+        cm = spec.cameras[cam]
+        src = _Source(view, rel, (cm.width, cm.height))
+        if key in vids:
+            src.video, src.rel = vids[key], str(vids[key][0])
+        elif folder.is_dir():
+            src.files = _list_images(folder, rel, skipped)
+        return src if src.video or src.files else None
+
+    streams = []
+    for cam in spec.static_cameras:
+        skipped: list = []
+        src = source((cam, None), None, images / cam, f"images/{cam}", cam, skipped)
+        if src or skipped:
+            streams.append(_Stream(cam, [src] if src else [], load_targets(images / cam / "targets.json"), skipped))
+    skipped = []
+    rig = [s for view in ("left", "right") if (s := source(("rig", view), view, images / "rig" / view,
+                                                           f"images/rig/{view}", getattr(spec.rig, view), skipped))]
+    if len(rig) == 2 and not (rig[0].video or rig[1].video):
+        for src, other in ((rig[0], rig[1]), (rig[1], rig[0])):
+            for f in sorted(set(other.files) - set(src.files)):
+                skipped.append({"name": f"{src.rel}/{f:06d}.png", "reason": f"missing (the {other.view} image exists)"})
+    elif len(rig) == 1:
+        missing = "right" if rig[0].view == "left" else "left"
+        notes.append(f"images/rig/{missing}/: no images (rig frames list the {rig[0].view} view only)")
+    if rig or skipped:
+        streams.append(_Stream("rig", rig, None, skipped))
+    return streams
+
+
+def _tasks(stream: _Stream, src: _Source, done: set, vst: dict):
+    """(tasks, count or None) of one source: ((frame, view, target, name, stamp), path or image, size) each."""
+    def target(f, name):
+        if src.view is not None:
+            return "rig"
+        t = _target_of(stream.ranges, f)
+        if t is None:
+            stream.skipped.append({"name": name, "reason": "outside every range of targets.json"})
+        return t
+
+    if src.video is None:
+        tasks = []
+        for f, p in sorted(src.files.items()):
+            name = f"{src.rel}/{p.name}"
+            tgt = target(f, name)
+            if tgt is None:
+                continue
+            if f in done:
+                vst["already_done"] += 1
+                continue
+            tasks.append(((f, src.view, tgt, name, None), str(p), src.size))
+        return tasks, len(tasks)
+    path, fps = src.video
+    vst["already_done"] = len(done)
+
+    def gen():
+        for k, t, img in _video_samples(path, fps, done, stream.skipped, src.rel):
+            name = f"{src.rel}#{k}"
+            tgt = target(k, name)
+            if tgt is not None:
+                if img.ndim == 3:            # a third of the bytes to send to the workers
+                    img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+                yield ((k, src.view, tgt, name, t), img, src.size)
+    return gen(), _video_count(path, fps)
+
+
+def _run_stream(runner: _Runner, stream: _Stream, rows: dict, write, known_ids: dict, progress: bool) -> dict:
+    """Detect every pending image of a stream into ``rows`` (frame -> contract row); its summary."""
+    st = {"images_read": 0, "already_done": 0, "skipped": stream.skipped, "duplicate_ids": [], "tags_found": 0,
+          "unknown_ids": {}}
+    views = {}
+    todo = []
+    for src in stream.sources:
+        done = {f for f, r in rows.items() if (src.view or "tags") in r}
+        views[src.view] = {"source": src.rel, "images_read": 0, "already_done": 0}
+        todo.append((src, *_tasks(stream, src, done, views[src.view])))
+    bar = _Progress(stream.name, sum(n or 0 for *_, n in todo) or None, progress,
+                    approx=any(src.video for src, *_ in todo))
+    t0 = last_write = time.perf_counter()
+    n = 0
+    try:
+        for src, tasks, _ in todo:
+            for (f, view, target, name, stamp), dets, err in runner.run(tasks):
+                n += 1
+                bar.update()
+                if err is not None:
+                    stream.skipped.append({"name": name, "reason": err})
+                    continue
+                st["images_read"] += 1
+                views[view]["images_read"] += 1
+                tags = _unique_tags(dets, name, st["duplicate_ids"])
+                st["tags_found"] += len(tags)
+                for t in tags:
+                    if int(t) not in known_ids[target]:
+                        st["unknown_ids"][t] = st["unknown_ids"].get(t, 0) + 1
+                if view is None:
+                    rows[f] = {"frame": f, "target": target, "tags": tags}
+                else:
+                    row = rows.setdefault(f, {"frame": f})
+                    if stamp is not None and ("stamp" not in row or view == "left"):
+                        row["stamp"] = float(stamp)
+                    row[view] = tags
+                if time.perf_counter() - last_write > CHECKPOINT_S:
+                    write()
+                    last_write = time.perf_counter()
+    finally:
+        bar.close()
+        if rows or stream.sources:
+            write()              # also after an interruption: a re-run resumes from here
+    dt = time.perf_counter() - t0
+    st["already_done"] = sum(v["already_done"] for v in views.values())
+    st["frames_listed"] = len(rows)
+    st["images_per_s"] = round(n / dt, 2) if n and dt > 0 else 0.0
+    st["seconds"] = round(dt, 3)
+    if stream.name == "rig":
+        st["views"] = views
+    else:
+        st["source"] = views[None]["source"] if None in views else None
+    return st
+
+
+def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = None,
+                 videos: dict[str, tuple[str, float]] | None = None, progress: bool = True, resume: bool = True,
+                 params: dict | None = None) -> dict:
+    """Detect the tags of a scene's images (and videos) and write detections/ (atomically, per camera).
+
+    Args:
+        scene_dir: the scene directory (scene.json, images/ as docs/scene-format.md says).
+        detector: "hybrid", "apriltag3" or "opencv"; ``params`` go to :func:`detect_tags`.
+        workers: processes (default: every core); 1 runs in this process. Worker processes are
+            spawned, so a script calling this needs the ``if __name__ == "__main__":`` guard.
+        videos: {"left" | "right" | rig or static camera name: (path, fps)}; the video replaces
+            that camera's image folder; frames are sampled at ``fps`` and numbered 0, 1, ... in
+            sampling order (a rig frame's ``stamp`` is its left video time). A static camera's
+            video still needs images/<camera>/targets.json. Resume assumes the same fps.
+        progress: a progress bar on stderr (images, images/s, ETA).
+        resume: keep the frames the existing detections/*.jsonl already list and skip their
+            images (a rig view counts as done when its key is in the frame's line); False redoes
+            every camera that has images.
+
+    Every frame whose image was read is listed, even without tags; an id seen twice in one
+    image is left out of it (``duplicate_ids``); ids scene.json does not list are written and
+    counted (``unknown_ids``). Undecodable, missing, wrongly named or wrongly sized images and
+    static frames outside targets.json's ranges are reported in ``skipped`` and left out.
+
+    Returns:
+        summary: {"detector", "workers", "seconds", "cameras": {static camera or "rig":
+        {"images_read", "already_done", "skipped": [{"name", "reason"}], "duplicate_ids",
+        "unknown_ids", "tags_found", "frames_listed", "images_per_s", "seconds", "source" or
+        "views", ("valid_frames" for the rig)}}, "rig_frames", "rig_valid_frames", "written",
+        "notes"}. ``rig_valid_frames`` counts the frames of detections/rig.jsonl passing the
+        default recipe's rule (>= 2 markers or >= 8 marker corners over both views, ids of
+        scene.json's markers only).
+
+    Raises:
+        SceneFormatError: a missing or broken targets.json, scene.json or existing detections file.
+        StereoObjBAError: a bad ``videos`` argument.
+
+    Example:
+        >>> s = detect_scene("data_samples/small", workers=2)          # doctest: +SKIP
+        >>> s["cameras"]["rig"]["images_per_s"], s["rig_valid_frames"]   # doctest: +SKIP
+        (24.1, 118)
+    """
+    from .io.atomic import write_jsonl_atomic
+    from .io.scene_io import (
+        load_rig_detections,
+        load_scene_spec,
+        load_static_detections,
+    )
+
+    t_start = time.perf_counter()
+    root = Path(scene_dir)
+    spec = load_scene_spec(root / "scene.json")
+    if spec.tag_family not in FAMILIES:
+        raise SceneFormatError(str(root / "scene.json"), f"detect knows the families {', '.join(FAMILIES)}, "
+                               f"not {spec.tag_family!r}", key="tag_family")
+    params = dict(params or {})
+    _split_params(detector, params)          # an unknown detector or parameter fails before any work
+    notes: list[str] = []
+    streams = _plan(root, spec, _normalise_videos(videos, spec), notes)
+    if workers is None:
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    workers = max(1, int(workers))
+    summary = {"detector": detector, "workers": workers, "cameras": {}, "written": [], "notes": notes}
+    known_ids = {"board": set(spec.board), "markers": set(spec.markers), "rig": set(spec.markers)}
+
+    runner = _Runner(workers, (detector, spec.tag_family, params))
+    ok = False
+    try:
+        for stream in streams:
+            path = root / "detections" / ("rig.jsonl" if stream.name == "rig" else f"{stream.name}.jsonl")
+            loader = load_rig_detections if stream.name == "rig" else partial(load_static_detections,
+                                                                               camera=stream.name)
+            rows = _read_rows(path, loader) if resume and path.exists() else {}
+
+            def write(path=path, rows=rows):
+                write_jsonl_atomic(path, [_ordered(rows[f]) for f in sorted(rows)])
+
+            summary["cameras"][stream.name] = _run_stream(runner, stream, rows, write, known_ids, progress)
+            if path.exists():
+                summary["written"].append(str(path))
+        ok = True
+    finally:
+        runner.close(ok)
+
+    # the valid-frame rule on the rig file as written, read back through the contract's loader
+    rig_path = root / "detections" / "rig.jsonl"
+    if rig_path.exists():
+        from .measurements import valid_rig_frames
+        from .recipe import load_recipe
+        from .scene import Annotations, Scene
+
+        rig = load_rig_detections(rig_path)
+        valid, _ = valid_rig_frames(Scene(root, spec, {}, rig, Annotations.empty()), load_recipe("default"),
+                                    np.isin(rig.tag, list(spec.markers)))
+        summary["rig_frames"] = len(np.unique(np.concatenate([rig.frame_numbers, rig.frame])))
+        summary["rig_valid_frames"] = len(valid)
+        if "rig" in summary["cameras"]:
+            summary["cameras"]["rig"]["valid_frames"] = len(valid)
+    summary["seconds"] = round(time.perf_counter() - t_start, 3)
+    return summary

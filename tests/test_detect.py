@@ -1,0 +1,448 @@
+"""Tag detection: corner order and pixel convention of every backend, inputs, the scene pipeline."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import tiny_scene_files, write_scene
+
+from stereobj_ba import detect as D
+from stereobj_ba.errors import SceneFormatError
+from stereobj_ba.io.scene_io import load_rig_detections, load_static_detections
+from stereobj_ba.scene import BOARD, LEFT, MARKERS, RIGHT
+
+REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "dt-apriltags"
+# corner tolerance against the exact corners of a clean-ish render (px)
+TOL = {"apriltag3": 0.35, "hybrid": 0.35, "opencv": 0.8}
+
+
+def _cv2_aruco(img):
+    """cv2.aruco's own ArucoDetector (default parameters, SUBPIX): the reference corner order."""
+    p = cv2.aruco.DetectorParameters()
+    p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11), p)
+    corners, ids, _ = det.detectMarkers(img)
+    return {} if ids is None else {int(i): c.reshape(4, 2) for c, i in zip(corners, ids.ravel())}
+
+
+def _one(dets, tid):
+    found = [d for d in dets if d.id == tid]
+    assert len(found) == 1, f"tag {tid}: {len(found)} detections"
+    return found[0]
+
+
+# --------------------------------------------------------------------------- corner order
+@pytest.mark.parametrize("backend", D.BACKENDS)
+def test_corner_order_rotated_and_warped_tags(backend):
+    """Corner 0 is the upright tag's top-left, as cv2.aruco reports it, at 0/90/180/270 deg and under warps."""
+    rng = np.random.default_rng(3)
+    for quarter in range(4):
+        tags = []
+        for j, tid in enumerate((0, 7, 23, 586)):
+            angle = quarter * np.pi / 2 + (0.0 if j == 0 else rng.uniform(-0.5, 0.5))
+            tilt = (0.0, 0.0) if j == 0 else tuple(rng.uniform(-0.3, 0.3, 2))
+            H = D.square_homography((90 + 150 * j, 100), 70, angle, tilt=tilt, shear=0.1 * (j == 3))
+            tags.append((tid, H))
+        img = D.render_tags((200, 640), tags, blur_px=0.6, noise_std=2.0, rng=rng)
+        dets = D.detect_tags(img, detector=backend)
+        ref = _cv2_aruco(img)
+        for tid, H in tags:
+            d = _one(dets, tid)
+            truth = D.homography_corners(H)
+            err = np.linalg.norm(d.corners - truth, axis=1)
+            assert err.max() < TOL[backend], (backend, quarter, tid, err)
+            # the same order as cv2.aruco (its default-parameter corners are ~0.5 px less precise)
+            assert np.linalg.norm(d.corners - ref[tid], axis=1).max() < 1.5, (backend, quarter, tid)
+
+
+@pytest.mark.parametrize("backend", D.BACKENDS)
+def test_corner_order_on_exactly_rotated_pixels(backend):
+    """np.rot90 moves pixels without resampling: corner i must follow its pixel, shifted in order by k."""
+    H = D.square_homography((160, 120), 90, 0.2, tilt=(0.15, -0.1))
+    img = D.render_tags((240, 320), [(11, H)], noise_std=1.0)
+    truth = D.homography_corners(H)
+    h, w = img.shape
+    for k in range(4):
+        rot = np.ascontiguousarray(np.rot90(img, k))          # counter-clockwise by 90 k degrees
+        p = truth.copy()
+        for _ in range(k):                                     # (u, v) -> (v, W - 1 - u), W the current width
+            p = np.stack([p[:, 1], (w if _ % 2 == 0 else h) - 1 - p[:, 0]], axis=1)
+        d = _one(D.detect_tags(rot, detector=backend), 11)
+        # the upright tag turned with the image: its corners keep their labels
+        assert np.linalg.norm(d.corners - p, axis=1).max() < TOL[backend], (backend, k)
+
+
+def test_apriltag_library_order_and_pixel_origin_mapping():
+    """The raw library's corners are (TR, TL, BL, BR) of the upright tag and +0.5 px: the mapping we undo."""
+    pa = D._apriltag_detector("tag36h11", tuple(sorted(D.APRILTAG3_PARAMS.items())))
+    rng = np.random.default_rng(5)
+    diffs = []
+    for i in range(12):
+        H = D.square_homography(rng.uniform(90, 150, 2), float(rng.uniform(40, 90)), rng.uniform(0, 6.3),
+                                tilt=tuple(rng.uniform(-0.2, 0.2, 2)))
+        img = D.render_tags((240, 240), [(i, H)], blur_px=0.6, noise_std=1.0, rng=rng)
+        (t,) = pa.detect(img)
+        tl, tr, br, bl = D.homography_corners(H)
+        diffs.append(np.asarray(t.corners) - np.array([tr, tl, bl, br]))
+    diffs = np.concatenate(diffs)
+    np.testing.assert_allclose(diffs.mean(axis=0), [0.5, 0.5], atol=0.05)
+    assert np.abs(diffs - 0.5).max() < 0.4
+    # ours, on a tag covering exactly the pixels 100..179 (outer edges at 99.5 and 179.5)
+    H = D.square_homography((139.5, 139.5), 80.0, 0.0)
+    img = D.render_tags((280, 280), [(3, H)], background=200.0, blur_px=1.0)
+    d = _one(D.detect_tags(img, detector="apriltag3"), 3)
+    np.testing.assert_allclose(d.corners, [[99.5, 99.5], [179.5, 99.5], [179.5, 179.5], [99.5, 179.5]], atol=0.15)
+
+
+@pytest.mark.parametrize("family", ["tag25h9", "tag16h5"])
+def test_other_families_same_order(family):
+    H = D.square_homography((100, 100), 90, 2.0)   # cv2.aruco misses these small families under tilt
+    img = D.render_tags((200, 200), [(4, H)], family=family, noise_std=1.0)
+    for backend in D.BACKENDS:
+        d = _one(D.detect_tags(img, family=family, detector=backend), 4)
+        assert np.linalg.norm(d.corners - D.homography_corners(H), axis=1).max() < TOL[backend], (family, backend)
+
+
+# --------------------------------------------------------------------------- inputs and outputs
+def _three_fives():
+    Hs = [D.square_homography((80 + 160 * i, 90), 60, 0.4 * i) for i in range(3)]
+    H9 = D.square_homography((560, 90), 50, 1.0)
+    return [(5, H) for H in Hs] + [(9, H9)]
+
+
+@pytest.mark.parametrize("backend", D.BACKENDS)
+def test_grey_bgr_and_bgra_inputs_agree(backend):
+    tags = _three_fives()
+    grey = D.render_tags((180, 640), tags, noise_std=2.0, rng=np.random.default_rng(1))
+    ref = sorted((d.id, *np.round(d.center, 6)) for d in D.detect_tags(grey, detector=backend))
+    assert len(ref) == 4
+    for img in (cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR), cv2.cvtColor(grey, cv2.COLOR_GRAY2BGRA), grey[:, :, None],
+                np.asfortranarray(grey)):
+        got = sorted((d.id, *np.round(d.center, 6)) for d in D.detect_tags(img, detector=backend))
+        assert got == ref
+
+
+def test_bad_inputs_are_refused():
+    with pytest.raises(TypeError, match="uint8"):
+        D.detect_tags(np.zeros((50, 50), np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        D.detect_tags(np.zeros((50, 50, 2), np.uint8))
+    with pytest.raises(ValueError, match="unknown detector"):
+        D.detect_tags(np.zeros((50, 50), np.uint8), detector="yolo")
+    with pytest.raises(TypeError, match="quad_decimate"):
+        D.detect_tags(np.zeros((50, 50), np.uint8), detector="opencv", quad_decimate=2.0)
+    with pytest.raises(ValueError, match="family"):
+        D.detect_tags(np.zeros((50, 50), np.uint8), family="tag99h1")
+    assert D.detect_tags(np.zeros((5, 5), np.uint8)) == []
+
+
+@pytest.mark.parametrize("backend", D.BACKENDS)
+def test_several_tags_of_one_id_are_all_returned(backend):
+    tags = _three_fives()
+    img = D.render_tags((180, 640), tags, noise_std=2.0, rng=np.random.default_rng(2))
+    dets = D.detect_tags(img, detector=backend)
+    fives = [d for d in dets if d.id == 5]
+    assert len(fives) == 3
+    for _, H in tags[:3]:
+        truth = D.homography_corners(H)
+        assert min(np.linalg.norm(d.corners - truth, axis=1).max() for d in fives) < TOL[backend]
+    assert all(isinstance(d.corners, np.ndarray) and d.corners.dtype == np.float64 and d.corners.shape == (4, 2)
+               and not d.corners.flags.writeable for d in dets)
+
+
+def test_hybrid_keeps_every_apriltag3_tag_and_its_corners():
+    rng = np.random.default_rng(9)
+    tags = [(i, D.square_homography(rng.uniform(30, [610, 450]), float(rng.uniform(10, 40)), rng.uniform(0, 6.3),
+                                    tilt=rng.uniform(-0.2, 0.2, 2))) for i in range(14)]
+    img = D.render_tags((480, 640), tags, blur_px=0.7, noise_std=3.0, rng=rng)
+    at3 = D.detect_tags(img, detector="apriltag3")
+    hyb = D.detect_tags(img, detector="hybrid")
+    assert len(at3) >= 8
+    for a in at3:
+        assert any(h.id == a.id and np.array_equal(h.corners, a.corners) for h in hyb)
+    assert all(h.backend in ("apriltag3", "apriltag3-crop") for h in hyb)
+
+
+def test_crop_verification_gives_apriltag3_precision():
+    """An OpenCV candidate is re-detected by AprilTag 3 on an upsampled crop, corners mapped back exactly."""
+    H = D.square_homography((61.3, 47.8), 14.0, 0.7, tilt=(0.1, 0.0))
+    img = D.render_tags((100, 120), [(17, H)], blur_px=0.5, noise_std=1.0)
+    truth = D.homography_corners(H)
+    cand = D.TagDetection(17, truth + np.array([0.6, -0.4]), "opencv")     # a sloppy candidate
+    pa = tuple(sorted(D.APRILTAG3_PARAMS.items()))
+    v = D._verify_on_crop(img, cand, "tag36h11", pa, (2, 3))
+    assert v is not None and v.backend == "apriltag3-crop" and v.id == 17
+    assert np.linalg.norm(v.corners - truth, axis=1).max() < 0.35
+    assert D._verify_on_crop(img, D.TagDetection(18, truth, "opencv"), "tag36h11", pa, (2, 3)) is None
+
+
+def test_apriltag3_detector_freed_before_its_family():
+    """pupil-apriltags 1.0.4 frees the family, then the detector, whose destructor reads the family
+    (apriltag_detector_destroy -> quick_decode_uninit(fam)): a use after free. Ours frees in C's order."""
+    det = D._apriltag_class()(families="tag36h11")
+    real, calls = det.libc, []
+
+    class Recorder:
+        def __getattr__(self, name):
+            fn = getattr(real, name)
+            if not name.endswith("_destroy"):
+                return fn
+
+            class Call:
+                restype = None
+
+                def __call__(self, *a):
+                    calls.append(name)
+                    fn.restype = None
+                    return fn(*a)
+            return Call()
+
+    det.libc = Recorder()
+    try:
+        det.__del__()
+        assert calls == ["apriltag_detector_destroy", "tag36h11_destroy"]
+        det.__del__()                           # a second call (then the GC's) frees nothing twice
+        assert calls == ["apriltag_detector_destroy", "tag36h11_destroy"]
+    finally:                                    # upstream's destructor would free again: disarm it
+        det.tag_detector_ptr = None
+
+
+@pytest.mark.skipif(not REALDATA.is_dir(), reason=f"real photographs not found at {REALDATA}")
+def test_real_photographs():
+    """On the 26 real photographs: hybrid >= AprilTag 3 with its corners; AprilTag 3 sits on OpenCV's pixel grid."""
+    files = sorted(REALDATA.glob("*.png"))
+    assert len(files) == 26
+    n_at3 = n_hyb = 0
+    offsets = []
+    for f in files:
+        img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+        at3 = D.detect_tags(img, detector="apriltag3")
+        hyb = D.detect_tags(img, detector="hybrid")
+        n_at3, n_hyb = n_at3 + len(at3), n_hyb + len(hyb)
+        for a in at3:
+            assert any(h.id == a.id and np.array_equal(h.corners, a.corners) for h in hyb), f.name
+        ref = _cv2_aruco(img)
+        offsets += [a.corners - ref[a.id] for a in at3 if a.id in ref and len([b for b in at3 if b.id == a.id]) == 1]
+    assert n_at3 >= 71 and n_hyb >= n_at3
+    # without the 0.5 px correction this median would be (+0.53, +0.52)
+    assert np.all(np.abs(np.median(np.concatenate(offsets), axis=0)) < 0.15)
+
+
+# --------------------------------------------------------------------------- detect_scene
+SIZE = (320, 240)      # every camera of the test scene
+
+
+def _scene_json():
+    spec = tiny_scene_files()["scene.json"]
+    for cam in spec["cameras"].values():
+        cam["width"], cam["height"] = SIZE
+        cam["K"] = [[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]]
+    return spec
+
+
+def _img(tags, seed):
+    """tags: [(id, centre, side)] -> (grey image, {id: true corners})."""
+    rng = np.random.default_rng(seed)
+    hs = [(t, D.square_homography(c, s, rng.uniform(0, 6.28), tilt=tuple(rng.uniform(-0.15, 0.15, 2))))
+          for t, c, s in tags]
+    return D.render_tags(SIZE[::-1], hs, blur_px=0.5, noise_std=2.0, rng=rng), {t: D.homography_corners(H) for t, H in hs}
+
+
+def make_image_scene(root: Path) -> tuple[Path, dict]:
+    """A tiny scene with images/: static_1 (board frames 0-1, marker frames 2-3, frame 9 outside the ranges),
+    rig frames 0-3 (frame 1 shows no tag; rig/right/000002.png is corrupt; frame 3 has no right image)."""
+    write_scene(root, {"scene.json": _scene_json()})
+    truth = {}
+    s1 = root / "images" / "static_1"
+    s1.mkdir(parents=True)
+    (s1 / "targets.json").write_text(json.dumps({"board": [0, 1], "markers": [2, 3]}))
+    board = [(0, (60, 60), 40), (1, (150, 60), 40), (2, (60, 160), 40), (3, (150, 160), 40)]
+    markers = [(3, (80, 120), 30), (4, (230, 100), 34)]
+    for f, tags in ((0, board), (1, board), (2, markers), (3, markers), (9, markers)):
+        img, truth[("static_1", f)] = _img(tags, f)
+        cv2.imwrite(str(s1 / f"{f:06d}.png"), img)
+    for view in ("left", "right"):
+        (root / "images" / "rig" / view).mkdir(parents=True)
+    rig = {0: {"left": [(3, (70, 70), 36), (4, (200, 90), 30), (5, (120, 180), 26)], "right": [(3, (50, 72), 36)]},
+           1: {"left": [], "right": []},
+           2: {"left": [(4, (100, 100), 40)], "right": None},
+           3: {"left": [(5, (160, 120), 50)]}}
+    for f, views in rig.items():
+        for view, tags in views.items():
+            path = root / "images" / "rig" / view / f"{f:06d}.png"
+            if tags is None:
+                path.write_bytes(b"\x89PNG\r\n\x1a\n this is not an image")
+                continue
+            img, truth[("rig", view, f)] = _img(tags, 100 + f + (view == "right"))
+            # the left images as colour PNGs: the pipeline reads colour files too
+            cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if view == "left" else img)
+    return root, truth
+
+
+def test_detect_scene_writes_contract_valid_detections(tmp_path):
+    root, truth = make_image_scene(tmp_path / "s")
+    s = D.detect_scene(root, workers=1, progress=False)
+    st = load_static_detections(root / "detections" / "static_1.jsonl", "static_1")
+    assert st.frame_numbers.tolist() == [0, 1, 2, 3]
+    assert st.frame_targets.tolist() == [BOARD, BOARD, MARKERS, MARKERS]
+    for i in range(len(st.tag)):
+        true = truth[("static_1", int(st.frame[i]))][int(st.tag[i])]
+        assert np.linalg.norm(st.corners[i] - true, axis=1).max() < 0.35
+    assert len(st.tag) == 4 + 4 + 2 + 2
+    assert not (root / "detections" / "static_2.jsonl").exists()      # no images for static_2
+
+    rig = load_rig_detections(root / "detections" / "rig.jsonl")
+    assert rig.frame_numbers.tolist() == [0, 1, 2, 3]                  # frame 1: read, no tag, still listed
+    for i in range(len(rig.tag)):
+        view = "left" if rig.view[i] == LEFT else "right"
+        true = truth[("rig", view, int(rig.frame[i]))][int(rig.tag[i])]
+        assert np.linalg.norm(rig.corners[i] - true, axis=1).max() < 0.35
+    assert sorted(rig.tag[(rig.frame == 0) & (rig.view == LEFT)].tolist()) == [3, 4, 5]
+    assert rig.tag[(rig.frame == 0) & (rig.view == RIGHT)].tolist() == [3]
+    rows = [json.loads(x) for x in (root / "detections" / "rig.jsonl").read_text().splitlines()]
+    assert rows[1] == {"frame": 1, "left": {}, "right": {}}
+    assert "right" not in rows[2] and "right" not in rows[3]           # not read: a re-run retries it
+
+    c1, cr = s["cameras"]["static_1"], s["cameras"]["rig"]
+    assert c1["images_read"] == 4 and c1["tags_found"] == 12
+    assert [x["name"] for x in c1["skipped"]] == ["images/static_1/000009.png"]
+    assert "outside every range" in c1["skipped"][0]["reason"]
+    assert cr["images_read"] == 6 and cr["tags_found"] == 6
+    skipped = {x["name"]: x["reason"] for x in cr["skipped"]}
+    assert "cannot decode" in skipped["images/rig/right/000002.png"]
+    assert "missing" in skipped["images/rig/right/000003.png"]
+    # valid-frame rule: frame 0 (3 markers), frame 2 (1 marker, 4 corners: no), frame 3 (no)
+    assert s["rig_valid_frames"] == 1 and s["rig_frames"] == 4 and cr["valid_frames"] == 1
+    assert cr["images_per_s"] > 0
+
+
+def test_resume_skips_done_frames(tmp_path, monkeypatch):
+    root, _ = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+    before = {p.name: p.read_text() for p in (root / "detections").iterdir()}
+    calls = []
+    real = D.detect_tags
+    monkeypatch.setattr(D, "detect_tags", lambda img, *a, **k: calls.append(img.shape) or real(img, *a, **k))
+    s = D.detect_scene(root, workers=1, progress=False)
+    assert calls == []
+    assert s["cameras"]["static_1"]["images_read"] == 0 and s["cameras"]["static_1"]["already_done"] == 4
+    assert s["cameras"]["rig"]["already_done"] == 6
+    # the corrupt image is tried (and reported) again, the done ones are not
+    assert any(x["name"] == "images/rig/right/000002.png" for x in s["cameras"]["rig"]["skipped"])
+    assert {p.name: p.read_text() for p in (root / "detections").iterdir()} == before
+
+    # an interrupted run: drop one static frame and the right view of rig frame 0, then resume
+    p1 = root / "detections" / "static_1.jsonl"
+    p1.write_text("".join(x + "\n" for x in p1.read_text().splitlines() if '"frame":2,' not in x))
+    pr = root / "detections" / "rig.jsonl"
+    rows = [json.loads(x) for x in pr.read_text().splitlines()]
+    del rows[0]["right"]
+    pr.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    s = D.detect_scene(root, workers=1, progress=False)
+    assert len(calls) == 2
+    assert s["cameras"]["static_1"]["images_read"] == 1 and s["cameras"]["rig"]["images_read"] == 1
+    assert {p.name: p.read_text() for p in (root / "detections").iterdir()} == before
+
+    # resume=False redoes everything
+    calls.clear()
+    D.detect_scene(root, workers=1, progress=False, resume=False)
+    assert len(calls) == 4 + 6      # 4 static, 6 rig images; the corrupt file never reaches detect_tags
+
+
+def test_detect_scene_in_worker_processes_matches_in_process(tmp_path):
+    root, _ = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+    one = {p.name: p.read_text() for p in (root / "detections").iterdir()}
+    s = D.detect_scene(root, workers=2, progress=True, resume=False)
+    assert s["workers"] == 2
+    assert {p.name: p.read_text() for p in (root / "detections").iterdir()} == one
+
+
+def test_missing_targets_json_names_the_file(tmp_path):
+    root, _ = make_image_scene(tmp_path / "s")
+    (root / "images" / "static_1" / "targets.json").unlink()
+    with pytest.raises(SceneFormatError) as e:
+        D.detect_scene(root, workers=1, progress=False)
+    assert e.value.file.endswith("images/static_1/targets.json") and "not found" in str(e.value)
+    assert not (root / "detections").exists()           # checked before any detection ran
+
+
+@pytest.mark.parametrize("content, key", [
+    ({"board": [0, 5], "markers": [5, 9]}, "markers"),     # overlap
+    ({"board": [3, 1]}, "board"),                          # first > last
+    ({"board": [0, 1.5]}, "board"),
+    ({"boards": [0, 1]}, "boards"),
+])
+def test_bad_targets_json(tmp_path, content, key):
+    p = tmp_path / "targets.json"
+    p.write_text(json.dumps(content))
+    with pytest.raises(SceneFormatError) as e:
+        D.load_targets(p)
+    assert e.value.key == key and e.value.file == str(p)
+
+
+def test_targets_json_list_of_ranges(tmp_path):
+    p = tmp_path / "targets.json"
+    p.write_text(json.dumps({"board": [[0, 2], [10, 12]], "markers": [3, 9]}))
+    assert D.load_targets(p) == [(0, 2, "board"), (3, 9, "markers"), (10, 12, "board")]
+
+
+def test_bad_names_and_unknown_folders_are_reported(tmp_path):
+    root, _ = make_image_scene(tmp_path / "s")
+    (root / "images" / "static_1" / "frame_7.png").write_bytes(b"x")
+    (root / "images" / "static_9").mkdir()
+    s = D.detect_scene(root, workers=1, progress=False)
+    assert {"name": "images/static_1/frame_7.png", "reason": "not named <frame:06d>.png or .jpg"} in \
+        s["cameras"]["static_1"]["skipped"]
+    assert any("static_9" in n for n in s["notes"])
+
+
+def test_wrong_image_size_is_skipped(tmp_path):
+    root, _ = make_image_scene(tmp_path / "s")
+    cv2.imwrite(str(root / "images" / "static_1" / "000001.png"), np.full((100, 100), 255, np.uint8))
+    s = D.detect_scene(root, workers=1, progress=False)
+    reasons = {x["name"]: x["reason"] for x in s["cameras"]["static_1"]["skipped"]}
+    assert "scene.json gives its camera 320x240" in reasons["images/static_1/000001.png"]
+    st = load_static_detections(root / "detections" / "static_1.jsonl", "static_1")
+    assert 1 not in st.frame_numbers.tolist()
+
+
+def test_video_input_sampled_at_fps(tmp_path):
+    root = write_scene(tmp_path / "v", {"scene.json": _scene_json()})
+    path = tmp_path / "left.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, SIZE)
+    if not vw.isOpened():
+        pytest.skip("this OpenCV build cannot write MJPG video")
+    truth = []
+    for i in range(10):                                  # 1 s at 10 fps; tag 3 moves, tag 4 appears at 0.5 s
+        tags = [(3, (60 + 10 * i, 100), 44)] + ([(4, (240, 150), 40)] if i >= 5 else [])
+        img, tr = _img(tags, i)
+        truth.append(tr)
+        vw.write(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+    vw.release()
+    s = D.detect_scene(root, workers=1, progress=False, videos={"left": (str(path), 4.0)})
+    rows = [json.loads(x) for x in (root / "detections" / "rig.jsonl").read_text().splitlines()]
+    # 4 fps from 10 fps: samples at 0, 0.25, 0.5, 0.75 s = the video frames 0, 3, 5, 8
+    assert [r["frame"] for r in rows] == [0, 1, 2, 3]
+    assert [r["stamp"] for r in rows] == pytest.approx([0.0, 0.3, 0.5, 0.8])
+    for r, i in zip(rows, (0, 3, 5, 8)):
+        assert sorted(r["left"]) == sorted(str(t) for t in truth[i]) and "right" not in r
+        for t, c in r["left"].items():
+            assert np.linalg.norm(np.array(c) - truth[i][int(t)], axis=1).max() < 0.6     # JPEG-compressed
+    assert s["cameras"]["rig"]["images_read"] == 4
+    s = D.detect_scene(root, workers=1, progress=False, videos={"left": (str(path), 4.0)})
+    assert s["cameras"]["rig"]["images_read"] == 0 and s["cameras"]["rig"]["already_done"] == 4
+
+
+def test_video_errors(tmp_path):
+    from stereobj_ba.errors import StereoObjBAError
+    root = write_scene(tmp_path / "v", {"scene.json": _scene_json()})
+    with pytest.raises(SceneFormatError, match="video file not found"):
+        D.detect_scene(root, progress=False, videos={"left": (str(tmp_path / "none.mp4"), 5.0)})
+    with pytest.raises(StereoObjBAError, match="not a camera"):
+        D.detect_scene(root, progress=False, videos={"middle": (str(tmp_path / "none.mp4"), 5.0)})
+    with pytest.raises(SceneFormatError, match="images"):
+        D.detect_scene(root, progress=False)                 # neither images/ nor videos
