@@ -223,20 +223,96 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p):
               help="Multiply every pixel noise level of the preset.")
 @click.option("--noiseless", is_flag=True, help="Exact measurements (checks the solver recovers the truth).")
 @click.option("--frames", "n_frames", type=int, default=None, help="Override the number of rig frames.")
-def simulate(out, preset, seed, noise_scale, noiseless, n_frames):
+@click.option("--continuous-object", is_flag=True, help="Add a body of revolution (continuous symmetry).")
+@click.option("--outliers", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Fraction of clicks replaced by gross errors (15-60 px).")
+@click.option("--swaps", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Fraction of the symmetric object's click sets labelled with its symmetric permutation.")
+@click.option("--images", is_flag=True, help="Also render images/ (real-looking photographs of the tags).")
+@click.option("--static-images", type=click.IntRange(min=1), default=None, metavar="N",
+              help="With --images: render only the first N board and N marker frames of each static camera.")
+@click.option("--jpeg", "jpeg_quality", type=click.IntRange(50, 100), default=None, metavar="Q",
+              help="With --images: write JPEG files of quality Q instead of PNG.")
+@click.option("--no-detections", is_flag=True, help="With --images: leave detections/ out (make them with detect).")
+@click.option("--workers", type=click.IntRange(min=1), default=2, show_default=True, help="Rendering processes.")
+def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_object, outliers, swaps, images,
+             static_images, jpeg_quality, no_detections, workers):
     """Write a synthetic scene with ground_truth.json to OUT.
 
     Example: stereobj-ba simulate /tmp/scene --preset paperlike --seed 1
     """
+    import shutil
+    from dataclasses import replace
+
     from .simulate import SimNoise, simulate as run, write_scene
 
     noise = SimNoise.noiseless() if noiseless else SimNoise().scaled(noise_scale)
+    noise = replace(noise, outlier_click_fraction=outliers, swapped_symmetric_fraction=swaps)
     t0 = time.perf_counter()
-    sim = run(preset, seed, noise, n_frames=n_frames)
+    sim = run(preset, seed, noise, n_frames=n_frames, continuous_object=continuous_object)
     write_scene(sim, out)
     sc = sim.scene
     click.echo(f"wrote {out}: {len(sc.rig.frame_numbers)} rig frames, {len(sc.spec.objects)} objects, "
                f"{len(sc.annotations)} clicks, {len(sc.spec.markers)} markers ({time.perf_counter() - t0:.1f} s)")
+    if images:
+        from .render import render_scene_images
+        t0 = time.perf_counter()
+        frames = None
+        if static_images:
+            frames = {"rig": [int(f) for f in sc.rig.frame_numbers]}
+            for cam, det in sc.static.items():
+                sel = []
+                for t in (0, 1):
+                    sel += [int(f) for f in det.frame_numbers[det.frame_targets == t][:static_images]]
+                frames[cam] = sel
+        r = render_scene_images(sim, out, frames=frames, workers=workers, seed=seed,
+                                ext="jpg" if jpeg_quality else "png", jpeg_quality=jpeg_quality)
+        click.echo(f"rendered {r['images']} images into {Path(out) / 'images'} ({time.perf_counter() - t0:.1f} s)")
+        if no_detections:
+            shutil.rmtree(Path(out) / "detections")
+
+
+@main.command()
+@click.argument("scene", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--detector", type=click.Choice(["hybrid", "apriltag3", "opencv"]), default="hybrid", show_default=True,
+              help="hybrid: AprilTag 3 plus OpenCV candidates it confirms, corners re-fitted in linear light.")
+@click.option("--video", "videos", multiple=True, metavar="CAMERA=PATH",
+              help="Read CAMERA's frames from a video file (CAMERA: left, right, or a static camera name).")
+@click.option("--fps", type=click.FloatRange(min=0, min_open=True), default=15.0, show_default=True,
+              help="Sampling rate of --video files.")
+@click.option("--workers", type=click.IntRange(min=1), default=None, help="Processes (default: all cores).")
+@click.option("--no-resume", is_flag=True, help="Detect every frame again, even those already in detections/.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def detect(scene, detector, videos, fps, workers, no_resume, no_progress):
+    """Detect the AprilTags in SCENE's images/ (or videos) and write detections/*.jsonl.
+
+    Example: stereobj-ba detect data_samples/rendered && stereobj-ba solve data_samples/rendered
+    """
+    from .detect import detect_scene
+
+    vids = {}
+    for v in videos:
+        if "=" not in v:
+            raise click.BadParameter(f"--video takes CAMERA=PATH, got {v!r}")
+        cam, path = v.split("=", 1)
+        vids[cam] = (path, fps)
+    summary = detect_scene(scene, detector=detector, workers=workers, videos=vids or None,
+                           progress=not no_progress, resume=not no_resume)
+    click.echo(_format_detect(summary))
+
+
+def _format_detect(s: dict) -> str:
+    lines = []
+    for cam, c in s.get("cameras", {}).items():
+        sk = c.get("skipped", [])
+        lines.append(f"{cam}: {c.get('images_read', 0)} images read, {c.get('already_done', 0)} already done, "
+                     f"{c.get('tags_found', 0)} tags, {c.get('images_per_s', 0):.1f} images/s"
+                     + (f"; skipped {len(sk)}: " + ", ".join(f"{x['name']} ({x['reason']})" for x in sk[:3])
+                        + (" ..." if len(sk) > 3 else "") if sk else ""))
+    if "rig_valid_frames" in s:
+        lines.append(f"rig frames: {s.get('rig_frames', 0)} listed, {s['rig_valid_frames']} pass the valid-frame rule "
+                     f"(>= 2 markers or >= 8 marker corners)")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -158,7 +158,17 @@ HYBRID_PARAMS = {
     "union_opencv": True,       # run OpenCV as a second candidate generator
     "verify_scales": (2, 3),    # upsampling factors tried for AprilTag 3 on an OpenCV-only candidate
     "keep_unverified": False,   # keep OpenCV-only tags AprilTag 3 could not confirm (OpenCV corners)
+    "linear_refine": True,      # re-fit each tag's corners in linear light (see _refine_in_linear_light)
 }
+
+
+def _srgb_to_linear_lut() -> np.ndarray:
+    v = np.arange(256) / 255.0
+    lin = np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+    return np.clip(255.0 * lin + 0.5, 0, 255).astype(np.uint8)
+
+
+SRGB_TO_LINEAR = _srgb_to_linear_lut()
 
 
 @dataclass(frozen=True, eq=False)
@@ -335,6 +345,34 @@ def _verify_on_crop(grey, cand: TagDetection, family, pa, scales) -> TagDetectio
     return None
 
 
+def _refine_in_linear_light(grey, dets: list[TagDetection], family, pa) -> list[TagDetection]:
+    """Corners re-fitted by AprilTag 3 on a linear-light crop around each detection.
+
+    Cameras blur in linear light and then encode with a gamma (sRGB): a blurred black/white edge is
+    then no longer symmetric, and every edge-based detector places it towards the white side, i.e.
+    the tag's corners move inward (measured on renders: 0.5 px median for AprilTag 3, 0.8 px for
+    ArUco). Undoing the sRGB curve before fitting the edges removes it (0.09 px). Detection itself
+    stays on the original image: on real photographs the linearised image loses dark tags (67 of 71).
+    A tag the crop does not confirm keeps its original corners.
+    """
+    if not dets:
+        return dets
+    h, w = grey.shape
+    det = _apriltag_detector(family, pa)
+    out = []
+    for d in dets:
+        ctr = d.center
+        radius = float(np.max(np.linalg.norm(d.corners - ctr, axis=1)))
+        half = math.ceil(1.6 * radius) + 4
+        x0, y0 = max(round(ctr[0]) - half, 0), max(round(ctr[1]) - half, 0)
+        x1, y1 = min(round(ctr[0]) + half + 1, w), min(round(ctr[1]) + half + 1, h)
+        crop = np.ascontiguousarray(SRGB_TO_LINEAR[grey[y0:y1, x0:x1]])
+        found = [_from_apriltag(t, d.backend, 1, (x0, y0)) for t in det.detect(crop) if t.tag_id == d.id]
+        found = [f for f in found if np.max(np.linalg.norm(f.corners - d.corners, axis=1)) < 0.25 * d.shortest_side_px + 1.5]
+        out.append(min(found, key=lambda f: np.linalg.norm(f.center - ctr)) if found else d)
+    return out
+
+
 def detect_tags(image: np.ndarray, family: str = "tag36h11", detector: str = DEFAULT, **params) -> list[TagDetection]:
     """Every tag in one image (several of the same id are all returned).
 
@@ -367,7 +405,7 @@ def detect_tags(image: np.ndarray, family: str = "tag36h11", detector: str = DEF
         return _detect_opencv(grey, family, cv)
     found = _detect_apriltag3(grey, family, pa)
     if not hy["union_opencv"]:
-        return found
+        return _refine_in_linear_light(grey, found, family, pa) if hy["linear_refine"] else found
     for cand in _detect_opencv(grey, family, cv):
         if any(_same_tag(cand, d) for d in found):
             continue
@@ -376,7 +414,7 @@ def detect_tags(image: np.ndarray, family: str = "tag36h11", detector: str = DEF
             found.append(v)
         elif v is None and hy["keep_unverified"]:
             found.append(cand)
-    return found
+    return _refine_in_linear_light(grey, found, family, pa) if hy["linear_refine"] else found
 
 
 # --------------------------------------------------------------------------- synthetic images

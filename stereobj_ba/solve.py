@@ -270,8 +270,9 @@ def _joint(scene, meas0, recipe, init, tm):
         est = extract_estimate(scene, values, init.estimate, markers)
     used = state.used_rows(meas, frames, out.action if out.enabled else "none")
     noise = _noise_of(scene, meas, est, np.setdiff1d(used, state.flagged))
-    reason = (f"Levenberg-Marquardt, {it} iterations" + (f" in {rounds} rounds" if rounds > 1 else "")
-              + f", error {e0:.6g} -> {e1:.6g}")
+    reason = (f"Levenberg-Marquardt, {it} iterations, error {e0:.6g} -> {e1:.6g}" if rounds == 1 else
+              f"Levenberg-Marquardt, {it} iterations in {rounds} rounds, first error {e0:.6g}, final error "
+              f"{e1:.6g} with the final sigmas and clicks")
     return est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used
 
 
