@@ -158,14 +158,25 @@ HYBRID_PARAMS = {
     "union_opencv": True,       # run OpenCV as a second candidate generator
     "verify_scales": (2, 3),    # upsampling factors tried for AprilTag 3 on an OpenCV-only candidate
     "keep_unverified": False,   # keep OpenCV-only tags AprilTag 3 could not confirm (OpenCV corners)
-    "linear_refine": True,      # re-fit each tag's corners in linear light (see _refine_in_linear_light)
+    "linear_refine": True,      # images are sRGB-encoded (camera output): re-fit each tag's corners in
+                                # linear light (_refine_in_linear_light); False for linear (raw) images
 }
 
 
+def _srgb_decode(v):
+    """sRGB-encoded values in [0, 1] -> linear light in [0, 1]."""
+    v = np.clip(v, 0.0, 1.0)
+    return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+
+
+def _srgb_encode(lin):
+    """Linear light in [0, 1] -> sRGB-encoded values in [0, 1]."""
+    lin = np.clip(lin, 0.0, 1.0)
+    return np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
+
+
 def _srgb_to_linear_lut() -> np.ndarray:
-    v = np.arange(256) / 255.0
-    lin = np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
-    return np.clip(255.0 * lin + 0.5, 0, 255).astype(np.uint8)
+    return np.clip(255.0 * _srgb_decode(np.arange(256) / 255.0) + 0.5, 0, 255).astype(np.uint8)
 
 
 SRGB_TO_LINEAR = _srgb_to_linear_lut()
@@ -452,7 +463,7 @@ def _marker_image(family: str, tag_id: int, cell: int, quiet: int) -> np.ndarray
 
 def render_tags(shape, tags: Iterable, *, background=128.0, black=20.0, white=235.0, blur_px: float = 0.0,
                 noise_std: float = 0.0, rng: np.random.Generator | None = None, family: str = "tag36h11",
-                supersample: int = 4, quiet_cells: int = 1) -> np.ndarray:
+                supersample: int = 4, quiet_cells: int = 1, encoding: str = "srgb") -> np.ndarray:
     """A grey uint8 image of tags seen through homographies (for tests and benchmarks).
 
     Args:
@@ -464,6 +475,9 @@ def render_tags(shape, tags: Iterable, *, background=128.0, black=20.0, white=23
         black, white: grey levels of the tag's print.
         blur_px: Gaussian blur sigma (px) after area-averaging the ``supersample``-times finer image.
         noise_std: Gaussian noise (grey levels), from ``rng``.
+        encoding: "srgb" (as cameras write images: area averaging and blur happen in linear light,
+            then the sRGB curve; grey levels are display values) or "linear" (everything in the
+            grey levels as given).
     """
     h, w = shape
     ss = int(supersample)
@@ -494,9 +508,15 @@ def render_tags(shape, tags: Iterable, *, background=128.0, black=20.0, white=23
                                      borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
         inside = warped >= 0
         hi[roi][inside] = warped[inside]
+    if encoding == "srgb":
+        hi = _srgb_decode(hi / 255.0)
+    elif encoding != "linear":
+        raise ValueError(f"encoding must be 'srgb' or 'linear', got {encoding!r}")
     lo = cv2.resize(hi, (w, h), interpolation=cv2.INTER_AREA)
     if blur_px > 0:
         lo = cv2.GaussianBlur(lo, (0, 0), blur_px)
+    if encoding == "srgb":
+        lo = (255.0 * _srgb_encode(lo)).astype(np.float32)
     if noise_std > 0:
         lo = lo + (rng if rng is not None else np.random.default_rng(0)).normal(0.0, noise_std, lo.shape)
     return np.clip(np.rint(lo), 0, 255).astype(np.uint8)

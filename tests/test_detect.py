@@ -28,6 +28,11 @@ def _cv2_aruco(img):
     return {} if ids is None else {int(i): c.reshape(4, 2) for c, i in zip(corners, ids.ravel())}
 
 
+def _linear_kw(backend):
+    """The images of these geometry tests are linear light: no sRGB re-fit for the hybrid."""
+    return {"linear_refine": False} if backend == "hybrid" else {}
+
+
 def _one(dets, tid):
     found = [d for d in dets if d.id == tid]
     assert len(found) == 1, f"tag {tid}: {len(found)} detections"
@@ -46,8 +51,8 @@ def test_corner_order_rotated_and_warped_tags(backend):
             tilt = (0.0, 0.0) if j == 0 else tuple(rng.uniform(-0.3, 0.3, 2))
             H = D.square_homography((90 + 150 * j, 100), 70, angle, tilt=tilt, shear=0.1 * (j == 3))
             tags.append((tid, H))
-        img = D.render_tags((200, 640), tags, blur_px=0.6, noise_std=2.0, rng=rng)
-        dets = D.detect_tags(img, detector=backend)
+        img = D.render_tags((200, 640), tags, blur_px=0.6, noise_std=2.0, rng=rng, encoding="linear")
+        dets = D.detect_tags(img, detector=backend, **_linear_kw(backend))
         ref = _cv2_aruco(img)
         for tid, H in tags:
             d = _one(dets, tid)
@@ -62,7 +67,7 @@ def test_corner_order_rotated_and_warped_tags(backend):
 def test_corner_order_on_exactly_rotated_pixels(backend):
     """np.rot90 moves pixels without resampling: corner i must follow its pixel, shifted in order by k."""
     H = D.square_homography((160, 120), 90, 0.2, tilt=(0.15, -0.1))
-    img = D.render_tags((240, 320), [(11, H)], noise_std=1.0)
+    img = D.render_tags((240, 320), [(11, H)], noise_std=1.0, encoding="linear")
     truth = D.homography_corners(H)
     h, w = img.shape
     for k in range(4):
@@ -70,7 +75,7 @@ def test_corner_order_on_exactly_rotated_pixels(backend):
         p = truth.copy()
         for _ in range(k):                                     # (u, v) -> (v, W - 1 - u), W the current width
             p = np.stack([p[:, 1], (w if _ % 2 == 0 else h) - 1 - p[:, 0]], axis=1)
-        d = _one(D.detect_tags(rot, detector=backend), 11)
+        d = _one(D.detect_tags(rot, detector=backend, **_linear_kw(backend)), 11)
         # the upright tag turned with the image: its corners keep their labels
         assert np.linalg.norm(d.corners - p, axis=1).max() < TOL[backend], (backend, k)
 
@@ -83,7 +88,7 @@ def test_apriltag_library_order_and_pixel_origin_mapping():
     for i in range(12):
         H = D.square_homography(rng.uniform(90, 150, 2), float(rng.uniform(40, 90)), rng.uniform(0, 6.3),
                                 tilt=tuple(rng.uniform(-0.2, 0.2, 2)))
-        img = D.render_tags((240, 240), [(i, H)], blur_px=0.6, noise_std=1.0, rng=rng)
+        img = D.render_tags((240, 240), [(i, H)], blur_px=0.6, noise_std=1.0, rng=rng, encoding="linear")
         (t,) = pa.detect(img)
         tl, tr, br, bl = D.homography_corners(H)
         diffs.append(np.asarray(t.corners) - np.array([tr, tl, bl, br]))
@@ -92,7 +97,7 @@ def test_apriltag_library_order_and_pixel_origin_mapping():
     assert np.abs(diffs - 0.5).max() < 0.4
     # ours, on a tag covering exactly the pixels 100..179 (outer edges at 99.5 and 179.5)
     H = D.square_homography((139.5, 139.5), 80.0, 0.0)
-    img = D.render_tags((280, 280), [(3, H)], background=200.0, blur_px=1.0)
+    img = D.render_tags((280, 280), [(3, H)], background=200.0, blur_px=1.0, encoding="linear")
     d = _one(D.detect_tags(img, detector="apriltag3"), 3)
     np.testing.assert_allclose(d.corners, [[99.5, 99.5], [179.5, 99.5], [179.5, 179.5], [99.5, 179.5]], atol=0.15)
 
@@ -100,9 +105,9 @@ def test_apriltag_library_order_and_pixel_origin_mapping():
 @pytest.mark.parametrize("family", ["tag25h9", "tag16h5"])
 def test_other_families_same_order(family):
     H = D.square_homography((100, 100), 90, 2.0)   # cv2.aruco misses these small families under tilt
-    img = D.render_tags((200, 200), [(4, H)], family=family, noise_std=1.0)
+    img = D.render_tags((200, 200), [(4, H)], family=family, noise_std=1.0, encoding="linear")
     for backend in D.BACKENDS:
-        d = _one(D.detect_tags(img, family=family, detector=backend), 4)
+        d = _one(D.detect_tags(img, family=family, detector=backend, **_linear_kw(backend)), 4)
         assert np.linalg.norm(d.corners - D.homography_corners(H), axis=1).max() < TOL[backend], (family, backend)
 
 
@@ -116,12 +121,12 @@ def _three_fives():
 @pytest.mark.parametrize("backend", D.BACKENDS)
 def test_grey_bgr_and_bgra_inputs_agree(backend):
     tags = _three_fives()
-    grey = D.render_tags((180, 640), tags, noise_std=2.0, rng=np.random.default_rng(1))
-    ref = sorted((d.id, *np.round(d.center, 6)) for d in D.detect_tags(grey, detector=backend))
+    grey = D.render_tags((180, 640), tags, noise_std=2.0, rng=np.random.default_rng(1), encoding="linear")
+    ref = sorted((d.id, *np.round(d.center, 6)) for d in D.detect_tags(grey, detector=backend, **_linear_kw(backend)))
     assert len(ref) == 4
     for img in (cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR), cv2.cvtColor(grey, cv2.COLOR_GRAY2BGRA), grey[:, :, None],
                 np.asfortranarray(grey)):
-        got = sorted((d.id, *np.round(d.center, 6)) for d in D.detect_tags(img, detector=backend))
+        got = sorted((d.id, *np.round(d.center, 6)) for d in D.detect_tags(img, detector=backend, **_linear_kw(backend)))
         assert got == ref
 
 
@@ -142,8 +147,8 @@ def test_bad_inputs_are_refused():
 @pytest.mark.parametrize("backend", D.BACKENDS)
 def test_several_tags_of_one_id_are_all_returned(backend):
     tags = _three_fives()
-    img = D.render_tags((180, 640), tags, noise_std=2.0, rng=np.random.default_rng(2))
-    dets = D.detect_tags(img, detector=backend)
+    img = D.render_tags((180, 640), tags, noise_std=2.0, rng=np.random.default_rng(2), encoding="linear")
+    dets = D.detect_tags(img, detector=backend, **_linear_kw(backend))
     fives = [d for d in dets if d.id == 5]
     assert len(fives) == 3
     for _, H in tags[:3]:
@@ -157,9 +162,9 @@ def test_hybrid_keeps_every_apriltag3_tag_and_its_corners():
     rng = np.random.default_rng(9)
     tags = [(i, D.square_homography(rng.uniform(30, [610, 450]), float(rng.uniform(10, 40)), rng.uniform(0, 6.3),
                                     tilt=rng.uniform(-0.2, 0.2, 2))) for i in range(14)]
-    img = D.render_tags((480, 640), tags, blur_px=0.7, noise_std=3.0, rng=rng)
+    img = D.render_tags((480, 640), tags, blur_px=0.7, noise_std=3.0, rng=rng, encoding="linear")
     at3 = D.detect_tags(img, detector="apriltag3")
-    hyb = D.detect_tags(img, detector="hybrid")
+    hyb = D.detect_tags(img, detector="hybrid", linear_refine=False)      # a linear-light image
     assert len(at3) >= 8
     for a in at3:
         assert any(h.id == a.id and np.array_equal(h.corners, a.corners) for h in hyb)
@@ -169,7 +174,7 @@ def test_hybrid_keeps_every_apriltag3_tag_and_its_corners():
 def test_crop_verification_gives_apriltag3_precision():
     """An OpenCV candidate is re-detected by AprilTag 3 on an upsampled crop, corners mapped back exactly."""
     H = D.square_homography((61.3, 47.8), 14.0, 0.7, tilt=(0.1, 0.0))
-    img = D.render_tags((100, 120), [(17, H)], blur_px=0.5, noise_std=1.0)
+    img = D.render_tags((100, 120), [(17, H)], blur_px=0.5, noise_std=1.0, encoding="linear")
     truth = D.homography_corners(H)
     cand = D.TagDetection(17, truth + np.array([0.6, -0.4]), "opencv")     # a sloppy candidate
     pa = tuple(sorted(D.APRILTAG3_PARAMS.items()))
@@ -212,21 +217,25 @@ def test_apriltag3_detector_freed_before_its_family():
 
 @pytest.mark.skipif(not REALDATA.is_dir(), reason=f"real photographs not found at {REALDATA}")
 def test_real_photographs():
-    """On the 26 real photographs: hybrid >= AprilTag 3 with its corners; AprilTag 3 sits on OpenCV's pixel grid."""
+    """On the 26 real photographs: hybrid >= AprilTag 3, its corners within 1 px (median) of AprilTag 3's
+    after the linear-light re-fit; AprilTag 3 sits on OpenCV's pixel grid."""
     files = sorted(REALDATA.glob("*.png"))
     assert len(files) == 26
     n_at3 = n_hyb = 0
-    offsets = []
+    offsets, disagreement = [], []
     for f in files:
         img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
         at3 = D.detect_tags(img, detector="apriltag3")
         hyb = D.detect_tags(img, detector="hybrid")
         n_at3, n_hyb = n_at3 + len(at3), n_hyb + len(hyb)
         for a in at3:
-            assert any(h.id == a.id and np.array_equal(h.corners, a.corners) for h in hyb), f.name
+            match = [h for h in hyb if h.id == a.id and np.linalg.norm(h.center - a.center) < 3]
+            assert match, f.name
+            disagreement += list(np.linalg.norm(match[0].corners - a.corners, axis=1))
         ref = _cv2_aruco(img)
         offsets += [a.corners - ref[a.id] for a in at3 if a.id in ref and len([b for b in at3 if b.id == a.id]) == 1]
     assert n_at3 >= 71 and n_hyb >= n_at3
+    assert np.median(disagreement) < 1.0
     # without the 0.5 px correction this median would be (+0.53, +0.52)
     assert np.all(np.abs(np.median(np.concatenate(offsets), axis=0)) < 0.15)
 
@@ -248,7 +257,7 @@ def _img(tags, seed):
     rng = np.random.default_rng(seed)
     hs = [(t, D.square_homography(c, s, rng.uniform(0, 6.28), tilt=tuple(rng.uniform(-0.15, 0.15, 2))))
           for t, c, s in tags]
-    return D.render_tags(SIZE[::-1], hs, blur_px=0.5, noise_std=2.0, rng=rng), {t: D.homography_corners(H) for t, H in hs}
+    return D.render_tags(SIZE[::-1], hs, blur_px=0.5, noise_std=2.0, rng=rng, encoding="srgb"), {t: D.homography_corners(H) for t, H in hs}
 
 
 def make_image_scene(root: Path) -> tuple[Path, dict]:
@@ -446,3 +455,21 @@ def test_video_errors(tmp_path):
         D.detect_scene(root, progress=False, videos={"middle": (str(tmp_path / "none.mp4"), 5.0)})
     with pytest.raises(SceneFormatError, match="images"):
         D.detect_scene(root, progress=False)                 # neither images/ nor videos
+
+
+def test_linear_light_refit_removes_the_gamma_bias():
+    """Blur in linear light then the sRGB curve (a camera) pulls edge-fitted corners inward; the default
+    hybrid re-fits them in linear light."""
+    rng = np.random.default_rng(21)
+    errs = {"hybrid": [], "raw": []}
+    for k in range(6):
+        tags = [(i, D.square_homography((70 + 120 * i, 90), float(rng.uniform(30, 70)), rng.uniform(0, 6.3),
+                                        tilt=rng.uniform(-0.2, 0.2, 2))) for i in range(4)]
+        img = D.render_tags((180, 520), tags, blur_px=1.0, noise_std=2.0, rng=rng, encoding="srgb")
+        for name, kw in (("hybrid", {}), ("raw", {"linear_refine": False})):
+            dets = D.detect_tags(img, **kw)
+            for tid, H in tags:
+                d = _one(dets, tid)
+                errs[name] += list(np.linalg.norm(d.corners - D.homography_corners(H), axis=1))
+    assert np.median(errs["raw"]) > 0.3                  # the bias exists on camera-like images
+    assert np.median(errs["hybrid"]) < 0.15              # and the re-fit removes it
