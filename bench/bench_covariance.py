@@ -26,28 +26,17 @@ from pathlib import Path
 import numpy as np
 
 import stereobj_ba as sb
-from stereobj_ba.evaluate import closest_twin
-from stereobj_ba.frames import inv_T, se3_log, transform_points
+from stereobj_ba.evaluate import closest_twin, pose_nees as nees
+from stereobj_ba.frames import transform_points
 from stereobj_ba.montecarlo import monte_carlo
 from stereobj_ba.simulate import SimNoise, simulate, write_scene
 
 CHI2_6_95 = 12.591587243743977
 
 
-def nees(T_est, T_true, cov, unobservable=None):
-    xi = se3_log(inv_T(T_est) @ T_true)
-    if unobservable is not None and len(unobservable):
-        U = unobservable
-        xi = xi - (xi @ U.T) @ np.linalg.pinv(U @ U.T) @ U
-        return float(xi @ np.linalg.pinv(cov) @ xi), 6 - len(U)
-    return float(xi @ np.linalg.solve(cov, xi)), 6
-
-
 def one_scene(i, seed, preset, out: Path, rng):
     f = {k: float(np.exp(rng.uniform(np.log(0.5), np.log(2.0)))) for k in ("static", "rig", "click")}
-    base = SimNoise()
-    noise = SimNoise(static_bias_px=base.static_bias_px * f["static"], static_jitter_px=base.static_jitter_px * f["static"],
-                     rig_corner_px=base.rig_corner_px * f["rig"], click_px=base.click_px * f["click"])
+    noise = SimNoise().family_scaled(f["static"], f["rig"], f["click"])
     d = out / f"{preset}_{seed}"
     write_scene(simulate(preset, seed, noise), d)
     scene = sb.load_scene(d)

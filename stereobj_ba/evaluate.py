@@ -121,6 +121,27 @@ def evaluate(scene: Scene, est: SceneEstimate, truth: SceneEstimate) -> dict:
     return out
 
 
+def pose_nees(est_T: np.ndarray, true_T: np.ndarray, cov: np.ndarray, unobservable=None) -> tuple[float, int]:
+    """Normalised estimation error squared xi^T Sigma^-1 xi, xi = Log(est^-1 true) (right perturbation),
+    over the observable directions; returns (NEES, degrees of freedom)."""
+    from .frames import se3_log
+    xi = se3_log(inv_T(est_T) @ true_T)
+    if unobservable is not None and len(unobservable):
+        U = np.asarray(unobservable)
+        xi = xi - (xi @ U.T) @ np.linalg.pinv(U @ U.T) @ U
+        return float(xi @ np.linalg.pinv(cov) @ xi), 6 - len(U)
+    return float(xi @ np.linalg.solve(cov, xi)), 6
+
+
+def object_nees(scene: Scene, est: SceneEstimate, truth: SceneEstimate, report) -> dict[str, float]:
+    """object -> NEES of its pose against the closest symmetric twin of the truth."""
+    out = {}
+    for n, o in report.objects.items():
+        Tt = closest_twin(scene.spec.objects[n], est.world_T_object[n], truth.world_T_object[n])
+        out[n] = pose_nees(est.world_T_object[n], Tt, o.pose, o.unobservable)[0]
+    return out
+
+
 def format_evaluation(ev: dict) -> str:
     lines = [f"{'object':<16}{'rot deg':>9}{'trans mm':>10}{'kp RMSE mm':>12}{'ADD(-S) mm':>12}{'label kp mm':>13}"]
     for n, r in ev["objects"].items():

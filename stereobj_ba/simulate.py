@@ -121,6 +121,11 @@ class SimNoise:
     outlier_px: tuple[float, float] = (15.0, 60.0)  # their displacement magnitude range (uniform, random direction)
     swapped_symmetric_fraction: float = 0.0  # fraction of the discrete-symmetric object's annotated frames labelled with its symmetric permutation
 
+    def family_scaled(self, static: float, rig: float, click: float) -> "SimNoise":
+        """Each measurement family's pixel noise times its own factor."""
+        return replace(self, static_bias_px=self.static_bias_px * static, static_jitter_px=self.static_jitter_px * static,
+                       rig_corner_px=self.rig_corner_px * rig, click_px=self.click_px * click)
+
     def scaled(self, factor: float) -> "SimNoise":
         """Every pixel noise level times ``factor`` (rates, outliers and swaps unchanged)."""
         f = float(factor)

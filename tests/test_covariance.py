@@ -12,8 +12,8 @@ from click.testing import CliRunner
 import stereobj_ba as sb
 from stereobj_ba.cli import main
 from stereobj_ba.covariance import keypoint_covariances, keypoint_jacobian, report_to_json
-from stereobj_ba.evaluate import closest_twin
-from stereobj_ba.frames import inv_T, se3_exp, se3_log, transform_points
+from stereobj_ba.evaluate import object_nees
+from stereobj_ba.frames import se3_exp, transform_points
 from stereobj_ba.montecarlo import monte_carlo
 from stereobj_ba.simulate import SimNoise, simulate, write_scene
 
@@ -133,15 +133,11 @@ def test_nees_and_coverage_on_a_few_scenes(tmp_path_factory):
     nees = []
     for i in range(10):
         f = np.exp(rng.uniform(np.log(0.5), np.log(2.0), 3))
-        noise = SimNoise(static_bias_px=0.25 * f[0], static_jitter_px=0.05 * f[0], rig_corner_px=0.3 * f[1],
-                         click_px=1.0 * f[2])
+        noise = SimNoise().family_scaled(*f)
         scene, truth = _scene(tmp_path_factory, f"nees{i}", 300 + i, noise, n_frames=60)
         sol = sb.solve(scene).estimate
         rep = sb.covariance(scene, sol)
-        for n, o in rep.objects.items():
-            Tt = closest_twin(scene.spec.objects[n], sol.world_T_object[n], truth.world_T_object[n])
-            xi = se3_log(inv_T(sol.world_T_object[n]) @ Tt)
-            nees.append(xi @ np.linalg.solve(o.pose, xi))
+        nees += list(object_nees(scene, sol, truth, rep).values())
     nees = np.array(nees)
     assert 4.0 < nees.mean() < 8.5, nees
     assert np.mean(nees < 12.59) > 0.8, nees

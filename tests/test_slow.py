@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 
 import stereobj_ba as sb
-from stereobj_ba.evaluate import closest_twin
-from stereobj_ba.frames import inv_T, se3_log
+from stereobj_ba.evaluate import object_nees
 from stereobj_ba.simulate import SimNoise, simulate, write_scene
 
 pytestmark = pytest.mark.slow
@@ -33,18 +32,14 @@ def test_nees_over_twenty_scenes(tmp_path_factory):
     nees = []
     for i in range(20):
         f = np.exp(rng.uniform(np.log(0.5), np.log(2.0), 3))
-        noise = SimNoise(static_bias_px=0.25 * f[0], static_jitter_px=0.05 * f[0], rig_corner_px=0.3 * f[1],
-                         click_px=1.0 * f[2])
+        noise = SimNoise().family_scaled(*f)
         d = tmp_path_factory.mktemp(f"n{i}")
         sim = simulate("small", 900 + i, noise)
         write_scene(sim, d)
         scene = sb.load_scene(d)
         sol = sb.solve(scene).estimate
         rep = sb.covariance(scene, sol)
-        for n, o in rep.objects.items():
-            Tt = closest_twin(scene.spec.objects[n], sol.world_T_object[n], sim.truth.world_T_object[n])
-            xi = se3_log(inv_T(sol.world_T_object[n]) @ Tt)
-            nees.append(xi @ np.linalg.solve(o.pose, xi))
+        nees += list(object_nees(scene, sol, sim.truth, rep).values())
     nees = np.array(nees)
     assert 4.5 < nees.mean() < 7.5, nees.mean()
     assert 0.88 < np.mean(nees < 12.59) <= 1.0

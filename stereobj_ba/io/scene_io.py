@@ -174,6 +174,16 @@ def _loads(text: str, path: Path, line: int | None = None):
                                line=line if line is not None else e.lineno) from None
 
 
+def _read_object(path: Path, fmt: str):
+    """A JSON file that must be an object of the given format: (context, dict)."""
+    ctx = _Ctx(path)
+    d = _read_json(path)
+    if not isinstance(d, dict):
+        raise ctx.error(None, f"expected a JSON object, got {_jtype(d)}")
+    _check_format(ctx, d, fmt)
+    return ctx, d
+
+
 def _read_json(path: Path) -> Any:
     ctx = _Ctx(path)
     try:
@@ -220,11 +230,7 @@ def _mat(a: np.ndarray) -> list:
 def load_scene_spec(path: str | Path) -> SceneSpec:
     """Read and validate scene.json."""
     path = Path(path)
-    ctx = _Ctx(path)
-    d = _read_json(path)
-    if not isinstance(d, dict):
-        raise ctx.error(None, f"expected a JSON object, got {_jtype(d)}")
-    _check_format(ctx, d, SCENE_FORMAT)
+    ctx, d = _read_object(path, SCENE_FORMAT)
     name = ctx.get(d, "name", str)
     family = ctx.get(d, "tag_family", str)
 
@@ -581,11 +587,7 @@ def estimate_to_json(est: SceneEstimate, fmt: str = SOLUTION_FORMAT) -> dict:
 
 def _load_estimate(path: str | Path, fmt: str) -> SceneEstimate:
     path = Path(path)
-    ctx = _Ctx(path)
-    d = _read_json(path)
-    if not isinstance(d, dict):
-        raise ctx.error(None, f"expected a JSON object, got {_jtype(d)}")
-    _check_format(ctx, d, fmt)
+    ctx, d = _read_object(path, fmt)
     statics = {}
     for n, c in ctx.get(d, "static_cameras", dict).items():
         statics[n] = ctx.rigid(ctx.get(c, "world_T_camera", path=f"static_cameras.{n}"),
@@ -687,11 +689,7 @@ def save_flags(flags: Flags, path: str | Path) -> None:
 
 def load_flags(path: str | Path) -> Flags:
     path = Path(path)
-    ctx = _Ctx(path)
-    d = _read_json(path)
-    if not isinstance(d, dict):
-        raise ctx.error(None, f"expected a JSON object, got {_jtype(d)}")
-    _check_format(ctx, d, FLAGS_FORMAT)
+    ctx, d = _read_object(path, FLAGS_FORMAT)
     clicks = ctx.get(d, "clicks", list)
     for i, c in enumerate(clicks):
         p = f"clicks[{i}]"
