@@ -175,8 +175,17 @@ def _outliers(data, source) -> Outliers:
     return o
 
 
+def _recipes_dir():
+    """The shipped recipes: package data when installed; graphs/ beside the package in a source checkout
+    (where `python -m pytest` imports the checkout's stereobj_ba, which has no graphs subpackage)."""
+    try:
+        return resources.files("stereobj_ba.graphs")
+    except ModuleNotFoundError:
+        return Path(__file__).resolve().parent.parent / "graphs"
+
+
 def shipped_recipes() -> list[str]:
-    return sorted(p.name[:-5] for p in resources.files("stereobj_ba.graphs").iterdir() if p.name.endswith(".toml"))
+    return sorted(p.name[:-5] for p in _recipes_dir().iterdir() if p.name.endswith(".toml"))
 
 
 def load_recipe(name_or_path: str | Path = "default") -> GraphRecipe:
@@ -189,7 +198,7 @@ def load_recipe(name_or_path: str | Path = "default") -> GraphRecipe:
         text = p.read_text(encoding="utf-8")
         source = str(p)
     else:
-        res = resources.files("stereobj_ba.graphs") / f"{s}.toml"
+        res = _recipes_dir() / f"{s}.toml"
         if not res.is_file():
             raise RecipeError(f"no recipe named {s!r} (shipped: {', '.join(shipped_recipes())}; or give a .toml path)")
         text = res.read_text(encoding="utf-8")

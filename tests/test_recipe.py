@@ -2,22 +2,34 @@
 from __future__ import annotations
 
 import tomllib
-from importlib import resources
 
 import pytest
 
 from stereobj_ba.errors import RecipeError, StereoObjBAError
-from stereobj_ba.recipe import FAMILIES, KERNELS, GraphRecipe, load_recipe, parse_recipe, shipped_recipes
+from stereobj_ba.recipe import FAMILIES, KERNELS, GraphRecipe, _recipes_dir, load_recipe, parse_recipe, shipped_recipes
 
 
-def test_shipped_recipes_are_package_data():
-    graphs = resources.files("stereobj_ba.graphs")
+def test_shipped_recipes_are_found():
+    graphs = _recipes_dir()
     names = sorted(p.name for p in graphs.iterdir() if p.name.endswith(".toml"))
     assert names == ["default.toml", "sequential.toml"]
     assert shipped_recipes() == ["default", "sequential"]
     for n in names:
         data = tomllib.loads((graphs / n).read_text(encoding="utf-8"))
         assert data["name"] == n[:-5]
+
+
+def test_recipes_are_in_the_installed_distribution():
+    """A plain `pip install .` must carry graphs/*.toml as package data (stereobj_ba/graphs/)."""
+    import importlib.metadata as md
+    try:
+        files = [str(f) for f in (md.files("stereobj-ba") or [])]
+    except md.PackageNotFoundError:
+        pytest.skip("stereobj-ba is not installed")
+    if not any(f.startswith("stereobj_ba/") and f.endswith(".py") for f in files):
+        pytest.skip("an editable install lists no package files")
+    for name in ("stereobj_ba/graphs/default.toml", "stereobj_ba/graphs/sequential.toml", "stereobj_ba/graphs/README.md"):
+        assert name in files, name
 
 
 def test_default_recipe():
@@ -69,7 +81,7 @@ def test_toml_path(tmp_path):
 
 
 def test_shipped_file_by_path_equals_by_name():
-    path = resources.files("stereobj_ba.graphs") / "default.toml"
+    path = _recipes_dir() / "default.toml"
     r = load_recipe(str(path))
     assert r.noise == load_recipe("default").noise and r.robust == load_recipe("default").robust
 
