@@ -19,19 +19,6 @@ def test_shipped_recipes_are_found():
         assert data["name"] == n[:-5]
 
 
-def test_recipes_are_in_the_installed_distribution():
-    """A plain `pip install .` must carry graphs/*.toml as package data (stereobj_ba/graphs/)."""
-    import importlib.metadata as md
-    try:
-        files = [str(f) for f in (md.files("stereobj-ba") or [])]
-    except md.PackageNotFoundError:
-        pytest.skip("stereobj-ba is not installed")
-    if not any(f.startswith("stereobj_ba/") and f.endswith(".py") for f in files):
-        pytest.skip("an editable install lists no package files")
-    for name in ("stereobj_ba/graphs/default.toml", "stereobj_ba/graphs/sequential.toml", "stereobj_ba/graphs/README.md"):
-        assert name in files, name
-
-
 def test_default_recipe():
     r = load_recipe()
     assert r == load_recipe("default")

@@ -43,3 +43,18 @@ def test_nees_over_twenty_scenes(tmp_path_factory):
     nees = np.array(nees)
     assert 4.5 < nees.mean() < 7.5, nees.mean()
     assert 0.88 < np.mean(nees < 12.59) <= 1.0
+
+
+def test_the_wheel_carries_the_recipes(tmp_path):
+    """A plain `pip install .` must find graphs/*.toml: they ship as package data stereobj_ba/graphs/."""
+    import subprocess
+    import sys
+    import zipfile
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path), str(root)],
+                   check=True, capture_output=True)
+    wheel = next(tmp_path.glob("stereobj_ba-*.whl"))
+    names = zipfile.ZipFile(wheel).namelist()
+    for n in ("stereobj_ba/graphs/default.toml", "stereobj_ba/graphs/sequential.toml", "stereobj_ba/graphs/README.md"):
+        assert n in names, n
