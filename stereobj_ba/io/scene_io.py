@@ -184,26 +184,22 @@ def _read_object(path: Path, fmt: str):
     return ctx, d
 
 
-def _read_json(path: Path) -> Any:
-    ctx = _Ctx(path)
+def _read_text(path: Path) -> str:
     try:
-        text = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ctx.error(None, "file not found") from None
+        raise _Ctx(path).error(None, "file not found") from None
     except (OSError, UnicodeDecodeError) as e:
-        raise ctx.error(None, f"cannot read: {e}") from None
-    return _loads(text, path)
+        raise _Ctx(path).error(None, f"cannot read: {e}") from None
+
+
+def _read_json(path: Path) -> Any:
+    return _loads(_read_text(path), path)
 
 
 def _iter_jsonl(path: Path):
     """Yield (line number, object) for each non-blank line."""
-    ctx = _Ctx(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ctx.error(None, "file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ctx.error(None, f"cannot read: {e}") from None
+    text = _read_text(path)
     for i, raw in enumerate(text.splitlines(), 1):
         if not raw.strip():
             continue
