@@ -283,7 +283,9 @@ def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_obj
 @click.option("--workers", type=click.IntRange(min=1), default=None, help="Processes (default: all cores).")
 @click.option("--no-resume", is_flag=True, help="Detect every frame again, even those already in detections/.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def detect(scene, detector, videos, fps, workers, no_resume, no_progress):
+@click.option("--linear-images", is_flag=True,
+              help="The images are linear light (raw machine-vision output), not sRGB: no linear-light re-fit.")
+def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear_images):
     """Detect the AprilTags in SCENE's images/ (or videos) and write detections/*.jsonl.
 
     Example: stereobj-ba detect data_samples/rendered && stereobj-ba solve data_samples/rendered
@@ -296,8 +298,9 @@ def detect(scene, detector, videos, fps, workers, no_resume, no_progress):
             raise click.BadParameter(f"--video takes CAMERA=PATH, got {v!r}")
         cam, path = v.split("=", 1)
         vids[cam] = (path, fps)
+    params = {"linear_refine": False} if linear_images and detector == "hybrid" else None
     summary = detect_scene(scene, detector=detector, workers=workers, videos=vids or None,
-                           progress=not no_progress, resume=not no_resume)
+                           progress=not no_progress, resume=not no_resume, params=params)
     click.echo(_format_detect(summary))
 
 

@@ -93,3 +93,20 @@ def test_user_errors_exit_2(scene_dir, args, needle):
     args = [a.replace("{scene}", str(scene_dir)) for a in args]
     r = CliRunner().invoke(main, args)
     assert r.exit_code == 2 and needle in r.output and "Traceback" not in r.output
+
+
+def test_from_pixels_detect_solve_covariance(tmp_path):
+    """data_samples/rendered has images but no detections: detect -> solve -> covariance from pixels."""
+    from pathlib import Path
+    src = Path(__file__).resolve().parents[1] / "data_samples" / "rendered"
+    d = tmp_path / "rendered"
+    shutil.copytree(src, d, ignore=shutil.ignore_patterns("detections", "solution"))
+    r = CliRunner().invoke(main, ["detect", str(d), "--no-progress", "--workers", "2"])
+    assert r.exit_code == 0, r.output
+    assert "20 pass the valid-frame rule" in r.output
+    assert (d / "detections" / "rig.jsonl").exists()
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    ev = json.loads(CliRunner().invoke(main, ["evaluate", str(d), "--json"]).output)
+    assert ev["mean_keypoint_rmse_mm"] < 0.6
+    r = CliRunner().invoke(main, ["covariance", str(d)])
+    assert r.exit_code == 0 and (d / "solution" / "covariance.json").exists()
