@@ -285,7 +285,10 @@ def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_obj
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.option("--linear-images", is_flag=True,
               help="The images are linear light (raw machine-vision output), not sRGB: no linear-light re-fit.")
-def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear_images):
+@click.option("--fast", is_flag=True,
+              help="hybrid: blur AprilTag 3's whole-image segmentation (quad_sigma 0.8): ~1.6x faster on noisy, "
+                   "cluttered frames; may miss a tag that AprilTag 3 alone would find.")
+def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear_images, fast):
     """Detect the AprilTags in SCENE's images/ (or videos) and write detections/*.jsonl.
 
     Example: stereobj-ba detect data_samples/rendered && stereobj-ba solve data_samples/rendered
@@ -298,9 +301,14 @@ def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear
             raise click.BadParameter(f"--video takes CAMERA=PATH, got {v!r}")
         cam, path = v.split("=", 1)
         vids[cam] = (path, fps)
-    params = {"linear_refine": False} if linear_images and detector == "hybrid" else None
+    params = {}
+    if detector == "hybrid":
+        if linear_images:
+            params["linear_refine"] = False
+        if fast:
+            params["full_image_quad_sigma"] = 0.8
     summary = detect_scene(scene, detector=detector, workers=workers, videos=vids or None,
-                           progress=not no_progress, resume=not no_resume, params=params)
+                           progress=not no_progress, resume=not no_resume, params=params or None)
     click.echo(_format_detect(summary))
 
 

@@ -158,6 +158,13 @@ HYBRID_PARAMS = {
     "union_opencv": True,       # run OpenCV as a second candidate generator
     "verify_scales": (2, 3),    # upsampling factors tried for AprilTag 3 on an OpenCV-only candidate
     "keep_unverified": False,   # keep OpenCV-only tags AprilTag 3 could not confirm (OpenCV corners)
+    # AprilTag 3's quad_sigma (Gaussian blur of its segmentation image) for the whole-image pass only;
+    # crops keep APRILTAG3_PARAMS. 0 (default) keeps the guarantee that every tag AprilTag 3 finds is
+    # found. 0.8 (`detect --fast`): sensor noise and clutter make the unblurred segmentation produce
+    # thousands of candidate quads; on rendered 1280x720 rig frames 116 -> 70 ms per image (recall
+    # 417 vs 419 of 435 tags >= 20 px, corners 0.095 vs 0.102 px); on 400 small (9-25 px) synthetic
+    # tags 139 -> 43 ms, 190 vs 199 found (AprilTag 3 alone: 169); real photographs 71 = 71.
+    "full_image_quad_sigma": 0.0,
     "linear_refine": True,      # images are sRGB-encoded (camera output): re-fit each tag's corners in
                                 # linear light (_refine_in_linear_light); False for linear (raw) images
 }
@@ -414,7 +421,8 @@ def detect_tags(image: np.ndarray, family: str = "tag36h11", detector: str = DEF
         return _detect_apriltag3(grey, family, pa)
     if detector == "opencv":
         return _detect_opencv(grey, family, cv)
-    found = _detect_apriltag3(grey, family, pa)
+    pa_full = tuple((k, hy["full_image_quad_sigma"] if k == "quad_sigma" else v) for k, v in pa)
+    found = _detect_apriltag3(grey, family, pa_full)
     if not hy["union_opencv"]:
         return _refine_in_linear_light(grey, found, family, pa) if hy["linear_refine"] else found
     for cand in _detect_opencv(grey, family, cv):

@@ -110,3 +110,10 @@ def test_from_pixels_detect_solve_covariance(tmp_path):
     assert ev["mean_keypoint_rmse_mm"] < 0.6
     r = CliRunner().invoke(main, ["covariance", str(d)])
     assert r.exit_code == 0 and (d / "solution" / "covariance.json").exists()
+    n_default = sum(len(v) for line in (d / "detections" / "rig.jsonl").read_text().splitlines()
+                    for k, v in json.loads(line).items() if k in ("left", "right"))
+    r = CliRunner().invoke(main, ["detect", str(d), "--no-progress", "--no-resume", "--fast"])
+    assert r.exit_code == 0 and "20 pass the valid-frame rule" in r.output
+    n_fast = sum(len(v) for line in (d / "detections" / "rig.jsonl").read_text().splitlines()
+                 for k, v in json.loads(line).items() if k in ("left", "right"))
+    assert 0.95 * n_default <= n_fast <= n_default
