@@ -376,18 +376,32 @@ def _refine_in_linear_light(grey, dets: list[TagDetection], family, pa) -> list[
     if not dets:
         return dets
     h, w = grey.shape
-    det = _apriltag_detector(family, pa)
-    out = []
+    # all crops side by side on one white strip (one AprilTag 3 call instead of one per tag)
+    crops, boxes = [], []
     for d in dets:
         ctr = d.center
         radius = float(np.max(np.linalg.norm(d.corners - ctr, axis=1)))
         half = math.ceil(1.6 * radius) + 4
         x0, y0 = max(round(ctr[0]) - half, 0), max(round(ctr[1]) - half, 0)
         x1, y1 = min(round(ctr[0]) + half + 1, w), min(round(ctr[1]) + half + 1, h)
-        crop = np.ascontiguousarray(SRGB_TO_LINEAR[grey[y0:y1, x0:x1]])
-        found = [_from_apriltag(t, d.backend, 1, (x0, y0)) for t in det.detect(crop) if t.tag_id == d.id]
+        crops.append(SRGB_TO_LINEAR[grey[y0:y1, x0:x1]])
+        boxes.append((x0, y0))
+    gap = 8
+    height = max(c.shape[0] for c in crops) + 2 * gap
+    strip = np.full((height, sum(c.shape[1] for c in crops) + gap * (len(crops) + 1)), 255, np.uint8)
+    offsets, x = [], gap
+    for c in crops:
+        strip[gap:gap + c.shape[0], x:x + c.shape[1]] = c
+        offsets.append(x)
+        x += c.shape[1] + gap
+    found_all = _apriltag_detector(family, pa).detect(strip)
+    out = []
+    for d, (x0, y0), xs, c in zip(dets, boxes, offsets, crops):
+        # a detection of this id inside this crop's slot, mapped back to the image
+        found = [_from_apriltag(t, d.backend, 1, (x0 - xs, y0 - gap)) for t in found_all
+                 if t.tag_id == d.id and xs <= t.center[0] < xs + c.shape[1]]
         found = [f for f in found if np.max(np.linalg.norm(f.corners - d.corners, axis=1)) < 0.25 * d.shortest_side_px + 1.5]
-        out.append(min(found, key=lambda f: np.linalg.norm(f.center - ctr)) if found else d)
+        out.append(min(found, key=lambda f: np.linalg.norm(f.center - d.center)) if found else d)
     return out
 
 
