@@ -30,6 +30,7 @@ import gtsam
 import numpy as np
 
 from . import keys
+from .clickgeom import click_cameras, click_world_points
 from .errors import UnderconstrainedError
 from .frames import inv_T, kabsch, skew, tag_corners_local, transform_points
 from .graph import build_graph
@@ -286,16 +287,12 @@ def _clicks_only_covariance(scene: Scene, meas: Measurements, sol: SceneEstimate
     if len(r) == 0:
         return np.zeros((6, 6))
     T = sol.world_T_object[name]
-    rig = scene.spec.rig
-    K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
-    cam_T_left = np.array([np.eye(4), inv_T(rig.left_T_right)])
-    fi = np.searchsorted(sol.rig_frames, ck.frame[r])
-    cTw = cam_T_left[ck.view[r]] @ inv_T(sol.world_T_left[fi])
-    p_o = obj.keypoints[ck.keypoint[r]]
-    pw = transform_points(T, p_o[:, None, :])[:, 0]
+    cTw, K, _ = click_cameras(scene, sol, ck, r)
+    pw = click_world_points(scene, sol, ck, r)            # carries a continuous object's per-frame phase
+    q = transform_points(inv_T(T), pw[:, None, :])[:, 0]  # = T^-1 * world point, the click in T's frame
     pc = np.einsum("nij,nj->ni", cTw[:, :3, :3], pw) + cTw[:, :3, 3]
-    _, Juv = project_ideal(pc, K2[ck.view[r]])
-    J = (ck.sqrt_info[r] / scale) @ Juv @ cTw[:, :3, :3] @ keypoint_jacobian(T, p_o)     # (n, 2, 6)
+    _, Juv = project_ideal(pc, K)
+    J = (ck.sqrt_info[r] / scale) @ Juv @ cTw[:, :3, :3] @ keypoint_jacobian(T, q)       # (n, 2, 6)
     return np.einsum("nki,nkj->ij", J, J)
 
 
