@@ -6,11 +6,19 @@ its keypoints visible in the left image: inside it, in front, not hidden by any 
 - ``fps``: the paper's, farthest point sampling of the left camera's positions, seeded by the
   frames already annotated for that object;
 - ``information`` (the default once the object has clicks in two frames): greedily, the frame whose
-  clicks would shrink the object's keypoint covariance the most, given the current solve. A frame's
-  clicks add the expected information of their projection factors about the object pose, with that
-  frame's rig pose as a nuisance (its uncertainty from its own tag corners); the camera/marker side of
-  the current covariance is a floor that clicks cannot lower:
-  Sigma_after = Sigma_camera + (H_clicks + sum of added H)^-1.
+  clicks would shrink the object's keypoint covariance the most, given the current solve.
+
+The information model (both methods' predicted RMSEs use it). A candidate frame's clicks are
+expected projection factors on [world_T_object O, that frame's rig pose X_f] (left view always, the
+right view with probability ``right_p``: its information is weighted by it). They are combined
+with the current solve's joint Gaussian over
+z = (O, the other objects' poses, every marker corner), taken from the report's Bayes tree, and each
+candidate's rig pose as an exact linear regression on z plus an error of its own:
+X_f = A_f z + e_f, with e_f independent across unannotated frames (their rig poses meet the rest of
+the graph only through tag corners on the markers, or clicks of other objects). So after any set of
+clicked frames the posterior of z is exact in the linearised graph, cross-frame correlations through
+the shared markers and static cameras included: a frame whose rig pose shares its marker errors with
+frames already chosen is worth less. Each greedy step is a rank-12 update of z's covariance.
 
 Every suggestion carries the predicted keypoint RMSE after clicking it (and those before it).
 """
@@ -73,21 +81,32 @@ def visible_keypoints(scene: Scene, sol: SceneEstimate, name: str, view: int = 0
     return frames, vis, uv
 
 
-def _frame_rig_information(scene: Scene, meas, sol: SceneEstimate, frames: np.ndarray, scale: float) -> np.ndarray:
-    """(F, 6, 6) information of each rig pose from its own tag corners (markers taken as known)."""
+def _rig_regression(scene: Scene, meas, sol: SceneEstimate, frames: np.ndarray, col: dict, nz: int, scale: float):
+    """Exact X_f = A_f z + e_f for frames whose rig pose is tied to the rest of the graph by its tag corners
+    alone (markers' corners in z at columns col[(tag, corner)]): A (F, 6, nz), Cov(e_f) (F, 6, 6)."""
     rc = meas.rig
     rig = scene.spec.rig
     K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
     c_T_l = np.array([np.eye(4), inv_T(rig.left_T_right)])
-    m = np.isin(rc.frame, frames) & np.isin(rc.tag, list(sol.marker_corners_world))
-    H = np.zeros((len(frames), 6, 6))
-    if not m.any():
-        return H
-    fi = np.searchsorted(sol.rig_frames, rc.frame[m])
-    wp = np.array([sol.marker_corners_world[t][c] for t, c in zip(rc.tag[m], rc.corner[m])])
-    J = _dX(wp, sol.world_T_left[fi], c_T_l[rc.view[m]], K2[rc.view[m]], rc.sqrt_info[m] / scale)
-    np.add.at(H, np.searchsorted(frames, rc.frame[m]), np.einsum("nki,nkj->nij", J, J))
-    return H
+    m = np.flatnonzero(np.isin(rc.frame, frames) & np.isin(rc.tag, list(sol.marker_corners_world)))
+    W = np.zeros((len(frames), 6, 6))
+    C = np.zeros((len(frames), 6, nz))
+    if len(m):
+        Tl = sol.world_T_left[np.searchsorted(sol.rig_frames, rc.frame[m])]
+        wp = np.array([sol.marker_corners_world[t][c] for t, c in zip(rc.tag[m], rc.corner[m])])
+        cTl = c_T_l[rc.view[m]]
+        S = rc.sqrt_info[m] / scale
+        JX = _dX(wp, Tl, cTl, K2[rc.view[m]], S)
+        p_left = np.einsum("nji,nj->ni", Tl[:, :3, :3], wp - Tl[:, :3, 3])
+        _, Juv = project_ideal(np.einsum("nij,nj->ni", cTl[:, :3, :3], p_left) + cTl[:, :3, 3], K2[rc.view[m]])
+        JN = S @ Juv @ cTl[:, :3, :3] @ np.swapaxes(Tl[:, :3, :3], 1, 2)          # d uv / d world corner
+        fi = np.searchsorted(frames, rc.frame[m])
+        np.add.at(W, fi, np.einsum("nki,nkj->nij", JX, JX))
+        cols = np.array([col[(int(t), int(c))] for t, c in zip(rc.tag[m], rc.corner[m])])[:, None] + np.arange(3)
+        np.add.at(C, (fi[:, None, None], np.arange(6)[None, :, None], cols[:, None, :]),
+                  np.einsum("nki,nkj->nij", JX, JN))
+    P = np.linalg.inv(W)
+    return -P @ C, P
 
 
 def _dX(wp, world_T_left, cam_T_left, K, S):
@@ -161,6 +180,142 @@ def _fps(positions: np.ndarray, seeds: np.ndarray, k: int) -> list[int]:
     return chosen
 
 
+class InformationModel:
+    """The linearised joint Gaussian of z = (the object's pose, the other objects' poses, the marker
+    corners) at a solve, and every candidate frame's expected click information (module docstring).
+
+    ``cand`` (F,) are the candidate frames; ``n_left`` (F,) their left-view visible keypoints.
+    A state is z's covariance (nz, nz) plus D = A Sigma (F, 6, nz), the candidates' regressions times it.
+    """
+
+    def __init__(self, scene: Scene, solution: SceneEstimate, name: str, cand: np.ndarray, report: CovarianceReport,
+                 right_p: float = RIGHT_VIEW_P):
+        import gtsam
+
+        from . import keys
+        self.cand = np.asarray(cand)
+        recipe = load_recipe(solution.extra.get("summary", {}).get("recipe", "default").replace("sequential", "default"))
+        meas = build_measurements(scene, recipe)
+        scale = report.sigma_scales["clicks"]
+        sigma_px = float(np.median(meas.clicks.sigma_px)) * scale if len(meas.clicks) else recipe.noise.click_px * scale
+        HOO, HOX, HXX, self.n_left = frame_information(scene, meas, solution, name, self.cand, sigma_px, right_p)
+        names = list(scene.spec.objects)
+        oi = names.index(name)
+        tags = sorted(solution.marker_corners_world)
+        zk = [keys.O(oi)] + [keys.O(i) for i, n in enumerate(names) if n in solution.world_T_object and i != oi]
+        zk += [keys.N(t, c) for t in tags for c in range(4)]
+        dims = [6] * (len(zk) - 4 * len(tags)) + [3] * (4 * len(tags))
+        off = np.cumsum([0] + dims)
+        nz = int(off[-1])
+        col = {(t, c): int(off[zk.index(keys.N(t, c))]) for t in tags for c in range(4)}
+        bt = report.bayes_tree
+        jm = bt.jointMarginalCovariance(gtsam.KeyVector(zk))
+        Szz = np.zeros((nz, nz))
+        for i, ka in enumerate(zk):
+            for j in range(i, len(zk)):
+                blk = np.asarray(jm.at(ka, zk[j]))
+                Szz[off[i]:off[i + 1], off[j]:off[j + 1]] = blk
+                Szz[off[j]:off[j + 1], off[i]:off[i + 1]] = blk.T
+        # X_f = A_f z + e_f: from its tag corners where those are its only factors (exact), otherwise by
+        # regression on z of the Bayes tree's joint marginal (frames with other objects' clicks, robust or
+        # fixed rig poses)
+        analytic = (recipe.robust["rig_corners"].name == "none") & recipe.free.rig
+        clicked = np.unique(meas.clicks.frame) if len(meas.clicks) else np.zeros(0, int)
+        easy = np.isin(self.cand, clicked, invert=True) & analytic
+        A = np.zeros((len(self.cand), 6, nz))
+        P = np.zeros((len(self.cand), 6, 6))
+        if easy.any():
+            A[easy], P[easy] = _rig_regression(scene, meas, solution, self.cand[easy], col, nz,
+                                               report.sigma_scales["rig_corners"])
+        if (~easy).any():
+            d = np.sqrt(np.diag(Szz))
+            w, V = np.linalg.eigh(Szz / np.outer(d, d))
+            keep = w > 1e-12 * w[-1]
+            Sinv = (V[:, keep] / w[keep]) @ V[:, keep].T / np.outer(d, d)
+            for n in np.flatnonzero(~easy):
+                x = keys.X(int(self.cand[n]))
+                jx = bt.jointMarginalCovariance(gtsam.KeyVector(zk + [x]))
+                SzX = np.concatenate([np.asarray(jx.at(k, x)) for k in zk], 0)          # (nz, 6)
+                A[n] = SzX.T @ Sinv
+                P[n] = np.asarray(jx.at(x, x)) - A[n] @ SzX
+        P = (P + np.swapaxes(P, 1, 2)) / 2
+        # the clicks' information on (O, X0 = A z) once e_f is integrated out
+        Lam = np.zeros((len(self.cand), 12, 12))
+        Lam[:, :6, :6], Lam[:, :6, 6:], Lam[:, 6:, 6:] = HOO, HOX, HXX
+        Lam[:, 6:, :6] = np.swapaxes(HOX, 1, 2)
+        LX = Lam[:, :, 6:]
+        Lam = Lam - LX @ P @ np.linalg.solve(np.eye(6) + HXX @ P, np.swapaxes(LX, 1, 2))
+        self.Lam = (Lam + np.swapaxes(Lam, 1, 2)) / 2
+        self.A, self.P, self.Sigma0 = A, P, Szz
+        self.Jkp = keypoint_jacobian(solution.world_T_object[name], scene.spec.objects[name].keypoints)
+        U = report.objects[name].unobservable
+        self.Q = np.eye(6) - (U.T @ np.linalg.pinv(U @ U.T) @ U if len(U) else 0)
+
+    def start(self):
+        return self.Sigma0.copy(), self.A @ self.Sigma0
+
+    def _parts(self, Sig, D, idx):
+        """G Sigma[:, :6] (n, 12, 6) and G Sigma G^T (n, 12, 12) of candidates idx, G = [[I, 0], A_f]."""
+        n = len(idx)
+        GSO = np.concatenate([np.broadcast_to(Sig[:6, :6], (n, 6, 6)), D[idx, :, :6]], 1)
+        GSG = np.zeros((n, 12, 12))
+        GSG[:, :, :6] = GSO
+        GSG[:, :6, 6:] = np.swapaxes(D[idx, :, :6], 1, 2)
+        GSG[:, 6:, 6:] = D[idx] @ np.swapaxes(self.A[idx], 1, 2)
+        return GSO, (GSG + np.swapaxes(GSG, 1, 2)) / 2
+
+    def scores(self, state, idx=None) -> np.ndarray:
+        """Predicted keypoint RMSE (m) after clicking each candidate idx (default: all) on top of state."""
+        Sig, D = state
+        idx = np.arange(len(self.cand)) if idx is None else np.asarray(idx)
+        GSO, GSG = self._parts(Sig, D, idx)
+        Lam = self.Lam[idx]
+        # (Sig^-1 + G^T Lam G)^-1 = Sig - Sig G^T (I + Lam G Sig G^T)^-1 Lam G Sig: well conditioned for tiny Sig
+        PO = Sig[:6, :6] - np.swapaxes(GSO, 1, 2) @ np.linalg.solve(np.eye(12) + Lam @ GSG, Lam @ GSO)
+        return _rmse(self.Jkp, self.Q @ PO @ self.Q.T)
+
+    def add(self, state, i: int):
+        """The state after clicking candidate i."""
+        Sig, D = state
+        GSO, GSG = self._parts(Sig, D, np.array([i]))
+        B = np.concatenate([Sig[:6], D[i]], 0)                          # G Sigma (12, nz)
+        K = np.linalg.solve(np.eye(12) + self.Lam[i] @ GSG[0], self.Lam[i] @ B)
+        Sig = Sig - B.T @ K
+        D = D - np.einsum("fij,kj->fik", self.A, B) @ K
+        return (Sig + Sig.T) / 2, D
+
+    def rmse(self, state) -> float:
+        return float(_rmse(self.Jkp, self.Q @ state[0][:6, :6] @ self.Q.T))
+
+    def state_of(self, idx):
+        st = self.start()
+        for i in idx:
+            st = self.add(st, int(i))
+        return st
+
+    def greedy(self, k: int, state=None, avail=None) -> tuple[list[int], list[float]]:
+        st = self.start() if state is None else state
+        avail = np.ones(len(self.cand), bool) if avail is None else avail.copy()
+        out, r = [], []
+        for _ in range(min(k, int(avail.sum()))):
+            s = np.where(avail, self.scores(st), np.inf)
+            i = int(np.argmin(s))
+            avail[i] = False
+            out.append(i)
+            r.append(float(s[i]))
+            st = self.add(st, i)
+        return out, r
+
+
+def candidate_frames(scene: Scene, solution: SceneEstimate, name: str) -> np.ndarray:
+    """Solved rig frames with the object well in view in the left image and not yet annotated for it."""
+    ann = scene.annotations
+    done = np.unique(ann.frame[ann.object == name])
+    frames, vis, _ = visible_keypoints(scene, solution, name, 0)
+    n_kp = len(scene.spec.objects[name].keypoints)
+    return frames[(vis.sum(1) >= WELL_IN_VIEW * n_kp) & ~np.isin(frames, done)]
+
+
 def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, method: str | None = None,
                    report: CovarianceReport | None = None, right_p: float = RIGHT_VIEW_P) -> list[Suggestion]:
     """The next ``k`` frames to annotate for object ``name`` (see module docstring)."""
@@ -174,76 +329,20 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
         method = "information" if len(done) >= 2 else "fps"
     if method not in ("fps", "information"):
         raise StereoObjBAError(f"unknown method {method!r} (fps, information)")
-    frames, vis, _ = visible_keypoints(scene, solution, name, 0)
-    n_kp = len(scene.spec.objects[name].keypoints)
-    cand = frames[(vis.sum(1) >= WELL_IN_VIEW * n_kp) & ~np.isin(frames, done)]
-    if len(cand) == 0:
+    cand = candidate_frames(scene, solution, name)
+    if len(cand) == 0 or k <= 0:
         return []
     if report is None or report.bayes_tree is None:
         from .covariance import covariance
         report = covariance(scene, solution)
-    recipe = load_recipe(solution.extra.get("summary", {}).get("recipe", "default").replace("sequential", "default"))
-    meas = build_measurements(scene, recipe)
-    oc = report.objects[name]
-    scale = report.sigma_scales["clicks"]
-    sigma_px = float(np.median(meas.clicks.sigma_px)) * scale if len(meas.clicks) else recipe.noise.click_px * scale
-    HOO, HOX, HXX, n_left = frame_information(scene, meas, solution, name, cand, sigma_px, right_p)
-    Jkp = keypoint_jacobian(solution.world_T_object[name], scene.spec.objects[name].keypoints)
-    U = oc.unobservable
-    Q = np.eye(6) - (U.T @ np.linalg.pinv(U @ U.T) @ U if len(U) else 0)
-    oi = list(scene.spec.objects).index(name)
-    # the current joint marginal of (world_T_object, world_T_left of each candidate frame)
-    from . import keys
-    from .covariance import joint_marginal
-
-    SOX = np.zeros((len(cand), 6, 6))
-    SXX = np.zeros((len(cand), 6, 6))
-    for i, f in enumerate(cand):
-        J = joint_marginal(report, [keys.O(oi), keys.X(int(f))])
-        SOO_full = J[:6, :6]
-        SOX[i], SXX[i] = J[:6, 6:], J[6:, 6:]
-    # express X's covariance relative to the observable O (the report's pose covariance is projected)
-    reg = 1e-12 * np.eye(12)
-
-    def predicted(S_OO, S_OX, S_XX, i_sel):
-        """O-block after adding the candidates' click information (exact for one frame)."""
-        Sig = np.zeros((len(i_sel), 12, 12))
-        Sig[:, :6, :6] = S_OO if S_OO.ndim == 3 else S_OO[None]
-        Sig[:, :6, 6:] = S_OX[i_sel]
-        Sig[:, 6:, :6] = np.swapaxes(S_OX[i_sel], 1, 2)
-        Sig[:, 6:, 6:] = S_XX[i_sel]
-        Lam = np.zeros((len(i_sel), 12, 12))
-        Lam[:, :6, :6], Lam[:, :6, 6:], Lam[:, 6:, 6:] = HOO[i_sel], HOX[i_sel], HXX[i_sel]
-        Lam[:, 6:, :6] = np.swapaxes(HOX[i_sel], 1, 2)
-        # (Sig^-1 + Lam)^-1 = Sig - Sig (I + Lam Sig)^-1 Lam Sig, well conditioned for tiny Sig
-        post = Sig - Sig @ np.linalg.solve(np.eye(12) + Lam @ Sig + reg, Lam @ Sig)
-        P = post[:, :6, :6]
-        return Q @ P @ Q.T, post
-
-    out = []
-    idx_all = np.arange(len(cand))
+    model = InformationModel(scene, solution, name, cand, report, right_p)
     if method == "fps":
         pos = solution.world_T_left[np.searchsorted(solution.rig_frames, cand), :3, 3]
         seeds = solution.world_T_left[np.searchsorted(solution.rig_frames, done[np.isin(done, solution.rig_frames)]), :3, 3]
-        order = _fps(pos, seeds, k)
+        order, st, r = _fps(pos, seeds, k), model.start(), []
+        for i in order:
+            st = model.add(st, i)
+            r.append(model.rmse(st))
     else:
-        order = None
-    S_OO_cur, S_OX_cur, S_XX_cur = SOO_full, SOX.copy(), SXX.copy()
-    avail = np.ones(len(cand), bool)
-    for step in range(min(k, len(cand))):
-        P, post = predicted(S_OO_cur, S_OX_cur, S_XX_cur, idx_all)
-        r = _rmse(Jkp, P)
-        if order is not None:
-            i = order[step]
-        else:
-            i = int(np.argmin(np.where(avail, r, np.inf)))
-        avail[i] = False
-        out.append(Suggestion(int(cand[i]), int(n_left[i]), float(r[i])))
-        # condition the other candidates on the new O covariance, through their regression on O
-        new_OO = post[i, :6, :6]
-        A = np.linalg.solve(S_OO_cur + 1e-18 * np.eye(6), np.eye(6))
-        B = np.einsum("ij,njk->nik", A, S_OX_cur)                     # regression of X on O
-        S_XX_cur = S_XX_cur - np.einsum("nji,jk,nkl->nil", B, S_OO_cur - new_OO, B)
-        S_OX_cur = np.einsum("ij,njk->nik", new_OO, B)
-        S_OO_cur = new_OO
-    return out
+        order, r = model.greedy(k)
+    return [Suggestion(int(cand[i]), int(model.n_left[i]), float(x)) for i, x in zip(order, r)]

@@ -11,7 +11,9 @@ import stereobj_ba as sb
 from stereobj_ba.cli import main
 from stereobj_ba.scene import Annotations
 from stereobj_ba.simulate import annotate, simulate, write_scene
-from stereobj_ba.suggest import suggest_frames, visible_keypoints
+from stereobj_ba import keys
+from stereobj_ba.covariance import joint_marginal
+from stereobj_ba.suggest import InformationModel, candidate_frames, suggest_frames, visible_keypoints
 
 
 @pytest.fixture(scope="module")
@@ -51,6 +53,44 @@ def test_information_prediction_matches_a_resolve(case):
     sc = replace(scene, annotations=ann)
     after = sb.covariance(sc, sb.solve(sc).estimate).objects[name].keypoint_rmse_m
     assert after == pytest.approx(best.predicted_keypoint_rmse_m, rel=0.1)
+
+
+def _with_clicks(scene, new):
+    a = scene.annotations
+    ann = Annotations(*(np.concatenate([getattr(a, f), getattr(new, f)]) for f in a.__dataclass_fields__))
+    return replace(scene, annotations=replace(ann, line=np.arange(1, len(ann) + 1)))
+
+
+def test_joint_model_matches_the_bayes_tree(case):
+    """The candidates' rig poses as regressions on z = (objects, marker corners) reproduce GTSAM's joint
+    marginals of (object pose, rig pose), both for frames posed by tag corners alone (closed form) and for
+    frames that also hold other objects' clicks (regression on the Bayes tree)."""
+    sim, scene, sol, rep = case
+    name = "bracket"
+    cand = candidate_frames(scene, sol, name)
+    m = InformationModel(scene, sol, name, cand, rep)
+    clicked = np.isin(cand, scene.annotations.frame)
+    assert clicked.any() and (~clicked).any()
+    oi = list(scene.spec.objects).index(name)
+    for i in list(np.flatnonzero(clicked)[:3]) + list(np.flatnonzero(~clicked)[:3]):
+        J = joint_marginal(rep, [keys.O(oi), keys.X(int(cand[i]))])
+        SXX = m.A[i] @ m.Sigma0 @ m.A[i].T + m.P[i]
+        SOX = m.Sigma0[:6] @ m.A[i].T
+        assert np.allclose(SXX, J[6:, 6:], rtol=0, atol=1e-4 * np.abs(J[6:, 6:]).max())
+        assert np.allclose(SOX, J[:6, 6:], rtol=0, atol=1e-4 * np.abs(J[:6, 6:]).max())
+        assert np.allclose(m.Sigma0[:6, :6], J[:6, :6], rtol=0, atol=1e-6 * np.abs(J[:6, :6]).max())
+
+
+def test_prediction_after_many_frames_matches_a_resolve(case):
+    """Ten suggestions clicked at once (right views too): the last one's predicted RMSE is the re-solve's.
+    The shared marker errors make later frames worth less than independent ones would be."""
+    sim, scene, sol, rep = case
+    name = "bracket"
+    out = suggest_frames(scene, sol, name, 10, "information", report=rep, right_p=1.0)
+    assert len({s.frame for s in out}) == 10
+    sc = _with_clicks(scene, annotate(sim, name, [s.frame for s in out], np.random.default_rng(1), right_p=1.0))
+    after = sb.covariance(sc, sb.solve(sc).estimate).objects[name].keypoint_rmse_m
+    assert after == pytest.approx(out[-1].predicted_keypoint_rmse_m, rel=0.05)
 
 
 def test_cli_suggest_frames(case):
