@@ -83,7 +83,8 @@ def visible_keypoints(scene: Scene, sol: SceneEstimate, name: str, view: int = 0
 
 def _rig_regression(scene: Scene, meas, sol: SceneEstimate, frames: np.ndarray, col: dict, nz: int, scale: float):
     """Exact X_f = A_f z + e_f for frames whose rig pose is tied to the rest of the graph by its tag corners
-    alone (markers' corners in z at columns col[(tag, corner)]): A (F, 6, nz), Cov(e_f) (F, 6, 6)."""
+    alone (markers' corners in z at columns col[(tag, corner)]): A (F, 6, nz), Cov(e_f) (F, 6, 6), and
+    which frames' corners determine the pose well enough for this (F,) bool."""
     rc = meas.rig
     rig = scene.spec.rig
     K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
@@ -105,8 +106,10 @@ def _rig_regression(scene: Scene, meas, sol: SceneEstimate, frames: np.ndarray, 
         cols = np.array([col[(int(t), int(c))] for t, c in zip(rc.tag[m], rc.corner[m])])[:, None] + np.arange(3)
         np.add.at(C, (fi[:, None, None], np.arange(6)[None, :, None], cols[:, None, :]),
                   np.einsum("nki,nkj->nij", JX, JN))
-    P = np.linalg.inv(W)
-    return -P @ C, P
+    ok = np.linalg.cond(W) < 1e12                  # else left to the caller's general path
+    P = np.zeros_like(W)
+    P[ok] = np.linalg.inv(W[ok])
+    return -P @ C, P, ok
 
 
 def _dX(wp, world_T_left, cam_T_left, K, S):
@@ -225,8 +228,10 @@ class InformationModel:
         A = np.zeros((len(self.cand), 6, nz))
         P = np.zeros((len(self.cand), 6, 6))
         if easy.any():
-            A[easy], P[easy] = _rig_regression(scene, meas, solution, self.cand[easy], col, nz,
-                                               report.sigma_scales["rig_corners"])
+            e = np.flatnonzero(easy)
+            A[e], P[e], ok = _rig_regression(scene, meas, solution, self.cand[e], col, nz,
+                                             report.sigma_scales["rig_corners"])
+            easy[e[~ok]] = False
         if (~easy).any():
             d = np.sqrt(np.diag(Szz))
             w, V = np.linalg.eigh(Szz / np.outer(d, d))
