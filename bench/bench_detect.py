@@ -12,6 +12,8 @@ Prints four tables:
    on tag-free clutter;
 3. throughput (images/s) at 1280x720 with --workers processes: the detector alone (images in
    memory) and the whole `detect_scene` (PNG decoding and jsonl writing included);
+5. with --scan DIR (a rendered scene): `detect_scene` on DIR's rig images repeated --repeat times
+   (default 4: 1,200 images for bench/out/frontend/1_pixels), default vs --thorough vs AprilTag 3;
 4. with --rendered DIR (a scene rendered elsewhere, with DIR/images/truth_corners.json
    {"<camera>/<frame>": {"<tag id>": [[u, v] x4]}}, camera a static camera or "rig/left",
    "rig/right"): recall of tags with shortest side >= 20 px and median corner error vs truth.
@@ -359,9 +361,48 @@ def bench_rendered(out: dict, folder: Path) -> None:
     out["rendered"] = res
 
 
+# --------------------------------------------------------------------------- 5. a scan of rendered rig frames
+def bench_scan(out: dict, folder: Path, repeat: int, workers: int) -> None:
+    """``detect_scene`` (what `stereobj-ba detect` runs) on a rendered scene's rig images, repeated
+    ``repeat`` times as one long scan (PNG decoding and writing included): the throughput figure."""
+    tmp = Path(tempfile.mkdtemp(prefix="bench_scan_"))
+    try:
+        shutil.copy(folder / "scene.json", tmp / "scene.json")
+        if (folder / "models").is_dir():
+            shutil.copytree(folder / "models", tmp / "models")
+        n = 0
+        for view in ("left", "right"):
+            src = sorted((folder / "images" / "rig" / view).glob("*.png"))
+            dst = tmp / "images" / "rig" / view
+            dst.mkdir(parents=True)
+            for r in range(repeat):
+                for i, f in enumerate(src):
+                    (dst / f"{r * len(src) + i:06d}.png").symlink_to(f.resolve())
+            n += repeat * len(src)
+        print(f"\n[scan] {folder}: its rig images repeated {repeat}x = {n} PNG images "
+              f"(1280x720 rendered rig frames with clutter and objects), {workers} processes")
+        res = {}
+        for label, params in (("hybrid (default)", None), ("hybrid --thorough", {"full_image_quad_decimate": 1.0}),
+                              ("apriltag3", None)):
+            shutil.rmtree(tmp / "detections", ignore_errors=True)
+            det = "apriltag3" if label == "apriltag3" else "hybrid"
+            t0 = time.perf_counter()
+            s = D.detect_scene(tmp, detector=det, workers=workers, progress=False, resume=False, params=params)
+            wall = time.perf_counter() - t0
+            rig = s["cameras"]["rig"]
+            res[label] = {"images_per_s": rig["images_per_s"], "wall_s": wall, "tags": rig["tags_found"]}
+            print(f"  {label:<20} {rig['images_per_s']:6.1f} images/s  ({rig['tags_found']} tags; {wall:.1f} s wall "
+                  f"with the pool's start; a 2,100-frame stereo scan: {4200 / rig['images_per_s'] / 60:.1f} min)")
+        out["scan"] = res
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rendered", type=Path, help="a rendered scene folder with images/truth_corners.json")
+    ap.add_argument("--scan", type=Path, help="a rendered scene folder: time detect_scene on its rig images")
+    ap.add_argument("--repeat", type=int, default=4, help="--scan: how often its rig images are repeated")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="fewer images (a smoke run)")
     ap.add_argument("--json", type=Path, help="also write the figures to this JSON file")
@@ -379,6 +420,8 @@ def main(argv=None) -> int:
         bench_throughput(out, a.workers, 16 if a.quick else 96)
     if a.rendered:
         bench_rendered(out, a.rendered)
+    if a.scan:
+        bench_scan(out, a.scan, a.repeat, a.workers)
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(out, indent=1))

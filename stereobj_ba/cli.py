@@ -285,10 +285,10 @@ def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_obj
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.option("--linear-images", is_flag=True,
               help="The images are linear light (raw machine-vision output), not sRGB: no linear-light re-fit.")
-@click.option("--fast", is_flag=True,
-              help="hybrid: blur AprilTag 3's whole-image segmentation (quad_sigma 0.8): ~1.6x faster on noisy, "
-                   "cluttered frames; may miss a tag that AprilTag 3 alone would find.")
-def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear_images, fast):
+@click.option("--thorough", is_flag=True,
+              help="hybrid: run AprilTag 3 on the whole image at full resolution too (a superset of "
+                   "--detector apriltag3 by construction), ~3x slower on cluttered frames.")
+def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear_images, thorough):
     """Detect the AprilTags in SCENE's images/ (or videos) and write detections/*.jsonl.
 
     Example: stereobj-ba detect data_samples/rendered && stereobj-ba solve data_samples/rendered
@@ -305,8 +305,8 @@ def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear
     if detector == "hybrid":
         if linear_images:
             params["linear_refine"] = False
-        if fast:
-            params["full_image_quad_sigma"] = 0.8
+        if thorough:
+            params["full_image_quad_decimate"] = 1.0
     summary = detect_scene(scene, detector=detector, workers=workers, videos=vids or None,
                            progress=not no_progress, resume=not no_resume, params=params or None)
     click.echo(_format_detect(summary))

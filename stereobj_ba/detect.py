@@ -158,13 +158,22 @@ HYBRID_PARAMS = {
     "union_opencv": True,       # run OpenCV as a second candidate generator
     "verify_scales": (2, 3),    # upsampling factors tried for AprilTag 3 on an OpenCV-only candidate
     "keep_unverified": False,   # keep OpenCV-only tags AprilTag 3 could not confirm (OpenCV corners)
-    # AprilTag 3's quad_sigma (Gaussian blur of its segmentation image) for the whole-image pass only;
-    # crops keep APRILTAG3_PARAMS. 0 (default) keeps the guarantee that every tag AprilTag 3 finds is
-    # found. 0.8 (`detect --fast`): sensor noise and clutter make the unblurred segmentation produce
-    # thousands of candidate quads; on rendered 1280x720 rig frames 116 -> 70 ms per image (recall
-    # 417 vs 419 of 435 tags >= 20 px, corners 0.095 vs 0.102 px); on 400 small (9-25 px) synthetic
-    # tags 139 -> 43 ms, 190 vs 199 found (AprilTag 3 alone: 169); real photographs 71 = 71.
+    # The whole-image AprilTag 3 pass: quad_decimate and quad_sigma for it only (crops always run at
+    # full resolution, APRILTAG3_PARAMS). 2 / 0 (default): on cluttered, noisy 1280x720 rig frames
+    # AprilTag 3's quad fitting at full resolution costs ~75 of its ~95 ms; decimated by 2 it takes
+    # ~22 ms and loses the small and blurred tags, which OpenCV's candidates (decoded ones, and
+    # rejected quads re-tried below) bring back. 1 / 0 (`detect --thorough`): the old default, a
+    # superset of AprilTag 3 alone by construction, ~3x slower. Figures: see the module docstring.
+    "full_image_quad_decimate": 2.0,
     "full_image_quad_sigma": 0.0,
+    # OpenCV's rejected candidate quads (found but not decoded) with a side in [min, max] px are
+    # re-tried by AprilTag 3 at full resolution on crops (all crops in one call per scale); 0: off.
+    # On rendered rig frames 28 of the 29 tags that a cheaper whole-image pass lost were among them.
+    "rejected_min_side_px": 10.0,
+    # 32 px: a larger tag survives the decimated pass; on the real photographs the 40-60 px rejected
+    # quads (texture) cost 12 ms per 640x480 image, for no tag.
+    "rejected_max_side_px": 32.0,
+    "rejected_scales": (1, 2),      # upsampling factors tried on them (2 recovers the blurred small ones)
     "linear_refine": True,      # images are sRGB-encoded (camera output): re-fit each tag's corners in
                                 # linear light (_refine_in_linear_light); False for linear (raw) images
 }
@@ -334,10 +343,16 @@ def _detect_apriltag3(grey, family, pa) -> list[TagDetection]:
 
 
 def _detect_opencv(grey, family, cv) -> list[TagDetection]:
-    corners, ids, _ = _opencv_detector(family, cv, max(grey.shape)).detectMarkers(grey)
+    return _opencv_candidates(grey, family, cv)[0]
+
+
+def _opencv_candidates(grey, family, cv) -> tuple[list[TagDetection], list[np.ndarray]]:
+    """OpenCV's decoded tags and its rejected candidate quads ((4, 2) arrays: found, not decoded)."""
+    corners, ids, rejected = _opencv_detector(family, cv, max(grey.shape)).detectMarkers(grey)
+    quads = [np.asarray(c, float).reshape(4, 2) for c in rejected]
     if ids is None:
-        return []
-    return [TagDetection(int(i), np.asarray(c, float).reshape(4, 2), "opencv") for c, i in zip(corners, ids.ravel())]
+        return [], quads
+    return [TagDetection(int(i), np.asarray(c, float).reshape(4, 2), "opencv") for c, i in zip(corners, ids.ravel())], quads
 
 
 def _same_tag(a: TagDetection, b: TagDetection) -> bool:
@@ -363,8 +378,91 @@ def _verify_on_crop(grey, cand: TagDetection, family, pa, scales) -> TagDetectio
     return None
 
 
-def _refine_in_linear_light(grey, dets: list[TagDetection], family, pa) -> list[TagDetection]:
-    """Corners re-fitted by AprilTag 3 on a linear-light crop around each detection.
+def _crop_box(grey_shape, det_or_quad, margin: float) -> tuple[int, int, int, int, float]:
+    """(x0, y0, x1, y1, radius): a square window of ``margin`` x the corner radius (+4 px) around a quad."""
+    corners = det_or_quad.corners if isinstance(det_or_quad, TagDetection) else np.asarray(det_or_quad, float)
+    ctr = corners.mean(axis=0)
+    radius = float(np.max(np.linalg.norm(corners - ctr, axis=1)))
+    half = math.ceil(margin * radius) + 4
+    h, w = grey_shape
+    x0, y0 = max(round(ctr[0]) - half, 0), max(round(ctr[1]) - half, 0)
+    x1, y1 = min(round(ctr[0]) + half + 1, w), min(round(ctr[1]) + half + 1, h)
+    return x0, y0, x1, y1, radius
+
+
+def _detect_on_strip(crops: list[np.ndarray], offsets_xy: list[tuple[int, int]], family, pa, backend: str,
+                     scale: int = 1) -> list[list[TagDetection]]:
+    """AprilTag 3 on image crops laid side by side on one white strip (one call instead of one per crop).
+
+    ``offsets_xy[i]`` is crop i's top-left pixel in the image; with ``scale`` > 1 every crop is upsampled
+    (cubic) first. Returns, per crop, the detections whose centre lies in its slot, in image pixels.
+    """
+    if not crops:
+        return []
+    if scale != 1:
+        crops = [cv2.resize(c, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC) for c in crops]
+    gap = 8
+    height = max(c.shape[0] for c in crops) + 2 * gap
+    strip = np.full((height, sum(c.shape[1] for c in crops) + gap * (len(crops) + 1)), 255, np.uint8)
+    slots, x = [], gap
+    for c in crops:
+        strip[gap:gap + c.shape[0], x:x + c.shape[1]] = c
+        slots.append(x)
+        x += c.shape[1] + gap
+    found_all = _apriltag_detector(family, pa).detect(strip)
+    out = []
+    for (x0, y0), xs, c in zip(offsets_xy, slots, crops):
+        # strip pixel = s * crop pixel + (s - 1) / 2 + slot; _from_apriltag undoes the scale, then the offset
+        off = (x0 - xs / scale, y0 - gap / scale)
+        out.append([_from_apriltag(t, backend, scale, off) for t in found_all
+                    if xs <= t.center[0] < xs + c.shape[1] and gap <= t.center[1] < gap + c.shape[0]])
+    return out
+
+
+def _verify_rejected(grey, quads: list[np.ndarray], found: list[TagDetection], family, pa, min_side: float,
+                     max_side: float, scales) -> list[TagDetection]:
+    """Tags among OpenCV's rejected candidate quads (found, but not decoded by OpenCV), confirmed by
+    AprilTag 3 at full resolution on crops around them (all crops of one scale in one call).
+
+    A blurred, foreshortened tag that a blurred or decimated AprilTag 3 pass loses is, in the
+    rendered scenes, almost always such a quad (28 of 29 of those lost by ``quad_sigma`` 0.8); a quad
+    already explained by a detection, or shorter than ``min_side`` px, is not tried.
+    """
+    todo = []
+    for q in quads:
+        q = np.asarray(q, float).reshape(4, 2)
+        side = float(np.min(np.linalg.norm(q - np.roll(q, 1, 0), axis=1)))
+        if not min_side <= side <= max_side:
+            continue
+        ctr = q.mean(axis=0)
+        if any(np.linalg.norm(d.center - ctr) < 0.5 * d.longest_side_px for d in found):
+            continue
+        if any(np.linalg.norm(t.mean(axis=0) - ctr) < 0.5 * side for t in todo):
+            continue
+        todo.append(q)
+    new: list[TagDetection] = []
+    for s in scales:
+        if not todo:
+            break
+        boxes = [_crop_box(grey.shape, q, 1.4) for q in todo]
+        per = _detect_on_strip([grey[y0:y1, x0:x1] for x0, y0, x1, y1, _ in boxes], [b[:2] for b in boxes],
+                               family, pa, "apriltag3-crop", s)
+        left = []
+        for q, (*_, radius), dets in zip(todo, boxes, per):
+            ctr = q.mean(axis=0)
+            near = [d for d in dets if np.linalg.norm(d.center - ctr) < radius
+                    and not any(_same_tag(d, e) for e in found + new)]
+            if near:
+                new.append(min(near, key=lambda d: np.linalg.norm(d.center - ctr)))
+            else:
+                left.append(q)
+        todo = left
+    return new
+
+
+def _refine_in_linear_light(grey, dets: list[TagDetection], family, pa, lut=SRGB_TO_LINEAR) -> list[TagDetection]:
+    """Corners re-fitted by AprilTag 3 at full resolution on a linear-light crop around each detection
+    (``lut=None``: on the image as it is, for linear images and detections from a decimated pass).
 
     Cameras blur in linear light and then encode with a gamma (sRGB): a blurred black/white edge is
     then no longer symmetric, and every edge-based detector places it towards the white side, i.e.
@@ -375,32 +473,13 @@ def _refine_in_linear_light(grey, dets: list[TagDetection], family, pa) -> list[
     """
     if not dets:
         return dets
-    h, w = grey.shape
-    # all crops side by side on one white strip (one AprilTag 3 call instead of one per tag)
-    crops, boxes = [], []
-    for d in dets:
-        ctr = d.center
-        radius = float(np.max(np.linalg.norm(d.corners - ctr, axis=1)))
-        half = math.ceil(1.6 * radius) + 4
-        x0, y0 = max(round(ctr[0]) - half, 0), max(round(ctr[1]) - half, 0)
-        x1, y1 = min(round(ctr[0]) + half + 1, w), min(round(ctr[1]) + half + 1, h)
-        crops.append(SRGB_TO_LINEAR[grey[y0:y1, x0:x1]])
-        boxes.append((x0, y0))
-    gap = 8
-    height = max(c.shape[0] for c in crops) + 2 * gap
-    strip = np.full((height, sum(c.shape[1] for c in crops) + gap * (len(crops) + 1)), 255, np.uint8)
-    offsets, x = [], gap
-    for c in crops:
-        strip[gap:gap + c.shape[0], x:x + c.shape[1]] = c
-        offsets.append(x)
-        x += c.shape[1] + gap
-    found_all = _apriltag_detector(family, pa).detect(strip)
+    boxes = [_crop_box(grey.shape, d, 1.6) for d in dets]
+    per = _detect_on_strip([grey[y0:y1, x0:x1] if lut is None else lut[grey[y0:y1, x0:x1]] for x0, y0, x1, y1, _ in boxes],
+                           [b[:2] for b in boxes], family, pa, "apriltag3")
     out = []
-    for d, (x0, y0), xs, c in zip(dets, boxes, offsets, crops):
-        # a detection of this id inside this crop's slot, mapped back to the image
-        found = [_from_apriltag(t, d.backend, 1, (x0 - xs, y0 - gap)) for t in found_all
-                 if t.tag_id == d.id and xs <= t.center[0] < xs + c.shape[1]]
-        found = [f for f in found if np.max(np.linalg.norm(f.corners - d.corners, axis=1)) < 0.25 * d.shortest_side_px + 1.5]
+    for d, found in zip(dets, per):
+        found = [TagDetection(f.id, f.corners, d.backend, f.hamming, f.decision_margin) for f in found
+                 if f.id == d.id and np.max(np.linalg.norm(f.corners - d.corners, axis=1)) < 0.25 * d.shortest_side_px + 1.5]
         out.append(min(found, key=lambda f: np.linalg.norm(f.center - d.center)) if found else d)
     return out
 
@@ -435,11 +514,20 @@ def detect_tags(image: np.ndarray, family: str = "tag36h11", detector: str = DEF
         return _detect_apriltag3(grey, family, pa)
     if detector == "opencv":
         return _detect_opencv(grey, family, cv)
-    pa_full = tuple((k, hy["full_image_quad_sigma"] if k == "quad_sigma" else v) for k, v in pa)
+    whole = {"quad_sigma": hy["full_image_quad_sigma"], "quad_decimate": hy["full_image_quad_decimate"]}
+    pa_full = tuple((k, whole.get(k, v)) for k, v in pa)
     found = _detect_apriltag3(grey, family, pa_full)
+    def refit(dets):
+        if hy["linear_refine"]:
+            return _refine_in_linear_light(grey, dets, family, pa)
+        if hy["full_image_quad_decimate"] != 1:   # corners of the decimated pass: re-fit at full resolution
+            return _refine_in_linear_light(grey, dets, family, pa, lut=None)
+        return dets
+
     if not hy["union_opencv"]:
-        return _refine_in_linear_light(grey, found, family, pa) if hy["linear_refine"] else found
-    for cand in _detect_opencv(grey, family, cv):
+        return refit(found)
+    cands, rejected = _opencv_candidates(grey, family, cv)
+    for cand in cands:
         if any(_same_tag(cand, d) for d in found):
             continue
         v = _verify_on_crop(grey, cand, family, pa, tuple(hy["verify_scales"]))
@@ -447,7 +535,10 @@ def detect_tags(image: np.ndarray, family: str = "tag36h11", detector: str = DEF
             found.append(v)
         elif v is None and hy["keep_unverified"]:
             found.append(cand)
-    return _refine_in_linear_light(grey, found, family, pa) if hy["linear_refine"] else found
+    if hy["rejected_min_side_px"] > 0:
+        found += _verify_rejected(grey, rejected, found, family, pa, hy["rejected_min_side_px"],
+                                  hy["rejected_max_side_px"], tuple(hy["rejected_scales"]))
+    return refit(found)
 
 
 # --------------------------------------------------------------------------- synthetic images

@@ -112,8 +112,9 @@ def test_from_pixels_detect_solve_covariance(tmp_path):
     assert r.exit_code == 0 and (d / "solution" / "covariance.json").exists()
     n_default = sum(len(v) for line in (d / "detections" / "rig.jsonl").read_text().splitlines()
                     for k, v in json.loads(line).items() if k in ("left", "right"))
-    r = CliRunner().invoke(main, ["detect", str(d), "--no-progress", "--no-resume", "--fast"])
+    r = CliRunner().invoke(main, ["detect", str(d), "--no-progress", "--no-resume", "--thorough"])
     assert r.exit_code == 0 and "20 pass the valid-frame rule" in r.output
-    n_fast = sum(len(v) for line in (d / "detections" / "rig.jsonl").read_text().splitlines()
-                 for k, v in json.loads(line).items() if k in ("left", "right"))
-    assert 0.95 * n_default <= n_fast <= n_default
+    n_thorough = sum(len(v) for line in (d / "detections" / "rig.jsonl").read_text().splitlines()
+                     for k, v in json.loads(line).items() if k in ("left", "right"))
+    # the thorough pass adds at most a few tags the decimated whole-image pass and OpenCV's candidates miss
+    assert n_default <= n_thorough <= 1.02 * n_default

@@ -164,11 +164,40 @@ def test_hybrid_keeps_every_apriltag3_tag_and_its_corners():
                                     tilt=rng.uniform(-0.2, 0.2, 2))) for i in range(14)]
     img = D.render_tags((480, 640), tags, blur_px=0.7, noise_std=3.0, rng=rng, encoding="linear")
     at3 = D.detect_tags(img, detector="apriltag3")
-    hyb = D.detect_tags(img, detector="hybrid", linear_refine=False)      # a linear-light image
     assert len(at3) >= 8
+    # --thorough (a full-resolution whole-image pass): AprilTag 3's very detections, by construction
+    thorough = D.detect_tags(img, detector="hybrid", linear_refine=False, full_image_quad_decimate=1.0)
     for a in at3:
-        assert any(h.id == a.id and np.array_equal(h.corners, a.corners) for h in hyb)
-    assert all(h.backend in ("apriltag3", "apriltag3-crop") for h in hyb)
+        assert any(h.id == a.id and np.array_equal(h.corners, a.corners) for h in thorough)
+    # the default (decimated whole-image pass, corners re-fitted at full resolution on crops): the same
+    # tags, corners within a tenth of a pixel of the whole-image ones (crops threshold slightly differently)
+    hyb = D.detect_tags(img, detector="hybrid", linear_refine=False)      # a linear-light image
+    for a in at3:
+        assert min(np.abs(h.corners - a.corners).max() if h.id == a.id else np.inf for h in hyb) < 0.12
+    assert all(h.backend in ("apriltag3", "apriltag3-crop") for h in hyb + thorough)
+
+
+def test_rejected_quads_are_retried_on_crops_and_mapped_back():
+    """An undecoded candidate quad (no id) around a tag is confirmed by AprilTag 3 at 1x or 2x; corners exact."""
+    H = D.square_homography((70.2, 52.7), 22.0, 0.4, tilt=(0.25, -0.1))
+    img = D.render_tags((110, 150), [(23, H)], blur_px=0.9, noise_std=2.0, rng=np.random.default_rng(3),
+                        encoding="linear")
+    truth = D.homography_corners(H)
+    pa = tuple(sorted(D.APRILTAG3_PARAMS.items()))
+    sloppy = truth[[1, 2, 3, 0]] + np.array([0.8, -0.6])          # another start corner, shifted
+    whole = D.detect_tags(img, detector="apriltag3")[0].corners
+    for scales, tol in (((1,), 1e-4), ((2,), 0.2)):      # at 1x: the whole-image detection to the bit
+        new = D._verify_rejected(img, [sloppy], [], "tag36h11", pa, 10.0, 60.0, scales)
+        assert len(new) == 1 and new[0].id == 23 and new[0].backend == "apriltag3-crop"
+        assert np.linalg.norm(new[0].corners - whole, axis=1).max() < tol
+        assert np.linalg.norm(new[0].corners - truth, axis=1).max() < 0.45
+    # a quad already explained by a detection, too small, or too large, is not tried
+    assert D._verify_rejected(img, [sloppy], new, "tag36h11", pa, 10.0, 60.0, (1,)) == []
+    assert D._verify_rejected(img, [sloppy], [], "tag36h11", pa, 30.0, 60.0, (1,)) == []
+    assert D._verify_rejected(img, [sloppy], [], "tag36h11", pa, 5.0, 15.0, (1,)) == []
+    # a quad on a tag-free patch finds nothing
+    blank = np.full((110, 150), 200, np.uint8)
+    assert D._verify_rejected(blank, [sloppy], [], "tag36h11", pa, 10.0, 60.0, (1, 2)) == []
 
 
 def test_crop_verification_gives_apriltag3_precision():
