@@ -392,31 +392,43 @@ def _crop_box(grey_shape, det_or_quad, margin: float) -> tuple[int, int, int, in
 
 def _detect_on_strip(crops: list[np.ndarray], offsets_xy: list[tuple[int, int]], family, pa, backend: str,
                      scale: int = 1) -> list[list[TagDetection]]:
-    """AprilTag 3 on image crops laid side by side on one white strip (one call instead of one per crop).
+    """AprilTag 3 on image crops packed on one white canvas (one call instead of one per crop).
 
     ``offsets_xy[i]`` is crop i's top-left pixel in the image; with ``scale`` > 1 every crop is upsampled
-    (cubic) first. Returns, per crop, the detections whose centre lies in its slot, in image pixels.
+    (cubic) first. Crops are packed in shelves (tallest first) 8 px apart, rows at most ~1,024 px
+    wide, so the canvas is not mostly padding. Returns, per crop, the detections whose centre lies in
+    its slot, in image pixels.
     """
     if not crops:
         return []
     if scale != 1:
         crops = [cv2.resize(c, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC) for c in crops]
     gap = 8
-    height = max(c.shape[0] for c in crops) + 2 * gap
-    strip = np.full((height, sum(c.shape[1] for c in crops) + gap * (len(crops) + 1)), 255, np.uint8)
-    slots, x = [], gap
-    for c in crops:
-        strip[gap:gap + c.shape[0], x:x + c.shape[1]] = c
-        slots.append(x)
-        x += c.shape[1] + gap
-    found_all = _apriltag_detector(family, pa).detect(strip)
+    row_w = max(1024, max(c.shape[1] for c in crops) + 2 * gap)
+    slots = [(0, 0)] * len(crops)
+    x = y = gap
+    row_h = 0
+    for i in sorted(range(len(crops)), key=lambda i: -crops[i].shape[0]):
+        h, w = crops[i].shape
+        if x + w + gap > row_w:
+            x, y, row_h = gap, y + row_h + gap, 0
+        slots[i] = (x, y)
+        x += w + gap
+        row_h = max(row_h, h)
+    canvas = np.full((y + row_h + gap, row_w), 255, np.uint8)
+    for (xs, ys), c in zip(slots, crops):
+        canvas[ys:ys + c.shape[0], xs:xs + c.shape[1]] = c
+    found_all = _apriltag_detector(family, pa).detect(canvas)
     out = []
-    for (x0, y0), xs, c in zip(offsets_xy, slots, crops):
-        # strip pixel = s * crop pixel + (s - 1) / 2 + slot; _from_apriltag undoes the scale, then the offset
-        off = (x0 - xs / scale, y0 - gap / scale)
+    for (x0, y0), (xs, ys), c in zip(offsets_xy, slots, crops):
+        # canvas pixel = s * crop pixel + (s - 1) / 2 + slot; _from_apriltag undoes the scale, then the offset
+        off = (x0 - xs / scale, y0 - ys / scale)
         out.append([_from_apriltag(t, backend, scale, off) for t in found_all
-                    if xs <= t.center[0] < xs + c.shape[1] and gap <= t.center[1] < gap + c.shape[0]])
+                    if xs <= t.center[0] < xs + c.shape[1] and ys <= t.center[1] < ys + c.shape[0]])
     return out
+
+
+CROP_MARGIN = 1.4      # crop half-width around a candidate quad, in corner radii (+4 px): quiet zone and context
 
 
 def _verify_rejected(grey, quads: list[np.ndarray], found: list[TagDetection], family, pa, min_side: float,
@@ -428,23 +440,30 @@ def _verify_rejected(grey, quads: list[np.ndarray], found: list[TagDetection], f
     rendered scenes, almost always such a quad (28 of 29 of those lost by ``quad_sigma`` 0.8); a quad
     already explained by a detection, or shorter than ``min_side`` px, is not tried.
     """
+    if not quads:
+        return []
+    Q = np.asarray(quads, float).reshape(-1, 4, 2)
+    sides = np.linalg.norm(Q - np.roll(Q, 1, axis=1), axis=2)
+    side = sides.min(axis=1)
+    # a tag seen obliquely has one side up to ~2x the other; a longer sliver is texture, and costly
+    ok = (side >= min_side) & (side <= max_side) & (sides.max(axis=1) <= 2.0 * max_side)
+    Q, side = Q[ok], side[ok]
+    ctr = Q.mean(axis=1)
+    if found and len(Q):   # explained by a detection: centre within half its longest side
+        fc = np.array([d.center for d in found])
+        fr = np.array([0.5 * d.longest_side_px for d in found])
+        keep = ~np.any(np.linalg.norm(ctr[:, None] - fc[None], axis=2) < fr[None], axis=1)
+        Q, side, ctr = Q[keep], side[keep], ctr[keep]
     todo = []
-    for q in quads:
-        q = np.asarray(q, float).reshape(4, 2)
-        side = float(np.min(np.linalg.norm(q - np.roll(q, 1, 0), axis=1)))
-        if not min_side <= side <= max_side:
-            continue
-        ctr = q.mean(axis=0)
-        if any(np.linalg.norm(d.center - ctr) < 0.5 * d.longest_side_px for d in found):
-            continue
-        if any(np.linalg.norm(t.mean(axis=0) - ctr) < 0.5 * side for t in todo):
-            continue
-        todo.append(q)
+    for i in range(len(Q)):   # one quad per place (OpenCV reports the same quad at several thresholds)
+        if not any(np.linalg.norm(ctr[j] - ctr[i]) < 0.5 * side[i] for j in todo):
+            todo.append(i)
+    todo = [Q[i] for i in todo]
     new: list[TagDetection] = []
     for s in scales:
         if not todo:
             break
-        boxes = [_crop_box(grey.shape, q, 1.4) for q in todo]
+        boxes = [_crop_box(grey.shape, q, CROP_MARGIN) for q in todo]
         per = _detect_on_strip([grey[y0:y1, x0:x1] for x0, y0, x1, y1, _ in boxes], [b[:2] for b in boxes],
                                family, pa, "apriltag3-crop", s)
         left = []
