@@ -11,40 +11,59 @@ contract's pixel convention (the centre of the top-left pixel is (0, 0)):
   parameters in :data:`OPENCV_TUNED` (documented there, tuned for small,
   distant, blurred tags). Fast, less recall on tags under ~15 px, corners
   ~0.3 px.
-- ``"hybrid"`` (:data:`DEFAULT`): AprilTag 3 on the full image, plus OpenCV as
-  a second candidate generator (:data:`HYBRID_OPENCV`): an OpenCV detection
-  that AprilTag 3 did not find (same id, centre within half a side) is
-  re-detected by AprilTag 3 on a 2x (then 3x) upsampled crop around it, and
-  kept with those corners if AprilTag 3's decoder confirms the id. So the
-  hybrid finds every tag AprilTag 3 finds, with the very same corners, plus
-  some small ones, and every tag it reports was decoded by the reference
-  library (keeping the unconfirmed OpenCV tags, ``keep_unverified=True``,
-  added 8 true tags and 2 false ones on the small-tag set below).
+- ``"hybrid"`` (:data:`DEFAULT`): every tag it reports was decoded by the
+  reference library at full resolution; the candidates come from three places
+  (:data:`HYBRID_PARAMS`):
 
-Why this default (``python bench/bench_detect.py``, this 2-core machine):
+  1. AprilTag 3 on the whole image decimated by 2 (``full_image_quad_decimate``):
+     on cluttered, noisy 1280x720 frames the library's quad fitting at full
+     resolution is ~75 of its ~95 ms; decimated it takes ~22 ms and finds the
+     tags over ~25 px;
+  2. OpenCV's decoded tags (:data:`HYBRID_OPENCV`) that pass 1 did not find:
+     re-detected by AprilTag 3 on a 2x (then 3x) upsampled crop, kept if its
+     decoder confirms the id;
+  3. OpenCV's *rejected* candidate quads (found, not decoded; 10-32 px): tried
+     by AprilTag 3 on crops at 1x, then 2x. A blurred, foreshortened tag that a
+     cheaper whole-image pass loses is nearly always one of them (28 of 29 on
+     the rendered rig frames). All crops of one scale go on one canvas: one
+     library call.
 
-===========================  ==========  ============  ==============  ==========
-set                          opencv def  opencv tuned  apriltag3 qd=1  hybrid
-===========================  ==========  ============  ==============  ==========
-26 real photos: tags         68          68            71              71
-  median px vs apriltag3     0.81        0.48          0               0 (0.71 raw)
-synthetic 11-80 px: found    208/240     213/240       225/240         230/240
-  median / p90 corner px     0.77/1.21   0.31/0.78     0.075/0.21      0.075/0.21
-synthetic 9-25 px: found     331/600     341/600       414/600         438/600
-  median corner px           0.81        0.60          0.13            0.13
-ms per 1280x720 image        11          12            63              70
-===========================  ==========  ============  ==============  ==========
+  Then every tag's corners are re-fitted by AprilTag 3 at full resolution on a
+  crop, in linear light for sRGB images (:func:`_refine_in_linear_light`).
+  ``full_image_quad_decimate=1`` (``detect --thorough``) runs pass 1 at full
+  resolution: a superset of AprilTag 3 alone by construction (the very same
+  corners for linear images), 2.2x slower on the rendered scan. Keeping the
+  unconfirmed OpenCV tags (``keep_unverified=True``) added 4 true tags and no
+  false one on the small-tag set below.
 
-("raw": against the library's own output, whose pixel origin is half a pixel
-off.) quad_decimate 1.5 / 2 found 204 / 158 of the 240 tags (17 / 0 of the 46
-under 15 px) and is not used. cv2.cornerSubPix on AprilTag 3's corners (a
-window of half a cell) made them worse: 0.075 -> 0.30 px, 0.13 -> 0.51 px, so
-the hybrid keeps the library's corners. No backend reported anything on 30
-tag-free clutter images. Throughput with 2 worker processes at 1280x720:
-hybrid 28.5 images/s on the synthetic clutter set, 42 images/s on mosaics of
-the real photos; ``detect_scene`` on 288 PNG files 24.6 images/s (grey PNG)
-and 21.7 images/s (colour PNG; decoding costs 7 and 18 ms per image), worker
-start-up (~1 s) included.
+Why this default (``python bench/bench_detect.py --rendered
+bench/out/frontend/1_pixels --scan bench/out/frontend/1_pixels``, this 2-core
+machine; recall = found / total):
+
+==================================  ===========  ============  ==============  ============
+set                                 opencv def   opencv tuned  apriltag3 qd=1  hybrid
+==================================  ===========  ============  ==============  ============
+26 real photos: tags                68           68            71              71
+  median px vs apriltag3            0.81         0.48          0               0.24
+synthetic 11-80 px: found           189/240      191/240       200/240         224/240
+  median / p90 corner px            0.93/1.42    0.56/0.95     0.25/0.66       0.09/0.23
+synthetic 9-25 px: found            234/600      238/600       283/600         386/600
+rendered scene, tags >= 20 px       0.927        0.927         0.958           0.964
+  median corner px vs truth         1.06         0.69          0.49            0.12
+ms per synthetic 1280x720 image     11           12            61              40
+rig scan (1,200 PNGs), images/s     -            -             18.9            33.9
+==================================  ===========  ============  ==============  ============
+
+(The synthetic and rendered images are camera-like: blurred in linear light,
+then sRGB-encoded, which pulls every edge detector's corners inward; the
+hybrid's linear-light re-fit removes it.) quad_decimate 1.5 / 2 alone found
+164 / 132 of the 240 tags (3 / 0 of the 46 under 15 px). cv2.cornerSubPix on
+AprilTag 3's corners (a window of half a cell) made them worse (0.25 -> 0.52
+px). No backend reported anything on 30 tag-free clutter images. Throughput
+with 2 worker processes at 1280x720, images in memory: hybrid 45.7 images/s
+on the synthetic clutter set, 27.6 on 2x2 mosaics of the real photographs
+(AprilTag 3 alone: 30.7 and 57.0); ``detect_scene`` on PNG files 37.2 (grey)
+and 31.6 (colour) images/s, worker start-up (~1 s) included.
 
 Two conversions make AprilTag 3's output contract-valid (found by rendering
 ``cv2.aruco.generateImageMarker`` tags with a known homography, rotated by
