@@ -1,6 +1,6 @@
 """Benchmark of the tag detectors (stereobj_ba.detect): recall, corner accuracy, throughput.
 
-Prints four tables:
+Prints five tables:
 1. the 26 real photographs of ../shared/realdata/dt-apriltags (skipped when absent): tags found
    by OpenCV with its default parameters, OpenCV tuned (our "opencv"), AprilTag 3 at
    quad_decimate=1 and the hybrid default, and each one's median corner disagreement with

@@ -287,7 +287,7 @@ def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_obj
               help="The images are linear light (raw machine-vision output), not sRGB: no linear-light re-fit.")
 @click.option("--thorough", is_flag=True,
               help="hybrid: run AprilTag 3 on the whole image at full resolution too (a superset of "
-                   "--detector apriltag3 by construction), ~3x slower on cluttered frames.")
+                   "--detector apriltag3 by construction), ~2.2x slower on cluttered frames.")
 def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear_images, thorough):
     """Detect the AprilTags in SCENE's images/ (or videos) and write detections/*.jsonl.
 

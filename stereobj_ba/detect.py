@@ -24,7 +24,7 @@ contract's pixel convention (the centre of the top-left pixel is (0, 0)):
      decoder confirms the id;
   3. OpenCV's *rejected* candidate quads (found, not decoded; 10-32 px): tried
      by AprilTag 3 on crops at 1x, then 2x. A blurred, foreshortened tag that a
-     cheaper whole-image pass loses is nearly always one of them (28 of 29 on
+     cheaper whole-image pass loses is nearly always one of them (32 of 33 on
      the rendered rig frames). All crops of one scale go on one canvas: one
      library call.
 
@@ -182,7 +182,7 @@ HYBRID_PARAMS = {
     # AprilTag 3's quad fitting at full resolution costs ~75 of its ~95 ms; decimated by 2 it takes
     # ~22 ms and loses the small and blurred tags, which OpenCV's candidates (decoded ones, and
     # rejected quads re-tried below) bring back. 1 / 0 (`detect --thorough`): the old default, a
-    # superset of AprilTag 3 alone by construction, ~3x slower. Figures: see the module docstring.
+    # superset of AprilTag 3 alone by construction, ~2.2x slower. Figures: see the module docstring.
     "full_image_quad_decimate": 2.0,
     "full_image_quad_sigma": 0.0,
     # OpenCV's rejected candidate quads (found but not decoded) with a side in [min, max] px are
@@ -223,7 +223,8 @@ class TagDetection:
 
     corners: (4, 2) float64 raw pixels, contract order (TL, TR, BR, BL of the upright tag),
         OpenCV pixel convention (centre of the top-left pixel = (0, 0)); read-only.
-    backend: "apriltag3", "apriltag3-crop" (confirmed on an upsampled crop) or "opencv".
+    backend: "apriltag3", "apriltag3-crop" (found by AprilTag 3 on a crop around an OpenCV candidate,
+        upsampled or not) or "opencv".
     hamming: bits corrected by AprilTag 3's decoder (-1 if OpenCV decoded it).
     decision_margin: AprilTag 3's decision margin (nan if OpenCV decoded it).
     """
@@ -326,6 +327,16 @@ def _split_params(detector: str, params: dict) -> tuple[tuple, tuple, dict]:
     unknown = sorted(set(params) - allowed)
     if unknown:
         raise TypeError(f"detector {detector!r} has no parameter {', '.join(unknown)}")
+    if detector == "hybrid":
+        for k in ("quad_decimate", "quad_sigma"):
+            if k in params:   # the crops must stay at full resolution; the whole-image pass has its own
+                raise TypeError(f"detector 'hybrid' sets {k} for its whole-image pass with full_image_{k}")
+        for k in ("verify_scales", "rejected_scales"):
+            if k in params:
+                v = params[k]
+                if (not isinstance(v, (tuple, list)) or not v
+                        or not all(isinstance(x, (int, np.integer)) and not isinstance(x, bool) and x >= 1 for x in v)):
+                    raise TypeError(f"{k} takes a non-empty sequence of integer upsampling factors >= 1, got {v!r}")
     pa = {**APRILTAG3_PARAMS, **{k: v for k, v in params.items() if k in APRILTAG3_PARAMS}}
     cv = {**(HYBRID_OPENCV if detector == "hybrid" else OPENCV_TUNED),
           **{k: v for k, v in params.items() if k in _opencv_param_names()}}
@@ -456,7 +467,8 @@ def _verify_rejected(grey, quads: list[np.ndarray], found: list[TagDetection], f
     AprilTag 3 at full resolution on crops around them (all crops of one scale in one call).
 
     A blurred, foreshortened tag that a blurred or decimated AprilTag 3 pass loses is, in the
-    rendered scenes, almost always such a quad (28 of 29 of those lost by ``quad_sigma`` 0.8); a quad
+    rendered scenes, almost always such a quad (32 of the 33 that the decimated pass and OpenCV's decoded
+    tags both lost); a quad
     already explained by a detection, or shorter than ``min_side`` px, is not tried.
     """
     if not quads:
@@ -464,8 +476,8 @@ def _verify_rejected(grey, quads: list[np.ndarray], found: list[TagDetection], f
     Q = np.asarray(quads, float).reshape(-1, 4, 2)
     sides = np.linalg.norm(Q - np.roll(Q, 1, axis=1), axis=2)
     side = sides.min(axis=1)
-    # a tag seen obliquely has one side up to ~2x the other; a longer sliver is texture, and costly
-    ok = (side >= min_side) & (side <= max_side) & (sides.max(axis=1) <= 2.0 * max_side)
+    # a tag seen obliquely has one side up to ~2-3x the other; a longer sliver is texture, and costly
+    ok = (side >= min_side) & (side <= max_side) & (sides.max(axis=1) <= np.minimum(3.0 * side, 2.0 * max_side))
     Q, side = Q[ok], side[ok]
     ctr = Q.mean(axis=1)
     if found and len(Q):   # explained by a detection: centre within half its longest side
@@ -488,8 +500,10 @@ def _verify_rejected(grey, quads: list[np.ndarray], found: list[TagDetection], f
         left = []
         for q, (*_, radius), dets in zip(todo, boxes, per):
             ctr = q.mean(axis=0)
+            # near the quad, and not where a tag was already found (whatever its id)
             near = [d for d in dets if np.linalg.norm(d.center - ctr) < radius
-                    and not any(_same_tag(d, e) for e in found + new)]
+                    and not any(np.linalg.norm(d.center - e.center) < 0.5 * max(d.longest_side_px, e.longest_side_px)
+                                for e in found + new)]
             if near:
                 new.append(min(near, key=lambda d: np.linalg.norm(d.center - ctr)))
             else:

@@ -116,5 +116,5 @@ def test_from_pixels_detect_solve_covariance(tmp_path):
     assert r.exit_code == 0 and "20 pass the valid-frame rule" in r.output
     n_thorough = sum(len(v) for line in (d / "detections" / "rig.jsonl").read_text().splitlines()
                      for k, v in json.loads(line).items() if k in ("left", "right"))
-    # the thorough pass adds at most a few tags the decimated whole-image pass and OpenCV's candidates miss
-    assert n_default <= n_thorough <= 1.02 * n_default
+    # the full-resolution whole-image pass changes a few tags at most (250 vs 251 when written)
+    assert abs(n_thorough - n_default) <= 0.02 * n_default

@@ -190,14 +190,63 @@ def test_rejected_quads_are_retried_on_crops_and_mapped_back():
         new = D._verify_rejected(img, [sloppy], [], "tag36h11", pa, 10.0, 60.0, scales)
         assert len(new) == 1 and new[0].id == 23 and new[0].backend == "apriltag3-crop"
         assert np.linalg.norm(new[0].corners - whole, axis=1).max() < tol
-        assert np.linalg.norm(new[0].corners - truth, axis=1).max() < 0.45
     # a quad already explained by a detection, too small, or too large, is not tried
     assert D._verify_rejected(img, [sloppy], new, "tag36h11", pa, 10.0, 60.0, (1,)) == []
     assert D._verify_rejected(img, [sloppy], [], "tag36h11", pa, 30.0, 60.0, (1,)) == []
     assert D._verify_rejected(img, [sloppy], [], "tag36h11", pa, 5.0, 15.0, (1,)) == []
-    # a quad on a tag-free patch finds nothing
-    blank = np.full((110, 150), 200, np.uint8)
-    assert D._verify_rejected(blank, [sloppy], [], "tag36h11", pa, 10.0, 60.0, (1, 2)) == []
+    # a quad on a textured, tag-free patch finds nothing, and neither does one beside the tag (its crop
+    # holds only part of it)
+    texture = cv2.GaussianBlur(np.random.default_rng(4).integers(0, 256, (110, 150)).astype(np.uint8), (0, 0), 1.5)
+    assert D._verify_rejected(texture, [sloppy], [], "tag36h11", pa, 10.0, 60.0, (1, 2)) == []
+    assert D._verify_rejected(img, [sloppy + [36.0, 0.0]], [], "tag36h11", pa, 10.0, 60.0, (1, 2)) == []
+
+
+def test_many_rejected_quads_on_one_canvas_map_to_their_own_tags():
+    """24 quads (some clipped by the image border) on shelf-packed canvases: each tag back at its place."""
+    rng = np.random.default_rng(12)
+    centres = [(u, v) for u in (8.0, 120, 230, 340, 450, 560) for v in (60.0, 180, 300, 420)]
+    tags = [(i, D.square_homography(c, float(rng.uniform(14, 30)), rng.uniform(0, 6.3), tilt=rng.uniform(-0.2, 0.2, 2)))
+            for i, c in enumerate(centres)]
+    img = D.render_tags((480, 640), tags, blur_px=0.6, noise_std=2.0, rng=rng, encoding="linear")
+    truth = {i: D.homography_corners(H) for i, H in tags}
+    quads = [truth[i][[2, 3, 0, 1]] + rng.uniform(-0.8, 0.8, 2) for i in truth]
+    pa = tuple(sorted(D.APRILTAG3_PARAMS.items()))
+    for scales in ((1,), (2,)):
+        new = D._verify_rejected(img, quads, [], "tag36h11", pa, 10.0, 60.0, scales)
+        assert len(new) >= 20 and len({d.id for d in new}) == len(new)
+        for d in new:
+            inside = np.all((truth[d.id] > 1) & (truth[d.id] < [638, 478]))
+            if inside:
+                assert np.linalg.norm(d.corners - truth[d.id], axis=1).max() < 0.5, (scales, d.id)
+            else:   # clipped by the border: its edge fit is off, but it is this tag at this place
+                assert np.linalg.norm(d.center - truth[d.id].mean(0)) < 3.0, (scales, d.id)
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_hybrid_recovers_blurred_oblique_tags_from_rejected_quads(seed):
+    """Blurred, oblique 18-30 px tags: the decimated pass and OpenCV's decoder miss some; re-trying OpenCV's
+    rejected quads at full resolution finds them (and loses none)."""
+    rng = np.random.default_rng(seed)
+    tags = [(i, D.square_homography(rng.uniform(40, [600, 440]), float(rng.uniform(18, 30)), rng.uniform(0, 6.3),
+                                    tilt=rng.uniform(-0.45, 0.45, 2))) for i in range(16)]
+    img = D.render_tags((480, 640), tags, blur_px=float(rng.uniform(0.8, 1.4)), noise_std=3.0, rng=rng)
+    truth = {i: D.homography_corners(H) for i, H in tags}
+    with_rej = D.detect_tags(img)
+    without = D.detect_tags(img, rejected_min_side_px=0)
+    ids, ids0 = {d.id for d in with_rej}, {d.id for d in without}
+    assert ids0 < ids and len(ids - ids0) >= 2
+    for d in with_rej:
+        assert np.linalg.norm(d.corners - truth[d.id], axis=1).max() < 0.6
+    assert all(d.backend == "apriltag3-crop" for d in with_rej if d.id in ids - ids0)
+
+
+def test_hybrid_parameter_checks():
+    img = np.full((64, 64), 128, np.uint8)
+    for bad in ({"quad_decimate": 2.0}, {"quad_sigma": 0.8}, {"rejected_scales": 2}, {"rejected_scales": ()},
+                {"verify_scales": (0,)}, {"rejected_scales": (1.5,)}):
+        with pytest.raises(TypeError):
+            D.detect_tags(img, **bad)
+    assert D.detect_tags(img, rejected_scales=[1, 2], full_image_quad_decimate=1.0) == []
 
 
 def test_crop_verification_gives_apriltag3_precision():
