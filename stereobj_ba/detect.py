@@ -45,13 +45,13 @@ set                                 opencv def   opencv tuned  apriltag3 qd=1  h
 ==================================  ===========  ============  ==============  ============
 26 real photos: tags                68           68            71              71
   median px vs apriltag3            0.81         0.48          0               0.24
-synthetic 11-80 px: found           189/240      191/240       200/240         224/240
+synthetic 11-80 px: found           189/240      191/240       200/240         225/240
   median / p90 corner px            0.93/1.42    0.56/0.95     0.25/0.66       0.09/0.23
-synthetic 9-25 px: found            234/600      238/600       283/600         386/600
+synthetic 9-25 px: found            234/600      238/600       283/600         387/600
 rendered scene, tags >= 20 px       0.927        0.927         0.958           0.964
   median corner px vs truth         1.06         0.69          0.49            0.12
-ms per synthetic 1280x720 image     11           12            61              40
-rig scan (1,200 PNGs), images/s     -            -             18.9            33.9
+ms per synthetic 1280x720 image     11           12            58              37
+rig scan (1,200 PNGs), images/s     -            -             19.4            34.8
 ==================================  ===========  ============  ==============  ============
 
 (The synthetic and rendered images are camera-like: blurred in linear light,
@@ -60,10 +60,10 @@ hybrid's linear-light re-fit removes it.) quad_decimate 1.5 / 2 alone found
 164 / 132 of the 240 tags (3 / 0 of the 46 under 15 px). cv2.cornerSubPix on
 AprilTag 3's corners (a window of half a cell) made them worse (0.25 -> 0.52
 px). No backend reported anything on 30 tag-free clutter images. Throughput
-with 2 worker processes at 1280x720, images in memory: hybrid 45.7 images/s
-on the synthetic clutter set, 27.6 on 2x2 mosaics of the real photographs
-(AprilTag 3 alone: 30.7 and 57.0); ``detect_scene`` on PNG files 37.2 (grey)
-and 31.6 (colour) images/s, worker start-up (~1 s) included.
+with 2 worker processes at 1280x720, images in memory: hybrid 52.0 images/s
+on the synthetic clutter set, 30.0 on 2x2 mosaics of the real photographs
+(AprilTag 3 alone: 33.2 and 63.2); ``detect_scene`` on PNG files 39.0 (grey)
+and 31.7 (colour) images/s, worker start-up (~1 s) included.
 
 Two conversions make AprilTag 3's output contract-valid (found by rendering
 ``cv2.aruco.generateImageMarker`` tags with a known homography, rotated by
