@@ -187,7 +187,8 @@ HYBRID_PARAMS = {
     "full_image_quad_sigma": 0.0,
     # OpenCV's rejected candidate quads (found but not decoded) with a side in [min, max] px are
     # re-tried by AprilTag 3 at full resolution on crops (all crops in one call per scale); 0: off.
-    # On rendered rig frames 28 of the 29 tags that a cheaper whole-image pass lost were among them.
+    # On rendered rig frames 32 of the 33 tags that the decimated pass and OpenCV's decoder both lost
+    # were among them.
     "rejected_min_side_px": 10.0,
     # 32 px: a larger tag survives the decimated pass; on the real photographs the 40-60 px rejected
     # quads (texture) cost 12 ms per 640x480 image, for no tag.
@@ -389,25 +390,6 @@ def _same_tag(a: TagDetection, b: TagDetection) -> bool:
     return a.id == b.id and np.linalg.norm(a.center - b.center) < 0.5 * max(a.longest_side_px, b.longest_side_px)
 
 
-def _verify_on_crop(grey, cand: TagDetection, family, pa, scales) -> TagDetection | None:
-    """AprilTag 3 on an upsampled crop around an OpenCV candidate: its detection of the same id, or None."""
-    ctr = cand.center
-    radius = float(np.max(np.linalg.norm(cand.corners - ctr, axis=1)))
-    half = math.ceil(2.0 * radius) + 4
-    h, w = grey.shape
-    x0, y0 = max(round(ctr[0]) - half, 0), max(round(ctr[1]) - half, 0)
-    x1, y1 = min(round(ctr[0]) + half + 1, w), min(round(ctr[1]) + half + 1, h)
-    crop = grey[y0:y1, x0:x1]
-    det = _apriltag_detector(family, pa)
-    for s in scales:
-        up = cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
-        found = [_from_apriltag(t, "apriltag3-crop", s, (x0, y0)) for t in det.detect(up) if t.tag_id == cand.id]
-        found = [d for d in found if np.linalg.norm(d.center - ctr) < radius]
-        if found:
-            return min(found, key=lambda d: np.linalg.norm(d.center - ctr))
-    return None
-
-
 def _crop_box(grey_shape, det_or_quad, margin: float) -> tuple[int, int, int, int, float]:
     """(x0, y0, x1, y1, radius): a square window of ``margin`` x the corner radius (+4 px) around a quad."""
     corners = det_or_quad.corners if isinstance(det_or_quad, TagDetection) else np.asarray(det_or_quad, float)
@@ -420,7 +402,22 @@ def _crop_box(grey_shape, det_or_quad, margin: float) -> tuple[int, int, int, in
     return x0, y0, x1, y1, radius
 
 
-def _detect_on_strip(crops: list[np.ndarray], offsets_xy: list[tuple[int, int]], family, pa, backend: str,
+def _verify_on_crop(grey, cand: TagDetection, family, pa, scales) -> TagDetection | None:
+    """AprilTag 3 on an upsampled crop around an OpenCV candidate: its detection of the same id, or None."""
+    ctr = cand.center
+    x0, y0, x1, y1, radius = _crop_box(grey.shape, cand, 2.0)
+    crop = grey[y0:y1, x0:x1]
+    det = _apriltag_detector(family, pa)
+    for s in scales:
+        up = cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
+        found = [_from_apriltag(t, "apriltag3-crop", s, (x0, y0)) for t in det.detect(up) if t.tag_id == cand.id]
+        found = [d for d in found if np.linalg.norm(d.center - ctr) < radius]
+        if found:
+            return min(found, key=lambda d: np.linalg.norm(d.center - ctr))
+    return None
+
+
+def _detect_on_canvas(crops: list[np.ndarray], offsets_xy: list[tuple[int, int]], family, pa, backend: str,
                      scale: int = 1) -> list[list[TagDetection]]:
     """AprilTag 3 on image crops packed on one white canvas (one call instead of one per crop).
 
@@ -464,12 +461,12 @@ CROP_MARGIN = 1.4      # crop half-width around a candidate quad, in corner radi
 def _verify_rejected(grey, quads: list[np.ndarray], found: list[TagDetection], family, pa, min_side: float,
                      max_side: float, scales) -> list[TagDetection]:
     """Tags among OpenCV's rejected candidate quads (found, but not decoded by OpenCV), confirmed by
-    AprilTag 3 at full resolution on crops around them (all crops of one scale in one call).
+    AprilTag 3 at full resolution on crops around them (all crops of one scale on one canvas, one call).
 
     A blurred, foreshortened tag that a blurred or decimated AprilTag 3 pass loses is, in the
     rendered scenes, almost always such a quad (32 of the 33 that the decimated pass and OpenCV's decoded
-    tags both lost); a quad
-    already explained by a detection, or shorter than ``min_side`` px, is not tried.
+    tags both lost); a quad already explained by a detection, or outside [min_side, max_side] px, is
+    not tried.
     """
     if not quads:
         return []
@@ -495,7 +492,7 @@ def _verify_rejected(grey, quads: list[np.ndarray], found: list[TagDetection], f
         if not todo:
             break
         boxes = [_crop_box(grey.shape, q, CROP_MARGIN) for q in todo]
-        per = _detect_on_strip([grey[y0:y1, x0:x1] for x0, y0, x1, y1, _ in boxes], [b[:2] for b in boxes],
+        per = _detect_on_canvas([grey[y0:y1, x0:x1] for x0, y0, x1, y1, _ in boxes], [b[:2] for b in boxes],
                                family, pa, "apriltag3-crop", s)
         left = []
         for q, (*_, radius), dets in zip(todo, boxes, per):
@@ -526,7 +523,7 @@ def _refine_in_linear_light(grey, dets: list[TagDetection], family, pa, lut=SRGB
     if not dets:
         return dets
     boxes = [_crop_box(grey.shape, d, 1.6) for d in dets]
-    per = _detect_on_strip([grey[y0:y1, x0:x1] if lut is None else lut[grey[y0:y1, x0:x1]] for x0, y0, x1, y1, _ in boxes],
+    per = _detect_on_canvas([grey[y0:y1, x0:x1] if lut is None else lut[grey[y0:y1, x0:x1]] for x0, y0, x1, y1, _ in boxes],
                            [b[:2] for b in boxes], family, pa, "apriltag3")
     out = []
     for d, found in zip(dets, per):
