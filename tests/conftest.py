@@ -112,3 +112,26 @@ def scene_files():
 @pytest.fixture
 def scene_dir(tmp_path, scene_files):
     return write_scene(tmp_path / "tiny", scene_files)
+
+
+def nees_over_scenes(tmp_path_factory, n: int, first_seed: int, rng_seed: int, n_frames: int | None = None):
+    """Object NEES over n simulated small scenes, each with per-family noise scaled by 0.5-2x (log-uniform):
+    simulate, write, load, solve, covariance (the honesty checks of test_covariance and test_slow)."""
+    import numpy as np
+
+    import stereobj_ba as sb
+    from stereobj_ba.evaluate import object_nees
+    from stereobj_ba.simulate import SimNoise, simulate
+    from stereobj_ba.simulate import write_scene as write_sim
+
+    rng = np.random.default_rng(rng_seed)
+    nees = []
+    for i in range(n):
+        f = np.exp(rng.uniform(np.log(0.5), np.log(2.0), 3))
+        d = tmp_path_factory.mktemp(f"nees{first_seed + i}")
+        sim = simulate("small", first_seed + i, SimNoise().family_scaled(*f), n_frames=n_frames)
+        write_sim(sim, d)
+        scene = sb.load_scene(d)
+        sol = sb.solve(scene).estimate
+        nees += list(object_nees(scene, sol, sim.truth, sb.covariance(scene, sol)).values())
+    return np.array(nees)

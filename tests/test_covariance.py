@@ -8,11 +8,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import nees_over_scenes
 
 import stereobj_ba as sb
 from stereobj_ba.cli import main
-from stereobj_ba.covariance import keypoint_covariances, keypoint_jacobian, report_to_json
-from stereobj_ba.evaluate import object_nees
+from stereobj_ba.covariance import (
+    keypoint_covariances,
+    keypoint_jacobian,
+    report_to_json,
+)
 from stereobj_ba.frames import se3_exp, transform_points
 from stereobj_ba.montecarlo import monte_carlo
 from stereobj_ba.simulate import SimNoise, simulate, write_scene
@@ -129,16 +133,7 @@ def test_monte_carlo_agrees_with_the_analytic_covariance(solved):
 
 def test_nees_and_coverage_on_a_few_scenes(tmp_path_factory):
     """A regression guard for honesty (the full check is bench/bench_covariance.py)."""
-    rng = np.random.default_rng(7)
-    nees = []
-    for i in range(10):
-        f = np.exp(rng.uniform(np.log(0.5), np.log(2.0), 3))
-        noise = SimNoise().family_scaled(*f)
-        scene, truth = _scene(tmp_path_factory, f"nees{i}", 300 + i, noise, n_frames=60)
-        sol = sb.solve(scene).estimate
-        rep = sb.covariance(scene, sol)
-        nees += list(object_nees(scene, sol, truth, rep).values())
-    nees = np.array(nees)
+    nees = nees_over_scenes(tmp_path_factory, 10, first_seed=300, rng_seed=7, n_frames=60)
     assert 4.0 < nees.mean() < 8.5, nees
     assert np.mean(nees < 12.59) > 0.8, nees
 

@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import nees_over_scenes
 
 import stereobj_ba as sb
-from stereobj_ba.evaluate import object_nees
-from stereobj_ba.simulate import SimNoise, simulate, write_scene
+from stereobj_ba.simulate import simulate, write_scene
 
 pytestmark = pytest.mark.slow
 
@@ -28,19 +28,7 @@ def test_paperlike_joint_beats_sequential_and_reports_honestly(tmp_path):
 
 
 def test_nees_over_twenty_scenes(tmp_path_factory):
-    rng = np.random.default_rng(11)
-    nees = []
-    for i in range(20):
-        f = np.exp(rng.uniform(np.log(0.5), np.log(2.0), 3))
-        noise = SimNoise().family_scaled(*f)
-        d = tmp_path_factory.mktemp(f"n{i}")
-        sim = simulate("small", 900 + i, noise)
-        write_scene(sim, d)
-        scene = sb.load_scene(d)
-        sol = sb.solve(scene).estimate
-        rep = sb.covariance(scene, sol)
-        nees += list(object_nees(scene, sol, sim.truth, rep).values())
-    nees = np.array(nees)
+    nees = nees_over_scenes(tmp_path_factory, 20, first_seed=900, rng_seed=11)
     assert 4.5 < nees.mean() < 7.5, nees.mean()
     assert 0.88 < np.mean(nees < 12.59) <= 1.0
 
