@@ -177,8 +177,10 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
         from .recipe import load_recipe
         from .report import html_report
         from .residuals import residuals
-        meas = build_measurements(sc, load_recipe(sol.extra.get("summary", {}).get("recipe", "default")))
-        write_text_atomic(html_path, html_report(rep, sc, sol, residuals(sc, meas, sol)))
+        from .robust import solved_clicks
+        recipe = load_recipe(sol.extra.get("summary", {}).get("recipe", "default"))
+        meas, rows, _ = solved_clicks(sc, build_measurements(sc, recipe), sol, recipe.outliers.downweight)
+        write_text_atomic(html_path, html_report(rep, sc, sol, residuals(sc, meas, sol, rows)))
         click.echo(f"wrote {html_path}")
     click.echo(f"wrote {sol_dir / 'covariance.json'}")
 

@@ -38,7 +38,8 @@ from .graph.build import GraphBundle
 from .initialize import project_ideal
 from .measurements import Measurements, build_measurements
 from .recipe import GraphRecipe, Kernel, load_recipe
-from .residuals import FAMILIES, residuals, whitened_chi2
+from .residuals import FAMILIES, whitened_chi2
+from .robust import solved_clicks
 from .scene import Scene, SceneEstimate
 from .variance import FamilyNoise, family_noise, recipe_sigmas
 
@@ -315,11 +316,12 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
         recipe = "default" if recipe == "sequential" else recipe
     if not isinstance(recipe, GraphRecipe):
         recipe = load_recipe(recipe)
-    meas = build_measurements(scene, recipe)
-    click_rows = _click_rows(meas, solution, summary)
+    # the clicks as the solve left them (relabels, dropped and downweighted clicks); the noise
+    # estimate leaves every flagged click out, as the solve's does
+    meas, click_rows, noise_rows = solved_clicks(scene, build_measurements(scene, recipe), solution,
+                                                 recipe.outliers.downweight)
     solved_scales = {f: float(summary.get("sigma_scales", {}).get(f, 1.0)) for f in FAMILIES}
-    res = residuals(scene, meas, solution, click_rows)
-    chi2 = whitened_chi2(scene, meas, solution, click_rows, res=res)
+    chi2 = whitened_chi2(scene, meas, solution, noise_rows)
     scales = {f: 1.0 for f in FAMILIES} if fixed_sigmas else solved_scales
     tm["measurements"] = time.perf_counter() - t0
 
@@ -368,16 +370,6 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
             rig_sig[int(f)] = float(np.sqrt(np.trace(np.asarray(bt.marginalCovariance(keys.X(int(f))))[3:, 3:])))
         tm["rig_sigmas"] = time.perf_counter() - t0
     return CovarianceReport(objects, statics, noise, scales, fixed_sigmas, frame_covs, tm, None, rig_sig, bt)
-
-
-def _click_rows(meas: Measurements, sol: SceneEstimate, summary: dict):
-    """Clicks the solve used: in solved frames, minus those it dropped (flags)."""
-    ck = meas.clicks
-    rows = np.flatnonzero(np.isin(ck.frame, sol.rig_frames))
-    dropped = {c["line"] for c in summary.get("flagged_clicks", []) if c.get("action") == "dropped"}
-    if dropped:
-        rows = rows[~np.isin(ck.line[rows], list(dropped))]
-    return rows
 
 
 def _objects(scene, meas, sol, bundle, root, dims, root_cov, scales, click_rows):

@@ -17,12 +17,13 @@ import multiprocessing as mp
 import numpy as np
 
 from .clickgeom import click_cameras, click_world_points
-from .covariance import CovarianceReport, _click_rows, _graph_at
+from .covariance import CovarianceReport, _graph_at
 from .frames import inv_T, se3_log
 from .initialize import project_ideal
 from .measurements import build_measurements
 from .recipe import load_recipe
 from .residuals import residual_rows
+from .robust import solved_clicks
 from .scene import BOARD, Scene, SceneEstimate
 
 
@@ -75,9 +76,8 @@ def _sample(meas, pred: dict, scales: dict, rng) -> object:
 _STATE = {}
 
 
-def _init_worker(scene, sol, recipe, scales, click_rows, pred):
-    _STATE.update(scene=scene, sol=sol, recipe=recipe, scales=scales, click_rows=click_rows, pred=pred,
-                  meas=build_measurements(scene, recipe))
+def _init_worker(scene, sol, recipe, scales, click_rows, pred, meas):
+    _STATE.update(scene=scene, sol=sol, recipe=recipe, scales=scales, click_rows=click_rows, pred=pred, meas=meas)
 
 
 def _run(seed: int) -> dict:
@@ -96,10 +96,9 @@ def monte_carlo(scene: Scene, solution: SceneEstimate, report: CovarianceReport,
     summary = solution.extra.get("summary", {})
     name = summary.get("recipe", "default")
     recipe = load_recipe("default" if name == "sequential" else name)
-    meas = build_measurements(scene, recipe)
-    click_rows = _click_rows(meas, solution, summary)
+    meas, click_rows, _ = solved_clicks(scene, build_measurements(scene, recipe), solution, recipe.outliers.downweight)
     pred = predicted_ideal(scene, meas, solution, click_rows)
-    args = (scene, solution, recipe, report.sigma_scales, click_rows, pred)
+    args = (scene, solution, recipe, report.sigma_scales, click_rows, pred, meas)
     seeds = [seed * 100003 + i for i in range(n)]
     workers = max(1, min(workers, os.cpu_count() or 1, n))
     if workers == 1:

@@ -21,7 +21,7 @@ import numpy as np
 
 from .clickgeom import click_cameras, click_world_points
 from .initialize import project_ideal
-from .measurements import Clicks
+from .measurements import Clicks, Measurements
 from .scene import Scene, SceneEstimate
 
 RELABEL_MIN_GAIN = 9.0      # whitened chi-square a permutation must gain over the current labels (3 sigma)
@@ -93,6 +93,28 @@ def apply_permutations(ck: Clicks, relabels: dict) -> Clicks:
         m = (ck.obj == oi) & (ck.frame == f)
         kp[m] = np.asarray(p)[kp[m]]
     return replace(ck, keypoint=kp)
+
+
+def solved_clicks(scene: Scene, meas: Measurements, solution: SceneEstimate, downweight: float):
+    """The clicks as a solve left them, read back from its summary (flags): its symmetric relabels
+    applied, a downweighted click's sigma times ``downweight``.
+
+    Returns (meas with those clicks, rows the solve used: in solved frames minus the dropped ones,
+    rows its noise estimate used: minus every flagged one)."""
+    summary = solution.extra.get("summary", {})
+    names = list(scene.spec.objects)
+    relabels = {(names.index(r["object"]), int(r["frame"])): np.asarray(r["permutation"], int)
+                for r in summary.get("relabels", []) if r["object"] in names}
+    ck = apply_permutations(meas.clicks, relabels)
+    rows = np.flatnonzero(np.isin(ck.frame, solution.rig_frames))
+    flagged = summary.get("flagged_clicks", [])
+    dropped = [c["line"] for c in flagged if c.get("action") == "dropped"]
+    down = np.isin(ck.line, [c["line"] for c in flagged if c.get("action") == "downweighted"])
+    if down.any():
+        f = np.where(down, float(downweight), 1.0)
+        ck = replace(ck, sigma_px=ck.sigma_px * f, sqrt_info=ck.sqrt_info / f[:, None, None])
+    rows = rows[~np.isin(ck.line[rows], dropped)]
+    return replace(meas, clicks=ck), rows, rows[~np.isin(ck.line[rows], [c["line"] for c in flagged])]
 
 
 def compose(total: dict, new: dict, n_kp: dict) -> dict:

@@ -162,3 +162,47 @@ def test_point_behind_a_camera_at_the_start_is_refused(clean):
     bad = replace(est, world_T_object={**est.world_T_object, name: far})
     with pytest.raises(SolveError, match="annotations.jsonl:[0-9]+: .* behind the"):
         check_cheirality(scene, meas, bad)
+
+
+def test_covariance_reads_the_clicks_as_the_solve_relabelled_them(tmp_path_factory):
+    """covariance rebuilds the graph from the files: it must apply the solve's relabels, or the swapped
+    click sets pull the object apart (an unobservable or inflated covariance)."""
+    scene, truth = _make(tmp_path_factory, "swapcov", 41, replace(SimNoise(), swapped_symmetric_fraction=0.3))
+    r = sb.solve(scene)
+    assert r.flags.relabels
+    rep = sb.covariance(scene, r.estimate)
+    # the same clicks with the relabels written into the file: nothing left to relabel, same answer
+    ann = scene.annotations
+    kp = ann.keypoint.copy()
+    for x in r.flags.relabels:
+        m = (ann.object == x["object"]) & (ann.frame == x["frame"])
+        kp[m] = np.asarray(x["permutation"])[kp[m]]
+    fixed = replace(scene, annotations=replace(ann, keypoint=kp))
+    r2 = sb.solve(fixed)
+    assert not r2.flags.relabels
+    rep2 = sb.covariance(fixed, r2.estimate)
+    for name, oc in rep2.objects.items():
+        assert rep.objects[name].keypoint_rmse_m == pytest.approx(oc.keypoint_rmse_m, rel=0.02), name
+
+
+def test_covariance_keeps_downweighted_clicks_downweighted(tmp_path_factory):
+    from stereobj_ba.robust import solved_clicks
+    scene, truth = _make(tmp_path_factory, "outl3", 42, replace(SimNoise(), outlier_click_fraction=0.1))
+    recipe = sb.load_recipe("default")
+    recipe = replace(recipe, outliers=replace(recipe.outliers, action="downweighted"))
+    r = sb.solve(scene, recipe)
+    lines = [c["line"] for c in r.flags.clicks]
+    assert lines
+    meas0 = build_measurements(scene, recipe)
+    meas, rows, noise_rows = solved_clicks(scene, meas0, r.estimate, recipe.outliers.downweight)
+    flag = np.isin(meas.clicks.line, lines)
+    f = recipe.outliers.downweight
+    np.testing.assert_allclose(meas.clicks.sigma_px[flag], f * meas0.clicks.sigma_px[flag])
+    np.testing.assert_allclose(meas.clicks.sqrt_info[flag], meas0.clicks.sqrt_info[flag] / f)
+    np.testing.assert_array_equal(meas.clicks.sqrt_info[~flag], meas0.clicks.sqrt_info[~flag])
+    assert np.isin(np.flatnonzero(flag), rows).all() and not np.isin(np.flatnonzero(flag), noise_rows).any()
+    # the click noise is estimated without the gross misclicks, as the solve's is
+    rep = sb.covariance(scene, r.estimate, recipe)
+    est = rep.noise["clicks"].estimated_sigma_px
+    assert est == pytest.approx(truth.extra["noise"]["click_px"], rel=0.15)
+    assert est == pytest.approx(r.summary["noise"]["clicks"]["estimated_sigma_px"], rel=0.05)
