@@ -18,7 +18,7 @@ Example:
     >>> scene = sb.load_scene("data_samples/small")                       # doctest: +SKIP
     >>> report = sb.covariance(scene, sb.load_solution("data_samples/small/solution/solution.json"))  # doctest: +SKIP
     >>> report.objects["hammer"].keypoint_rmse_m                          # doctest: +SKIP
-    0.00021
+    0.00024
 """
 from __future__ import annotations
 

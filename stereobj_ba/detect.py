@@ -92,8 +92,8 @@ Example:
     >>> tags = detect_tags(cv2.imread("frame.png"))                 # doctest: +SKIP
     >>> tags[0].id, tags[0].corners.shape                           # doctest: +SKIP
     (3, (4, 2))
-    >>> detect_scene("data_samples/small")["rig_valid_frames"]      # doctest: +SKIP
-    118
+    >>> detect_scene("data_samples/rendered")["rig_valid_frames"]   # doctest: +SKIP
+    20
 """
 from __future__ import annotations
 
@@ -542,7 +542,9 @@ def detect_tags(image: np.ndarray, family: str = "tag36h11", detector: str = DEF
         detector: "hybrid" (default), "apriltag3" or "opencv" (see the module docstring).
         **params: overrides of :data:`APRILTAG3_PARAMS` (apriltag3, hybrid), of
             cv2.aruco.DetectorParameters attributes and ``min_side_px`` (opencv, hybrid; defaults
-            :data:`OPENCV_TUNED`, :data:`HYBRID_OPENCV`), and of :data:`HYBRID_PARAMS` (hybrid).
+            :data:`OPENCV_TUNED`, :data:`HYBRID_OPENCV`), and of :data:`HYBRID_PARAMS` (hybrid; its
+            whole-image pass takes ``full_image_quad_decimate`` / ``full_image_quad_sigma``, and
+            ``quad_decimate`` / ``quad_sigma`` are refused).
 
     Returns:
         TagDetection list; corners (4, 2) in contract order and OpenCV pixel convention.
@@ -1144,9 +1146,9 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
         StereoObjBAError: a bad ``videos`` argument.
 
     Example:
-        >>> s = detect_scene("data_samples/small", workers=2)          # doctest: +SKIP
+        >>> s = detect_scene("data_samples/rendered", workers=2)       # doctest: +SKIP
         >>> s["cameras"]["rig"]["images_per_s"], s["rig_valid_frames"]   # doctest: +SKIP
-        (24.1, 118)
+        (29.9, 20)
     """
     from .io.atomic import write_jsonl_atomic
     from .io.scene_io import (

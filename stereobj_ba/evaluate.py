@@ -3,7 +3,8 @@
 Per object: rotation error (deg), translation error (mm), keypoint RMSE (mm,
 world frame), ADD (ADD-S for symmetric objects, mm) over the CAD mesh's
 vertices; for a symmetric object the closest symmetric twin of the truth
-counts. Rig poses: error percentiles. Labels: left_T_object error per frame.
+counts. Rig poses: error percentiles. Labels: the keypoint RMSE (mm) of each object's
+left_T_object labels in the left camera, pooled over its frames.
 """
 from __future__ import annotations
 

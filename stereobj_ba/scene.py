@@ -250,7 +250,8 @@ class PoseLabels(_ArrayEq):
 
 @dataclass(frozen=True, eq=False)
 class Flags(_ArrayEq):
-    """solution/flags.json: lists of plain dicts exactly as the contract spells them."""
+    """solution/flags.json: lists of plain dicts as the contract spells them (a click entry also has
+    ``residual_sigmas``, docs/format-extensions.md)."""
 
     clicks: list[dict] = field(default_factory=list)
     relabels: list[dict] = field(default_factory=list)

@@ -3,8 +3,8 @@
 Example:
     >>> from stereobj_ba import load_scene, solve
     >>> result = solve(load_scene("data_samples/small"))          # doctest: +SKIP
-    >>> result.status, result.residuals["clicks"]["rms_px"]        # doctest: +SKIP
-    ('converged', 0.98)
+    >>> result.status, result.residuals["clicks"]["rms_px"]        # doctest: +SKIP  (2-D residual length)
+    ('converged', 1.35)
 """
 from __future__ import annotations
 

@@ -7,7 +7,7 @@ atomic (temporary file, then rename).
 Example:
     >>> scene = load_scene("data_samples/small")          # doctest: +SKIP
     >>> scene.rig.corners.shape                             # doctest: +SKIP
-    (5123, 4, 2)
+    (2145, 4, 2)
 """
 from __future__ import annotations
 
