@@ -6,24 +6,79 @@ traceback.
 """
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
 
 import click
+import numpy as np
 
 from .errors import StereoObjBAError
 
 EXIT_USER_ERROR = 2
+MAX_SIM_FRAMES = 100_000    # a 2,100-frame scan is the paper's; this bounds memory, not use
 
 
 class _Group(click.Group):
+    """One line on stderr and exit status 2 for every user mistake, command-line ones included."""
+
+    def main(self, *args, **kwargs):
+        kwargs["standalone_mode"] = False
+        try:
+            rv = super().main(*args, **kwargs)
+        except click.UsageError as e:          # bad option values, unknown options, missing arguments
+            where = e.ctx.command_path if e.ctx is not None else "stereobj-ba"
+            _fail(f"{where}: {' '.join(e.format_message().split())} (see {where} --help)")
+        except click.ClickException as e:
+            _fail(" ".join(e.format_message().split()))
+        except click.Abort:
+            click.echo("aborted", err=True)
+            sys.exit(130)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
         except StereoObjBAError as e:
-            click.echo(f"stereobj-ba: error: {e}", err=True)
-            sys.exit(EXIT_USER_ERROR)
+            _fail(str(e))
+        except OSError as e:                   # an output path that cannot be written, a full disk
+            where = e.filename if e.filename is not None else ""
+            _fail(f"{where}: {e.strerror or e}" if where else f"{e.strerror or e}")
+
+
+def _fail(message: str):
+    click.echo(f"stereobj-ba: error: {message}", err=True)
+    sys.exit(EXIT_USER_ERROR)
+
+
+def _finite(ctx, param, value):
+    """click callback: refuse NaN and infinities (click's FloatRange lets NaN through)."""
+    if value is not None and not np.isfinite(value):
+        raise click.BadParameter(f"{value} is not a finite number")
+    return value
+
+
+def _check_fresh(scene: Path, sc, sol, sol_path: Path, recipe=None):
+    """A solution made from other inputs than the scene has now is refused, not silently used."""
+    from .recipe import solved_recipe
+    from .solve import input_hash
+    stored = (sol.extra.get("summary") or {}).get("input_hash")
+    if not stored:
+        return
+    if input_hash(sc, recipe if recipe is not None else solved_recipe(sol, joint=False)) != stored:
+        raise StereoObjBAError(f"{sol_path}: made from other inputs than {scene} has now (scene.json, detections/, "
+                               f"annotations.jsonl or the recipe changed since): run 'stereobj-ba solve {scene}' again")
+
+
+def _writable_dir(path: Path):
+    """Create an output directory now, so that a bad path fails before the work, not after it."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        _fail(f"{path}: cannot create the output directory: {e.strerror or e}")
+    if not os.access(path, os.W_OK):
+        _fail(f"{path}: cannot write into the output directory")
 
 
 @click.group(cls=_Group)
@@ -90,9 +145,10 @@ def solve(scene, graph, out):
 
     recipe = load_recipe(graph)
     sc = load_scene(scene)
+    out = out or scene / "solution"
+    _writable_dir(out)
     t_load = time.perf_counter() - t0
     result = run(sc, recipe)
-    out = out or scene / "solution"
     t1 = time.perf_counter()
     result.summary["timings_s"]["load"] = round(t_load, 4)
     io = write_solution(result, out)
@@ -116,7 +172,9 @@ def evaluate(scene, solution_dir, as_json):
     from .io.scene_io import load_ground_truth, load_scene, load_solution
 
     sc = load_scene(scene)
-    sol = load_solution((solution_dir or scene / "solution") / "solution.json")
+    sol_path = (solution_dir or scene / "solution") / "solution.json"
+    sol = load_solution(sol_path)
+    _check_fresh(scene, sc, sol, sol_path)
     gt = load_ground_truth(scene / "ground_truth.json")
     ev = run(sc, sol, gt)
     click.echo(json.dumps(ev, indent=1) if as_json else format_evaluation(ev))
@@ -145,7 +203,9 @@ def _parse_frames(value):
 @click.option("--monte-carlo", "mc", type=click.IntRange(min=1), default=None, metavar="N",
               help="Re-solve N re-sampled scenes and print the Monte Carlo keypoint RMSE beside the analytic one.")
 @click.option("--workers", type=click.IntRange(min=1), default=2, show_default=True, help="Processes for --monte-carlo.")
-def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers):
+@click.option("--graph", "graph", default=None,
+              help="The recipe the solution was made with, if its file moved (default: the one its summary names).")
+def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers, graph):
     """Labeling error of SCENE's solution from the joint graph's marginal covariances.
 
     Writes covariance.json beside solution.json and prints, per object, the expected keypoint RMSE
@@ -154,15 +214,27 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
     Example: stereobj-ba covariance data_samples/small --html /tmp/report.html --monte-carlo 50
     """
     from .covariance import covariance as run, report_to_json
-    from .io.atomic import write_json_atomic, write_text_atomic
+    from .io.atomic import json_safe, write_json_atomic, write_text_atomic
     from .io.scene_io import load_scene, load_solution
     from .report import format_report
+
+    from .recipe import load_recipe, solved_recipe
 
     frames = _parse_frames(frames)
     sol_dir = solution_dir or scene / "solution"
     sc = load_scene(scene)
     sol = load_solution(sol_dir / "solution.json")
-    rep = run(sc, sol, fixed_sigmas=fixed_sigmas, frames=frames, rig_sigmas=html_path is not None)
+    given = load_recipe(graph) if graph else None
+    _check_fresh(scene, sc, sol, sol_dir / "solution.json", given)
+    if isinstance(frames, list):
+        missing = sorted(set(frames) - set(int(f) for f in sol.rig_frames))
+        if missing:
+            raise click.BadParameter(f"frame {missing[0]} is not a solved rig frame of {sol_dir / 'solution.json'}",
+                                     param_hint="'--frames'")
+    if html_path:
+        _writable_dir(html_path.parent)
+    recipe = solved_recipe(sol) if given is None else (load_recipe("default") if given.mode == "sequential" else given)
+    rep = run(sc, sol, recipe, fixed_sigmas=fixed_sigmas, frames=frames, rig_sigmas=html_path is not None)
     if mc:
         from dataclasses import replace
 
@@ -170,15 +242,14 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
         t0 = time.perf_counter()
         rep = replace(rep, monte_carlo=monte_carlo(sc, sol, rep, mc, workers=workers))
         rep.timings["monte_carlo"] = time.perf_counter() - t0
-    write_json_atomic(sol_dir / "covariance.json", report_to_json(rep), indent=None)
+    write_json_atomic(sol_dir / "covariance.json", json_safe(report_to_json(rep)), indent=None)
     click.echo(format_report(rep, sc))
     if html_path:
         from .measurements import build_measurements
-        from .recipe import load_recipe
         from .report import html_report
         from .residuals import residuals
         from .robust import solved_clicks
-        recipe = load_recipe(sol.extra.get("summary", {}).get("recipe", "default"))
+        recipe = rep.recipe
         meas, rows, _ = solved_clicks(sc, build_measurements(sc, recipe), sol, recipe.outliers.downweight)
         write_text_atomic(html_path, html_report(rep, sc, sol, residuals(sc, meas, sol, rows)))
         click.echo(f"wrote {html_path}")
@@ -194,20 +265,31 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
                    "clicks would shrink the object's keypoint covariance most (default once it has clicks in 2 frames).")
 @click.option("--solution", "solution_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Directory holding solution.json (default: SCENE/solution).")
-@click.option("--right-view-p", type=click.FloatRange(0, 1), default=0.6, show_default=True,
+@click.option("--right-view-p", type=click.FloatRange(0, 1), default=0.6, show_default=True, callback=_finite,
               help="Expected share of suggested frames whose right view you will click too.")
-def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p):
+@click.option("--graph", "graph", default=None,
+              help="The recipe the solution was made with, if its file moved (default: the one its summary names).")
+def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph):
     """The frames of SCENE to annotate next for one object, with the predicted keypoint RMSE after each.
 
     Example: stereobj-ba suggest-frames data_samples/small --object hammer -n 5
     """
+    from .covariance import covariance as run_covariance
     from .io.scene_io import load_scene, load_solution
+    from .recipe import load_recipe, solved_recipe
     from .suggest import suggest_frames
 
     sc = load_scene(scene)
-    sol = load_solution((solution_dir or scene / "solution") / "solution.json")
+    sol_path = (solution_dir or scene / "solution") / "solution.json"
+    sol = load_solution(sol_path)
+    given = load_recipe(graph) if graph else None
+    _check_fresh(scene, sc, sol, sol_path, given)
     used = method or ("information" if len(set(sc.annotations.frame[sc.annotations.object == name])) >= 2 else "fps")
-    out = suggest_frames(sc, sol, name, k, used, right_p=right_view_p)
+    report = None
+    if name in sc.spec.objects and name in sol.world_T_object:
+        recipe = solved_recipe(sol) if given is None else (load_recipe("default") if given.mode == "sequential" else given)
+        report = run_covariance(sc, sol, recipe)
+    out = suggest_frames(sc, sol, name, k, used, report=report, right_p=right_view_p)
     if not out:
         click.echo(f"no unannotated solved frame shows {name!r} well (60% of its keypoints visible)")
         return
@@ -220,15 +302,16 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p):
 @main.command()
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--preset", type=click.Choice(["small", "paperlike"]), default="small", show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--noise-scale", type=float, default=1.0, show_default=True,
+@click.option("--seed", type=click.IntRange(0, 2**63 - 1), default=0, show_default=True)
+@click.option("--noise-scale", type=click.FloatRange(min=0), default=1.0, show_default=True, callback=_finite,
               help="Multiply every pixel noise level of the preset.")
 @click.option("--noiseless", is_flag=True, help="Exact measurements (checks the solver recovers the truth).")
-@click.option("--frames", "n_frames", type=int, default=None, help="Override the number of rig frames.")
+@click.option("--frames", "n_frames", type=click.IntRange(1, MAX_SIM_FRAMES), default=None,
+              help="Override the number of rig frames.")
 @click.option("--continuous-object", is_flag=True, help="Add a body of revolution (continuous symmetry).")
-@click.option("--outliers", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+@click.option("--outliers", type=click.FloatRange(0, 1), default=0.0, show_default=True, callback=_finite,
               help="Fraction of clicks replaced by gross errors (15-60 px).")
-@click.option("--swaps", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+@click.option("--swaps", type=click.FloatRange(0, 1), default=0.0, show_default=True, callback=_finite,
               help="Fraction of the symmetric object's click sets labelled with its symmetric permutation.")
 @click.option("--images", is_flag=True, help="Also render images/ (real-looking photographs of the tags).")
 @click.option("--static-images", type=click.IntRange(min=1), default=None, metavar="N",
@@ -302,6 +385,8 @@ def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear
         if "=" not in v:
             raise click.BadParameter(f"--video takes CAMERA=PATH, got {v!r}")
         cam, path = v.split("=", 1)
+        if cam in vids:
+            raise click.BadParameter(f"two videos for camera {cam!r}", param_hint="'--video'")
         vids[cam] = (path, fps)
     params = {}
     if detector == "hybrid":

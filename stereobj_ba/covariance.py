@@ -31,13 +31,13 @@ import numpy as np
 
 from . import keys
 from .clickgeom import click_cameras, click_world_points
-from .errors import UnderconstrainedError
+from .errors import StereoObjBAError, UnderconstrainedError
 from .frames import inv_T, kabsch, skew, tag_corners_local, transform_points
 from .graph import build_graph
 from .graph.build import GraphBundle
 from .initialize import project_ideal
 from .measurements import Measurements, build_measurements
-from .recipe import GraphRecipe, Kernel, load_recipe
+from .recipe import GraphRecipe, Kernel, load_recipe, solved_recipe
 from .residuals import FAMILIES, whitened_chi2
 from .robust import solved_clicks
 from .scene import Scene, SceneEstimate
@@ -111,6 +111,7 @@ class CovarianceReport:
     monte_carlo: dict | None = None
     rig_translation_sigma_m: dict[int, float] = field(default_factory=dict)   # for plots (on request)
     bayes_tree: object = field(default=None, repr=False, compare=False)       # gtsam.GaussianBayesTree (library use)
+    recipe: GraphRecipe | None = field(default=None, repr=False, compare=False)  # the one its graph was built with
 
 
 # --------------------------------------------------------------------------- helpers
@@ -298,6 +299,35 @@ def _clicks_only_covariance(scene: Scene, meas: Measurements, sol: SceneEstimate
 
 
 # --------------------------------------------------------------------------- the report
+def check_solution_fits(scene: Scene, solution: SceneEstimate) -> None:
+    """A solution that does not belong to the scene (edited, or of another scene) is a one-line error."""
+    def bad(what):
+        raise StereoObjBAError(f"the solution does not fit scene {scene.root}: {what}; solve the scene again")
+    for n in scene.spec.static_cameras:
+        if n not in solution.world_T_static:
+            bad(f"static_cameras: no pose for {n!r}")
+    for n in solution.world_T_static:
+        if n not in scene.spec.static_cameras:
+            bad(f"static_cameras: {n!r} is not a static camera of scene.json")
+    if not solution.marker_corners_world:
+        bad("markers: none")
+    for t in solution.marker_corners_world:
+        if t not in scene.spec.markers:
+            bad(f"markers: tag {t} is not a marker of scene.json")
+    if len(solution.rig_frames) == 0:
+        bad("rig: no frame")
+    extra = np.setdiff1d(solution.rig_frames, scene.rig.frame_numbers)
+    if len(extra):
+        bad(f"rig: frame {int(extra[0])} has no rig detections")
+    for n in solution.world_T_object:
+        if n not in scene.spec.objects:
+            bad(f"objects: {n!r} is not an object of scene.json")
+    ann = scene.annotations
+    for n in np.unique(ann.object[np.isin(ann.frame, solution.rig_frames)]):
+        if n in scene.spec.objects and n not in solution.world_T_object:
+            bad(f"objects: no pose for {n!r}, which has clicks in solved frames")
+
+
 def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str | None = None, *,
                fixed_sigmas: bool = False, frames=None, rig_sigmas: bool = False) -> CovarianceReport:
     """Marginal covariances of a solved scene (see module docstring).
@@ -310,11 +340,11 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
     """
     tm = {}
     t0 = time.perf_counter()
+    check_solution_fits(scene, solution)
     summary = solution.extra.get("summary", {})
     if recipe is None:
-        recipe = summary.get("recipe", "default")
-        recipe = "default" if recipe == "sequential" else recipe
-    if not isinstance(recipe, GraphRecipe):
+        recipe = solved_recipe(solution)
+    elif not isinstance(recipe, GraphRecipe):
         recipe = load_recipe(recipe)
     # the clicks as the solve left them (relabels, dropped and downweighted clicks); the noise
     # estimate leaves every flagged click out, as the solve's does
@@ -369,7 +399,7 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
         for f in solution.rig_frames:
             rig_sig[int(f)] = float(np.sqrt(np.trace(np.asarray(bt.marginalCovariance(keys.X(int(f))))[3:, 3:])))
         tm["rig_sigmas"] = time.perf_counter() - t0
-    return CovarianceReport(objects, statics, noise, scales, fixed_sigmas, frame_covs, tm, None, rig_sig, bt)
+    return CovarianceReport(objects, statics, noise, scales, fixed_sigmas, frame_covs, tm, None, rig_sig, bt, recipe)
 
 
 def _objects(scene, meas, sol, bundle, root, dims, root_cov, scales, click_rows):

@@ -8,12 +8,13 @@ left_T_object labels in the left camera, pooled over its frames.
 """
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .errors import StereoObjBAError
 from .frames import inv_T, kabsch, make_T, rodrigues, rotation_angle, transform_points
+from .io.mesh import load_mesh
 from .scene import ObjectModel, Scene, SceneEstimate
 
 
@@ -51,11 +52,9 @@ def closest_twin(obj: ObjectModel, world_T_est: np.ndarray, world_T_true: np.nda
 
 
 def _mesh_points(scene: Scene, obj: ObjectModel, n: int = 2000) -> np.ndarray | None:
-    path = Path(scene.root) / obj.model
-    if not path.exists():
+    mesh = load_mesh(scene.root, obj.model, process=True)
+    if mesh is None:
         return None
-    import trimesh
-    mesh = trimesh.load(path, force="mesh")
     v = np.asarray(mesh.vertices, float)
     if len(v) > n:
         v = v[np.random.default_rng(0).choice(len(v), n, replace=False)]
@@ -76,6 +75,9 @@ def evaluate(scene: Scene, est: SceneEstimate, truth: SceneEstimate) -> dict:
         if name not in est.world_T_object:
             out["objects"][name] = {"solved": False}
             continue
+        if name not in truth.world_T_object:
+            raise StereoObjBAError(f"ground truth: no pose for object {name!r} (ground_truth.json objects), which "
+                                   f"the solution has")
         T = est.world_T_object[name]
         Tt = closest_twin(obj, T, truth.world_T_object[name])
         d = inv_T(Tt) @ T

@@ -21,7 +21,7 @@ from .covariance import CovarianceReport, _graph_at
 from .frames import inv_T, se3_log
 from .initialize import project_ideal
 from .measurements import build_measurements
-from .recipe import load_recipe
+from .recipe import solved_recipe
 from .residuals import residual_rows
 from .robust import solved_clicks
 from .scene import BOARD, Scene, SceneEstimate
@@ -93,9 +93,7 @@ def _run(seed: int) -> dict:
 def monte_carlo(scene: Scene, solution: SceneEstimate, report: CovarianceReport, n: int, *, workers: int = 2,
                 seed: int = 0) -> dict:
     """Re-solve ``n`` re-sampled scenes; per object the Monte Carlo keypoint RMSE beside the analytic one."""
-    summary = solution.extra.get("summary", {})
-    name = summary.get("recipe", "default")
-    recipe = load_recipe("default" if name == "sequential" else name)
+    recipe = report.recipe if report.recipe is not None else solved_recipe(solution)
     meas, click_rows, _ = solved_clicks(scene, build_measurements(scene, recipe), solution, recipe.outliers.downweight)
     pred = predicted_ideal(scene, meas, solution, click_rows)
     args = (scene, solution, recipe, report.sigma_scales, click_rows, pred, meas)

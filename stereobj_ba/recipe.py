@@ -195,7 +195,10 @@ def load_recipe(name_or_path: str | Path = "default") -> GraphRecipe:
         p = Path(s)
         if not p.is_file():
             raise RecipeError(f"{p}: recipe file not found")
-        text = p.read_text(encoding="utf-8")
+        try:
+            text = p.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as e:
+            raise RecipeError(f"{p}: cannot read: {e}") from None
         source = str(p)
     else:
         res = _recipes_dir() / f"{s}.toml"
@@ -208,3 +211,32 @@ def load_recipe(name_or_path: str | Path = "default") -> GraphRecipe:
     except tomllib.TOMLDecodeError as e:
         raise RecipeError(f"{source}: invalid TOML: {e}") from None
     return parse_recipe(data, source)
+
+
+def recipe_source(recipe: GraphRecipe) -> str | None:
+    """Where a recipe came from, for a solution's summary: None for a shipped one, else its file (absolute)."""
+    src = str(recipe.source)
+    if src.startswith("graphs/") or not Path(src).is_file():
+        return None
+    return str(Path(src).resolve())
+
+
+def solved_recipe(solution, joint: bool = True) -> GraphRecipe:
+    """The recipe a solution was solved with, from its summary's ``recipe`` and ``recipe_source``.
+
+    joint: a "sequential" solution's graph is the default recipe's (covariance, suggestions)."""
+    summary = solution.extra.get("summary") or {}
+    name, src = summary.get("recipe", "default"), summary.get("recipe_source")
+    if src:
+        if not Path(src).is_file():
+            raise RecipeError(f"the solution was solved with recipe {name!r} from {src}, which is not there any more: "
+                              f"pass that recipe (--graph PATH), or solve again")
+        recipe = load_recipe(src)
+    elif name in shipped_recipes():
+        recipe = load_recipe(name)
+    else:
+        raise RecipeError(f"the solution was solved with recipe {name!r}, which is not shipped: pass that recipe "
+                          f"(--graph PATH)")
+    if joint and recipe.mode == "sequential":
+        recipe = load_recipe("default")
+    return recipe

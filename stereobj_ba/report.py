@@ -73,14 +73,12 @@ def _png(fig) -> str:
 
 def _draw_mesh(ax, scene, obj, left_T_object, cam) -> None:
     """The object's CAD mesh as seen by the camera (painter's algorithm, shaded by facing)."""
-    from pathlib import Path
 
     from matplotlib.collections import PolyCollection
-    path = Path(scene.root) / obj.model
-    if not path.exists():
+    from .io.mesh import load_mesh
+    mesh = load_mesh(scene.root, obj.model)
+    if mesh is None:
         return
-    import trimesh
-    mesh = trimesh.load(path, force="mesh", process=False)
     v = np.asarray(mesh.vertices) @ left_T_object[:3, :3].T + left_T_object[:3, 3]
     faces = np.asarray(mesh.faces)
     if np.any(v[:, 2] <= 0):

@@ -21,6 +21,7 @@ import numpy as np
 
 from .clickgeom import click_cameras, click_world_points
 from .initialize import project_ideal
+from .errors import StereoObjBAError
 from .measurements import Clicks, Measurements
 from .scene import Scene, SceneEstimate
 
@@ -103,8 +104,16 @@ def solved_clicks(scene: Scene, meas: Measurements, solution: SceneEstimate, dow
     rows its noise estimate used: minus every flagged one)."""
     summary = solution.extra.get("summary", {})
     names = list(scene.spec.objects)
-    relabels = {(names.index(r["object"]), int(r["frame"])): np.asarray(r["permutation"], int)
-                for r in summary.get("relabels", []) if r["object"] in names}
+    relabels = {}
+    for r in summary.get("relabels", []):
+        if r["object"] not in names:
+            continue
+        p = np.asarray(r["permutation"], int)
+        n_kp = len(scene.spec.objects[r["object"]].keypoints)
+        if sorted(p.tolist()) != list(range(n_kp)):
+            raise StereoObjBAError(f"solution summary relabels: {r['object']!r} frame {r['frame']}: "
+                                   f"{p.tolist()} is not a permutation of its {n_kp} keypoints")
+        relabels[(names.index(r["object"]), int(r["frame"]))] = p
     ck = apply_permutations(meas.clicks, relabels)
     rows = np.flatnonzero(np.isin(ck.frame, solution.rig_frames))
     flagged = summary.get("flagged_clicks", [])

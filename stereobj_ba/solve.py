@@ -24,7 +24,7 @@ from .graph import build_graph
 from .graph.build import GraphBundle, elimination_ordering
 from .initialize import Initialization, sequential_pipeline
 from .measurements import Measurements, build_measurements
-from .recipe import GraphRecipe, load_recipe
+from .recipe import GraphRecipe, load_recipe, recipe_source
 from .residuals import FAMILIES, residual_summary, residuals, whitened_chi2
 from .variance import counted_redundancy, family_noise, recipe_sigmas
 
@@ -327,6 +327,7 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
     flags = _flags(scene, meas, est, state, recipe, left_out)
     summary = {
         "recipe": recipe.name,
+        "recipe_source": recipe_source(recipe),
         "status": status,
         "reason": reason,
         "iterations": it,

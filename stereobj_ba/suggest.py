@@ -25,7 +25,6 @@ Every suggestion carries the predicted keypoint RMSE after clicking it (and thos
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -34,8 +33,9 @@ from .covariance import CovarianceReport, keypoint_jacobian
 from .errors import StereoObjBAError
 from .frames import inv_T, skew, transform_points
 from .initialize import project_ideal
+from .io.mesh import load_mesh
 from .measurements import build_measurements
-from .recipe import load_recipe
+from .recipe import solved_recipe
 from .scene import Scene, SceneEstimate
 from .visibility import KEYPOINT_HIT_TOL, ImageView, Occluder
 
@@ -51,12 +51,10 @@ class Suggestion:
 
 
 def _meshes(scene: Scene, sol: SceneEstimate):
-    import trimesh
     out = []
     for n, o in scene.spec.objects.items():
-        p = Path(scene.root) / o.model
-        if p.exists() and n in sol.world_T_object:
-            m = trimesh.load(p, force="mesh", process=False)
+        m = load_mesh(scene.root, o.model) if n in sol.world_T_object else None
+        if m is not None:
             out.append(m.apply_transform(sol.world_T_object[n]))
     return out
 
@@ -197,7 +195,7 @@ class InformationModel:
 
         from . import keys
         self.cand = np.asarray(cand)
-        recipe = load_recipe(solution.extra.get("summary", {}).get("recipe", "default").replace("sequential", "default"))
+        recipe = report.recipe if report.recipe is not None else solved_recipe(solution)
         meas = build_measurements(scene, recipe)
         scale = report.sigma_scales["clicks"]
         sigma_px = float(np.median(meas.clicks.sigma_px)) * scale if len(meas.clicks) else recipe.noise.click_px * scale
@@ -340,6 +338,9 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
     if report is None or report.bayes_tree is None:
         from .covariance import covariance
         report = covariance(scene, solution)
+    if name not in report.objects:
+        raise StereoObjBAError(f"object {name!r} has no clicks in the solved frames: annotate it in two frames and "
+                               f"solve first")
     model = InformationModel(scene, solution, name, cand, report, right_p)
     if method == "fps":
         pos = solution.world_T_left[np.searchsorted(solution.rig_frames, cand), :3, 3]

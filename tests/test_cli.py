@@ -88,11 +88,119 @@ def test_changed_inputs_keep_the_previous_solution(scene_dir, tmp_path):
     (["solve", "/nonexistent/scene"], "not a scene directory"),
     (["solve", "{scene}", "--graph", "nosuch"], "no recipe named 'nosuch'"),
     (["evaluate", "{scene}", "--solution", "/nonexistent"], "solution.json"),
+    # command-line mistakes are one line too (click's usage block is not)
+    (["suggest-frames", "{scene}", "--object", "hammer", "-n", "0"], "'-n'"),
+    (["suggest-frames", "{scene}", "--object", "hammer", "--right-view-p", "nan"], "not a finite number"),
+    (["detect", "{scene}", "--detector", "zz"], "'--detector'"),
+    (["simulate", "{tmp}/sim", "--noise-scale", "nan"], "not a finite number"),
+    (["simulate", "{tmp}/sim", "--frames", "0"], "'--frames'"),
+    (["simulate", "{tmp}/sim", "--seed", "-1"], "'--seed'"),
+    (["detect", "{scene}", "--video", "left=a.mp4", "--video", "left=b.mp4"], "two videos for camera 'left'"),
+    (["nosuchcommand"], "No such command"),
 ])
-def test_user_errors_exit_2(scene_dir, args, needle):
-    args = [a.replace("{scene}", str(scene_dir)) for a in args]
+def test_user_errors_exit_2(scene_dir, tmp_path, args, needle):
+    args = [a.replace("{scene}", str(scene_dir)).replace("{tmp}", str(tmp_path)) for a in args]
     r = CliRunner().invoke(main, args)
-    assert r.exit_code == 2 and needle in r.output and "Traceback" not in r.output
+    assert r.exit_code == 2 and needle in r.output and "Traceback" not in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1 and r.output.startswith("stereobj-ba: error: "), r.output
+    assert not (tmp_path / "sim").exists()
+
+
+def test_help_and_version_exit_0():
+    for args in (["--help"], ["solve", "--help"], ["--version"]):
+        r = CliRunner().invoke(main, args)
+        assert r.exit_code == 0 and r.output.strip(), (args, r.output)
+
+
+def test_unwritable_output_fails_before_the_solve(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    r = CliRunner().invoke(main, ["solve", str(d), "--out", str(d / "scene.json" / "sub")])
+    assert r.exit_code == 2 and "scene.json/sub" in r.output and "cannot create the output directory" in r.output
+    assert len(r.output.strip().splitlines()) == 1 and not (d / "solution").exists()
+
+
+def test_a_result_that_cannot_be_written_leaves_the_earlier_solution_whole(scene_dir, tmp_path, monkeypatch):
+    import stereobj_ba.io.outputs as outputs
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    assert CliRunner().invoke(main, ["covariance", str(d)]).exit_code == 0
+    sol = d / "solution"
+    before = {p.name: p.read_bytes() for p in sol.iterdir() if p.is_file()}
+    assert set(before) == {"solution.json", "poses.jsonl", "flags.json", "covariance.json"}
+    ann = (d / "annotations.jsonl").read_text().splitlines()
+    (d / "annotations.jsonl").write_text("\n".join(ann[:-3]) + "\n")       # other inputs: previous/ would be made
+
+    def broken(est, fmt):                       # a result with a NaN where the contract allows none
+        out = outputs_estimate_to_json(est, fmt)
+        out["rig"]["world_T_left"][next(iter(out["rig"]["world_T_left"]))][0][0] = float("nan")
+        return out
+    outputs_estimate_to_json = outputs.estimate_to_json
+    monkeypatch.setattr(outputs, "estimate_to_json", broken)
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code != 0
+    assert {p.name: p.read_bytes() for p in sol.iterdir() if p.is_file()} == before
+    assert not (sol / "previous").exists() and not [p for p in sol.iterdir() if p.name.startswith(".")]
+
+
+def test_a_scene_without_objects_solves_and_writes_valid_json(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    spec = json.loads((d / "scene.json").read_text())
+    spec["objects"] = {}
+    (d / "scene.json").write_text(json.dumps(spec))
+    (d / "annotations.jsonl").unlink()
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 0, r.output
+    s = json.loads((d / "solution" / "solution.json").read_text())["summary"]
+    assert s["noise"]["clicks"]["measurements"] == 0 and s["noise"]["clicks"]["recipe_sigma_px"] is None
+
+
+def test_a_stale_solution_is_refused(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    ann = (d / "annotations.jsonl").read_text().splitlines()
+    (d / "annotations.jsonl").write_text("\n".join(ann[:-3]) + "\n")
+    for cmd in (["covariance", str(d)], ["evaluate", str(d)], ["suggest-frames", str(d), "--object", "hammer"]):
+        r = CliRunner().invoke(main, cmd)
+        assert r.exit_code == 2 and "made from other inputs" in r.output and "stereobj-ba solve" in r.output, r.output
+    assert not (d / "solution" / "covariance.json").exists()
+
+
+def test_covariance_and_suggest_use_the_custom_recipe_the_solve_used(scene_dir, tmp_path):
+    from stereobj_ba.recipe import _recipes_dir
+    d = fresh(scene_dir, tmp_path)
+    text = (_recipes_dir() / "default.toml").read_text()
+    rec = tmp_path / "mine.toml"
+    rec.write_text(text.replace('name = "default"', 'name = "mine"', 1))
+    assert 'name = "mine"' in rec.read_text()
+    assert CliRunner().invoke(main, ["solve", str(d), "--graph", str(rec)]).exit_code == 0
+    assert CliRunner().invoke(main, ["covariance", str(d)]).exit_code == 0
+    moved = tmp_path / "moved.toml"
+    rec.rename(moved)
+    r = CliRunner().invoke(main, ["covariance", str(d)])
+    assert r.exit_code == 2 and "mine" in r.output and "--graph" in r.output, r.output
+    r = CliRunner().invoke(main, ["covariance", str(d), "--graph", str(moved)])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "-n", "2", "--graph", str(moved)])
+    assert r.exit_code == 0 and "next frames" in r.output, r.output
+
+
+def test_covariance_frames_must_be_solved_frames(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    r = CliRunner().invoke(main, ["covariance", str(d), "--frames", "99999"])
+    assert r.exit_code == 2 and "99999" in r.output and len(r.output.strip().splitlines()) == 1, r.output
+
+
+@pytest.mark.parametrize("content", [b"", b"ply\nformat ascii 1.0\nelement vertex 3\n", b"not a mesh at all"])
+def test_a_broken_mesh_is_one_line(scene_dir, tmp_path, content):
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    model = json.loads((d / "scene.json").read_text())["objects"]["hammer"]["model"]
+    (d / model).write_bytes(content)
+    for cmd in (["evaluate", str(d)], ["suggest-frames", str(d), "--object", "hammer"]):
+        r = CliRunner().invoke(main, cmd)
+        assert r.exit_code == 2 and model in r.output and "mesh" in r.output, r.output
+        assert len(r.output.strip().splitlines()) == 1
 
 
 def test_from_pixels_detect_solve_covariance(tmp_path):

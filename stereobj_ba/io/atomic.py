@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -36,6 +37,20 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def json_safe(obj):
+    """A copy of a free-form report (summaries, covariance reports) with every non-finite float as None:
+    JSON has no NaN, and "not estimated" reads better as null than as a refused write."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if hasattr(obj, "dtype") and hasattr(obj, "tolist"):        # numpy scalars and arrays
+        return json_safe(obj.tolist())
+    return obj
 
 
 def dumps(obj) -> str:

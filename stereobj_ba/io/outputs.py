@@ -1,7 +1,8 @@
 """Writing a solve's outputs without ever losing an earlier solution.
 
-``write_solution`` writes solution.json, poses.jsonl and flags.json, each
-atomically (temporary file, then rename), solution.json last. If the output
+``write_solution`` makes the text of solution.json, poses.jsonl and flags.json
+first, then writes them to a staging directory and renames them into place,
+solution.json last. If the output
 directory already holds a solution made from *different* inputs (its summary's
 input_hash differs), that solution is first moved to ``previous/`` inside
 it, replacing an older ``previous/``.
@@ -11,9 +12,11 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import tempfile
 from pathlib import Path
 
-from .scene_io import save_flags, save_poses, save_solution
+from .atomic import dumps, json_safe, write_text_atomic
+from .scene_io import SOLUTION_FORMAT, estimate_to_json, flags_to_json, poses_rows
 
 OUTPUT_FILES = ("solution.json", "poses.jsonl", "flags.json", "covariance.json")
 
@@ -44,14 +47,32 @@ def keep_previous(out: Path, new_hash: str) -> bool:
 
 
 def write_solution(result, out: str | Path) -> dict:
-    """Write a SolveResult's files into ``out``; returns {"dir", "previous_kept"}."""
+    """Write a SolveResult's files into ``out``; returns {"dir", "previous_kept"}.
+
+    Every file's text is made before anything on disk changes (a result that cannot be written
+    leaves the earlier solution whole); the files are written to a staging directory inside
+    ``out`` and then renamed into place, solution.json last.
+    """
     out = Path(out)
+    sol = estimate_to_json(result.estimate, SOLUTION_FORMAT)
+    if "summary" in sol:
+        sol["summary"] = json_safe(sol["summary"])
+    texts = {
+        "poses.jsonl": "".join(dumps(r) + "\n" for r in poses_rows(result.labels)),
+        "flags.json": json.dumps(json_safe(flags_to_json(result.flags)), allow_nan=False, indent=1) + "\n",
+        "solution.json": json.dumps(sol, allow_nan=False) + "\n",
+    }
     out.mkdir(parents=True, exist_ok=True)
-    moved = keep_previous(out, result.summary["input_hash"])
-    save_poses(result.labels, out / "poses.jsonl")
-    save_flags(result.flags, out / "flags.json")
-    stale_cov = out / "covariance.json"
-    if stale_cov.exists():   # a covariance of another solution would lie
-        stale_cov.unlink()
-    save_solution(result.estimate, out / "solution.json")
+    staging = Path(tempfile.mkdtemp(prefix=".solution.", suffix=".tmp", dir=out))
+    try:
+        for name, text in texts.items():
+            write_text_atomic(staging / name, text)
+        moved = keep_previous(out, result.summary["input_hash"])
+        stale_cov = out / "covariance.json"
+        if stale_cov.exists():   # a covariance of another solution would lie
+            stale_cov.unlink()
+        for name in texts:       # solution.json last: a reader that sees it sees its poses and flags
+            os.replace(staging / name, out / name)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
     return {"dir": str(out), "previous_kept": moved}
