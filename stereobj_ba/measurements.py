@@ -201,4 +201,8 @@ def build_measurements(scene: Scene, recipe: GraphRecipe) -> Measurements:
     ignored: dict[str, int] = {}
     st = static_corners(scene, recipe, ignored)
     rc, valid, left_out = rig_corners(scene, recipe, ignored)
-    return Measurements(st, rc, clicks(scene, recipe), valid, left_out, ignored)
+    ck = clicks(scene, recipe)
+    orphan = int(np.sum(~np.isin(ck.frame, scene.rig.frame_numbers)))
+    if orphan:   # a click on a frame that rig.jsonl does not list can never be used: say so
+        ignored["clicks in frames rig.jsonl does not list"] = orphan
+    return Measurements(st, rc, ck, valid, left_out, ignored)

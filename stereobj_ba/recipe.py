@@ -125,6 +125,8 @@ def _section(cls, data, where: str):
             raise RecipeError(f"{where}.{k}: must be finite, got {v}")
         if want in (int, float) and v <= 0:
             raise RecipeError(f"{where}.{k}: must be positive, got {v}")
+        if want is int and v > MAX_INT:
+            raise RecipeError(f"{where}.{k}: must be at most {MAX_INT}, got {v}")
         out[k] = v
     return cls(**out)
 
@@ -155,7 +157,7 @@ def parse_recipe(data: dict, source: str = "<recipe>") -> GraphRecipe:
         name=str(data.get("name", Path(source).stem)),
         description=str(data.get("description", "")),
         mode=mode,
-        noise=_section(Noise, data.get("noise", {}), f"{source}: noise"),
+        noise=_noise(data.get("noise", {}), source),
         robust=robust,
         free=_section(Free, data.get("free", {}), f"{source}: free"),
         valid_frames=_section(ValidFrames, data.get("valid_frames", {}), f"{source}: valid_frames"),
@@ -164,6 +166,21 @@ def parse_recipe(data: dict, source: str = "<recipe>") -> GraphRecipe:
         optimizer=_section(Optimizer, data.get("optimizer", {}), f"{source}: optimizer"),
         source=source,
     )
+
+
+MAX_INT = 1_000_000                 # iterations, frame-rule counts: more is a typo, and overflows GTSAM's int
+PX_RANGE = (1e-4, 1e4)              # a pixel sigma outside this is a typo (and breaks the arithmetic)
+M_RANGE = (1e-12, 1.0)
+
+
+def _noise(data, source) -> Noise:
+    n = _section(Noise, data, f"{source}: noise")
+    for k in n.__dataclass_fields__:
+        lo, hi = PX_RANGE if k.endswith("_px") else M_RANGE
+        v = getattr(n, k)
+        if not lo <= v <= hi:
+            raise RecipeError(f"{source}: noise.{k}: must be between {lo:g} and {hi:g}, got {v:g}")
+    return n
 
 
 def _outliers(data, source) -> Outliers:

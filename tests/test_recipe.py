@@ -115,6 +115,10 @@ BAD_MORE = {
     "description-list": (({"description": ["x"]}, "description")),
     "sigma-nan": (({"noise": {"click_px": float("nan")}}, "noise.click_px")),
     "sigma-inf": (({"noise": {"rig_corner_px": float("inf")}}, "noise.rig_corner_px")),
+    "sigma-huge": (({"noise": {"rig_corner_px": 1e300}}, "noise.rig_corner_px")),
+    "sigma-tiny": (({"noise": {"click_px": 1e-300}}, "noise.click_px")),
+    "rigid-huge": (({"noise": {"rigid_m": 5.0}}, "noise.rigid_m")),
+    "iterations-huge": (({"optimizer": {"max_iterations": 2**63 - 1}}, "optimizer.max_iterations")),
 }
 
 
@@ -156,3 +160,10 @@ def test_unknown_recipe_name():
 def test_missing_recipe_file(tmp_path):
     with pytest.raises(RecipeError, match="nope.toml"):
         load_recipe(tmp_path / "nope.toml")
+
+
+def test_unreadable_recipe_file(tmp_path):
+    p = tmp_path / "latin1.toml"
+    p.write_bytes(b'name = "caf\xe9"\n')
+    with pytest.raises(RecipeError, match="latin1.toml: cannot read"):
+        load_recipe(p)

@@ -141,3 +141,12 @@ def test_unknown_tag_ids_are_counted_and_ignored(small):
     rig2 = replace(rig, tag=np.where(np.arange(len(rig.tag)) % 50 == 0, extra_tag, rig.tag))
     r = sb.solve(replace(scene, rig=rig2))
     assert r.summary["ignored"]["rig: unknown tag ids"] == int(np.sum(np.arange(len(rig.tag)) % 50 == 0))
+
+
+def test_clicks_on_frames_without_rig_detections_are_counted(small):
+    scene, _ = small
+    ann = scene.annotations
+    moved = np.arange(len(ann)) < 3
+    r = sb.solve(replace(scene, annotations=replace(ann, frame=np.where(moved, 999_999, ann.frame))))
+    assert r.summary["ignored"]["clicks in frames rig.jsonl does not list"] == 3
+    assert "clicks in frames rig.jsonl does not list" not in sb.solve(scene).summary["ignored"]
