@@ -344,6 +344,7 @@ def _del(path):
 _scaled = [[1.01, 0, 0, 0.12], [0, 1.01, 0, 0], [0, 0, 1.01, 0], [0, 0, 0, 1]]
 _reflect = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, -1, 0], [0, 0, 0, 1]]
 _nan, _inf = float("nan"), float("inf")
+_huge = 99999999999999999999           # >= 2**63: numpy's int64 cannot hold it
 
 SCENE_JSON_CASES = {
     "wrong-version": (_set(["format"], "stereobj-ba.scene/2"), "format", "unsupported version"),
@@ -394,6 +395,19 @@ SCENE_JSON_CASES = {
     "continuous-zero-axis": (_set(["objects", "plate", "symmetry"], {"type": "continuous", "axis": [0, 0, 0]}),
                              "objects.plate.symmetry.axis", ""),
     "cameras-list": (_set(["cameras"], []), "cameras", ""),
+    # integers beyond int64
+    "width-huge": (_set(["cameras", "left", "width"], _huge), "cameras.left.width", "out of range"),
+    "marker-id-huge": (_set(["markers", str(_huge)], {"size": 0.045}), f"markers.{_huge}", "out of range"),
+    "board-id-huge": (_set(["board", "tags", str(2 ** 63)], {"size": 0.08, "world_T_tag": np.eye(4).tolist()}),
+                      f"board.tags.{2 ** 63}", "out of range"),
+    "K-huge-int": (_set(["cameras", "left", "K", 0, 2], 10 ** 400), "cameras.left.K", "too large"),
+    # implausible intrinsics
+    "fx-below-1px": (_set(["cameras", "left", "K", 0, 0], 0.5), "cameras.left.K", "fx = 0.5 px is implausible"),
+    "fy-above-1e7": (_set(["cameras", "static_1", "K", 1, 1], 2e7), "cameras.static_1.K", "fy = 2e7 px"),
+    "cx-far-outside": (_set(["cameras", "right", "K", 0, 2], 1e6), "cameras.right.K", "far outside the 1280x720"),
+    "cy-far-outside": (_set(["cameras", "static_2", "K", 1, 2], -2000.0), "cameras.static_2.K", "cy"),
+    # the world is defined by the board seen by the static cameras
+    "static-empty": (_set(["static_cameras"], []), "static_cameras", "at least one static camera"),
 }
 
 
@@ -453,6 +467,7 @@ def _row_raw(i, text):
 
 S1, S2, RIG, ANN = "detections/static_1.jsonl", "detections/static_2.jsonl", "detections/rig.jsonl", "annotations.jsonl"
 _3c = [[1.0, 2.0], [3.0, 2.0], [3.0, 4.0]]
+_quad4 = [[1.0, 2.0], [3.0, 2.0], [3.0, 4.0], [1.0, 4.0]]
 
 JSONL_CASES = {
     # static detections
@@ -502,6 +517,34 @@ JSONL_CASES = {
     "ann-sigma-negative": (ANN, 2, _row_set(2, ["sigma_px"], -2.5), "sigma_px", "positive"),
     "ann-sigma-string": (ANN, 2, _row_set(2, ["sigma_px"], "2.5"), "sigma_px", "number"),
     "ann-sigma-infinity": (ANN, 4, _row_set(4, ["sigma_px"], _inf), "sigma_px", "finite"),
+    # integers beyond int64
+    "static-frame-huge": (S1, 1, _row_set(1, ["frame"], _huge), "frame", "out of range"),
+    "static-tag-id-huge": (S2, 0, _row_set(0, ["tags", str(_huge)], _quad4), f"tags.{_huge}", "out of range"),
+    "rig-frame-huge": (RIG, 2, _row_set(2, ["frame"], _huge), "frame", "out of range"),
+    "rig-frame-2**63": (RIG, 2, _row_set(2, ["frame"], 2 ** 63), "frame", "out of range"),
+    "rig-tag-id-huge": (RIG, 0, _row_set(0, ["left", str(_huge)], _quad4), f"left.{_huge}", "out of range"),
+    "ann-frame-huge": (ANN, 2, _row_set(2, ["frame"], _huge), "frame", "out of range"),
+    "ann-frame-huge-negative": (ANN, 2, _row_set(2, ["frame"], -_huge), "frame", "out of range"),
+    "ann-keypoint-huge": (ANN, 1, _row_set(1, ["keypoint"], _huge), "keypoint", "out of range"),
+    "ann-uv-huge-int": (ANN, 3, _row_set(3, ["uv", 0], 10 ** 400), "uv", "too large"),
+    "ann-sigma-huge-int": (ANN, 3, _row_set(3, ["sigma_px"], 10 ** 400), "sigma_px", "out of range"),
+    "static-corner-huge-int": (S1, 0, _row_set(0, ["tags", "1", 0, 0], 10 ** 400), "tags.1", "out of range"),
+    "ann-integer-too-long": (ANN, 1, _row_raw(1, '{"object": "hammer", "frame": 1' + "0" * 5000 + '}'), None,
+                             "more than"),
+    "rig-nested-too-deeply": (RIG, 2, _row_raw(2, '{"frame": 105, "left": ' + "[" * 100000), None, "too deeply"),
+    # plausibility: pixels far outside the camera's image, absurd sigmas
+    "ann-uv-far-right": (ANN, 1, _row_set(1, ["uv"], [2561.0, 10.0]), "uv", "far outside the 1280x720 image"),
+    "ann-uv-far-up": (ANN, 4, _row_set(4, ["uv"], [10.0, -721.0]), "uv", "far outside the 1280x720 image"),
+    "ann-uv-absurd": (ANN, 0, _row_set(0, ["uv"], [1e30, 5.0]), "uv", "far outside"),
+    "static-corner-far": (S1, 2, _row_set(2, ["tags", "3", 1], [5000.0, 400.0]), "tags.3", "far outside the 1920x1080"),
+    "rig-corner-far": (RIG, 3, _row_set(3, ["right", "5", 2], [300.0, 1e9]), "right.5", "far outside the 1280x720"),
+    "ann-sigma-tiny": (ANN, 2, _row_set(2, ["sigma_px"], 1e-300), "sigma_px", "implausible"),
+    "ann-sigma-huge": (ANN, 4, _row_set(4, ["sigma_px"], 1e5), "sigma_px", "implausible"),
+    # a misspelt view: its tags would vanish
+    "rig-misspelt-view": (RIG, 1, lambda rows: rows[1].__setitem__("center", rows[1].pop("left")), "center",
+                          "'left' and 'right'"),
+    "rig-misspelt-right": (RIG, 0, lambda rows: rows[0].__setitem__("rigth", rows[0].pop("right")), "rigth",
+                           "no 'right'"),
 }
 
 
@@ -557,6 +600,51 @@ ESTIMATE_CASES = {
     "rig-noncanonical-frame": (_set(["rig", "world_T_left", "010"], np.eye(4).tolist()), "rig.world_T_left.010",
                                "integer string"),
     "rig-pose-string": (_set(["rig", "world_T_left", "3"], "identity"), "rig.world_T_left.3", ""),
+    "rig-frame-huge": (_set(["rig", "world_T_left", str(_huge)], np.eye(4).tolist()),
+                       f"rig.world_T_left.{_huge}", "out of range"),
+    "marker-id-huge": (_set(["markers", str(_huge)], {"corners_world": [[0, 0, 0]] * 4}), f"markers.{_huge}",
+                       "out of range"),
+    "phase-frame-huge": (_set(["summary", "continuous_phases"], {"can": {str(_huge): 0.5}}),
+                         f"summary.continuous_phases.can.{_huge}", "out of range"),
+    # summary (docs/format-extensions.md): the keys covariance/suggest read
+    "summary-list": (_set(["summary"], [1]), "summary", "expected an object"),
+    "summary-recipe-int": (_set(["summary", "recipe"], 3), "summary.recipe", "string"),
+    "summary-recipe_source-int": (_set(["summary", "recipe_source"], 3), "summary.recipe_source", "string"),
+    "summary-input_hash-list": (_set(["summary", "input_hash"], []), "summary.input_hash", "string"),
+    "summary-sigma_scales-list": (_set(["summary", "sigma_scales"], [1.0]), "summary.sigma_scales", "object"),
+    "summary-sigma_scales-zero": (_set(["summary", "sigma_scales"], {"clicks": 0.0}), "summary.sigma_scales.clicks",
+                                  "positive"),
+    "summary-sigma_scales-string": (_set(["summary", "sigma_scales"], {"clicks": "1"}),
+                                    "summary.sigma_scales.clicks", "number"),
+    "summary-flagged-dict": (_set(["summary", "flagged_clicks"], {}), "summary.flagged_clicks", "list"),
+    "summary-flagged-not-object": (_set(["summary", "flagged_clicks"], [17]), "summary.flagged_clicks[0]", "object"),
+    "summary-flagged-line-string": (_set(["summary", "flagged_clicks"], [{"line": "17", "action": "dropped"}]),
+                                    "summary.flagged_clicks[0].line", "integer"),
+    "summary-flagged-line-0": (_set(["summary", "flagged_clicks"], [{"line": 0, "action": "dropped"}]),
+                               "summary.flagged_clicks[0].line", "1-based"),
+    "summary-flagged-line-huge": (_set(["summary", "flagged_clicks"], [{"line": _huge, "action": "dropped"}]),
+                                  "summary.flagged_clicks[0].line", "out of range"),
+    "summary-flagged-action": (_set(["summary", "flagged_clicks"], [{"line": 3, "action": "deleted"}]),
+                               "summary.flagged_clicks[0].action", "deleted"),
+    "summary-flagged-no-action": (_set(["summary", "flagged_clicks"], [{"line": 3}]),
+                                  "summary.flagged_clicks[0].action", "missing"),
+    "summary-relabels-object": (_set(["summary", "relabels"], {"plate": [1, 0, 3, 2]}), "summary.relabels", "list"),
+    "summary-relabel-object-int": (_set(["summary", "relabels"], [{"object": 1, "frame": 3, "permutation": [1, 0, 2]}]),
+                                   "summary.relabels[0].object", "string"),
+    "summary-relabel-frame-huge": (_set(["summary", "relabels"],
+                                        [{"object": "plate", "frame": _huge, "permutation": [1, 0, 2]}]),
+                                   "summary.relabels[0].frame", "out of range"),
+    "summary-relabel-frame-negative": (_set(["summary", "relabels"],
+                                            [{"object": "plate", "frame": -1, "permutation": [1, 0, 2]}]),
+                                       "summary.relabels[0].frame", "non-negative"),
+    "summary-relabel-repeated": (_set(["summary", "relabels"],
+                                      [{"object": "plate", "frame": 3, "permutation": [1, 1, 3, 2]}]),
+                                 "summary.relabels[0].permutation", "permutation"),
+    "summary-relabel-float": (_set(["summary", "relabels"],
+                                   [{"object": "plate", "frame": 3, "permutation": [1.0, 0, 3, 2]}]),
+                              "summary.relabels[0].permutation", "integer"),
+    "summary-relabel-missing": (_set(["summary", "relabels"], [{"object": "plate", "frame": 3}]),
+                                "summary.relabels[0].permutation", "missing"),
 }
 
 
@@ -571,6 +659,141 @@ def test_bad_solution(tmp_path, case):
         sio.load_solution(p)
     msg = str(ei.value)
     assert "solution.json" in msg and f"'{key}'" in msg and words in msg, msg
+
+
+def test_summary_with_every_known_key_loads(tmp_path):
+    summary = {"recipe": "default", "recipe_source": None, "sigma_scales": {"clicks": 0.97, "rig_corners": 1},
+               "flagged_clicks": [{"line": 17, "object": "plate", "frame": 3, "view": "left", "keypoint": 0,
+                                   "residual_px": 40.0, "residual_sigmas": 9.1, "action": "dropped"},
+                                  {"line": 2, "action": "downweighted"}],
+               "relabels": [{"object": "plate", "frame": 3, "permutation": [1, 0, 3, 2]}],
+               "input_hash": "ab" * 32, "iterations": 3, "anything": [1, {"x": None}]}
+    p = tmp_path / "solution.json"
+    sio.save_solution(_estimate({"summary": summary}), p)
+    assert sio.load_solution(p).extra["summary"] == summary
+    summary["recipe_source"] = "graphs/custom.toml"
+    sio.save_solution(_estimate({"summary": summary}), p)
+    assert sio.load_solution(p).extra["summary"]["recipe_source"] == "graphs/custom.toml"
+    d = json.loads(p.read_text())
+    del d["summary"]                       # the loader does not require a summary
+    p.write_text(json.dumps(d))
+    assert sio.load_solution(p).extra == {}
+
+
+def test_summary_relabel_length_checked_against_the_spec(tmp_path, scene_files):
+    spec = sio.load_scene_spec(write_scene(tmp_path, scene_files) / "scene.json")    # plate: 4 keypoints
+    p = tmp_path / "solution.json"
+    sio.save_solution(_estimate({"summary": {"relabels": [{"object": "plate", "frame": 3,
+                                                          "permutation": [1, 0, 2]}]}}), p)
+    sio.load_solution(p)                   # without the spec: a permutation of 0..2 is all it can check
+    with pytest.raises(SceneFormatError) as ei:
+        sio.load_solution(p, spec)
+    msg = str(ei.value)
+    assert "'summary.relabels[0].permutation'" in msg and "3 entries" in msg and "4 keypoints" in msg, msg
+    sio.save_solution(_estimate({"summary": {"relabels": [{"object": "plate", "frame": 3,
+                                                          "permutation": [1, 0, 3, 2]}]}}), p)
+    assert sio.load_solution(p, spec).extra["summary"]["relabels"][0]["permutation"] == [1, 0, 3, 2]
+
+
+def test_ground_truth_huge_frame_is_a_format_error(tmp_path):
+    d = sio.estimate_to_json(_estimate({"noise": {}}), sio.GROUND_TRUTH_FORMAT)
+    d["rig"]["world_T_left"][str(_huge)] = np.eye(4).tolist()
+    p = tmp_path / "ground_truth.json"
+    p.write_text(json.dumps(d))
+    with pytest.raises(SceneFormatError, match=rf"ground_truth.json: key 'rig.world_T_left.{_huge}':.*out of range"):
+        sio.load_ground_truth(p)
+
+
+def _ann_row(**kw):
+    return {"object": "hammer", "frame": 1, "view": "left", "keypoint": 0, "uv": [1.0, 2.0], **kw}
+
+
+@pytest.mark.parametrize("sep", ["\u2028", "\u2029", "\x85"])
+def test_jsonl_unicode_line_separators_inside_strings_are_text(tmp_path, sep):
+    p = tmp_path / "annotations.jsonl"
+    rows = [_ann_row(note=f"a{sep}b"), _ann_row(frame=2), _ann_row(frame=3, note=sep)]
+    p.write_text("".join(json.dumps(r, ensure_ascii=False) + "\n" for r in rows), encoding="utf-8")
+    ann = sio.load_annotations(p)
+    assert ann.frame.tolist() == [1, 2, 3] and ann.line.tolist() == [1, 2, 3]
+
+
+def test_jsonl_crlf_and_blank_lines(tmp_path):
+    p = tmp_path / "annotations.jsonl"
+    p.write_bytes(b"\r\n".join(json.dumps(_ann_row(frame=f)).encode() for f in (1, 2)) + b"\r\n\r\n"
+                  + json.dumps(_ann_row(frame=3)).encode())
+    ann = sio.load_annotations(p)
+    assert ann.frame.tolist() == [1, 2, 3] and ann.line.tolist() == [1, 2, 4]
+
+
+def test_jsonl_bad_utf8_byte_names_its_line(tmp_path, scene_files):
+    root = write_scene(tmp_path, scene_files)
+    p = root / ANN
+    lines = p.read_bytes().split(b"\n")
+    lines[3] = lines[3].replace(b"plate", b"pl\xffate")
+    p.write_bytes(b"\n".join(lines))
+    with pytest.raises(SceneFormatError) as ei:
+        sio.load_scene(root)
+    assert ei.value.line == 4 and "annotations.jsonl:4:" in str(ei.value)
+    assert "0xff" in str(ei.value) and "\n" not in str(ei.value)
+
+
+def test_json_bad_utf8_byte_names_its_line(tmp_path, scene_files):
+    root = write_scene(tmp_path, scene_files)
+    p = root / "scene.json"
+    p.write_bytes(p.read_bytes().replace(b'"tiny"', b'"ti\xc3ny"'))
+    with pytest.raises(SceneFormatError, match=r"scene.json:3: not UTF-8"):
+        sio.load_scene(root)
+
+
+def test_pixels_near_the_image_edge_are_accepted(tmp_path, scene_files):
+    """Clicks/corners just outside the image (tags cut by the border, off-image keypoints) are legitimate;
+    the window is [-W, 2W] x [-H, 2H], bounds included."""
+    scene_files[ANN][0]["uv"] = [-1280.0, 1440.0]
+    scene_files[ANN][1]["uv"] = [2560.0, -720.0]
+    scene_files[ANN][2]["sigma_px"] = 1e-4
+    scene_files[ANN][4]["sigma_px"] = 1e4
+    scene_files[S1][0]["tags"]["0"] = [[-3.5, 1.0], [40.0, -2.0], [45.0, 30.0], [-1.0, 35.0]]
+    scene_files[RIG][0]["left"]["3"] = [[1270.0, 700.0], [1290.0, 702.0], [1288.0, 725.0], [1268.0, 722.0]]
+    scene_files["scene.json"]["cameras"]["left"]["K"][0][0] = 1.0
+    scene_files["scene.json"]["cameras"]["left"]["K"][1][1] = 1e7
+    scene = sio.load_scene(write_scene(tmp_path, scene_files))
+    assert scene.annotations.uv[:2].tolist() == [[-1280.0, 1440.0], [2560.0, -720.0]]
+
+
+def test_pixel_bounds_need_the_spec(tmp_path):
+    """Without the scene spec a reader cannot know the image size: no bounds."""
+    p = tmp_path / "annotations.jsonl"
+    p.write_text(json.dumps(_ann_row(uv=[1e6, 1e6])) + "\n")
+    assert sio.load_annotations(p).uv.tolist() == [[1e6, 1e6]]
+
+
+def test_rig_unknown_keys_still_allowed(tmp_path, scene_files):
+    scene_files[RIG][0]["exposure_ms"] = 8.0                       # an extension: fine
+    scene_files[RIG][0]["left_raw"] = {"3": _quad4}                 # both views present: an extension, not a typo
+    scene_files[RIG][2]["comment"] = {"note": "right only"}         # not shaped like tags: fine
+    scene_files[RIG][2]["center"] = {}                              # nothing would be lost
+    scene = sio.load_scene(write_scene(tmp_path, scene_files))
+    assert scene.rig.frame_numbers.tolist() == [100, 101, 105, 106]
+
+
+def test_bad_flags_integers_and_permutations(tmp_path):
+    p = tmp_path / "flags.json"
+    click = {"line": 1, "object": "hammer", "frame": 1, "view": "left", "keypoint": 0, "residual_px": 9.0,
+             "action": "dropped"}
+    for clicks, relabels, frames, key in [
+            ([{**click, "line": _huge}], [], [], "clicks[0].line"),
+            ([{**click, "frame": _huge}], [], [], "clicks[0].frame"),
+            ([{**click, "frame": -4}], [], [], "clicks[0].frame"),
+            ([{**click, "keypoint": -1}], [], [], "clicks[0].keypoint"),
+            ([], [{"object": "plate", "frame": _huge, "permutation": [1, 0, 2]}], [], "relabels[0].frame"),
+            ([], [{"object": "plate", "frame": 3, "permutation": [1.0, 0, 2]}], [], "relabels[0].permutation"),
+            ([], [{"object": "plate", "frame": 3, "permutation": [1, "0", 2]}], [], "relabels[0].permutation"),
+            ([], [], [{"frame": _huge, "reason": "2 corners"}], "frames[0].frame")]:
+        p.write_text(json.dumps({"format": "stereobj-ba.flags/1", "clicks": clicks, "relabels": relabels,
+                                 "frames": frames}))
+        with pytest.raises(SceneFormatError) as ei:
+            sio.load_flags(p)
+        assert "flags.json" in str(ei.value) and f"'{key}'" in str(ei.value), str(ei.value)
 
 
 def test_bad_poses(tmp_path):

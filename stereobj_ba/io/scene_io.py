@@ -4,6 +4,23 @@ Every reader validates what it reads and raises :class:`SceneFormatError`
 naming the file, the 1-based line (for .jsonl) and the key. Writers are
 atomic (temporary file, then rename).
 
+Beyond the shapes of the contract the readers check:
+- every integer fits int64 (and is non-negative where it counts something: frames,
+  tag ids, keypoints; 1-based lines are >= 1);
+- .jsonl files are split at "\n" only (a trailing "\r" is dropped), so U+2028 and the
+  like inside a JSON string are text; a byte that is not UTF-8 is reported with its line;
+- plausibility: fx, fy in [1, 1e7] px and the principal point within
+  [-W, 2W] x [-H, 2H]; with the scene spec at hand (``load_scene`` passes it), every
+  click and detected corner within that window of its camera's W x H image; a click's
+  ``sigma_px`` in [1e-4, 1e4] px;
+- scene.json lists at least one static camera (the world is the board they see);
+- a rig.jsonl line that lacks "left" or "right" but has an unknown key holding a
+  tags object ({id: 4 corners}) is taken for a misspelt view and rejected (other
+  unknown keys stay allowed, as the contract says);
+- solution.json's ``summary`` (docs/format-extensions.md) is an object, and the keys
+  covariance/suggest read from it (recipe, recipe_source, sigma_scales,
+  flagged_clicks, relabels, input_hash, continuous_phases) have their types.
+
 Example:
     >>> scene = load_scene("data_samples/small")          # doctest: +SKIP
     >>> scene.rig.corners.shape                             # doctest: +SKIP
@@ -13,6 +30,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +62,10 @@ SOLUTION_FORMAT = "stereobj-ba.solution/1"
 GROUND_TRUTH_FORMAT = "stereobj-ba.ground_truth/1"
 FLAGS_FORMAT = "stereobj-ba.flags/1"
 
+INT64_MIN, INT64_MAX = -(2 ** 63), 2 ** 63 - 1
+FOCAL_RANGE_PX = (1.0, 1e7)          # fx, fy
+SIGMA_RANGE_PX = (1e-4, 1e4)         # a click's sigma_px
+
 
 # --------------------------------------------------------------------------- validation
 class _Ctx:
@@ -73,19 +95,33 @@ class _Ctx:
         if kind is float:
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise self.error(name, f"expected a number, got {_jtype(value)}")
+            if isinstance(value, int) and not -1e300 < value < 1e300:     # float() would overflow
+                raise self.error(name, f"number {_short(value)} is out of range")
             if not math.isfinite(value):
                 raise self.error(name, f"not finite ({value})")
         elif kind is int:
             if isinstance(value, bool) or not isinstance(value, int):
                 raise self.error(name, f"expected an integer, got {_jtype(value)}")
+            if not INT64_MIN <= value <= INT64_MAX:
+                raise self.error(name, f"integer {_short(value)} is out of range (must fit in 64 bits)")
         elif not isinstance(value, kind) or (kind is not bool and isinstance(value, bool)):
             want = {str: "a string", dict: "an object", list: "a list"}.get(kind, str(kind))
             raise self.error(name, f"expected {want}, got {_jtype(value)}")
+
+    def integer(self, value, name: str, minimum: int | None = 0) -> int:
+        """An int64 integer, at least ``minimum`` (None: any)."""
+        self.check_type(value, int, name)
+        if minimum is not None and value < minimum:
+            raise self.error(name, f"must be non-negative, got {value}" if minimum == 0
+                             else f"must be at least {minimum}, got {value}")
+        return value
 
     def array(self, value, shape: tuple, name: str) -> np.ndarray:
         """A finite float array of the given shape (-1 = any length)."""
         try:
             a = np.array(value, dtype=float)
+        except OverflowError:
+            raise self.error(name, "contains an integer too large for a number") from None
         except (ValueError, TypeError):
             raise self.error(name, f"expected a numeric array of shape {_shape_str(shape)}") from None
         if a.ndim != len(shape) or any(s != -1 and s != d for s, d in zip(shape, a.shape)):
@@ -109,11 +145,17 @@ class _Ctx:
             raise self.error(name, f"must be positive, got {value}")
         return float(value)
 
+    def in_image(self, uv, cam: CameraModel, name: str, what: str) -> None:
+        """Pixel (u, v) within [-W, 2W] x [-H, 2H] of the camera's W x H image."""
+        u, v = float(uv[0]), float(uv[1])
+        W, H = cam.width, cam.height
+        if not (-W <= u <= 2 * W and -H <= v <= 2 * H):
+            raise self.error(name, f"{what} ({_g(u)}, {_g(v)}) is far outside the {W}x{H} image of camera "
+                                   f"{cam.name!r} (allowed: u in [{-W}, {2 * W}], v in [{-H}, {2 * H}])")
+
     def unique_frame(self, obj: dict, seen: set) -> int:
         """The line's "frame": a non-negative integer not seen before in this file."""
-        f = self.get(obj, "frame", int)
-        if f < 0:
-            raise self.error("frame", f"must be non-negative, got {f}")
+        f = self.integer(self.get(obj, "frame"), "frame")
         if f in seen:
             raise self.error("frame", f"frame {f} is listed twice")
         seen.add(f)
@@ -126,12 +168,25 @@ class _Ctx:
             raise self.error(name, f"{what} {key!r} is not an integer string") from None
         if i < 0 or str(i) != key:
             raise self.error(name, f"{what} {key!r} must be a non-negative integer string like '12'")
+        if i > INT64_MAX:
+            raise self.error(name, f"{what} {_short(key)} is out of range (must fit in 64 bits)")
         return i
 
 
 def _jtype(v) -> str:
     return {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "a list",
             dict: "an object", type(None): "null"}.get(type(v), type(v).__name__)
+
+
+def _g(x: float) -> str:
+    """1e7, not 1e+07."""
+    return f"{x:g}".replace("e+0", "e").replace("e+", "e").replace("e-0", "e-")
+
+
+def _short(v) -> str:
+    """A number for a message, long digit strings elided."""
+    s = str(v)
+    return s if len(s) <= 30 else f"{s[:12]}...{s[-6:]} ({len(s)} digits)"
 
 
 def _shape_str(shape) -> str:
@@ -172,6 +227,11 @@ def _loads(text: str, path: Path, line: int | None = None):
     except json.JSONDecodeError as e:
         raise SceneFormatError(str(path), f"invalid JSON: {e.msg} (column {e.colno})",
                                line=line if line is not None else e.lineno) from None
+    except ValueError:        # an integer literal longer than Python's int_max_str_digits
+        raise SceneFormatError(str(path), f"invalid JSON: an integer has more than {sys.get_int_max_str_digits()} "
+                               "digits", line=line) from None
+    except RecursionError:
+        raise SceneFormatError(str(path), "invalid JSON: nested too deeply", line=line) from None
 
 
 def _read_object(path: Path, fmt: str):
@@ -186,11 +246,18 @@ def _read_object(path: Path, fmt: str):
 
 def _read_text(path: Path) -> str:
     try:
-        return path.read_text(encoding="utf-8")
+        data = path.read_bytes()
     except FileNotFoundError:
         raise _Ctx(path).error(None, "file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
+    except OSError as e:
         raise _Ctx(path).error(None, f"cannot read: {e}") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:    # name the 1-based line (and column) of the bad byte
+        line = data.count(b"\n", 0, e.start) + 1
+        col = e.start - (data.rfind(b"\n", 0, e.start) + 1) + 1
+        raise _Ctx(path, line).error(None, f"not UTF-8: byte 0x{data[e.start]:02x} at column {col} "
+                                           f"({e.reason})") from None
 
 
 def _read_json(path: Path) -> Any:
@@ -198,10 +265,15 @@ def _read_json(path: Path) -> Any:
 
 
 def _iter_jsonl(path: Path):
-    """Yield (line number, object) for each non-blank line."""
+    """Yield (line number, object) for each non-blank line.
+
+    Lines end at "\n" only (a trailing "\r" is dropped): str.splitlines would also cut at
+    U+2028, U+2029, \x0b, \x0c, ... which are legal inside a JSON string."""
     text = _read_text(path)
-    for i, raw in enumerate(text.splitlines(), 1):
-        if not raw.strip():
+    for i, raw in enumerate(text.split("\n"), 1):
+        if raw.endswith("\r"):
+            raw = raw[:-1]
+        if not raw.strip(" \t"):
             continue
         obj = _loads(raw, path, i)
         if not isinstance(obj, dict):
@@ -241,6 +313,14 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
         K = ctx.array(ctx.get(c, "K", path=p), (3, 3), f"{p}.K")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or np.any(K[[0, 1, 2, 2], [1, 0, 0, 1]] != 0) or K[2, 2] != 1:
             raise ctx.error(f"{p}.K", "must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (OpenCV has no skew)")
+        lo, hi = FOCAL_RANGE_PX
+        for what, f in (("fx", K[0, 0]), ("fy", K[1, 1])):
+            if not lo <= f <= hi:
+                raise ctx.error(f"{p}.K", f"{what} = {_g(f)} px is implausible (must be within [{_g(lo)}, {_g(hi)}] px)")
+        for what, pp, size in (("cx", K[0, 2], w), ("cy", K[1, 2], h)):
+            if not -size <= pp <= 2 * size:
+                raise ctx.error(f"{p}.K", f"principal point {what} = {_g(pp)} is far outside the {w}x{h} image "
+                                          f"(allowed: [{-size}, {2 * size}])")
         dist = ctx.array(ctx.get(c, "dist", path=p), (-1,), f"{p}.dist")
         if len(dist) not in VALID_DIST_LENGTHS:
             raise ctx.error(f"{p}.dist", f"{len(dist)} coefficients; OpenCV takes 0, 4, 5, 8, 12 or 14")
@@ -253,6 +333,9 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
             raise ctx.error(f"static_cameras[{i}]", f"camera {s!r} is not in 'cameras'")
     if len(set(statics)) != len(statics):
         raise ctx.error("static_cameras", "lists a camera twice")
+    if not statics:
+        raise ctx.error("static_cameras", "needs at least one static camera (the world is the board's frame, "
+                                          "seen by the static cameras)")
 
     r = ctx.get(d, "rig", dict)
     rig = Rig(ctx.get(r, "left", str, "rig"), ctx.get(r, "right", str, "rig"),
@@ -360,27 +443,40 @@ def save_scene_spec(spec: SceneSpec, path: str | Path) -> None:
 
 
 # --------------------------------------------------------------------------- detections
+def _is_corners(c) -> bool:
+    return isinstance(c, list) and len(c) == 4 and all(isinstance(q, list) and len(q) == 2 for q in c)
+
+
+def _looks_like_tags(v) -> bool:
+    """A non-empty {id: [[u, v] x4]} object: what a view of a rig line holds."""
+    return isinstance(v, dict) and bool(v) and all(_is_corners(c) for c in v.values())
+
+
 def _tags_block(ctx: _Ctx, tags, name: str, frame: int, ids: list, corners: list, extra: list, lines: list,
-                extra_value) -> None:
+                extra_value, cam: CameraModel | None = None) -> None:
     ctx.check_type(tags, dict, name)
     for key, c in tags.items():
         tid = ctx.tag_id(key, f"{name}.{key}")
-        if not (isinstance(c, list) and len(c) == 4 and all(isinstance(q, list) and len(q) == 2 for q in c)):
+        if not _is_corners(c):
             n = len(c) if isinstance(c, list) else None
             raise ctx.error(f"{name}.{key}", "a tag needs 4 corners [[u, v] x4]" + (f", got {n}" if n is not None else ""))
         for q in c:
             for v in q:
                 ctx.check_type(v, float, f"{name}.{key}")
+            if cam is not None:
+                ctx.in_image(q, cam, f"{name}.{key}", "corner")
         ids.append(tid)
         corners.append(c)
         extra.append(extra_value)
         lines.append(ctx.line)
 
 
-def load_static_detections(path: str | Path, camera: str | None = None) -> StaticDetections:
-    """Read detections/<static camera>.jsonl."""
+def load_static_detections(path: str | Path, camera: str | None = None,
+                           spec: SceneSpec | None = None) -> StaticDetections:
+    """Read detections/<static camera>.jsonl; with ``spec``, corners are checked against the camera's image."""
     path = Path(path)
     camera = camera or path.stem
+    cam = spec.cameras.get(camera) if spec is not None else None
     ctx = _Ctx(path)
     fnums, ftargets, frame, target, ids, corners, lines = [], [], [], [], [], [], []
     seen = set()
@@ -394,7 +490,7 @@ def load_static_detections(path: str | Path, camera: str | None = None) -> Stati
         fnums.append(f)
         ftargets.append(t)
         n0 = len(ids)
-        _tags_block(ctx, ctx.get(obj, "tags"), "tags", f, ids, corners, target, lines, t)
+        _tags_block(ctx, ctx.get(obj, "tags"), "tags", f, ids, corners, target, lines, t, cam)
         frame.extend([f] * (len(ids) - n0))
     return StaticDetections(camera, np.array(fnums, np.int64), np.array(ftargets, np.int8),
                             np.array(frame, np.int64), np.array(target, np.int8), np.array(ids, np.int64),
@@ -426,10 +522,15 @@ def _runs(sorted_values: np.ndarray):
         yield sorted_values[a], a, b
 
 
-def load_rig_detections(path: str | Path) -> RigDetections:
-    """Read detections/rig.jsonl."""
+def load_rig_detections(path: str | Path, spec: SceneSpec | None = None) -> RigDetections:
+    """Read detections/rig.jsonl; with ``spec``, corners are checked against the rig cameras' images.
+
+    Unknown keys are allowed (the contract lets the project add keys), except one holding a
+    tags object ({id: [[u, v] x4], ...}) in a line without "left" or "right": that is a misspelt
+    view whose tags would otherwise vanish silently."""
     path = Path(path)
     ctx = _Ctx(path)
+    cams = [spec.cameras[getattr(spec.rig, v)] for v in VIEW_NAMES] if spec is not None else [None, None]
     fnums, stamps, frame, view, ids, corners, lines = [], [], [], [], [], [], []
     seen = set()
     for ln, obj in _iter_jsonl(path):
@@ -443,11 +544,17 @@ def load_rig_detections(path: str | Path) -> RigDetections:
         for v, vname in enumerate(VIEW_NAMES):
             if vname in obj:
                 n0 = len(ids)
-                _tags_block(ctx, obj[vname], vname, f, ids, corners, view, lines, v)
+                _tags_block(ctx, obj[vname], vname, f, ids, corners, view, lines, v, cams[v])
                 frame.extend([f] * (len(ids) - n0))
         unknown = set(obj) - {"frame", "stamp", "left", "right"}
         if unknown and any(k in ("tags", "target") for k in unknown):
             raise ctx.error(sorted(unknown)[0], "rig frames have 'left' and 'right', not static-camera keys")
+        missing = [v for v in VIEW_NAMES if v not in obj]
+        if missing:
+            for k in sorted(unknown):
+                if _looks_like_tags(obj[k]):
+                    raise ctx.error(k, f"unknown key holding tags; the views of a rig frame are 'left' and "
+                                       f"'right' (this line has no {' or '.join(repr(v) for v in missing)})")
     return RigDetections(np.array(fnums, np.int64), np.array(stamps, float), np.array(frame, np.int64),
                          np.array(view, np.int8), np.array(ids, np.int64),
                          np.array(corners, float).reshape(-1, 4, 2), np.array(lines, np.int64))
@@ -478,9 +585,7 @@ def load_annotations(path: str | Path, spec: SceneSpec | None = None) -> Annotat
     for ln, o in _iter_jsonl(path):
         ctx.line = ln
         name = ctx.get(o, "object", str)
-        f = ctx.get(o, "frame", int)
-        if f < 0:
-            raise ctx.error("frame", f"must be non-negative, got {f}")
+        f = ctx.integer(ctx.get(o, "frame"), "frame")
         vname = ctx.get(o, "view", str)
         if vname not in VIEW_NAMES:
             raise ctx.error("view", f"must be 'left' or 'right', got {vname!r}")
@@ -494,9 +599,14 @@ def load_annotations(path: str | Path, spec: SceneSpec | None = None) -> Annotat
         elif k < 0:
             raise ctx.error("keypoint", f"must be non-negative, got {k}")
         p = ctx.array(ctx.get(o, "uv"), (2,), "uv")
+        if spec is not None:
+            ctx.in_image(p, spec.cameras[getattr(spec.rig, vname)], "uv", "click")
         s = o.get("sigma_px")
-        if "sigma_px" in o:                      # optional, but a positive number when given
+        if "sigma_px" in o:                      # optional, but a plausible positive number when given
             s = ctx.positive(s, "sigma_px")
+            lo, hi = SIGMA_RANGE_PX
+            if not lo <= s <= hi:
+                raise ctx.error("sigma_px", f"{_g(s)} px is implausible (must be within [{_g(lo)}, {_g(hi)}] px)")
         obj_.append(name)
         frame.append(f)
         view.append(VIEW_NAMES.index(vname))
@@ -536,11 +646,11 @@ def load_scene(root: str | Path) -> Scene:
     static = {}
     for cam in spec.static_cameras:
         p = det_dir / f"{cam}.jsonl"
-        static[cam] = load_static_detections(p, cam) if p.exists() else _empty_static(cam)
+        static[cam] = load_static_detections(p, cam, spec) if p.exists() else _empty_static(cam)
     rp = det_dir / "rig.jsonl"
     if not rp.exists():
         raise SceneFormatError(str(rp), "file not found (every scene needs the rig's detections)")
-    rig = load_rig_detections(rp)
+    rig = load_rig_detections(rp, spec)
     ap = root / "annotations.jsonl"
     ann = load_annotations(ap, spec) if ap.exists() else Annotations.empty()
     return Scene(root, spec, static, rig, ann)
@@ -581,9 +691,63 @@ def estimate_to_json(est: SceneEstimate, fmt: str = SOLUTION_FORMAT) -> dict:
     return d
 
 
-def _load_estimate(path: str | Path, fmt: str) -> SceneEstimate:
+def _check_relabels(ctx: _Ctx, relabels, p: str, spec: SceneSpec | None) -> list:
+    """flags.json / summary ``relabels``: [{"object": str, "frame": int, "permutation": [...]}]."""
+    ctx.check_type(relabels, list, p)
+    for i, r in enumerate(relabels):
+        q = f"{p}[{i}]"
+        ctx.check_type(r, dict, q)
+        name = ctx.get(r, "object", str, q)
+        ctx.integer(ctx.get(r, "frame", path=q), f"{q}.frame")
+        perm = ctx.get(r, "permutation", list, q)
+        for v in perm:
+            ctx.check_type(v, int, f"{q}.permutation")
+        if len(perm) < 3 or sorted(perm) != list(range(len(perm))):
+            raise ctx.error(f"{q}.permutation", "must be a permutation of 0..n-1 (distinct integers, n >= 3 keypoints)")
+        if spec is not None and name in spec.objects:
+            n_kp = len(spec.objects[name].keypoints)
+            if len(perm) != n_kp:
+                raise ctx.error(f"{q}.permutation", f"has {len(perm)} entries; object {name!r} has {n_kp} keypoints")
+    return relabels
+
+
+def _check_click_line_action(ctx: _Ctx, c: dict, p: str) -> None:
+    line = ctx.integer(ctx.get(c, "line", path=p), f"{p}.line", minimum=None)
+    if line < 1:
+        raise ctx.error(f"{p}.line", f"lines are 1-based, got {line}")
+    action = ctx.get(c, "action", str, p)
+    if action not in ("dropped", "downweighted"):
+        raise ctx.error(f"{p}.action", f"must be 'dropped' or 'downweighted', got {action!r}")
+
+
+def _check_summary(ctx: _Ctx, summary, spec: SceneSpec | None) -> None:
+    """The keys of solution.json ``summary`` that covariance/suggest read (docs/format-extensions.md)."""
+    ctx.check_type(summary, dict, "summary")
+    for key in ("recipe", "input_hash"):
+        if key in summary:
+            ctx.check_type(summary[key], str, f"summary.{key}")
+    if summary.get("recipe_source") is not None:
+        ctx.check_type(summary["recipe_source"], str, "summary.recipe_source")
+    if "sigma_scales" in summary:
+        scales = summary["sigma_scales"]
+        ctx.check_type(scales, dict, "summary.sigma_scales")
+        for fam, v in scales.items():
+            ctx.positive(v, f"summary.sigma_scales.{fam}")
+    if "flagged_clicks" in summary:
+        clicks = summary["flagged_clicks"]
+        ctx.check_type(clicks, list, "summary.flagged_clicks")
+        for i, c in enumerate(clicks):
+            ctx.check_type(c, dict, f"summary.flagged_clicks[{i}]")
+            _check_click_line_action(ctx, c, f"summary.flagged_clicks[{i}]")
+    if "relabels" in summary:
+        _check_relabels(ctx, summary["relabels"], "summary.relabels", spec)
+
+
+def _load_estimate(path: str | Path, fmt: str, spec: SceneSpec | None = None) -> SceneEstimate:
     path = Path(path)
     ctx, d = _read_object(path, fmt)
+    if fmt == SOLUTION_FORMAT and "summary" in d:
+        _check_summary(ctx, d["summary"], spec)
     statics = {}
     for n, c in ctx.get(d, "static_cameras", dict).items():
         statics[n] = ctx.rigid(ctx.get(c, "world_T_camera", path=f"static_cameras.{n}"),
@@ -624,9 +788,12 @@ def _load_estimate(path: str | Path, fmt: str) -> SceneEstimate:
     return SceneEstimate(statics, markers, objects, frames[order], poses, extra, phases)
 
 
-def load_solution(path: str | Path) -> SceneEstimate:
-    """Read solution/solution.json (summary goes to ``extra['summary']``)."""
-    return _load_estimate(path, SOLUTION_FORMAT)
+def load_solution(path: str | Path, spec: SceneSpec | None = None) -> SceneEstimate:
+    """Read solution/solution.json (summary goes to ``extra['summary']``).
+
+    With ``spec``, a summary relabel of an object the scene lists must have as many entries as
+    that object has keypoints; without it, it must be a permutation."""
+    return _load_estimate(path, SOLUTION_FORMAT, spec)
 
 
 def save_solution(est: SceneEstimate, path: str | Path) -> None:
@@ -693,25 +860,16 @@ def load_flags(path: str | Path) -> Flags:
         for k, kind in (("line", int), ("object", str), ("frame", int), ("view", str), ("keypoint", int),
                         ("residual_px", float), ("action", str)):
             ctx.get(c, k, kind, p)
-        if c["line"] < 1:
-            raise ctx.error(f"{p}.line", f"lines are 1-based, got {c['line']}")
+        _check_click_line_action(ctx, c, p)
+        for k in ("frame", "keypoint"):
+            ctx.integer(c[k], f"{p}.{k}")
         if c["view"] not in VIEW_NAMES:
             raise ctx.error(f"{p}.view", f"must be 'left' or 'right', got {c['view']!r}")
-        if c["action"] not in ("dropped", "downweighted"):
-            raise ctx.error(f"{p}.action", f"must be 'dropped' or 'downweighted', got {c['action']!r}")
-    relabels = ctx.get(d, "relabels", list)
-    for i, r in enumerate(relabels):
-        p = f"relabels[{i}]"
-        ctx.check_type(r, dict, p)
-        ctx.get(r, "object", str, p)
-        ctx.get(r, "frame", int, p)
-        perm = ctx.get(r, "permutation", list, p)
-        if sorted(perm) != list(range(len(perm))) or any(isinstance(v, bool) for v in perm):
-            raise ctx.error(f"{p}.permutation", "must be a permutation of 0..n-1")
+    relabels = _check_relabels(ctx, ctx.get(d, "relabels", list), "relabels", None)
     frames = ctx.get(d, "frames", list)
     for i, f in enumerate(frames):
         p = f"frames[{i}]"
         ctx.check_type(f, dict, p)
-        ctx.get(f, "frame", int, p)
+        ctx.integer(ctx.get(f, "frame", path=p), f"{p}.frame")
         ctx.get(f, "reason", str, p)
     return Flags(list(clicks), list(relabels), list(frames))
