@@ -173,7 +173,7 @@ def evaluate(scene, solution_dir, as_json):
 
     sc = load_scene(scene)
     sol_path = (solution_dir or scene / "solution") / "solution.json"
-    sol = load_solution(sol_path)
+    sol = load_solution(sol_path, sc.spec)
     _check_fresh(scene, sc, sol, sol_path)
     gt = load_ground_truth(scene / "ground_truth.json")
     ev = run(sc, sol, gt)
@@ -223,7 +223,7 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
     frames = _parse_frames(frames)
     sol_dir = solution_dir or scene / "solution"
     sc = load_scene(scene)
-    sol = load_solution(sol_dir / "solution.json")
+    sol = load_solution(sol_dir / "solution.json", sc.spec)
     given = load_recipe(graph) if graph else None
     _check_fresh(scene, sc, sol, sol_dir / "solution.json", given)
     if isinstance(frames, list):
@@ -281,7 +281,7 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
 
     sc = load_scene(scene)
     sol_path = (solution_dir or scene / "solution") / "solution.json"
-    sol = load_solution(sol_path)
+    sol = load_solution(sol_path, sc.spec)
     given = load_recipe(graph) if graph else None
     _check_fresh(scene, sc, sol, sol_path, given)
     used = method or ("information" if len(set(sc.annotations.frame[sc.annotations.object == name])) >= 2 else "fps")
