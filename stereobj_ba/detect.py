@@ -103,10 +103,13 @@ import math
 import multiprocessing
 import os
 import re
+import stat
 import sys
+import tempfile
 import time
 from collections import deque
 from collections.abc import Iterable, Iterator
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from functools import lru_cache, partial
 from pathlib import Path
@@ -696,18 +699,23 @@ def load_targets(path: str | Path) -> list[tuple[int, int, str]]:
     """images/<static camera>/targets.json -> [(first, last, target)], inclusive ranges.
 
     The contract's ``{"board": [first, last], "markers": [first, last]}``; a target may be
-    absent, and (an extension) a list of ranges ``[[first, last], ...]`` is accepted.
+    absent, and (an extension) a list of ranges ``[[first, last], ...]`` is accepted. A key given
+    twice is an error (as in every scene file), not "the last one wins".
     """
+    # the scene files' JSON reader: rejects a key given twice
+    from .io.scene_io import _loads
+
     path = Path(path)
     if not path.is_file():
+        if path.exists() or path.is_symlink():
+            raise SceneFormatError(str(path), "not a regular file")
         raise SceneFormatError(str(path), "file not found (a static camera's images need it: "
                                '{"board": [first, last], "markers": [first, last]}, frame ranges, inclusive)')
     try:
-        d = json.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
         raise SceneFormatError(str(path), f"cannot read: {e}") from None
-    except json.JSONDecodeError as e:
-        raise SceneFormatError(str(path), f"invalid JSON: {e.msg} (column {e.colno})", line=e.lineno) from None
+    d = _loads(text, path)
     if not isinstance(d, dict):
         raise SceneFormatError(str(path), "expected a JSON object")
     out = []
@@ -750,8 +758,11 @@ def _detect_task(task):
     """(key, path or image, (width, height)) -> (key, [(id, corners list)] or None, error or None)."""
     key, src, size = task
     if isinstance(src, str):
-        try:
-            data = np.fromfile(src, np.uint8)
+        try:       # non-blocking: a FIFO put there since the listing must not hang the run
+            with open(os.open(src, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)), "rb") as fh:
+                if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+                    return key, None, "not a regular file"
+                data = np.frombuffer(fh.read(), np.uint8)
         except OSError as e:
             return key, None, f"cannot read ({e.strerror or e})"
         img = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE) if data.size else None
@@ -842,13 +853,33 @@ class _Progress:
             self._print(end="\n")
 
 
+def _file_kind(p: Path) -> str | None:
+    """None for a regular file (or a link to one); else why it is not an image file."""
+    try:
+        mode = p.stat().st_mode
+    except FileNotFoundError:
+        return "a broken symbolic link"
+    except OSError as e:
+        return f"cannot stat ({e.strerror or e})"
+    if stat.S_ISREG(mode):
+        return None
+    kind = ("a FIFO (named pipe)" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else
+            "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "a special file")
+    return f"not a regular file: {kind}"
+
+
 def _list_images(folder: Path, rel: str, skipped: list) -> dict[int, Path]:
-    """frame -> image path of a folder of <frame:06d>.png|.jpg (bad names reported in ``skipped``)."""
+    """frame -> image path of a folder of <frame:06d>.png|.jpg (bad names and anything that is not a
+    regular file, a FIFO say, which would block the reader forever, reported in ``skipped``)."""
     out: dict[int, Path] = {}
     names = sorted((p for p in folder.iterdir() if not p.name.startswith(".")),
                    key=lambda p: (p.stem, p.suffix.lower() != ".png", p.name))
     for p in names:
         if p.is_dir() or p.name == "targets.json":
+            continue
+        kind = _file_kind(p)
+        if kind is not None:
+            skipped.append({"name": f"{rel}/{p.name}", "reason": kind})
             continue
         m = _IMAGE_NAME.match(p.name)
         if not m:
@@ -862,14 +893,108 @@ def _list_images(folder: Path, rel: str, skipped: list) -> dict[int, Path]:
     return out
 
 
+@contextmanager
+def _stderr_to(sink):
+    """File descriptor 2 goes to ``sink`` (a file) for the duration.
+
+    FFmpeg's own messages ("moov atom not found" on an empty or truncated .mp4) are printed by its
+    default av_log callback straight to the process's stderr; neither cv2.utils.logging (OpenCV's
+    logger only) nor anything else in cv2's Python API reaches them. OPENCV_FFMPEG_LOGLEVEL does,
+    but OpenCV reads it when its FFmpeg backend initialises (opencv-python 5.1: once a process, at
+    the first video opened or written), so setting it here would silence FFmpeg for the rest of
+    the process, or not at all. This is scoped, and the messages are kept for our error.
+    """
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError, AttributeError):
+        yield
+        return
+    try:
+        os.dup2(sink.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+_AV_PREFIX = re.compile(r"^(\[[^\]]*\]\s*)+")     # "[mov,mp4,m4a,3gp,3g2,mj2 @ 0x55d7...] "
+
+
+class _Video:
+    """cv2.VideoCapture with FFmpeg's and OpenCV's messages kept off stderr (see :func:`_stderr_to`);
+    the last one says why a video cannot be opened."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.log = tempfile.TemporaryFile()     # noqa: SIM115  (closed by close())
+        self.cap = self._quiet(cv2.VideoCapture, str(path))
+        if not self.cap.isOpened():
+            self.fail("cannot open the video")
+
+    def _quiet(self, fn, *args):
+        if self.log.tell() > 1 << 20:
+            self.log.seek(0)
+            self.log.truncate()
+        with _stderr_to(self.log):
+            return fn(*args)
+
+    def said(self) -> str:
+        """The last line FFmpeg or OpenCV printed, without FFmpeg's "[demuxer @ 0x...]" prefix."""
+        self.log.seek(0)
+        lines = [_AV_PREFIX.sub("", x).strip() for x in self.log.read().decode("utf-8", "replace").splitlines()]
+        self.log.seek(0, os.SEEK_END)
+        lines = [x for x in lines if x]
+        return lines[-1][:200] if lines else ""
+
+    def fail(self, message: str):
+        said = self.said()
+        self.close()
+        raise SceneFormatError(str(self.path), message + (f" (FFmpeg: {said})" if said else ""))
+
+    def grab(self) -> bool:
+        return self._quiet(self.cap.grab)
+
+    def retrieve(self):
+        return self._quiet(self.cap.retrieve)
+
+    def get(self, prop) -> float:
+        return self.cap.get(prop)
+
+    def close(self) -> None:
+        if getattr(self, "cap", None) is not None:
+            self.cap.release()
+            self.cap = None
+        self.log.close()
+
+
+def _check_video(path: Path, fps: float, camera: str, size: tuple[int, int]) -> int | None:
+    """Open a video and decode its first frame, before any detection: its sample count at ``fps``
+    (None: unknown). A video that cannot be opened, read, or is not the camera's size is an error."""
+    v = _Video(path)
+    try:
+        if not v.grab():
+            v.fail("no frame can be read from the video")
+        ok, img = v.retrieve()
+        if not ok or img is None:
+            v.fail("cannot decode the video's first frame")
+        if (img.shape[1], img.shape[0]) != tuple(size):
+            v.fail(f"the video is {img.shape[1]}x{img.shape[0]}, scene.json gives camera {camera} "
+                   f"{size[0]}x{size[1]}")
+        n, native = v.get(cv2.CAP_PROP_FRAME_COUNT), v.get(cv2.CAP_PROP_FPS)
+    finally:
+        v.close()
+    if not n or n <= 0:
+        return None
+    return math.ceil(n * min(1.0, fps / native)) if native and native > 0 else int(n)
+
+
 def _video_samples(path: Path, fps: float, done: set, skipped: list, rel: str):
     """Yield (sampled frame number, video time s, BGR image) at ``fps``; done frames are grabbed, not decoded.
 
     Sample k is the first video frame at or after k / fps s (every frame when fps >= the video's).
     """
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise SceneFormatError(str(path), "cannot open the video")
+    cap = _Video(path)
     native = cap.get(cv2.CAP_PROP_FPS)
     native = native if native and native > 0 else fps
     i = k = 0
@@ -887,24 +1012,25 @@ def _video_samples(path: Path, fps: float, done: set, skipped: list, rel: str):
                     skipped.append({"name": f"{rel}#{k}", "reason": "cannot decode this video frame"})
             k += 1
     finally:
-        cap.release()
-
-
-def _video_count(path: Path, fps: float) -> int | None:
-    cap = cv2.VideoCapture(str(path))
-    try:
-        n, native = cap.get(cv2.CAP_PROP_FRAME_COUNT), cap.get(cv2.CAP_PROP_FPS)
-    finally:
-        cap.release()
-    if not n or n <= 0:
-        return None
-    return math.ceil(n * min(1.0, fps / native)) if native and native > 0 else int(n)
+        cap.close()
 
 
 def _normalise_videos(videos, spec) -> dict[tuple[str, str | None], tuple[Path, float]]:
-    """{"left"|"right"|rig camera name|static camera name: (path, fps)} -> {(stream, view): (path, fps)}."""
-    out = {}
-    for key, value in (videos or {}).items():
+    """{"left"|"right"|rig camera name|static camera name: (path, fps)}, or an iterable of such
+    (camera, (path, fps)) pairs (what a command line gives: a camera may come twice there, which is
+    an error), -> {(stream, view): (path, fps)}."""
+    if videos is None:
+        items = []
+    elif hasattr(videos, "items"):
+        items = list(videos.items())
+    else:
+        try:
+            items = [(key, value) for key, value in videos]
+        except (TypeError, ValueError):
+            raise StereoObjBAError(f"videos: expected {{camera: (path, fps)}} or [(camera, (path, fps)), ...], "
+                                   f"got {videos!r}") from None
+    out, given = {}, {}
+    for key, value in items:
         try:
             path, fps = value
             fps = float(fps)
@@ -913,19 +1039,23 @@ def _normalise_videos(videos, spec) -> dict[tuple[str, str | None], tuple[Path, 
         if not (math.isfinite(fps) and fps > 0):
             raise StereoObjBAError(f"video {key!r}: fps must be positive, got {fps}")
         if key in ("left", spec.rig.left):
-            k = ("rig", "left")
+            k, label = ("rig", "left"), f"rig left ({spec.rig.left})"
         elif key in ("right", spec.rig.right):
-            k = ("rig", "right")
+            k, label = ("rig", "right"), f"rig right ({spec.rig.right})"
         elif key in spec.static_cameras:
-            k = (key, None)
+            k, label = (key, None), key
         else:
             raise StereoObjBAError(f"video {key!r}: not a camera of scene.json (static: "
                                    f"{', '.join(spec.static_cameras)}; rig: left, right)")
         if k in out:
-            raise StereoObjBAError(f"video {key!r}: that camera has two videos")
-        if not Path(path).is_file():
+            raise StereoObjBAError(f"video {key!r}: camera {label} has two videos, {given[k]}={out[k][0]} "
+                                   f"and {key}={path} (one video per camera)")
+        p = Path(path)
+        if not p.is_file():
+            if p.exists():
+                raise SceneFormatError(str(path), "not a regular video file" + (" (a directory)" if p.is_dir() else ""))
             raise SceneFormatError(str(path), "video file not found")
-        out[k] = (Path(path), fps)
+        out[k], given[k] = (p, fps), key
     return out
 
 
@@ -964,6 +1094,7 @@ class _Source:
     size: tuple[int, int]             # (width, height) scene.json gives the camera
     files: dict[int, Path] = field(default_factory=dict)
     video: tuple[Path, float] | None = None
+    video_count: int | None = None    # its samples at the fps (None: unknown), from _check_video
 
 
 @dataclass
@@ -1006,9 +1137,11 @@ def _plan(root: Path, spec, vids: dict, notes: list) -> list[_Stream]:
     rig = [s for view in ("left", "right") if (s := source(("rig", view), view, images / "rig" / view,
                                                            f"images/rig/{view}", getattr(spec.rig, view), skipped))]
     if len(rig) == 2 and not (rig[0].video or rig[1].video):
+        reported = {x["name"].rsplit(".", 1)[0] for x in skipped}    # (a FIFO, say: skipped by its name)
         for src, other in ((rig[0], rig[1]), (rig[1], rig[0])):
             for f in sorted(set(other.files) - set(src.files)):
-                skipped.append({"name": f"{src.rel}/{f:06d}.png", "reason": f"missing (the {other.view} image exists)"})
+                if f"{src.rel}/{f:06d}" not in reported:
+                    skipped.append({"name": f"{src.rel}/{f:06d}.png", "reason": f"missing (the {other.view} image exists)"})
     elif len(rig) == 1:
         missing = "right" if rig[0].view == "left" else "left"
         notes.append(f"images/rig/{missing}/: no images (rig frames list the {rig[0].view} view only)")
@@ -1050,11 +1183,49 @@ def _tasks(stream: _Stream, src: _Source, done: set, vst: dict):
                 if img.ndim == 3:            # a third of the bytes to send to the workers
                     img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
                 yield ((k, src.view, tgt, name, t), img, src.size)
-    return gen(), _video_count(path, fps)
+    return gen(), src.video_count
 
 
-def _run_stream(runner: _Runner, stream: _Stream, rows: dict, write, known_ids: dict, progress: bool) -> dict:
-    """Detect every pending image of a stream into ``rows`` (frame -> contract row); its summary."""
+def _row_keys(rows: dict) -> set:
+    """(frame, view) of every view rows list ("tags" for a static camera), and (frame, None) per frame."""
+    return {(f, k) for f, r in rows.items() for k in ("tags", "left", "right") if k in r} | {(f, None) for f in rows}
+
+
+class _Output:
+    """One camera's detections file and its rows (frame -> contract row).
+
+    The file is rewritten (atomically) when the camera's detection finished. Before that, at a
+    checkpoint or after an error or Ctrl-C, only if the rows list at least every view the file
+    listed before this run, so a failed run never leaves less than there was: with ``resume`` the
+    rows start as the file's, so always; with ``resume=False`` once the new rows cover the old file
+    (until then it stays as it was). ``earlier`` None: an earlier file that could not be read,
+    kept until the camera finished.
+    """
+
+    def __init__(self, path: Path, rows: dict, earlier: set | None):
+        self.path, self.rows, self.earlier = path, rows, earlier
+        self.dirty = False          # rows changed since the last write
+
+    def _write(self) -> None:
+        from .io.atomic import write_jsonl_atomic
+
+        try:
+            write_jsonl_atomic(self.path, [_ordered(self.rows[f]) for f in sorted(self.rows)])
+        except OSError as e:
+            raise StereoObjBAError(f"{self.path}: cannot write ({e.strerror or e})") from None
+        self.dirty = False
+
+    def checkpoint(self) -> None:
+        if self.dirty and self.rows and self.earlier is not None and self.earlier <= _row_keys(self.rows):
+            self._write()
+
+    def finish(self) -> None:
+        self._write()
+
+
+def _run_stream(runner: _Runner, stream: _Stream, out: _Output, known_ids: dict, progress: bool) -> dict:
+    """Detect every pending image of a stream into ``out.rows`` (frame -> contract row); its summary."""
+    rows = out.rows
     st = {"images_read": 0, "already_done": 0, "skipped": stream.skipped, "duplicate_ids": [], "tags_found": 0,
           "unknown_ids": {}}
     views = {}
@@ -1089,13 +1260,18 @@ def _run_stream(runner: _Runner, stream: _Stream, rows: dict, write, known_ids: 
                     if stamp is not None and ("stamp" not in row or view == "left"):
                         row["stamp"] = float(stamp)
                     row[view] = tags
+                out.dirty = True
                 if time.perf_counter() - last_write > CHECKPOINT_S:
-                    write()
+                    out.checkpoint()
                     last_write = time.perf_counter()
-    finally:
+    except BaseException:
         bar.close()
-        if rows or stream.sources:
-            write()              # also after an interruption: a re-run resumes from here
+        with suppress(StereoObjBAError):    # the first error is the one to report
+            out.checkpoint()                # after an error or Ctrl-C: a re-run resumes from here
+        raise
+    bar.close()
+    if rows or stream.sources:
+        out.finish()
     dt = time.perf_counter() - t0
     st["already_done"] = sum(v["already_done"] for v in views.values())
     st["frames_listed"] = len(rows)
@@ -1108,6 +1284,36 @@ def _run_stream(runner: _Runner, stream: _Stream, rows: dict, write, known_ids: 
     return st
 
 
+def _outputs(root: Path, streams: list[_Stream], resume: bool, load_rig, load_static) -> list[_Output]:
+    """Each stream's detections file, its earlier rows read (and checked) before any detection."""
+    folder = root / "detections"
+    if folder.exists() and not folder.is_dir():
+        raise SceneFormatError(str(folder), "not a directory (detect writes detections/<camera>.jsonl)")
+    probe = folder
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise SceneFormatError(str(probe), "not writable (detect writes detections/ there)")
+    outs = []
+    for stream in streams:
+        path = folder / ("rig.jsonl" if stream.name == "rig" else f"{stream.name}.jsonl")
+        loader = load_rig if stream.name == "rig" else partial(load_static, camera=stream.name)
+        if not path.exists() and not path.is_symlink():
+            outs.append(_Output(path, {}, set()))
+        elif not path.is_file():
+            raise SceneFormatError(str(path), "not a regular file")
+        elif resume:
+            rows = _read_rows(path, loader)
+            outs.append(_Output(path, rows, _row_keys(rows)))
+        else:           # redone from scratch; the earlier file only decides when it may be replaced
+            try:
+                earlier = _row_keys(_read_rows(path, loader))
+            except (StereoObjBAError, ValueError, KeyError, TypeError):
+                earlier = None
+            outs.append(_Output(path, {}, earlier))
+    return outs
+
+
 def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = None,
                  videos: dict[str, tuple[str, float]] | None = None, progress: bool = True, resume: bool = True,
                  params: dict | None = None) -> dict:
@@ -1118,14 +1324,22 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
         detector: "hybrid", "apriltag3" or "opencv"; ``params`` go to :func:`detect_tags`.
         workers: processes (default: every core); 1 runs in this process. Worker processes are
             spawned, so a script calling this needs the ``if __name__ == "__main__":`` guard.
-        videos: {"left" | "right" | rig or static camera name: (path, fps)}; the video replaces
+        videos: {"left" | "right" | rig or static camera name: (path, fps)}, or a list of
+            (camera, (path, fps)) pairs (two for one camera: an error); the video replaces
             that camera's image folder; frames are sampled at ``fps`` and numbered 0, 1, ... in
             sampling order (a rig frame's ``stamp`` is its left video time). A static camera's
-            video still needs images/<camera>/targets.json. Resume assumes the same fps.
+            video still needs images/<camera>/targets.json. Resume assumes the same fps. Every
+            video is opened and its first frame decoded before any detection.
         progress: a progress bar on stderr (images, images/s, ETA).
         resume: keep the frames the existing detections/*.jsonl already list and skip their
             images (a rig view counts as done when its key is in the frame's line); False redoes
             every camera that has images.
+
+    Every check of the input (scene.json, targets.json, the videos, the existing detections
+    files) runs before any detection or write. A camera's file is rewritten atomically when its
+    detection finished; before that (every ``CHECKPOINT_S`` s, and after an error or Ctrl-C) only
+    if it then lists at least every view the file listed before the run, so a failed run, with
+    ``resume=False`` too, never leaves less than there was.
 
     Every frame whose image was read is listed, even without tags; an id seen twice in one
     image is left out of it (``duplicate_ids``); ids scene.json does not list are written and
@@ -1142,15 +1356,15 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
         scene.json's markers only).
 
     Raises:
-        SceneFormatError: a missing or broken targets.json, scene.json or existing detections file.
-        StereoObjBAError: a bad ``videos`` argument.
+        SceneFormatError: a missing or broken targets.json, scene.json or existing detections file
+            (with ``resume``), a video that cannot be opened or read or is not its camera's size.
+        StereoObjBAError: a bad ``videos`` argument; detections/ cannot be written.
 
     Example:
         >>> s = detect_scene("data_samples/rendered", workers=2)       # doctest: +SKIP
         >>> s["cameras"]["rig"]["images_per_s"], s["rig_valid_frames"]   # doctest: +SKIP
         (29.9, 20)
     """
-    from .io.atomic import write_jsonl_atomic
     from .io.scene_io import (
         load_rig_detections,
         load_scene_spec,
@@ -1166,7 +1380,14 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
     params = dict(params or {})
     _split_params(detector, params)          # an unknown detector or parameter fails before any work
     notes: list[str] = []
+    # every check that can fail on the user's input runs here, before any detection or write
     streams = _plan(root, spec, _normalise_videos(videos, spec), notes)
+    for stream in streams:
+        for src in stream.sources:
+            if src.video is not None:
+                cam = stream.name if src.view is None else getattr(spec.rig, src.view)
+                src.video_count = _check_video(*src.video, cam, src.size)
+    outputs = _outputs(root, streams, resume, load_rig_detections, load_static_detections)
     if workers is None:
         workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     workers = max(1, int(workers))
@@ -1176,18 +1397,10 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
     runner = _Runner(workers, (detector, spec.tag_family, params))
     ok = False
     try:
-        for stream in streams:
-            path = root / "detections" / ("rig.jsonl" if stream.name == "rig" else f"{stream.name}.jsonl")
-            loader = load_rig_detections if stream.name == "rig" else partial(load_static_detections,
-                                                                               camera=stream.name)
-            rows = _read_rows(path, loader) if resume and path.exists() else {}
-
-            def write(path=path, rows=rows):
-                write_jsonl_atomic(path, [_ordered(rows[f]) for f in sorted(rows)])
-
-            summary["cameras"][stream.name] = _run_stream(runner, stream, rows, write, known_ids, progress)
-            if path.exists():
-                summary["written"].append(str(path))
+        for stream, out in zip(streams, outputs):
+            summary["cameras"][stream.name] = _run_stream(runner, stream, out, known_ids, progress)
+            if out.path.exists():
+                summary["written"].append(str(out.path))
         ok = True
     finally:
         runner.close(ok)

@@ -535,6 +535,187 @@ def test_video_errors(tmp_path):
         D.detect_scene(root, progress=False)                 # neither images/ nor videos
 
 
+
+# --------------------------------------------------------------------------- failures never lose detections
+def _files(root: Path) -> dict:
+    d = root / "detections"
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir())} if d.is_dir() else {}
+
+
+def _not_a_video(tmp_path) -> Path:
+    p = tmp_path / "notes.py"
+    p.write_text("print('not a video')\n")
+    return p
+
+
+@pytest.mark.parametrize("resume", [True, False])
+def test_a_bad_video_fails_before_any_detection_or_write(tmp_path, monkeypatch, resume):
+    root, _ = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+    before = _files(root)
+    assert before["rig.jsonl"]
+    calls = []
+    monkeypatch.setattr(D, "detect_tags", lambda *a, **k: calls.append(1) or [])
+    with pytest.raises(SceneFormatError, match="cannot open the video") as e:
+        D.detect_scene(root, workers=1, progress=False, resume=resume,
+                       videos={"left": (str(_not_a_video(tmp_path)), 5.0)})
+    assert e.value.file.endswith("notes.py")
+    assert calls == [] and _files(root) == before        # rig.jsonl was left empty here before the fix
+
+    fresh, _ = make_image_scene(tmp_path / "fresh")      # no earlier detections: none written at all
+    with pytest.raises(SceneFormatError, match="cannot open the video"):
+        D.detect_scene(fresh, workers=1, progress=False, videos={"left": (str(_not_a_video(tmp_path)), 5.0)})
+    assert not (fresh / "detections").exists() and calls == []
+
+
+def test_a_broken_later_detections_file_fails_before_any_detection(tmp_path, monkeypatch):
+    root, _ = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+    (root / "detections" / "static_1.jsonl").unlink()
+    (root / "detections" / "rig.jsonl").write_text("{broken\n")
+    calls = []
+    monkeypatch.setattr(D, "detect_tags", lambda *a, **k: calls.append(1) or [])
+    with pytest.raises(SceneFormatError) as e:
+        D.detect_scene(root, workers=1, progress=False)
+    assert e.value.file.endswith("rig.jsonl") and calls == []
+    assert not (root / "detections" / "static_1.jsonl").exists()
+
+
+def _fail_after(monkeypatch, n: int):
+    """detect_tags raises (a bug, a crash) at its (n+1)-th call."""
+    real, calls = D.detect_tags, []
+
+    def fake(img, *a, **k):
+        calls.append(1)
+        if len(calls) > n:
+            raise RuntimeError("boom")
+        return real(img, *a, **k)
+    monkeypatch.setattr(D, "detect_tags", fake)
+    return calls
+
+
+@pytest.mark.parametrize("fail_after", [0, 1, 5, 8])      # in static_1 (4 images), or in the rig (6)
+def test_a_failed_no_resume_run_never_leaves_less_than_there_was(tmp_path, monkeypatch, fail_after):
+    root, _ = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+    before = _files(root)
+    monkeypatch.setattr(D, "CHECKPOINT_S", 0.0)          # a checkpoint after every image
+    _fail_after(monkeypatch, fail_after)
+    with pytest.raises(RuntimeError, match="boom"):
+        D.detect_scene(root, workers=1, progress=False, resume=False)
+    # static_1 is replaced only once its detection finished (the same rows here); rig.jsonl not at all
+    assert _files(root) == before
+
+
+def test_an_interrupted_run_checkpoints_what_it_did_and_resumes(tmp_path, monkeypatch):
+    root, _ = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+    full = _files(root)
+    (root / "detections" / "rig.jsonl").unlink()
+    monkeypatch.setattr(D, "CHECKPOINT_S", 0.0)
+    _fail_after(monkeypatch, 3)                          # static_1 is done: 3 rig images, then a failure
+    with pytest.raises(RuntimeError):
+        D.detect_scene(root, workers=1, progress=False)
+    rows = [json.loads(x) for x in (root / "detections" / "rig.jsonl").read_text().splitlines()]
+    assert sum(len(set(r) & {"left", "right"}) for r in rows) == 3
+    monkeypatch.undo()
+    s = D.detect_scene(root, workers=1, progress=False)
+    assert s["cameras"]["rig"]["images_read"] == 3 and _files(root) == full
+
+    fresh, _ = make_image_scene(tmp_path / "fresh")      # a failure before any result writes no file
+    _fail_after(monkeypatch, 0)
+    with pytest.raises(RuntimeError):
+        D.detect_scene(fresh, workers=1, progress=False)
+    assert _files(fresh) == {}
+
+
+def test_a_fifo_is_skipped_not_read(tmp_path):
+    import os
+    import threading
+
+    root, _ = make_image_scene(tmp_path / "s")
+    fifo = root / "images" / "rig" / "left" / "000001.png"
+    fifo.unlink()
+    os.mkfifo(fifo)
+
+    def unblock():          # without the fix the reader would wait forever for a writer: be one, late
+        try:
+            fd = os.open(fifo, os.O_WRONLY)
+            os.close(fd)
+        except OSError:
+            pass
+    t = threading.Timer(10.0, unblock)
+    t.daemon = True
+    t.start()
+    try:
+        s = D.detect_scene(root, workers=1, progress=False)
+    finally:
+        t.cancel()
+    if t.is_alive():        # the writer is blocked in open(): a reader releases it
+        os.close(os.open(fifo, os.O_RDONLY | os.O_NONBLOCK))
+    reasons = {x["name"]: x["reason"] for x in s["cameras"]["rig"]["skipped"]}
+    assert reasons["images/rig/left/000001.png"] == "not a regular file: a FIFO (named pipe)"
+    rows = [json.loads(x) for x in (root / "detections" / "rig.jsonl").read_text().splitlines()]
+    assert "left" not in rows[1] and "right" in rows[1]
+    # and the reader itself refuses one that appears after the listing
+    _, dets, err = D._detect_task(("k", str(fifo), None))
+    assert dets is None and err == "not a regular file"
+
+
+def test_targets_json_key_given_twice(tmp_path):
+    p = tmp_path / "targets.json"
+    p.write_text('{"board": [0, 5], "markers": [6, 9], "board": [0, 1]}')
+    with pytest.raises(SceneFormatError) as e:
+        D.load_targets(p)
+    assert e.value.file == str(p) and e.value.key == "board" and "twice" in str(e.value)
+    assert "\n" not in str(e.value)
+
+
+def test_ffmpeg_messages_stay_off_stderr(tmp_path, capfd):
+    root = write_scene(tmp_path / "v", {"scene.json": _scene_json()})
+    empty = tmp_path / "empty.mp4"
+    empty.write_bytes(b"")
+    capfd.readouterr()
+    with pytest.raises(SceneFormatError, match="cannot open the video") as e:
+        D.detect_scene(root, progress=False, videos={"left": (str(empty), 5.0)})
+    out, err = capfd.readouterr()
+    assert err == "" and out == ""                       # FFmpeg printed "moov atom not found" here
+    assert e.value.file == str(empty) and "\n" not in str(e.value)
+
+
+def test_cli_bad_video_is_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    root = write_scene(tmp_path / "v", {"scene.json": _scene_json()})
+    empty = tmp_path / "empty.mp4"
+    empty.write_bytes(b"")
+    r = subprocess.run([sys.executable, "-m", "stereobj_ba.cli", "detect", str(root), "--no-progress",
+                        "--video", f"left={empty}"], capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.count("\n") == 1 and "empty.mp4: cannot open the video" in r.stderr, r.stderr
+
+
+def test_video_checked_up_front(tmp_path):
+    from stereobj_ba.errors import StereoObjBAError
+    root = write_scene(tmp_path / "v", {"scene.json": _scene_json()})
+    path = tmp_path / "small.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
+    if not vw.isOpened():
+        pytest.skip("this OpenCV build cannot write MJPG video")
+    for _ in range(3):
+        vw.write(np.zeros((48, 64, 3), np.uint8))
+    vw.release()
+    with pytest.raises(SceneFormatError, match="the video is 64x48, scene.json gives camera"):
+        D.detect_scene(root, progress=False, videos={"left": (str(path), 5.0)})
+    assert not (root / "detections").exists()
+    # two videos for one camera (a command line may give a camera twice: pairs, not a dict)
+    with pytest.raises(StereoObjBAError, match="has two videos") as e:
+        D.detect_scene(root, progress=False, videos=[("left", (str(path), 5.0)), ("left", (str(tmp_path), 5.0))])
+    assert str(path) in str(e.value) and str(tmp_path) in str(e.value)
+    with pytest.raises(SceneFormatError, match="not a regular video file"):
+        D.detect_scene(root, progress=False, videos=[("left", (str(tmp_path), 5.0))])
+
 def test_linear_light_refit_removes_the_gamma_bias():
     """Blur in linear light then the sRGB curve (a camera) pulls edge-fitted corners inward; the default
     hybrid re-fits them in linear light."""
