@@ -380,14 +380,12 @@ def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear
     """
     from .detect import detect_scene
 
-    vids = {}
+    vids = []          # (camera, (path, fps)) pairs: the library names a camera given twice, aliases included
     for v in videos:
         if "=" not in v:
             raise click.BadParameter(f"--video takes CAMERA=PATH, got {v!r}")
         cam, path = v.split("=", 1)
-        if cam in vids:
-            raise click.BadParameter(f"two videos for camera {cam!r}", param_hint="'--video'")
-        vids[cam] = (path, fps)
+        vids.append((cam, (path, fps)))
     params = {}
     if detector == "hybrid":
         if linear_images:

@@ -95,7 +95,7 @@ def test_changed_inputs_keep_the_previous_solution(scene_dir, tmp_path):
     (["simulate", "{tmp}/sim", "--noise-scale", "nan"], "not a finite number"),
     (["simulate", "{tmp}/sim", "--frames", "0"], "'--frames'"),
     (["simulate", "{tmp}/sim", "--seed", "-1"], "'--seed'"),
-    (["detect", "{scene}", "--video", "left=a.mp4", "--video", "left=b.mp4"], "two videos for camera 'left'"),
+    (["detect", "{scene}", "--video", "left={scene}/scene.json", "--video", "left={scene}/scene.json"], "has two videos"),
     (["nosuchcommand"], "No such command"),
 ])
 def test_user_errors_exit_2(scene_dir, tmp_path, args, needle):
