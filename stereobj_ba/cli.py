@@ -71,6 +71,15 @@ def _check_fresh(scene: Path, sc, sol, sol_path: Path, recipe=None):
                                f"annotations.jsonl or the recipe changed since): run 'stereobj-ba solve {scene}' again")
 
 
+def _graph_recipe(sol, given):
+    """The recipe of the graph covariance and suggestions are built on: --graph if given, else the solve's
+    (a sequential solve's graph is the default recipe's)."""
+    from .recipe import load_recipe, solved_recipe
+    if given is None:
+        return solved_recipe(sol)
+    return load_recipe("default") if given.mode == "sequential" else given
+
+
 def _writable_dir(path: Path):
     """Create an output directory now, so that a bad path fails before the work, not after it."""
     try:
@@ -216,9 +225,8 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
     from .covariance import covariance as run, report_to_json
     from .io.atomic import json_safe, write_json_atomic, write_text_atomic
     from .io.scene_io import load_scene, load_solution
+    from .recipe import load_recipe
     from .report import format_report
-
-    from .recipe import load_recipe, solved_recipe
 
     frames = _parse_frames(frames)
     sol_dir = solution_dir or scene / "solution"
@@ -233,7 +241,7 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
                                      param_hint="'--frames'")
     if html_path:
         _writable_dir(html_path.parent)
-    recipe = solved_recipe(sol) if given is None else (load_recipe("default") if given.mode == "sequential" else given)
+    recipe = _graph_recipe(sol, given)
     rep = run(sc, sol, recipe, fixed_sigmas=fixed_sigmas, frames=frames, rig_sigmas=html_path is not None)
     if mc:
         from dataclasses import replace
@@ -276,7 +284,7 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
     """
     from .covariance import covariance as run_covariance
     from .io.scene_io import load_scene, load_solution
-    from .recipe import load_recipe, solved_recipe
+    from .recipe import load_recipe
     from .suggest import suggest_frames
 
     sc = load_scene(scene)
@@ -287,7 +295,7 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
     used = method or ("information" if len(set(sc.annotations.frame[sc.annotations.object == name])) >= 2 else "fps")
     report = None
     if name in sc.spec.objects and name in sol.world_T_object:
-        recipe = solved_recipe(sol) if given is None else (load_recipe("default") if given.mode == "sequential" else given)
+        recipe = _graph_recipe(sol, given)
         report = run_covariance(sc, sol, recipe)
     out = suggest_frames(sc, sol, name, k, used, report=report, right_p=right_view_p)
     if not out:
