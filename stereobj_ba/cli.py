@@ -59,14 +59,24 @@ def _finite(ctx, param, value):
     return value
 
 
-def _check_fresh(scene: Path, sc, sol, sol_path: Path, recipe=None):
-    """A solution made from other inputs than the scene has now is refused, not silently used."""
+def _check_fresh(scene: Path, sc, sol, sol_path: Path, given=None):
+    """A solution made from other inputs than the scene has now is refused, not silently used.
+
+    The hash is taken with the solve's own recipe (its summary's recipe_settings); ``given`` (--graph)
+    stands in only for an older solution whose recipe cannot be found."""
+    from .errors import RecipeError
     from .recipe import solved_recipe
     from .solve import input_hash
     stored = (sol.extra.get("summary") or {}).get("input_hash")
     if not stored:
         return
-    if input_hash(sc, recipe if recipe is not None else solved_recipe(sol, joint=False)) != stored:
+    try:
+        recipe = solved_recipe(sol, joint=False)
+    except RecipeError:
+        if given is None:
+            raise
+        recipe = given
+    if input_hash(sc, recipe) != stored:
         raise StereoObjBAError(f"{sol_path}: made from other inputs than {scene} has now (scene.json, detections/, "
                                f"annotations.jsonl or the recipe changed since): run 'stereobj-ba solve {scene}' again")
 
@@ -170,7 +180,9 @@ def solve(scene, graph, out):
 @click.option("--solution", "solution_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Directory holding solution.json (default: SCENE/solution).")
 @click.option("--json", "as_json", is_flag=True, help="Print the evaluation as JSON.")
-def evaluate(scene, solution_dir, as_json):
+@click.option("--graph", "graph", default=None,
+              help="The recipe the solution was made with, for an older solution whose recipe file moved.")
+def evaluate(scene, solution_dir, as_json, graph):
     """Compare SCENE's solution with its ground_truth.json.
 
     Example: stereobj-ba evaluate data_samples/small
@@ -183,7 +195,8 @@ def evaluate(scene, solution_dir, as_json):
     sc = load_scene(scene)
     sol_path = (solution_dir or scene / "solution") / "solution.json"
     sol = load_solution(sol_path, sc.spec)
-    _check_fresh(scene, sc, sol, sol_path)
+    from .recipe import load_recipe
+    _check_fresh(scene, sc, sol, sol_path, load_recipe(graph) if graph else None)
     gt = load_ground_truth(scene / "ground_truth.json")
     ev = run(sc, sol, gt)
     click.echo(json.dumps(ev, indent=1) if as_json else format_evaluation(ev))
@@ -412,7 +425,9 @@ def _format_detect(s: dict) -> str:
         lines.append(f"{cam}: {c.get('images_read', 0)} images read, {c.get('already_done', 0)} already done, "
                      f"{c.get('tags_found', 0)} tags, {c.get('images_per_s', 0):.1f} images/s"
                      + (f"; skipped {len(sk)}: " + ", ".join(f"{x['name']} ({x['reason']})" for x in sk[:3])
-                        + (" ..." if len(sk) > 3 else "") if sk else ""))
+                        + (" ..." if len(sk) > 3 else "") if sk else "")
+                     + ("; no image could be read, so its earlier detections file was kept" if c.get("kept_earlier")
+                        else ""))
     if "rig_valid_frames" in s:
         lines.append(f"rig frames: {s.get('rig_frames', 0)} listed, {s['rig_valid_frames']} pass the valid-frame rule "
                      f"(>= 2 markers or >= 8 marker corners)")

@@ -1063,7 +1063,7 @@ def _read_rows(path: Path, loader) -> dict[int, dict]:
     """frame -> row of an existing detections file, validated by its scene_io loader first."""
     loader(path)
     rows = {}
-    for line in path.read_text(encoding="utf-8").splitlines():
+    for line in path.read_text(encoding="utf-8").split("\n"):    # as scene_io splits: at "\n" only
         if line.strip():
             o = json.loads(line)
             rows[o["frame"]] = o
@@ -1219,8 +1219,14 @@ class _Output:
         if self.dirty and self.rows and self.earlier is not None and self.earlier <= _row_keys(self.rows):
             self._write()
 
-    def finish(self) -> None:
+    def finish(self, read_any: bool) -> bool:
+        """Write the camera's file; but a run that could read none of its images leaves a file it does
+        not cover as it was (returns False then)."""
+        if not read_any and self.earlier != set() and not (self.earlier is not None
+                                                           and self.earlier <= _row_keys(self.rows)):
+            return False
         self._write()
+        return True
 
 
 def _run_stream(runner: _Runner, stream: _Stream, out: _Output, known_ids: dict, progress: bool) -> dict:
@@ -1270,8 +1276,8 @@ def _run_stream(runner: _Runner, stream: _Stream, out: _Output, known_ids: dict,
             out.checkpoint()                # after an error or Ctrl-C: a re-run resumes from here
         raise
     bar.close()
-    if rows or stream.sources:
-        out.finish()
+    if (rows or stream.sources) and not out.finish(read_any=st["images_read"] > 0):
+        st["kept_earlier"] = True
     dt = time.perf_counter() - t0
     st["already_done"] = sum(v["already_done"] for v in views.values())
     st["frames_listed"] = len(rows)
@@ -1350,7 +1356,8 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
         summary: {"detector", "workers", "seconds", "cameras": {static camera or "rig":
         {"images_read", "already_done", "skipped": [{"name", "reason"}], "duplicate_ids",
         "unknown_ids", "tags_found", "frames_listed", "images_per_s", "seconds", "source" or
-        "views", ("valid_frames" for the rig)}}, "rig_frames", "rig_valid_frames", "written",
+        "views", ("valid_frames" for the rig), "kept_earlier" (true if none of its images could be
+        read and its earlier file, which the run did not cover, was left as it was)}}, "rig_frames", "rig_valid_frames", "written",
         "notes"}. ``rig_valid_frames`` counts the frames of detections/rig.jsonl passing the
         default recipe's rule (>= 2 markers or >= 8 marker corners over both views, ids of
         scene.json's markers only).

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
 
@@ -176,6 +176,8 @@ M_RANGE = (1e-12, 1.0)
 def _noise(data, source) -> Noise:
     n = _section(Noise, data, f"{source}: noise")
     for k in n.__dataclass_fields__:
+        if not k.endswith(("_px", "_m")):         # e.g. the flag `estimate`
+            continue
         lo, hi = PX_RANGE if k.endswith("_px") else M_RANGE
         v = getattr(n, k)
         if not lo <= v <= hi:
@@ -230,21 +232,35 @@ def load_recipe(name_or_path: str | Path = "default") -> GraphRecipe:
     return parse_recipe(data, source)
 
 
+def recipe_to_dict(recipe: GraphRecipe) -> dict:
+    """The recipe as the tables of its TOML file: ``parse_recipe`` of it gives the same recipe back.
+
+    A solution's summary keeps it (``recipe_settings``), so covariance and suggestions rebuild the
+    very graph the solve used, whether the recipe came from a file, moved since, or was made in code."""
+    out = {"name": recipe.name, "description": recipe.description, "mode": recipe.mode}
+    for k in ("noise", "free", "valid_frames", "outliers", "symmetry", "optimizer"):
+        out[k] = asdict(getattr(recipe, k))
+    out["robust"] = {f: asdict(kern) for f, kern in recipe.robust.items()}
+    return out
+
+
 def recipe_source(recipe: GraphRecipe) -> str | None:
-    """Where a recipe came from, for a solution's summary: None for a shipped one, else its file (absolute)."""
+    """The file a recipe was read from (absolute), if there is one; None for one made in code or shipped
+    in an installed package. Informational: later commands rebuild the summary's ``recipe_settings``."""
     src = str(recipe.source)
-    if src.startswith("graphs/") or not Path(src).is_file():
-        return None
-    return str(Path(src).resolve())
+    return str(Path(src).resolve()) if src and Path(src).is_file() else None
 
 
 def solved_recipe(solution, joint: bool = True) -> GraphRecipe:
-    """The recipe a solution was solved with, from its summary's ``recipe`` and ``recipe_source``.
+    """The recipe a solution was solved with: its summary's ``recipe_settings`` (exact), else (older
+    solutions) the file ``recipe_source`` or the shipped recipe named ``recipe``.
 
     joint: a "sequential" solution's graph is the default recipe's (covariance, suggestions)."""
     summary = solution.extra.get("summary") or {}
-    name, src = summary.get("recipe", "default"), summary.get("recipe_source")
-    if src:
+    name, src, settings = summary.get("recipe", "default"), summary.get("recipe_source"), summary.get("recipe_settings")
+    if isinstance(settings, dict):
+        recipe = parse_recipe(settings, "solution.json: summary.recipe_settings")
+    elif src:
         if not Path(src).is_file():
             raise RecipeError(f"the solution was solved with recipe {name!r} from {src}, which is not there any more: "
                               f"pass that recipe (--graph PATH), or solve again")

@@ -24,7 +24,7 @@ from .graph import build_graph
 from .graph.build import GraphBundle, elimination_ordering
 from .initialize import Initialization, sequential_pipeline
 from .measurements import Measurements, build_measurements
-from .recipe import GraphRecipe, load_recipe, recipe_source
+from .recipe import GraphRecipe, load_recipe, recipe_source, recipe_to_dict
 from .residuals import FAMILIES, residual_summary, residuals, whitened_chi2
 from .variance import counted_redundancy, family_noise, recipe_sigmas
 
@@ -68,12 +68,15 @@ def input_hash(scene: Scene, recipe: GraphRecipe) -> str:
     """sha256 over the scene's input files and the recipe (recognises a stale solution)."""
     h = hashlib.sha256()
     root = Path(scene.root)
-    files = [root / "scene.json", root / "annotations.jsonl"] + sorted((root / "detections").glob("*.jsonl"))
+    det = root / "detections"
+    files = [root / "scene.json", root / "annotations.jsonl", det / "rig.jsonl"]
+    files += [det / f"{cam}.jsonl" for cam in scene.spec.static_cameras]      # what load_scene reads, no more
     for p in files:
         if p.exists():
             h.update(p.name.encode())
             h.update(p.read_bytes())
-    h.update(repr(replace(recipe, source="")).encode())
+    # the settings, not what the recipe is called or where its file is
+    h.update(repr(replace(recipe, source="", name="", description="")).encode())
     return h.hexdigest()
 
 
@@ -328,6 +331,7 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
     summary = {
         "recipe": recipe.name,
         "recipe_source": recipe_source(recipe),
+        "recipe_settings": recipe_to_dict(recipe),
         "status": status,
         "reason": reason,
         "iterations": it,

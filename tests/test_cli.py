@@ -166,22 +166,38 @@ def test_a_stale_solution_is_refused(scene_dir, tmp_path):
 
 
 def test_covariance_and_suggest_use_the_custom_recipe_the_solve_used(scene_dir, tmp_path):
+    """The summary keeps the recipe's settings: later commands rebuild the solve's graph even after its
+    file moved, under a project's own graphs/ folder, or with a name that a shipped recipe has."""
     from stereobj_ba.recipe import _recipes_dir
     d = fresh(scene_dir, tmp_path)
     text = (_recipes_dir() / "default.toml").read_text()
-    rec = tmp_path / "mine.toml"
-    rec.write_text(text.replace('name = "default"', 'name = "mine"', 1))
-    assert 'name = "mine"' in rec.read_text()
+    custom = text.replace("click_px = 1.0", "click_px = 2.5").replace("estimate = true", "estimate = false")
+    assert custom.count("2.5") == 1 and "estimate = false" in custom
+    (tmp_path / "graphs").mkdir()
+    rec = tmp_path / "graphs" / "default.toml"          # same name as the shipped one, other settings
+    rec.write_text(custom)
     assert CliRunner().invoke(main, ["solve", str(d), "--graph", str(rec)]).exit_code == 0
-    assert CliRunner().invoke(main, ["covariance", str(d)]).exit_code == 0
-    moved = tmp_path / "moved.toml"
-    rec.rename(moved)
+    rec.rename(tmp_path / "moved.toml")
     r = CliRunner().invoke(main, ["covariance", str(d)])
-    assert r.exit_code == 2 and "mine" in r.output and "--graph" in r.output, r.output
-    r = CliRunner().invoke(main, ["covariance", str(d), "--graph", str(moved)])
     assert r.exit_code == 0, r.output
-    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "-n", "2", "--graph", str(moved)])
+    cov = json.loads((d / "solution" / "covariance.json").read_text())
+    assert cov["noise"]["clicks"]["recipe_sigma_px"] == pytest.approx(2.5)
+    assert CliRunner().invoke(main, ["evaluate", str(d)]).exit_code == 0
+    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "-n", "2"])
     assert r.exit_code == 0 and "next frames" in r.output, r.output
+
+
+def test_a_renamed_recipe_or_a_backup_detections_file_is_not_a_change(scene_dir, tmp_path):
+    from stereobj_ba.recipe import _recipes_dir
+    d = fresh(scene_dir, tmp_path)
+    a = tmp_path / "a.toml"
+    a.write_text((_recipes_dir() / "default.toml").read_text().replace('name = "default"\n', ""))
+    assert CliRunner().invoke(main, ["solve", str(d), "--graph", str(a)]).exit_code == 0
+    shutil.copy(d / "detections" / "rig.jsonl", d / "detections" / "rig.backup.jsonl")
+    a.rename(tmp_path / "b.toml")
+    r = CliRunner().invoke(main, ["solve", str(d), "--graph", str(tmp_path / "b.toml")])
+    assert r.exit_code == 0 and not (d / "solution" / "previous").exists(), r.output
+    assert CliRunner().invoke(main, ["covariance", str(d)]).exit_code == 0
 
 
 def test_covariance_frames_must_be_solved_frames(scene_dir, tmp_path):

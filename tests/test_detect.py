@@ -732,3 +732,34 @@ def test_linear_light_refit_removes_the_gamma_bias():
                 errs[name] += list(np.linalg.norm(d.corners - D.homography_corners(H), axis=1))
     assert np.median(errs["raw"]) > 0.3                  # the bias exists on camera-like images
     assert np.median(errs["hybrid"]) < 0.15              # and the re-fit removes it
+
+
+def test_a_no_resume_run_that_reads_no_image_keeps_the_earlier_file(tmp_path):
+    import cv2
+    root, _ = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+    before = _files(root)
+    assert before["static_1.jsonl"]
+    for p in (root / "images" / "static_1").iterdir():   # every image now the wrong size: all skipped
+        if p.suffix == ".png":
+            img = cv2.imread(str(p))
+            cv2.imwrite(str(p), img[: img.shape[0] // 2, : img.shape[1] // 2])
+    s = D.detect_scene(root, workers=1, progress=False, resume=False)
+    cam = s["cameras"]["static_1"]
+    assert cam["images_read"] == 0 and cam["skipped"] and cam.get("kept_earlier") is True
+    assert _files(root)["static_1.jsonl"] == before["static_1.jsonl"]
+
+
+def test_resume_reads_rows_split_as_the_loaders_split_them(tmp_path):
+    """An extension string holding U+2028 is text inside one line, for the resume reader too."""
+    root, _ = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+    p = root / "detections" / "static_1.jsonl"
+    lines = p.read_text().split("\n")
+    row = json.loads(lines[0])
+    row["note"] = "a\u2028b"
+    lines[0] = json.dumps(row, ensure_ascii=False)
+    p.write_text("\n".join(lines), encoding="utf-8")
+    assert "\u2028" in p.read_text(encoding="utf-8")
+    s = D.detect_scene(root, workers=1, progress=False)
+    assert s["cameras"]["static_1"]["already_done"] == len([x for x in lines if x.strip()])

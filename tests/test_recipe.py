@@ -167,3 +167,19 @@ def test_unreadable_recipe_file(tmp_path):
     p.write_bytes(b'name = "caf\xe9"\n')
     with pytest.raises(RecipeError, match="latin1.toml: cannot read"):
         load_recipe(p)
+
+
+def test_noise_estimate_flag_is_not_a_sigma():
+    assert parse_recipe({"noise": {"estimate": False}}).noise.estimate is False
+
+
+@pytest.mark.parametrize("name", shipped_recipes())
+def test_recipe_settings_round_trip_through_json(name):
+    import json
+    from dataclasses import replace
+
+    from stereobj_ba.recipe import recipe_to_dict
+    r = load_recipe(name).with_noise(click_px=1.7)
+    back = parse_recipe(json.loads(json.dumps(recipe_to_dict(r))), "summary")
+    assert replace(back, source="") == replace(r, source="")
+    assert repr(replace(back, source="")) == repr(replace(r, source=""))

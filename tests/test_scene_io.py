@@ -1,6 +1,7 @@
 """Readers/writers of the scene contract: round trips, rejection of bad files, atomic writes."""
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -9,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import tiny_scene_files, write_scene
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import tiny_scene_files, write_scene
 from stereobj_ba.errors import SceneFormatError
 from stereobj_ba.frames import make_T, rodrigues, tag_corners_local, transform_points
 from stereobj_ba.io import atomic
@@ -774,6 +775,13 @@ def test_rig_unknown_keys_still_allowed(tmp_path, scene_files):
     scene_files[RIG][2]["center"] = {}                              # nothing would be lost
     scene = sio.load_scene(write_scene(tmp_path, scene_files))
     assert scene.rig.frame_numbers.tolist() == [100, 101, 105, 106]
+
+
+def test_rig_extension_key_naming_its_view_is_allowed_when_a_view_is_missing(tmp_path, scene_files):
+    row = next(r for r in scene_files[RIG] if "left" in r and "right" in r)
+    row.pop("right")                                                 # that image was missing
+    row["left_refined"] = copy.deepcopy(row["left"])                 # an extension of the left view
+    assert sio.load_scene(write_scene(tmp_path, scene_files)).rig.frame_numbers.size == 4
 
 
 def test_bad_flags_integers_and_permutations(tmp_path):

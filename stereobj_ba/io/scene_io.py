@@ -15,8 +15,9 @@ Beyond the shapes of the contract the readers check:
   ``sigma_px`` in [1e-4, 1e4] px;
 - scene.json lists at least one static camera (the world is the board they see);
 - a rig.jsonl line that lacks "left" or "right" but has an unknown key holding a
-  tags object ({id: 4 corners}) is taken for a misspelt view and rejected (other
-  unknown keys stay allowed, as the contract says);
+  tags object ({id: 4 corners}) that does not begin with a view's name is taken for a
+  misspelt view and rejected (other unknown keys, "left_refined" say, stay allowed, as
+  the contract says);
 - solution.json's ``summary`` (docs/format-extensions.md) is an object, and the keys
   covariance/suggest read from it (recipe, recipe_source, sigma_scales,
   flagged_clicks, relabels, input_hash, continuous_phases) have their types.
@@ -526,8 +527,8 @@ def load_rig_detections(path: str | Path, spec: SceneSpec | None = None) -> RigD
     """Read detections/rig.jsonl; with ``spec``, corners are checked against the rig cameras' images.
 
     Unknown keys are allowed (the contract lets the project add keys), except one holding a
-    tags object ({id: [[u, v] x4], ...}) in a line without "left" or "right": that is a misspelt
-    view whose tags would otherwise vanish silently."""
+    tags object ({id: [[u, v] x4], ...}) in a line without "left" or "right", under a name that does
+    not begin with "left" or "right": that is a misspelt view whose tags would otherwise vanish."""
     path = Path(path)
     ctx = _Ctx(path)
     cams = [spec.cameras[getattr(spec.rig, v)] for v in VIEW_NAMES] if spec is not None else [None, None]
@@ -552,7 +553,9 @@ def load_rig_detections(path: str | Path, spec: SceneSpec | None = None) -> RigD
         missing = [v for v in VIEW_NAMES if v not in obj]
         if missing:
             for k in sorted(unknown):
-                if _looks_like_tags(obj[k]):
+                # "left_refined"-like extension keys name their view: only a key that names none is taken
+                # for a misspelt view
+                if not k.startswith(VIEW_NAMES) and _looks_like_tags(obj[k]):
                     raise ctx.error(k, f"unknown key holding tags; the views of a rig frame are 'left' and "
                                        f"'right' (this line has no {' or '.join(repr(v) for v in missing)})")
     return RigDetections(np.array(fnums, np.int64), np.array(stamps, float), np.array(frame, np.int64),
