@@ -84,8 +84,15 @@ def _check_fresh(scene: Path, sc, sol, sol_path: Path, given=None):
 def _graph_recipe(sol, given):
     """The recipe of the graph covariance and suggestions are built on: --graph if given, else the solve's
     (a sequential solve's graph is the default recipe's)."""
-    from .recipe import load_recipe, solved_recipe
-    if given is None:
+    from dataclasses import replace
+
+    from .recipe import load_recipe, parse_recipe, solved_recipe
+    settings = (sol.extra.get("summary") or {}).get("recipe_settings")
+    if given is None or isinstance(settings, dict):
+        if given is not None and replace(given, source="", name="", description="") != replace(
+                parse_recipe(settings, "summary"), source="", name="", description=""):
+            raise StereoObjBAError(f"--graph {given.source}: not the recipe the solution was solved with (its "
+                                   f"summary keeps that one); solve again with it to use it")
         return solved_recipe(sol)
     return load_recipe("default") if given.mode == "sequential" else given
 
@@ -136,6 +143,8 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
     if rl:
         lines.append(f"symmetric click sets read with a permutation ({len(rl)}): " + ", ".join(
             f"{r['object']} frame {r['frame']}" for r in rl[:8]) + (" ..." if len(rl) > 8 else ""))
+    if s.get("objects_not_solved"):
+        lines.append("objects without clicks in solved frames (not solved yet): " + ", ".join(s["objects_not_solved"]))
     if s.get("unused_markers"):
         lines.append("markers not used: " + ", ".join(f"{k} ({v})" for k, v in s["unused_markers"].items()))
     if s.get("ignored"):
@@ -208,9 +217,12 @@ def _parse_frames(value):
     if value == "all":
         return "all"
     try:
-        return [int(x) for x in value.split(",") if x.strip()]
+        out = [int(x) for x in value.split(",") if x.strip()]
     except ValueError:
-        raise click.BadParameter("give 'all' or comma-separated frame numbers, e.g. 120,300") from None
+        out = []
+    if not out:
+        raise click.BadParameter("give 'all' or comma-separated frame numbers, e.g. 120,300")
+    return out
 
 
 @main.command()
@@ -253,6 +265,9 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
             raise click.BadParameter(f"frame {missing[0]} is not a solved rig frame of {sol_dir / 'solution.json'}",
                                      param_hint="'--frames'")
     if html_path:
+        if html_path.suffix.lower() not in (".html", ".htm"):
+            raise click.BadParameter(f"{html_path}: give a .html path (a report never replaces another file)",
+                                     param_hint="'--html'")
         _writable_dir(html_path.parent)
     recipe = _graph_recipe(sol, given)
     rep = run(sc, sol, recipe, fixed_sigmas=fixed_sigmas, frames=frames, rig_sigmas=html_path is not None)
@@ -305,7 +320,8 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
     sol = load_solution(sol_path, sc.spec)
     given = load_recipe(graph) if graph else None
     _check_fresh(scene, sc, sol, sol_path, given)
-    used = method or ("information" if len(set(sc.annotations.frame[sc.annotations.object == name])) >= 2 else "fps")
+    used = method or ("information" if len(set(sc.annotations.frame[sc.annotations.object == name])) >= 2
+                      and name in sol.world_T_object else "fps")
     report = None
     if name in sc.spec.objects and name in sol.world_T_object:
         recipe = _graph_recipe(sol, given)
@@ -317,7 +333,13 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
     click.echo(f"next frames for {name!r} (method {used}; predicted keypoint RMSE after clicking each and those above):")
     click.echo(f"{'frame':>7}{'visible kps (left)':>20}{'kp RMSE mm':>12}")
     for s_ in out:
-        click.echo(f"{s_.frame:>7}{s_.visible_keypoints:>20}{s_.predicted_keypoint_rmse_m * 1e3:>12.3f}")
+        if s_.predicted_keypoint_rmse_m is None:
+            click.echo(f"{s_.frame:>7}{'?':>20}{'?':>12}")
+        else:
+            click.echo(f"{s_.frame:>7}{s_.visible_keypoints:>20}{s_.predicted_keypoint_rmse_m * 1e3:>12.3f}")
+    if out[0].predicted_keypoint_rmse_m is None:
+        click.echo(f"({name!r} has no pose yet: farthest point sampling of all solved frames; whether it is in view "
+                   f"and the RMSE are known once it is clicked in two frames and solved)")
 
 
 @main.command()
@@ -341,8 +363,9 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
               help="With --images: write JPEG files of quality Q instead of PNG.")
 @click.option("--no-detections", is_flag=True, help="With --images: leave detections/ out (make them with detect).")
 @click.option("--workers", type=click.IntRange(min=1), default=2, show_default=True, help="Rendering processes.")
+@click.option("--overwrite", is_flag=True, help="Replace the scene OUT already holds (its inputs; solution/ is kept).")
 def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_object, outliers, swaps, images,
-             static_images, jpeg_quality, no_detections, workers):
+             static_images, jpeg_quality, no_detections, workers, overwrite):
     """Write a synthetic scene with ground_truth.json to OUT.
 
     Example: stereobj-ba simulate /tmp/scene --preset paperlike --seed 1
@@ -352,6 +375,8 @@ def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_obj
 
     from .simulate import SimNoise, simulate as run, write_scene
 
+    if (Path(out) / "scene.json").exists() and not overwrite:
+        raise StereoObjBAError(f"{out}: already holds a scene (scene.json); pass --overwrite to replace it")
     noise = SimNoise.noiseless() if noiseless else SimNoise().scaled(noise_scale)
     noise = replace(noise, outlier_click_fraction=outliers, swapped_symmetric_fraction=swaps)
     t0 = time.perf_counter()

@@ -325,7 +325,7 @@ def check_solution_fits(scene: Scene, solution: SceneEstimate) -> None:
     ann = scene.annotations
     for n in np.unique(ann.object[np.isin(ann.frame, solution.rig_frames)]):
         if n in scene.spec.objects and n not in solution.world_T_object:
-            bad(f"objects: no pose for {n!r}, which has clicks in solved frames")
+            bad(f"objects: no pose for {str(n)!r}, which has clicks in solved frames")
 
 
 def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str | None = None, *,

@@ -1141,7 +1141,8 @@ def _plan(root: Path, spec, vids: dict, notes: list) -> list[_Stream]:
         for src, other in ((rig[0], rig[1]), (rig[1], rig[0])):
             for f in sorted(set(other.files) - set(src.files)):
                 if f"{src.rel}/{f:06d}" not in reported:
-                    skipped.append({"name": f"{src.rel}/{f:06d}.png", "reason": f"missing (the {other.view} image exists)"})
+                    skipped.append({"name": f"{src.rel}/{f:06d}{other.files[f].suffix}",     # as its twin is named
+                                    "reason": f"missing (the {other.view} image exists)"})
     elif len(rig) == 1:
         missing = "right" if rig[0].view == "left" else "left"
         notes.append(f"images/rig/{missing}/: no images (rig frames list the {rig[0].view} view only)")

@@ -544,9 +544,12 @@ def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, f
                 world_T_left=None, phases_out: dict | None = None) -> dict[str, np.ndarray]:
     """Procrustes of the CAD keypoints to the triangulated ones; with fewer than 3, the pose from
     the frame whose clicks alone give one (PnP), if any. Continuous-symmetry objects: see
-    :func:`init_continuous` (their phases go to ``phases_out``)."""
+    :func:`init_continuous` (their phases go to ``phases_out``). An object without any click in a
+    posed frame is not placed (not yet annotated: the rest of the scene solves without it)."""
     out = {}
     for oi, (name, obj) in enumerate(scene.spec.objects.items()):
+        if ck is not None and frames is not None and not np.any((ck.obj == oi) & np.isin(ck.frame, frames)):
+            continue
         if obj.symmetry.type == "continuous" and ck is not None:
             T, ph = init_continuous(scene, ck, frames, world_T_left, oi)
             if T is not None:
@@ -585,6 +588,11 @@ def sequential_pipeline(scene: Scene, meas: Measurements, resolve_symmetry: bool
     tm["marker_triangulation"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     world_T_left, frames, left_out = init_rig(scene, meas, corners)
+    if len(frames) == 0:
+        n = len(scene.rig.frame_numbers)
+        raise InitializationError(f"no rig frame could be posed: detections/rig.jsonl lists {n} frame(s), "
+                                  f"{len(left_out)} left out (the valid-frame rule, or PnP)"
+                                  + (f"; first: frame {left_out[0]['frame']}, {left_out[0]['reason']}" if left_out else ""))
     tm["rig_pnp"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     relabels = resolve_symmetric_labels(scene, meas.clicks, frames, world_T_left) if resolve_symmetry else {}

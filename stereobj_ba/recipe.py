@@ -191,6 +191,8 @@ def _outliers(data, source) -> Outliers:
         raise RecipeError(f"{source}: outliers.confidence: must be between 0.5 and 1, got {o.confidence}")
     if o.action not in ("dropped", "downweighted"):
         raise RecipeError(f"{source}: outliers.action: must be 'dropped' or 'downweighted', got {o.action!r}")
+    if not 1.0 <= o.downweight <= 1e6:
+        raise RecipeError(f"{source}: outliers.downweight: a factor on the sigma, between 1 and 1e6, got {o.downweight:g}")
     return o
 
 

@@ -343,6 +343,7 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
         "flagged_clicks": flags.clicks,
         "relabels": flags.relabels,
         "frames_solved": int(len(est.rig_frames)),
+        "objects_not_solved": [n for n in scene.spec.objects if n not in est.world_T_object],
         "frames_left_out": [{"frame": d["frame"], "reason": d["reason"]} for d in left_out],
         "unused_markers": {str(k): v for k, v in init.unused_markers.items()},
         "ignored": meas.ignored,

@@ -46,8 +46,8 @@ RIGHT_VIEW_P = 0.6      # expected share of annotated frames whose right view is
 @dataclass(frozen=True)
 class Suggestion:
     frame: int
-    visible_keypoints: int               # in the left view
-    predicted_keypoint_rmse_m: float     # after clicking this frame and the ones listed before it
+    visible_keypoints: int | None               # in the left view (None: the object has no pose yet)
+    predicted_keypoint_rmse_m: float | None     # after clicking this frame and the ones listed before it
 
 
 def _meshes(scene: Scene, sol: SceneEstimate):
@@ -324,14 +324,20 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
     """The next ``k`` frames to annotate for object ``name`` (see module docstring)."""
     if name not in scene.spec.objects:
         raise StereoObjBAError(f"unknown object {name!r} (scene.json lists {sorted(scene.spec.objects)})")
-    if name not in solution.world_T_object:
-        raise StereoObjBAError(f"object {name!r} is not in the solution: annotate it in two frames and solve first")
     ann = scene.annotations
     done = np.unique(ann.frame[ann.object == name])
     if method is None:
-        method = "information" if len(done) >= 2 else "fps"
+        method = "information" if len(done) >= 2 and name in solution.world_T_object else "fps"
     if method not in ("fps", "information"):
         raise StereoObjBAError(f"unknown method {method!r} (fps, information)")
+    if name not in solution.world_T_object:
+        if method == "information":
+            raise StereoObjBAError(f"object {name!r} is not in the solution: the information method needs its pose "
+                                   f"(click it in two frames and solve), or use --method fps")
+        # not placed yet: the paper's way, over every solved frame (where it is in view is not known)
+        pos = solution.world_T_left[:, :3, 3]
+        seeds = solution.world_T_left[np.searchsorted(solution.rig_frames, done[np.isin(done, solution.rig_frames)]), :3, 3]
+        return [Suggestion(int(solution.rig_frames[i]), None, None) for i in _fps(pos, seeds, k)] if k > 0 else []
     cand = candidate_frames(scene, solution, name)
     if len(cand) == 0 or k <= 0:
         return []

@@ -242,3 +242,61 @@ def test_from_pixels_detect_solve_covariance(tmp_path):
                      for k, v in json.loads(line).items() if k in ("left", "right"))
     # the full-resolution whole-image pass changes a few tags at most (250 vs 251 when written)
     assert abs(n_thorough - n_default) <= 0.02 * n_default
+
+
+def test_report_paths_and_frames_are_checked_before_anything_is_written(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    before = (d / "solution" / "solution.json").read_bytes()
+    r = CliRunner().invoke(main, ["covariance", str(d), "--html", str(d / "solution" / "solution.json")])
+    assert r.exit_code == 2 and "'--html'" in r.output and len(r.output.strip().splitlines()) == 1, r.output
+    assert (d / "solution" / "solution.json").read_bytes() == before
+    r = CliRunner().invoke(main, ["covariance", str(d), "--frames", ","])
+    assert r.exit_code == 2 and "comma-separated frame numbers" in r.output, r.output
+    assert not (d / "solution" / "covariance.json").exists()
+
+
+def test_simulate_does_not_replace_a_scene_unless_asked(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    before = (d / "scene.json").read_bytes()
+    r = CliRunner().invoke(main, ["simulate", str(d), "--seed", "9", "--frames", "30"])
+    assert r.exit_code == 2 and "--overwrite" in r.output and (d / "scene.json").read_bytes() == before
+    r = CliRunner().invoke(main, ["simulate", str(d), "--seed", "9", "--frames", "30", "--overwrite"])
+    assert r.exit_code == 0 and (d / "scene.json").read_bytes() != before
+
+
+def test_graph_must_be_the_solve_recipe_when_the_summary_keeps_it(scene_dir, tmp_path):
+    from stereobj_ba.recipe import _recipes_dir
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    other = tmp_path / "other.toml"
+    other.write_text((_recipes_dir() / "default.toml").read_text().replace("click_px = 1.0", "click_px = 3.0"))
+    r = CliRunner().invoke(main, ["covariance", str(d), "--graph", str(other)])
+    assert r.exit_code == 2 and "not the recipe the solution was solved with" in r.output, r.output
+    same = tmp_path / "same.toml"
+    same.write_text((_recipes_dir() / "default.toml").read_text())
+    assert CliRunner().invoke(main, ["covariance", str(d), "--graph", str(same)]).exit_code == 0
+
+
+def test_an_object_without_clicks_is_left_out_and_fps_still_suggests_frames(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    ann = [x for x in (d / "annotations.jsonl").read_text().splitlines() if '"hammer"' not in x]
+    (d / "annotations.jsonl").write_text("\n".join(ann) + "\n")
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 0 and "not solved yet): hammer" in r.output, r.output
+    sol = json.loads((d / "solution" / "solution.json").read_text())
+    assert "hammer" not in sol["objects"] and sol["summary"]["objects_not_solved"] == ["hammer"]
+    assert CliRunner().invoke(main, ["covariance", str(d)]).exit_code == 0
+    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "-n", "4"])
+    assert r.exit_code == 0 and "method fps" in r.output and "no pose yet" in r.output, r.output
+    frames = [int(x.split()[0]) for x in r.output.splitlines() if x.strip() and x.split()[0].isdigit()]
+    assert len(set(frames)) == 4 and set(frames) <= {int(f) for f in sol["rig"]["world_T_left"]}
+    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "--method", "information"])
+    assert r.exit_code == 2 and "--method fps" in r.output
+
+
+def test_a_scene_without_rig_frames_says_so(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    (d / "detections" / "rig.jsonl").write_text("")
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 2 and "no rig frame could be posed" in r.output and len(r.output.strip().splitlines()) == 1

@@ -183,3 +183,9 @@ def test_recipe_settings_round_trip_through_json(name):
     back = parse_recipe(json.loads(json.dumps(recipe_to_dict(r))), "summary")
     assert replace(back, source="") == replace(r, source="")
     assert repr(replace(back, source="")) == repr(replace(r, source=""))
+
+
+@pytest.mark.parametrize("factor", [0.5, 1e-300, 1e7])
+def test_downweight_is_a_factor_of_at_least_one(factor):
+    with pytest.raises(RecipeError, match="outliers.downweight"):
+        parse_recipe({"outliers": {"downweight": factor}}, "mine.toml")
