@@ -393,6 +393,22 @@ SCENE_JSON_CASES = {
                           "objects.plate.symmetry.keypoint_permutations[0]", ""),
     "permutation-float": (_set(["objects", "plate", "symmetry", "keypoint_permutations"], [[1.0, 0, 3, 2]]),
                           "objects.plate.symmetry.keypoint_permutations[0]", ""),
+    # the contract lists the symmetries other than the identity, and each must be a rigid one
+    "permutation-identity": (_set(["objects", "plate", "symmetry", "keypoint_permutations"], [[0, 1, 2, 3]]),
+                             "objects.plate.symmetry.keypoint_permutations[0]", "the identity is not listed"),
+    "permutation-identity-second": (_set(["objects", "plate", "symmetry", "keypoint_permutations"],
+                                         [[1, 0, 3, 2], [0, 1, 2, 3]]),
+                                    "objects.plate.symmetry.keypoint_permutations[1]", "the identity is not listed"),
+    # kp0 <-> kp1 alone is the mirror x -> -x of the plate: not a proper rotation
+    "permutation-mirror": (_set(["objects", "plate", "symmetry", "keypoint_permutations"], [[1, 0, 2, 3]]),
+                           "objects.plate.symmetry.keypoint_permutations[0]", "matches no rigid symmetry"),
+    "permutation-not-rigid-second": (_set(["objects", "plate", "symmetry", "keypoint_permutations"],
+                                          [[1, 0, 3, 2], [2, 3, 0, 1]]),
+                                     "objects.plate.symmetry.keypoint_permutations[1]", "matches no rigid symmetry"),
+    # an asymmetric object given a symmetry: swap only keypoints 0 and 1
+    "permutation-asymmetric-swap": (_set(["objects", "hammer", "symmetry"],
+                                         {"type": "discrete", "keypoint_permutations": [[1, 0, 2, 3]]}),
+                                    "objects.hammer.symmetry.keypoint_permutations[0]", "matches no rigid symmetry"),
     "continuous-zero-axis": (_set(["objects", "plate", "symmetry"], {"type": "continuous", "axis": [0, 0, 0]}),
                              "objects.plate.symmetry.axis", ""),
     "cameras-list": (_set(["cameras"], []), "cameras", ""),
@@ -431,6 +447,84 @@ def test_bad_scene_json(tmp_path, scene_files, case):
     assert f"'{key}'" in msg, msg
     assert words in msg, msg
     assert ei.value.key == key
+
+
+def _load_object(tmp_path, scene_files, keypoints, perms):
+    scene_files["scene.json"]["objects"]["thing"] = {
+        "model": "models/thing.ply", "keypoints": keypoints,
+        "symmetry": {"type": "discrete", "keypoint_permutations": perms}}
+    return sio.load_scene_spec(write_scene(tmp_path, scene_files) / "scene.json").objects["thing"]
+
+
+def _symmetry_error(tmp_path, scene_files, keypoints, perms) -> SceneFormatError:
+    with pytest.raises(SceneFormatError) as ei:
+        _load_object(tmp_path, scene_files, keypoints, perms)
+    msg = str(ei.value)
+    assert "scene.json" in msg and "\n" not in msg, msg
+    return ei.value
+
+
+_PLATE = [[0.05, 0.0, 0.0], [-0.05, 0.0, 0.0], [0.0, 0.03, 0.01], [0.0, -0.03, 0.01]]
+
+
+def test_symmetry_permutation_tolerance(tmp_path, scene_files):
+    # plate: RMS radius 0.0415 m, so tolerance 1e-3 x 0.0415 + 1e-6 = 4.25e-5 m RMS; moving
+    # kp3 by d leaves the best 180-degree fit ~0.49 d RMS off
+    assert (sio.SYMMETRY_REL_TOL, sio.SYMMETRY_ABS_TOL_M) == (1e-3, 1e-6)
+    near = copy.deepcopy(_PLATE)
+    near[3][1] -= 5e-5                       # 2.4e-5 m RMS: a float-printing-level slip, accepted
+    obj = _load_object(tmp_path / "a", copy.deepcopy(scene_files), near, [[1, 0, 3, 2]])
+    assert obj.symmetry.keypoint_permutations.tolist() == [[1, 0, 3, 2]]
+    far = copy.deepcopy(_PLATE)
+    far[3][1] -= 3e-4                        # 1.5e-4 m RMS: rejected, with the numbers
+    e = _symmetry_error(tmp_path / "b", scene_files, far, [[1, 0, 3, 2]])
+    assert e.key == "objects.thing.symmetry.keypoint_permutations[0]"
+    assert "0.000146" in e.reason and "tolerance 4.25875e-5 m" in e.reason, e.reason
+
+
+def test_symmetry_exact_on_huge_and_scaled_keypoints(tmp_path, scene_files):
+    # the check is scale-relative and does not overflow for any finite keypoints
+    for i, scale in enumerate((1e-4, 1e3, 1e150, 1e300)):
+        kps = (np.array(_PLATE) * scale).tolist()
+        obj = _load_object(tmp_path / str(i), copy.deepcopy(scene_files), kps, [[1, 0, 3, 2]])
+        assert obj.symmetry.type == "discrete"
+    e = _symmetry_error(tmp_path / "x", scene_files, (np.array(_PLATE) * 1e300).tolist(), [[1, 0, 2, 3]])
+    assert "matches no rigid symmetry" in e.reason and "nan" not in e.reason and "inf" not in e.reason
+
+
+def test_symmetry_degenerate_keypoint_sets(tmp_path, scene_files):
+    def ok(name, kps, perm):
+        obj = _load_object(tmp_path / name, copy.deepcopy(scene_files), kps, [perm])
+        assert obj.symmetry.keypoint_permutations.tolist() == [perm]
+
+    def bad(name, kps, perm):
+        e = _symmetry_error(tmp_path / name, copy.deepcopy(scene_files), kps, [perm])
+        assert "matches no rigid symmetry" in e.reason, e.reason
+
+    # coplanar: the in-plane mirror x -> -x is a proper rotation (180 deg about y) of the points
+    tri = [[0.05, 0.02, 0.0], [-0.05, 0.02, 0.0], [0.0, -0.04, 0.0]]
+    ok("tri", tri, [1, 0, 2])
+    bad("tri-bad", tri, [2, 1, 0])             # |kp0 - kp1| = 0.1 m, |kp2 - kp1| != 0.1 m
+    # collinear: reversing an evenly spaced row is rigid, reversing an uneven one is not
+    ok("row", [[-0.1, 0.0, 0.0], [0.0, 0.0, 0.0], [0.1, 0.0, 0.0]], [2, 1, 0])
+    bad("row-bad", [[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.3, 0.0, 0.0]], [2, 1, 0])
+    # all coincident: every relabelling is the identity motion; nothing to reject but the listed identity
+    ok("point", [[0.0, 0.0, 0.0]] * 3, [1, 0, 2])
+    ok("point-off", [[0.2, -0.1, 0.3]] * 3, [2, 0, 1])
+    e = _symmetry_error(tmp_path / "point-id", scene_files, [[0.0, 0.0, 0.0]] * 3, [[0, 1, 2]])
+    assert "the identity is not listed" in e.reason
+
+
+def test_symmetry_ok_for_three_fold_and_several_permutations(tmp_path, scene_files):
+    # a 3-fold object (120 deg about z, irrational coordinates): both non-identity rotations listed
+    a = 2 * np.pi / 3
+    ring = np.array([[0.04 * np.cos(k * a), 0.04 * np.sin(k * a), 0.0] for k in range(3)])
+    kps = np.concatenate([ring, ring * [0.5, 0.5, 0] + [0, 0, 0.02]]).tolist()
+    perms = [[1, 2, 0, 4, 5, 3], [2, 0, 1, 5, 3, 4]]
+    obj = _load_object(tmp_path, copy.deepcopy(scene_files), kps, perms)
+    assert obj.symmetry.keypoint_permutations.tolist() == perms
+    e = _symmetry_error(tmp_path / "m", scene_files, kps, [perms[0], [0, 2, 1, 3, 5, 4]])   # a mirror
+    assert e.key == "objects.thing.symmetry.keypoint_permutations[1]"
 
 
 def test_bad_scene_json_truncated(tmp_path, scene_files):

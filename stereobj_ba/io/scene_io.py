@@ -20,7 +20,12 @@ Beyond the shapes of the contract the readers check:
   the contract says);
 - solution.json's ``summary`` (docs/format-extensions.md) is an object, and the keys
   covariance/suggest read from it (recipe, recipe_source, sigma_scales,
-  flagged_clicks, relabels, input_hash, continuous_phases) have their types.
+  flagged_clicks, relabels, input_hash, continuous_phases) have their types;
+- a discrete symmetry's permutation is not the identity (the contract leaves it out)
+  and is the permutation of a rigid symmetry: some proper rotation R and translation t
+  map keypoint i onto keypoint p[i] for every i, to within
+  ``SYMMETRY_REL_TOL`` x the keypoints' RMS radius about their centroid +
+  ``SYMMETRY_ABS_TOL_M`` (RMS over the keypoints of the best, Kabsch, fit).
 
 Example:
     >>> scene = load_scene("data_samples/small")          # doctest: +SKIP
@@ -39,7 +44,7 @@ import numpy as np
 
 from ..camera import VALID_DIST_LENGTHS, CameraModel
 from ..errors import SceneFormatError
-from ..frames import is_rigid
+from ..frames import is_rigid, kabsch, transform_points
 from ..scene import (
     TARGET_NAMES,
     VIEW_NAMES,
@@ -66,6 +71,16 @@ FLAGS_FORMAT = "stereobj-ba.flags/1"
 INT64_MIN, INT64_MAX = -(2 ** 63), 2 ** 63 - 1
 FOCAL_RANGE_PX = (1.0, 1e7)          # fx, fy
 SIGMA_RANGE_PX = (1e-4, 1e4)         # a click's sigma_px
+# A discrete symmetry's permutation p must be realised by a proper rigid motion:
+# RMS_i ||R kp[i] + t - kp[p[i]]|| (best fit) <= SYMMETRY_REL_TOL * RMS radius + SYMMETRY_ABS_TOL_M.
+# Relative, so the harm it lets through is bounded in pixels whatever the object's size:
+# a relabelled click set may then sit up to 1e-3 of the object's image radius off
+# (< 0.5 px for an object under 1000 px across), far below click noise. A wrong
+# permutation moves at least two keypoints by their separation: swapping any one pair
+# of the simulator's objects (small, paperlike, seeds 0-5) leaves >= 6e-2 x the radius,
+# while their true symmetries (and data_samples') fit to ~2e-16 x the radius. The absolute 1e-6 m is float round-off for tiny or coincident keypoint sets.
+SYMMETRY_REL_TOL = 1e-3
+SYMMETRY_ABS_TOL_M = 1e-6
 
 
 # --------------------------------------------------------------------------- validation
@@ -375,7 +390,7 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
         kps = ctx.array(ctx.get(o, "keypoints", path=p), (-1, 3), f"{p}.keypoints")
         if len(kps) < 3:
             raise ctx.error(f"{p}.keypoints", f"needs at least 3 keypoints, got {len(kps)}")
-        sym = _load_symmetry(ctx, o.get("symmetry", {"type": "none"}), len(kps), f"{p}.symmetry")
+        sym = _load_symmetry(ctx, o.get("symmetry", {"type": "none"}), kps, f"{p}.symmetry")
         objects[oname] = ObjectModel(oname, model, kps, sym)
 
     known = {"format", "name", "tag_family", "cameras", "static_cameras", "rig", "board", "markers", "objects"}
@@ -383,7 +398,8 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
     return SceneSpec(name, family, cameras, tuple(statics), rig, board, markers, objects, extra)
 
 
-def _load_symmetry(ctx: _Ctx, s, n_kp: int, p: str) -> Symmetry:
+def _load_symmetry(ctx: _Ctx, s, kps: np.ndarray, p: str) -> Symmetry:
+    n_kp = len(kps)
     ctx.check_type(s, dict, p)
     kind = ctx.get(s, "type", str, p)
     if kind == "none":
@@ -398,6 +414,9 @@ def _load_symmetry(ctx: _Ctx, s, n_kp: int, p: str) -> Symmetry:
                 ctx.check_type(v, int, key)
             if sorted(perm) != list(range(n_kp)):
                 raise ctx.error(key, f"must be a permutation of 0..{n_kp - 1}")
+            if perm == list(range(n_kp)):
+                raise ctx.error(key, "the identity is not listed (list only the object's other symmetries)")
+            _check_rigid_permutation(ctx, kps, perm, key)
             rows.append(perm)
         if not rows:
             raise ctx.error(f"{p}.keypoint_permutations", "a discrete symmetry needs at least one permutation")
@@ -412,6 +431,34 @@ def _load_symmetry(ctx: _Ctx, s, n_kp: int, p: str) -> Symmetry:
         point = ctx.array(s.get("point", [0, 0, 0]), (3,), f"{p}.point")
         return Symmetry("continuous", np.zeros((0, n_kp), np.int64), axis, point)
     raise ctx.error(f"{p}.type", f"unknown symmetry type {kind!r} (none, discrete, continuous)")
+
+
+def _check_rigid_permutation(ctx: _Ctx, kps: np.ndarray, perm: list, key: str) -> None:
+    """Reject ``perm`` unless a proper rigid motion S has S kp[i] = kp[perm[i]] for all i.
+
+    The best S (least squares, det R = +1) is the Kabsch fit kp -> kp[perm], as
+    evaluate.symmetry_transforms builds it. Degenerate sets need no special case: for
+    coplanar or collinear keypoints a mirror image is also a proper rotation of them, and
+    Kabsch's fit finds it (for collinear ones S is not unique, any turn about the line
+    may follow, but neither is the object's pose from its keypoints); coincident
+    keypoints have radius 0 and pass under the absolute tolerance.
+    """
+    scale = float(np.max(np.abs(kps)))
+    if scale == 0.0:                      # all keypoints at the origin: every permutation is rigid
+        return
+    x = kps / scale                       # in [-1, 1]: no overflow for any finite keypoints
+    target = x[np.asarray(perm)]
+    miss = np.linalg.norm(transform_points(kabsch(x, target), x) - target, axis=1)
+    rms = float(np.sqrt(np.mean(miss ** 2))) * scale
+    radius = float(np.sqrt(np.mean(np.sum((x - x.mean(0)) ** 2, axis=1)))) * scale
+    miss = miss * scale
+    tol = SYMMETRY_REL_TOL * radius + SYMMETRY_ABS_TOL_M
+    if not rms <= tol:
+        i = int(np.argmax(miss))
+        raise ctx.error(key, f"matches no rigid symmetry of the keypoints: the best rotation mapping keypoint i "
+                             f"onto keypoint p[i] misses by {_g(rms)} m RMS (keypoint {i} -> {perm[i]} by "
+                             f"{_g(miss[i])} m), more than the tolerance {_g(tol)} m ({_g(SYMMETRY_REL_TOL)} x the "
+                             f"keypoints' RMS radius {_g(radius)} m + {_g(SYMMETRY_ABS_TOL_M)} m)")
 
 
 def _dump_symmetry(s: Symmetry) -> dict:
