@@ -5,6 +5,9 @@ world frame), ADD (ADD-S for symmetric objects, mm) over the CAD mesh's
 vertices; for a symmetric object the closest symmetric twin of the truth
 counts. Rig poses: error percentiles. Labels: the keypoint RMSE (mm) of each object's
 left_T_object labels in the left camera, pooled over its frames.
+
+A metric with nothing to compare (no rig frame in both, an object without a mesh) is left
+out of the dict, never NaN: the dict always passes ``json.dumps(..., allow_nan=False)``.
 """
 from __future__ import annotations
 
@@ -71,6 +74,9 @@ def _percentiles(x: np.ndarray) -> dict:
 def evaluate(scene: Scene, est: SceneEstimate, truth: SceneEstimate) -> dict:
     """Errors of ``est`` against ``truth``: a plain dict (see module docstring)."""
     out = {"objects": {}, "rig": {}, "static_cameras": {}, "markers": {}}
+    # the rig frames solved in both (none: no label or rig metrics, left out rather than NaN)
+    common, ie, it = np.intersect1d(np.asarray(est.rig_frames, np.int64), np.asarray(truth.rig_frames, np.int64),
+                                    return_indices=True)
     for name, obj in scene.spec.objects.items():
         if name not in est.world_T_object:
             out["objects"][name] = {"solved": False}
@@ -97,7 +103,6 @@ def evaluate(scene: Scene, est: SceneEstimate, truth: SceneEstimate) -> dict:
             else:
                 row["adds_mm"] = float(np.mean(cKDTree(pt).query(pe)[0]) * 1e3)
         # the labels a network sees: left_T_object in every frame solved in both
-        common, ie, it = np.intersect1d(est.rig_frames, truth.rig_frames, return_indices=True)
         if len(common):
             Le = inv_T(est.world_T_left[ie]) @ T
             Lt = inv_T(truth.world_T_left[it]) @ Tt
@@ -105,11 +110,12 @@ def evaluate(scene: Scene, est: SceneEstimate, truth: SceneEstimate) -> dict:
             kt = transform_points(Lt, obj.keypoints[None])
             row["label_keypoint_rmse_mm"] = float(np.sqrt(np.mean(np.sum((ke - kt) ** 2, -1))) * 1e3)
         out["objects"][name] = row
-    common, ie, it = np.intersect1d(est.rig_frames, truth.rig_frames, return_indices=True)
-    d = inv_T(truth.world_T_left[it]) @ est.world_T_left[ie]
+    rot = trans = np.zeros(0)                     # no frame in both: empty percentiles ({}), not NaN
+    if len(common):
+        d = inv_T(truth.world_T_left[it]) @ est.world_T_left[ie]
+        rot, trans = np.degrees(rotation_angle(d[:, :3, :3])), np.linalg.norm(d[:, :3, 3], axis=1) * 1e3
     out["rig"] = {"frames_compared": int(len(common)), "frames_in_truth": int(len(truth.rig_frames)),
-                  "rotation_deg": _percentiles(np.degrees(rotation_angle(d[:, :3, :3]))),
-                  "translation_mm": _percentiles(np.linalg.norm(d[:, :3, 3], axis=1) * 1e3)}
+                  "rotation_deg": _percentiles(rot), "translation_mm": _percentiles(trans)}
     for n, T in est.world_T_static.items():
         if n in truth.world_T_static:
             d = inv_T(truth.world_T_static[n]) @ T
@@ -145,6 +151,13 @@ def object_nees(scene: Scene, est: SceneEstimate, truth: SceneEstimate, report) 
     return out
 
 
+def _num(x, fmt: str = ".3f") -> str:
+    """A metric for the table, or "-" when it is missing (None, absent) or not finite: never "nan"."""
+    if x is None or not np.isfinite(x):
+        return "-"
+    return f"{x:{fmt}}"
+
+
 def format_evaluation(ev: dict) -> str:
     lines = [f"{'object':<16}{'rot deg':>9}{'trans mm':>10}{'kp RMSE mm':>12}{'ADD(-S) mm':>12}{'label kp mm':>13}"]
     for n, r in ev["objects"].items():
@@ -152,16 +165,21 @@ def format_evaluation(ev: dict) -> str:
             lines.append(f"{n:<16}  not solved")
             continue
         add = r.get("add_mm", r.get("adds_mm"))
-        lines.append(f"{n:<16}{r['rotation_deg']:>9.3f}{r['translation_mm']:>10.3f}{r['keypoint_rmse_mm']:>12.3f}"
-                     f"{(f'{add:.3f}' if add is not None else '-'):>12}{r.get('label_keypoint_rmse_mm', float('nan')):>13.3f}")
-    if ev["mean_keypoint_rmse_mm"] is not None:
+        lines.append(f"{n:<16}{_num(r.get('rotation_deg')):>9}{_num(r.get('translation_mm')):>10}"
+                     f"{_num(r.get('keypoint_rmse_mm')):>12}{_num(add):>12}{_num(r.get('label_keypoint_rmse_mm')):>13}")
+    if ev.get("mean_keypoint_rmse_mm") is not None:
         lines.append(f"mean keypoint RMSE: {ev['mean_keypoint_rmse_mm']:.3f} mm")
-    rg = ev["rig"]
-    if rg.get("rotation_deg"):
+    rg = ev.get("rig", {})
+    if not rg.get("rotation_deg"):
+        if "frames_compared" in rg:
+            lines.append(f"rig frames: {rg['frames_compared']} of {rg.get('frames_in_truth', 0)} compared "
+                         f"(no rig frame solved in both: no rig or label errors)")
+    else:
         lines.append(f"rig frames: {rg['frames_compared']} of {rg['frames_in_truth']} compared; translation mm "
                      f"median {rg['translation_mm']['median']:.2f} p90 {rg['translation_mm']['p90']:.2f} "
                      f"max {rg['translation_mm']['max']:.2f}; rotation deg median {rg['rotation_deg']['median']:.3f} "
                      f"p90 {rg['rotation_deg']['p90']:.3f}")
-    for n, r in ev["static_cameras"].items():
-        lines.append(f"static camera {n}: {r['rotation_deg']:.4f} deg, {r['translation_mm']:.3f} mm")
+    for n, r in ev.get("static_cameras", {}).items():
+        lines.append(f"static camera {n}: {_num(r.get('rotation_deg'), '.4f')} deg, "
+                     f"{_num(r.get('translation_mm'))} mm")
     return "\n".join(lines)

@@ -10,6 +10,15 @@ import numpy as np
 from .covariance import CovarianceReport
 from .scene import Scene, SceneEstimate
 
+NO_OBJECT = "no object solved"
+
+
+def _num(x, fmt: str = ".3f", scale: float = 1.0) -> str:
+    """``x * scale`` formatted, or "-" for a missing (None) or non-finite value: never "nan"."""
+    if x is None or not np.isfinite(x):
+        return "-"
+    return f"{x * scale:{fmt}}"
+
 
 def format_report(rep: CovarianceReport, scene: Scene) -> str:
     src = "the recipe's sigmas (--fixed-sigmas)" if rep.fixed_sigmas else "sigmas estimated from the residuals"
@@ -23,15 +32,18 @@ def format_report(rep: CovarianceReport, scene: Scene) -> str:
         lines.append(f"{f:<16}{n.recipe_sigma_px:>10.3f}{n.estimated_sigma_px:>14.3f}{used:>9.3f}"
                      f"{n.measurements:>14d}{n.redundancy:>12.1f}")
     lines.append("")
-    lines.append(f"{'object':<14}{'kp RMSE mm':>11}{'ADD mm':>8}{'rot 1-sigma deg (x y z)':>25}"
-                 f"{'trans 1-sigma mm (x y z)':>26}{'worst dir (world) 1-sigma mm':>31}{'camera : clicks':>17}")
+    if not rep.objects:
+        lines.append(NO_OBJECT)
+    else:
+        lines.append(f"{'object':<14}{'kp RMSE mm':>11}{'ADD mm':>8}{'rot 1-sigma deg (x y z)':>25}"
+                     f"{'trans 1-sigma mm (x y z)':>26}{'worst dir (world) 1-sigma mm':>31}{'camera : clicks':>17}")
     for name, o in rep.objects.items():
         v, s = o.worst_direction()
         rot = " ".join(f"{x:.3f}" for x in o.sigma_rotation_deg)
         tr = " ".join(f"{x:.3f}" for x in o.sigma_translation_mm)
-        add = f"{o.expected_add_m * 1e3:.3f}" if o.expected_add_m is not None else "-"
+        add = _num(o.expected_add_m, scale=1e3)
         share = f"{100 * (1 - o.click_share):.0f}% : {100 * o.click_share:.0f}%"
-        lines.append(f"{name:<14}{o.keypoint_rmse_m * 1e3:>11.3f}{add:>8}{rot:>25}{tr:>26}"
+        lines.append(f"{name:<14}{_num(o.keypoint_rmse_m, scale=1e3):>11}{add:>8}{rot:>25}{tr:>26}"
                      f"{'[' + ' '.join(f'{x:+.2f}' for x in v) + '] ' + f'{s * 1e3:.3f}':>31}{share:>17}")
         for u in o.unobservable:
             lines.append(f"{'':<14}unobservable: tangent [{' '.join(f'{x:+.3f}' for x in u)}] "
@@ -46,19 +58,25 @@ def format_report(rep: CovarianceReport, scene: Scene) -> str:
         mc = rep.monte_carlo
         lines.append("")
         lines.append(f"Monte Carlo ({mc['samples']} re-solves of re-sampled measurements): keypoint RMSE mm")
-        for n, v in mc["objects"].items():
-            lines.append(f"  {n:<14} Monte Carlo {v['keypoint_rmse_m'] * 1e3:.3f}   analytic "
-                         f"{v['analytic_keypoint_rmse_m'] * 1e3:.3f}   ratio {v['ratio']:.2f}")
+        if not mc.get("objects"):
+            lines.append(f"  {NO_OBJECT}")
+        for n, v in mc.get("objects", {}).items():
+            lines.append(f"  {n:<14} Monte Carlo {_num(v.get('keypoint_rmse_m'), scale=1e3)}   analytic "
+                         f"{_num(v.get('analytic_keypoint_rmse_m'), scale=1e3)}   ratio {_num(v.get('ratio'), '.2f')}")
     if rep.frames:
         lines.append("")
         lines.append("per frame, in the left camera (what a network trained on the labels sees): keypoint RMSE mm")
         names = list(rep.objects)
-        lines.append(f"{'frame':>7}" + "".join(f"{n:>14}" for n in names))
-        for fc in rep.frames:
-            lines.append(f"{fc.frame:>7}" + "".join(f"{fc.keypoint_rmse_m[n] * 1e3:>14.3f}" for n in names))
-    t = rep.timings
-    lines.append("")
-    lines.append("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()))
+        if not names:
+            lines.append(f"  {NO_OBJECT} ({len(rep.frames)} frames asked for)")
+        else:
+            lines.append(f"{'frame':>7}" + "".join(f"{n:>14}" for n in names))
+            for fc in rep.frames:
+                lines.append(f"{fc.frame:>7}" + "".join(f"{_num(fc.keypoint_rmse_m.get(n), scale=1e3):>14}"
+                                                        for n in names))
+    if rep.timings:
+        lines.append("")
+        lines.append("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in rep.timings.items()))
     return "\n".join(lines)
 
 
@@ -105,76 +123,82 @@ def html_report(rep: CovarianceReport, scene: Scene, solution: SceneEstimate, re
 
     imgs = []
     names = list(rep.objects)
-    # 1. per-object error bars
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.2))
-    x = np.arange(len(names))
-    ax[0].bar(x - 0.2, [rep.objects[n].keypoint_rmse_m * 1e3 for n in names], 0.4, label="expected keypoint RMSE")
-    ax[0].bar(x + 0.2, [(rep.objects[n].expected_add_m or 0) * 1e3 for n in names], 0.4, label="expected ADD")
-    ax[0].set_xticks(x, names, rotation=20)
-    ax[0].set_ylabel("mm")
-    ax[0].legend(fontsize=8)
-    ax[0].set_title("labeling error per object")
-    tr = np.array([rep.objects[n].sigma_translation_mm for n in names])
-    for j, lab in enumerate("xyz"):
-        ax[1].errorbar(x + (j - 1) * 0.15, np.zeros(len(names)), yerr=tr[:, j], fmt="o", capsize=4, label=f"t{lab}")
-    ax[1].set_xticks(x, names, rotation=20)
-    ax[1].set_ylabel("1-sigma translation (mm)")
-    ax[1].legend(fontsize=8)
-    ax[1].set_title("pose translation uncertainty (object frame)")
-    imgs.append(("Per-object error", _png(fig)))
+    if names:                                   # none solved: no object plots, the page says so
+        # 1. per-object error bars
+        fig, ax = plt.subplots(1, 2, figsize=(10, 3.2))
+        x = np.arange(len(names))
+        ax[0].bar(x - 0.2, [rep.objects[n].keypoint_rmse_m * 1e3 for n in names], 0.4, label="expected keypoint RMSE")
+        ax[0].bar(x + 0.2, [(rep.objects[n].expected_add_m or 0) * 1e3 for n in names], 0.4,
+                  label="expected ADD")
+        ax[0].set_xticks(x, names, rotation=20)
+        ax[0].set_ylabel("mm")
+        ax[0].legend(fontsize=8)
+        ax[0].set_title("labeling error per object")
+        tr = np.array([rep.objects[n].sigma_translation_mm for n in names])
+        for j, lab in enumerate("xyz"):
+            ax[1].errorbar(x + (j - 1) * 0.15, np.zeros(len(names)), yerr=tr[:, j], fmt="o", capsize=4, label=f"t{lab}")
+        ax[1].set_xticks(x, names, rotation=20)
+        ax[1].set_ylabel("1-sigma translation (mm)")
+        ax[1].legend(fontsize=8)
+        ax[1].set_title("pose translation uncertainty (object frame)")
+        imgs.append(("Per-object error", _png(fig)))
 
-    # 2. keypoint ellipses over a view of each object (the left camera of its most-clicked frame)
-    ck = scene.annotations
-    rig = scene.spec.rig
-    cam = scene.camera(rig.left)
-    n = len(names)
-    fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 3.4), squeeze=False)
-    for ax, name in zip(axes[0], names):
-        obj = scene.spec.objects[name]
-        sel = (ck.object == name) & (ck.view == 0)
-        frames, counts = np.unique(ck.frame[sel], return_counts=True)
-        frames = [f for f in frames[np.argsort(-counts)] if solution.rig_pose(int(f)) is not None]
-        if not frames:
-            ax.set_title(f"{name}: no left-view clicks")
-            continue
-        f = int(frames[0])
-        L = inv_T(solution.rig_pose(f)) @ solution.world_T_object[name]
-        _draw_mesh(ax, scene, obj, L, cam)
-        kc = obj.keypoints @ L[:3, :3].T + L[:3, 3]
-        uvk = cam.project(kc)
-        # project each keypoint's world covariance into the image (camera frame -> pixels)
-        R_cw = inv_T(solution.rig_pose(f))[:3, :3]
-        magnify = 20.0
-        for k in range(len(obj.keypoints)):
-            S3 = R_cw @ rep.objects[name].keypoints[k] @ R_cw.T
-            X, Y, Z = kc[k]
-            fx, fy = cam.K[0, 0], cam.K[1, 1]
-            Jp = np.array([[fx / Z, 0, -fx * X / Z**2], [0, fy / Z, -fy * Y / Z**2]])
-            S2 = Jp @ S3 @ Jp.T
-            w, V = np.linalg.eigh(S2)
-            t = np.linspace(0, 2 * np.pi, 60)
-            e = (V * np.sqrt(np.clip(w, 0, None)) * 2.4477 * magnify) @ np.stack([np.cos(t), np.sin(t)])
-            ax.plot(uvk[k, 0] + e[0], uvk[k, 1] + e[1], "r-", lw=1)
-        ax.plot(uvk[:, 0], uvk[:, 1], "k+", ms=6)
-        ax.invert_yaxis()
-        ax.set_aspect("equal")
-        ax.set_title(f"{name}, frame {f} (95% ellipses x{magnify:.0f})", fontsize=9)
-    imgs.append(("Keypoint error ellipses over the object (left camera)", _png(fig)))
+        # 2. keypoint ellipses over a view of each object (the left camera of its most-clicked frame)
+        ck = scene.annotations
+        rig = scene.spec.rig
+        cam = scene.camera(rig.left)
+        n = len(names)
+        fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 3.4), squeeze=False)
+        for ax, name in zip(axes[0], names):
+            obj = scene.spec.objects[name]
+            sel = (ck.object == name) & (ck.view == 0)
+            frames, counts = np.unique(ck.frame[sel], return_counts=True)
+            frames = [f for f in frames[np.argsort(-counts)] if solution.rig_pose(int(f)) is not None]
+            if not frames:
+                ax.set_title(f"{name}: no left-view clicks")
+                continue
+            f = int(frames[0])
+            L = inv_T(solution.rig_pose(f)) @ solution.world_T_object[name]
+            _draw_mesh(ax, scene, obj, L, cam)
+            kc = obj.keypoints @ L[:3, :3].T + L[:3, 3]
+            uvk = cam.project(kc)
+            # project each keypoint's world covariance into the image (camera frame -> pixels)
+            R_cw = inv_T(solution.rig_pose(f))[:3, :3]
+            magnify = 20.0
+            for k in range(len(obj.keypoints)):
+                S3 = R_cw @ rep.objects[name].keypoints[k] @ R_cw.T
+                X, Y, Z = kc[k]
+                fx, fy = cam.K[0, 0], cam.K[1, 1]
+                Jp = np.array([[fx / Z, 0, -fx * X / Z**2], [0, fy / Z, -fy * Y / Z**2]])
+                S2 = Jp @ S3 @ Jp.T
+                w, V = np.linalg.eigh(S2)
+                t = np.linspace(0, 2 * np.pi, 60)
+                e = (V * np.sqrt(np.clip(w, 0, None)) * 2.4477 * magnify) @ np.stack([np.cos(t), np.sin(t)])
+                ax.plot(uvk[k, 0] + e[0], uvk[k, 1] + e[1], "r-", lw=1)
+            ax.plot(uvk[:, 0], uvk[:, 1], "k+", ms=6)
+            ax.invert_yaxis()
+            ax.set_aspect("equal")
+            ax.set_title(f"{name}, frame {f} (95% ellipses x{magnify:.0f})", fontsize=9)
+        imgs.append(("Keypoint error ellipses over the object (left camera)", _png(fig)))
 
     # 3. residual histograms per family
-    fams = [f for f in residuals if len(residuals[f])]
-    fig, axes = plt.subplots(1, len(fams), figsize=(3.6 * len(fams), 3), squeeze=False)
-    for ax, fam in zip(axes[0], fams):
-        r = np.linalg.norm(residuals[fam], axis=1)
+    fams = {}
+    for fam, r in residuals.items():
+        r = np.linalg.norm(np.asarray(r, float).reshape(len(r), -1), axis=1) if len(r) else np.zeros(0)
         r = r[np.isfinite(r)]
-        ax.hist(r, bins=60, color="C0")
-        ax.set_title(f"{fam} (n={len(r)}, RMS {np.sqrt(np.mean(r**2)):.2f} px)", fontsize=9)
-        ax.set_xlabel("residual (px)")
-    imgs.append(("Residuals per factor family (raw pixels)", _png(fig)))
+        if len(r):
+            fams[fam] = r
+    if fams:
+        fig, axes = plt.subplots(1, len(fams), figsize=(3.6 * len(fams), 3), squeeze=False)
+        for ax, (fam, r) in zip(axes[0], fams.items()):
+            ax.hist(r, bins=60, color="C0")
+            ax.set_title(f"{fam} (n={len(r)}, RMS {np.sqrt(np.mean(r**2)):.2f} px)", fontsize=9)
+            ax.set_xlabel("residual (px)")
+        imgs.append(("Residuals per factor family (raw pixels)", _png(fig)))
 
     # 4. rig trajectory coloured by pose uncertainty
-    if rep.rig_translation_sigma_m:
-        fr = np.array(sorted(rep.rig_translation_sigma_m))
+    fr = np.array([f for f in sorted(rep.rig_translation_sigma_m) if solution.rig_pose(int(f)) is not None], int)
+    if len(fr):
         pos = np.array([solution.rig_pose(int(f))[:3, 3] for f in fr])
         sig = np.array([rep.rig_translation_sigma_m[int(f)] for f in fr]) * 1e3
         fig, ax = plt.subplots(figsize=(6, 5))
@@ -190,14 +214,18 @@ def html_report(rep: CovarianceReport, scene: Scene, solution: SceneEstimate, re
         imgs.append(("Rig trajectory", _png(fig)))
 
     rows = "".join(
-        f"<tr><td>{html.escape(nm)}</td><td>{o.keypoint_rmse_m * 1e3:.3f}</td>"
-        f"<td>{(o.expected_add_m or 0) * 1e3:.3f}</td><td>{100 * (1 - o.click_share):.0f}% : {100 * o.click_share:.0f}%</td>"
+        f"<tr><td>{html.escape(nm)}</td><td>{_num(o.keypoint_rmse_m, scale=1e3)}</td>"
+        f"<td>{_num(o.expected_add_m, scale=1e3)}</td>"
+        f"<td>{100 * (1 - o.click_share):.0f}% : {100 * o.click_share:.0f}%</td>"
         f"<td>{len(o.unobservable)}</td></tr>" for nm, o in rep.objects.items())
+    table = (f"<table><tr><th>object</th><th>expected keypoint RMSE (mm)</th><th>expected ADD (mm)</th>"
+             f"<th>camera/markers : clicks</th><th>unobservable directions</th></tr>{rows}</table>"
+             if rows else f"<p><b>{NO_OBJECT}</b>: no object table and no object plots.</p>")
     body = "".join(f"<h2>{html.escape(t)}</h2><img src='{src}'/>" for t, src in imgs)
     return f"""<!doctype html><html><head><meta charset="utf-8"><title>stereobj-ba labeling error: {html.escape(scene.spec.name)}</title>
 <style>body{{font-family:sans-serif;margin:2em;max-width:1400px}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:4px 8px}}img{{max-width:100%}}</style>
 </head><body><h1>Labeling error of scene '{html.escape(scene.spec.name)}'</h1>
 <p>{"Recipe sigmas" if rep.fixed_sigmas else "Noise estimated from the residuals"}; pose covariances in the body frame,
 tangent [rx, ry, rz, tx, ty, tz] (docs/CONVENTIONS.md).</p>
-<table><tr><th>object</th><th>expected keypoint RMSE (mm)</th><th>expected ADD (mm)</th><th>camera/markers : clicks</th><th>unobservable directions</th></tr>{rows}</table>
+{table}
 {body}</body></html>"""

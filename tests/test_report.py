@@ -1,0 +1,162 @@
+"""Reports and evaluation of degenerate scenes: no object solved, no rig frame in common with the
+ground truth, no mesh, empty sections. Every page and table comes out whole and never says "nan";
+the evaluation dict is strict JSON."""
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import stereobj_ba as sb
+from stereobj_ba.covariance import ObjectCovariance
+from stereobj_ba.evaluate import evaluate, format_evaluation
+from stereobj_ba.report import format_report, html_report
+from stereobj_ba.simulate import simulate, write_scene
+
+N_FRAMES = 40
+
+
+def _no_nan(text: str) -> None:
+    text = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]*", "", text)     # the plots' bytes may spell it
+    assert not re.search(r"\bnan\b|\binf\b", text, re.IGNORECASE), text
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("report_sim")
+    sim = simulate("small", 5, n_frames=N_FRAMES)
+    write_scene(sim, d)
+    return d, sim.truth
+
+
+@pytest.fixture(scope="module")
+def solved(sim_dir):
+    d, truth = sim_dir
+    scene = sb.load_scene(d)
+    return scene, truth, sb.solve(scene).estimate
+
+
+@pytest.fixture(scope="module")
+def no_objects(tmp_path_factory, sim_dir):
+    """The reviewer's case: scene.json (and ground_truth.json) with "objects": {}, no annotations.jsonl."""
+    src, _ = sim_dir
+    d = tmp_path_factory.mktemp("report_noobj")
+    for name in ("scene.json", "ground_truth.json"):
+        js = json.loads((src / name).read_text())
+        js["objects"] = {}
+        (d / name).write_text(json.dumps(js))
+    (d / "detections").mkdir()
+    for p in (src / "detections").iterdir():
+        (d / "detections" / p.name).write_bytes(p.read_bytes())
+    scene = sb.load_scene(d)
+    sol = sb.solve(scene).estimate
+    rep = sb.covariance(scene, sol, frames=[int(f) for f in sol.rig_frames[:2]], rig_sigmas=True)
+    return scene, sol, rep
+
+
+def _valid_page(page: str) -> None:
+    assert page.startswith("<!doctype html>") and page.rstrip().endswith("</body></html>")
+    _no_nan(page)
+
+
+def test_html_report_without_objects(no_objects):
+    scene, sol, rep = no_objects
+    assert not rep.objects and rep.frames and rep.static_cameras
+    res = {"rig_corners": np.ones((5, 2)), "clicks": np.zeros((0, 2))}
+    page = html_report(rep, scene, sol, res)
+    _valid_page(page)
+    assert "no object solved" in page and "<table>" not in page
+    assert page.count("<img") == 2                     # residuals and the rig trajectory, no object plots
+    # nothing at all to plot: no residuals (or only NaN ones), no rig sigmas, no static cameras, no frames
+    bare = replace(rep, static_cameras={}, frames=[], rig_translation_sigma_m={}, timings={})
+    page = html_report(bare, scene, sol, {"clicks": np.full((3, 2), np.nan), "rig_corners": np.zeros((0, 2))})
+    _valid_page(page)
+    assert "no object solved" in page and "<img" not in page
+    _valid_page(html_report(bare, scene, sol, {}))
+
+
+def test_text_report_without_objects(no_objects):
+    scene, _, rep = no_objects
+    text = format_report(rep, scene)
+    assert "no object solved" in text and "static camera" in text
+    assert "kp RMSE mm" not in text                    # no empty object table
+    _no_nan(text)
+    bare = replace(rep, static_cameras={}, frames=[], timings={},
+                   monte_carlo={"samples": 3, "objects": {}})
+    text = format_report(bare, scene)
+    assert "static camera" not in text and "time:" not in text and "no object solved" in text
+    _no_nan(text)
+
+
+def test_reports_with_missing_numbers(no_objects, solved):
+    """A Monte Carlo ratio of None (analytic RMSE 0), a NaN Monte Carlo RMSE, no expected ADD: '-'."""
+    scene, sol, rep = no_objects
+    o = ObjectCovariance("thing", np.eye(6) * 1e-8, np.tile(np.eye(3) * 1e-8, (4, 1, 1)), np.zeros((0, 6)), 0.5)
+    mc = {"samples": 3, "objects": {"thing": {"keypoint_rmse_m": float("nan"), "analytic_keypoint_rmse_m": 0.0,
+                                              "ratio": None}}}
+    rep1 = replace(rep, objects={"thing": o}, monte_carlo=mc, frames=[replace(rep.frames[0], keypoint_rmse_m={})])
+    text = format_report(rep1, scene)
+    _no_nan(text)
+    assert "ratio -" in text and "Monte Carlo -" in text
+    scene2, _, sol2 = solved
+    name = next(iter(scene2.spec.objects))
+    rep2 = sb.covariance(scene2, sol2)
+    rep2 = replace(rep2, objects={**rep2.objects, name: replace(rep2.objects[name], expected_add_m=None)})
+    page = html_report(rep2, scene2, sol2, {})
+    _valid_page(page)
+    assert f"<td>{name}</td>" in page and "<td>-</td>" in page
+
+
+def _strict(ev: dict) -> None:
+    json.dumps(ev, allow_nan=False)
+
+
+def test_evaluate_without_common_rig_frames(solved, tmp_path):
+    """ground_truth.json with an empty rig.world_T_left: no label metrics, a dash, strict JSON."""
+    scene, truth, sol = solved
+    p = tmp_path / "ground_truth.json"
+    sb.save_ground_truth(replace(truth, rig_frames=np.zeros(0, np.int64), world_T_left=np.zeros((0, 4, 4))), p)
+    gt = sb.load_ground_truth(p)
+    assert len(gt.rig_frames) == 0
+    ev = evaluate(scene, sol, gt)
+    _strict(ev)
+    assert ev["objects"] and all("label_keypoint_rmse_mm" not in r for r in ev["objects"].values())
+    assert all(np.isfinite(r["keypoint_rmse_mm"]) for r in ev["objects"].values())
+    assert ev["rig"]["frames_compared"] == 0 and ev["rig"]["rotation_deg"] == {}
+    text = format_evaluation(ev)
+    _no_nan(text)
+    rows = text.splitlines()[1:1 + len(ev["objects"])]
+    assert all(r.split()[-1] == "-" for r in rows), text
+    assert "rig frames: 0 of 0 compared" in text
+    # the other way round: a solution without rig frames (arrays of any empty shape)
+    est = replace(sol, rig_frames=np.array([], np.int64), world_T_left=np.array([]))
+    ev = evaluate(scene, est, truth)
+    _strict(ev)
+    _no_nan(format_evaluation(ev))
+    assert all("label_keypoint_rmse_mm" not in r for r in ev["objects"].values())
+
+
+def test_evaluate_without_mesh_or_objects(solved, tmp_path):
+    scene, truth, sol = solved
+    name = next(iter(scene.spec.objects))
+    no_mesh = replace(scene, root=tmp_path)            # no models/ under it
+    ev = evaluate(no_mesh, sol, truth)
+    _strict(ev)
+    r = ev["objects"][name]
+    assert "add_mm" not in r and "adds_mm" not in r and "label_keypoint_rmse_mm" in r
+    text = format_evaluation(ev)
+    _no_nan(text)
+    assert text.splitlines()[1].split()[4] == "-"
+    # an object not solved, and none at all
+    ev = evaluate(scene, replace(sol, world_T_object={}), truth)
+    _strict(ev)
+    assert ev["mean_keypoint_rmse_mm"] is None
+    assert "not solved" in format_evaluation(ev)
+    _no_nan(format_evaluation(ev))
+    ev["objects"] = {}
+    _no_nan(format_evaluation(ev))
+    # every float in a normal evaluation is finite
+    _strict(evaluate(scene, sol, truth))
