@@ -376,7 +376,7 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
         noise = family_noise(chi2, red, recipe_sigmas(meas))
         if fixed_sigmas:
             break
-        want = {f: noise[f].sigma_scale for f in FAMILIES}
+        want = {f: noise[f].used_scale for f in FAMILIES}
         if all(abs(want[f] / scales[f] - 1) <= RESCALE_TOL for f in FAMILIES):
             break
         scales = want

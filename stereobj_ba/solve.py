@@ -253,8 +253,8 @@ def _joint(scene, meas0, recipe, init, tm):
         noise = _noise_of(scene, meas, est, np.setdiff1d(used, state.flagged))
         moved = {}
         if recipe.noise.estimate:
-            moved = {f: noise[f].sigma_scale for f in FAMILIES
-                     if abs(noise[f].sigma_scale / scales[f] - 1) >= NOISE_SETTLED}
+            moved = {f: noise[f].used_scale for f in FAMILIES
+                     if abs(noise[f].used_scale / scales[f] - 1) >= NOISE_SETTLED}
         if not changed_clicks and not moved:
             break
         t0 = time.perf_counter()

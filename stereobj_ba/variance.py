@@ -4,7 +4,10 @@ Nobody knows a capture's true noise; the recipe's sigmas are guesses. For
 family f with recipe sigmas, chi2_f = sum of squared residuals / sigma^2 and
 redundancy r_f = (number of scalar measurements) - (the part of the unknowns
 that family determines). The a-posteriori scale is s_f = sqrt(chi2_f / r_f):
-the family's real sigma is s_f times the recipe's.
+the family's real sigma is s_f times the recipe's. The graph is weighted with
+max(s_f, MIN_SIGMA_SCALE) (``used_scale``): residuals a thousand times below the
+recipe's sigma (noiseless, simulated data) would otherwise make the information
+so large that the marginals are lost to rounding.
 
 Two redundancy estimates:
 - :func:`counted_redundancy` (fast, used inside ``solve``): static corners own
@@ -22,6 +25,8 @@ import numpy as np
 
 from .residuals import FAMILIES
 
+MIN_SIGMA_SCALE = 1e-3
+
 
 @dataclass(frozen=True)
 class FamilyNoise:
@@ -38,6 +43,11 @@ class FamilyNoise:
         if self.redundancy <= 0 or self.measurements == 0:
             return 1.0
         return float(np.sqrt(self.chi2 / self.redundancy))
+
+    @property
+    def used_scale(self) -> float:
+        """The scale the graph is weighted with (module docstring)."""
+        return max(self.sigma_scale, MIN_SIGMA_SCALE)
 
     @property
     def estimated_sigma_px(self) -> float:

@@ -154,3 +154,17 @@ def test_cli_covariance_writes_json_and_html(solved, tmp_path):
     assert text.count("<img src='data:image/png;base64,") >= 4
     r = CliRunner().invoke(main, ["covariance", str(tmp_path / "nowhere")])
     assert r.exit_code == 2 and "Traceback" not in r.output
+
+
+def test_noiseless_data_gives_a_tiny_covariance_not_a_failure(tmp_path):
+    """Residuals ~1e-6 of the recipe's sigmas: the graph is weighted at MIN_SIGMA_SCALE, not at the
+    estimate, whose information would drown the marginals in rounding."""
+    from stereobj_ba.simulate import SimNoise, simulate, write_scene
+    from stereobj_ba.variance import MIN_SIGMA_SCALE
+    write_scene(simulate("small", 5, SimNoise.noiseless(), n_frames=60), tmp_path)
+    scene = sb.load_scene(tmp_path)
+    r = sb.solve(scene)
+    assert all(s == pytest.approx(MIN_SIGMA_SCALE) for s in r.summary["sigma_scales"].values())
+    rep = sb.covariance(scene, r.estimate)
+    assert all(n.sigma_scale < MIN_SIGMA_SCALE for n in rep.noise.values())
+    assert all(0 < o.keypoint_rmse_m < 1e-5 for o in rep.objects.values())
