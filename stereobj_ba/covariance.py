@@ -22,7 +22,6 @@ Example:
 """
 from __future__ import annotations
 
-import re
 import time
 from dataclasses import dataclass, field, replace
 
@@ -152,9 +151,9 @@ def _label(key, scene):
     return keys.key_label(key, scene.spec.static_cameras, list(scene.spec.objects))
 
 
-def _wrap(e: RuntimeError, scene: Scene) -> UnderconstrainedError:
-    m = re.search(r"Symbol:\s*([a-zA-Z])(\d+)", str(e)) or re.search(r"variable\s+([a-zA-Z])(\d+)", str(e))
-    label = _label(gtsam.symbol(m.group(1), int(m.group(2))), scene) if m else "a variable"
+def _wrap(e: RuntimeError, scene: Scene, candidates) -> UnderconstrainedError:
+    k = keys.key_in_message(str(e), candidates)
+    label = _label(k, scene) if k is not None else "a variable"
     return UnderconstrainedError(label, "the data does not determine it (GTSAM: indeterminant linear system); "
                                         "it needs more observations")
 
@@ -212,7 +211,7 @@ def _eliminate(bundle: GraphBundle, scene: Scene, root: list[int]):
     try:
         return gfg, gfg.eliminateMultifrontal(order)
     except RuntimeError as e:
-        raise _wrap(e, scene) from None
+        raise _wrap(e, scene, list(bundle.values.keys())) from None
 
 
 def joint_marginal(report: CovarianceReport, ks: list[int]) -> np.ndarray:

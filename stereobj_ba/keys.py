@@ -103,3 +103,24 @@ def key_label(key: int, static_names=(), object_names=()) -> str:
     if ch == KEYPOINT_CAD:
         return f"object {name(object_names, i // KP_STRIDE)} keypoint {i % KP_STRIDE} (CAD)"
     return gtsam.DefaultKeyFormatter(key)
+
+
+def key_in_message(text: str, candidates) -> int | None:
+    """The graph key a GTSAM error message names, among ``candidates`` (the graph's keys).
+
+    GTSAM's messages carry the raw key ("near variable 8214568720325384704 (Symbol: r30000016)"); its
+    key formatter does not show a large index as it is (two r keys print alike as r30000016), so a
+    printed symbol is used only when exactly one candidate prints that way."""
+    import re
+    cands = [int(k) for k in candidates]
+    known = set(cands)
+    for tok in re.findall(r"\b\d+\b", text):       # "near variable 8214568720325384704 (Symbol: r30000016)"
+        if int(tok) in known:
+            return int(tok)
+    printed = {}
+    for k in cands:
+        printed.setdefault(gtsam.DefaultKeyFormatter(k), []).append(k)
+    for tok in re.findall(r"\b[a-zA-Z]\d+\b", text):
+        if len(printed.get(tok, ())) == 1:           # the formatter is lossy: two keys may print alike
+            return printed[tok][0]
+    return None

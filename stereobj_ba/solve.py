@@ -9,7 +9,6 @@ Example:
 from __future__ import annotations
 
 import hashlib
-import re
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -81,15 +80,11 @@ def input_hash(scene: Scene, recipe: GraphRecipe) -> str:
 
 
 # --------------------------------------------------------------------------- joint optimisation
-_SYMBOL_RE = re.compile(r"Symbol:\s*([a-zA-Z])(\d+)|variable\s+([a-zA-Z])(\d+)")
-
-
-def _wrap_gtsam_error(e: RuntimeError, scene: Scene) -> SolveError:
+def _wrap_gtsam_error(e: RuntimeError, scene: Scene, candidates) -> SolveError:
     msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-    m = _SYMBOL_RE.search(str(e))
-    if m:
-        ch, idx = (m.group(1), m.group(2)) if m.group(1) else (m.group(3), m.group(4))
-        label = keys.key_label(gtsam.symbol(ch, int(idx)), scene.spec.static_cameras, list(scene.spec.objects))
+    k = keys.key_in_message(str(e), candidates)
+    if k is not None:
+        label = keys.key_label(k, scene.spec.static_cameras, list(scene.spec.objects))
         return SolveError(f"GTSAM failed near {label}: {msg}")
     return SolveError(f"GTSAM failed: {msg}")
 
@@ -131,7 +126,7 @@ def optimize(bundle: GraphBundle, recipe: GraphRecipe, scene: Scene, warm: bool 
         values = opt.optimize()
         e1 = bundle.graph.error(values)
     except RuntimeError as e:
-        raise _wrap_gtsam_error(e, scene) from None
+        raise _wrap_gtsam_error(e, scene, list(bundle.values.keys())) from None
     it = opt.iterations()
     n_meas = sum(f.graph.size() for f in bundle.fragments if f.family in ("static_corners", "rig_corners", "clicks"))
     if not warm and it == 0 and e0 > 1e-12 * max(n_meas, 1) and e1 >= e0:

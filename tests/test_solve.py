@@ -150,3 +150,18 @@ def test_clicks_on_frames_without_rig_detections_are_counted(small):
     r = sb.solve(replace(scene, annotations=replace(ann, frame=np.where(moved, 999_999, ann.frame))))
     assert r.summary["ignored"]["clicks in frames rig.jsonl does not list"] == 3
     assert "clicks in frames rig.jsonl does not list" not in sb.solve(scene).summary["ignored"]
+
+
+def test_gtsam_messages_name_the_right_variable():
+    """GTSAM prints an r key of index 3000001600000 as 'r30000016', as it does another r key: the raw
+    key in the message decides, and an ambiguous printed symbol names nothing rather than a wrong one."""
+    import gtsam
+
+    from stereobj_ba import keys
+    k, twin = keys.R(3, 16, 0), keys.R(0, 300, 16)
+    assert gtsam.DefaultKeyFormatter(k) == gtsam.DefaultKeyFormatter(twin)
+    msg = f"Indeterminant linear system detected while working near variable {k} " \
+          f"(Symbol: {gtsam.DefaultKeyFormatter(k)})."
+    assert keys.key_in_message(msg, [twin, keys.O(0), k]) == k
+    assert keys.key_in_message(f"near (Symbol: {gtsam.DefaultKeyFormatter(k)})", [twin, k]) is None
+    assert keys.key_in_message("near variable x5", [keys.X(5), keys.O(0)]) == keys.X(5)
