@@ -89,8 +89,10 @@ def _graph_recipe(sol, given):
     from .recipe import load_recipe, parse_recipe, solved_recipe
     settings = (sol.extra.get("summary") or {}).get("recipe_settings")
     if given is None or isinstance(settings, dict):
-        if given is not None and replace(given, source="", name="", description="") != replace(
-                parse_recipe(settings, "summary"), source="", name="", description=""):
+        def bare(r):
+            return replace(r, source="", name="", description="")
+        # the solve's recipe, or the graph built for it (a sequential solve's is the default recipe's)
+        if given is not None and bare(given) not in (bare(parse_recipe(settings, "summary")), bare(solved_recipe(sol))):
             raise StereoObjBAError(f"--graph {given.source}: not the recipe the solution was solved with (its "
                                    f"summary keeps that one); solve again with it to use it")
         return solved_recipe(sol)
@@ -144,7 +146,7 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
         lines.append(f"symmetric click sets read with a permutation ({len(rl)}): " + ", ".join(
             f"{r['object']} frame {r['frame']}" for r in rl[:8]) + (" ..." if len(rl) > 8 else ""))
     if s.get("objects_not_solved"):
-        lines.append("objects without clicks in solved frames (not solved yet): " + ", ".join(s["objects_not_solved"]))
+        lines.append("objects not solved yet: " + "; ".join(f"{n} ({why})" for n, why in s["objects_not_solved"].items()))
     if s.get("unused_markers"):
         lines.append("markers not used: " + ", ".join(f"{k} ({v})" for k, v in s["unused_markers"].items()))
     if s.get("ignored"):
@@ -363,7 +365,9 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
               help="With --images: write JPEG files of quality Q instead of PNG.")
 @click.option("--no-detections", is_flag=True, help="With --images: leave detections/ out (make them with detect).")
 @click.option("--workers", type=click.IntRange(min=1), default=2, show_default=True, help="Rendering processes.")
-@click.option("--overwrite", is_flag=True, help="Replace the scene OUT already holds (its inputs; solution/ is kept).")
+@click.option("--overwrite", is_flag=True,
+              help="Replace the scene OUT already holds: its images/, detections/ and models/ go first; solution/ "
+                   "is kept (a solve of the new inputs moves it to solution/previous/).")
 def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_object, outliers, swaps, images,
              static_images, jpeg_quality, no_detections, workers, overwrite):
     """Write a synthetic scene with ground_truth.json to OUT.
@@ -377,10 +381,14 @@ def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_obj
 
     if (Path(out) / "scene.json").exists() and not overwrite:
         raise StereoObjBAError(f"{out}: already holds a scene (scene.json); pass --overwrite to replace it")
+    stale = [Path(out) / d for d in ("images", "detections", "models")] if overwrite else []
     noise = SimNoise.noiseless() if noiseless else SimNoise().scaled(noise_scale)
     noise = replace(noise, outlier_click_fraction=outliers, swapped_symmetric_fraction=swaps)
     t0 = time.perf_counter()
     sim = run(preset, seed, noise, n_frames=n_frames, continuous_object=continuous_object)
+    for d in stale:              # the old scene's own files go, so nothing of it mixes with the new one
+        if d.is_dir():
+            shutil.rmtree(d)
     write_scene(sim, out)
     sc = sim.scene
     click.echo(f"wrote {out}: {len(sc.rig.frame_numbers)} rig frames, {len(sc.spec.objects)} objects, "

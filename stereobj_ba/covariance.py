@@ -322,8 +322,9 @@ def check_solution_fits(scene: Scene, solution: SceneEstimate) -> None:
         if n not in scene.spec.objects:
             bad(f"objects: {n!r} is not an object of scene.json")
     ann = scene.annotations
+    left_out = (solution.extra.get("summary") or {}).get("objects_not_solved") or {}
     for n in np.unique(ann.object[np.isin(ann.frame, solution.rig_frames)]):
-        if n in scene.spec.objects and n not in solution.world_T_object:
+        if n in scene.spec.objects and n not in solution.world_T_object and n not in left_out:
             bad(f"objects: no pose for {str(n)!r}, which has clicks in solved frames")
 
 

@@ -48,6 +48,7 @@ class Initialization:
     unused_markers: dict[int, str] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     relabels: dict = field(default_factory=dict)      # (object index, frame) -> keypoint permutation
+    unplaced: dict[str, str] = field(default_factory=dict)   # object -> why it could not be placed
 
 
 # --------------------------------------------------------------------------- projection helpers
@@ -541,14 +542,18 @@ def init_continuous(scene: Scene, ck, frames: np.ndarray, world_T_left: np.ndarr
 
 
 def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, frames=None,
-                world_T_left=None, phases_out: dict | None = None) -> dict[str, np.ndarray]:
+                world_T_left=None, phases_out: dict | None = None,
+                unplaced_out: dict | None = None) -> dict[str, np.ndarray]:
     """Procrustes of the CAD keypoints to the triangulated ones; with fewer than 3, the pose from
     the frame whose clicks alone give one (PnP), if any. Continuous-symmetry objects: see
-    :func:`init_continuous` (their phases go to ``phases_out``). An object without any click in a
-    posed frame is not placed (not yet annotated: the rest of the scene solves without it)."""
+    :func:`init_continuous` (their phases go to ``phases_out``). An object that cannot be placed (no
+    click in a posed frame yet, or too few) is left out, its reason in ``unplaced_out`` (without it:
+    InitializationError); the rest of the scene solves without it."""
     out = {}
     for oi, (name, obj) in enumerate(scene.spec.objects.items()):
         if ck is not None and frames is not None and not np.any((ck.obj == oi) & np.isin(ck.frame, frames)):
+            if unplaced_out is not None:
+                unplaced_out[name] = "no click in a posed rig frame yet"
             continue
         if obj.symmetry.type == "continuous" and ck is not None:
             T, ph = init_continuous(scene, ck, frames, world_T_left, oi)
@@ -568,10 +573,12 @@ def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, f
             out[name] = poses[max(counts, key=counts.get)]
             continue
         n_clicks = int(np.sum(ck.obj == oi)) if ck is not None else 0
-        raise InitializationError(
-            f"object {name!r}: cannot be placed: {n_clicks} clicks, {int(ok.sum())} keypoints clicked in two or "
-            f"more views of posed frames and no view with 4 clicked keypoints (Procrustes needs 3 triangulated "
-            f"keypoints, PnP 4 clicks in one view)")
+        why = (f"cannot be placed yet: {n_clicks} clicks, {int(ok.sum())} keypoints clicked in two or more views of "
+               f"posed frames and no view with 4 clicked keypoints (Procrustes needs 3 triangulated keypoints, "
+               f"PnP 4 clicks in one view)")
+        if unplaced_out is None:
+            raise InitializationError(f"object {name!r}: {why}")
+        unplaced_out[name] = why
     return out
 
 
@@ -590,17 +597,18 @@ def sequential_pipeline(scene: Scene, meas: Measurements, resolve_symmetry: bool
     world_T_left, frames, left_out = init_rig(scene, meas, corners)
     if len(frames) == 0:
         n = len(scene.rig.frame_numbers)
+        out = sorted(meas.left_out + left_out, key=lambda d: d["frame"])
         raise InitializationError(f"no rig frame could be posed: detections/rig.jsonl lists {n} frame(s), "
-                                  f"{len(left_out)} left out (the valid-frame rule, or PnP)"
-                                  + (f"; first: frame {left_out[0]['frame']}, {left_out[0]['reason']}" if left_out else ""))
+                                  f"{len(out)} left out (the valid-frame rule, or PnP)"
+                                  + (f"; first: frame {out[0]['frame']}, {out[0]['reason']}" if out else ""))
     tm["rig_pnp"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     relabels = resolve_symmetric_labels(scene, meas.clicks, frames, world_T_left) if resolve_symmetry else {}
     from .robust import apply_permutations
     ck = apply_permutations(meas.clicks, relabels)
     kw = triangulate_keypoints(scene, meas, frames, world_T_left, ck)
-    phases = {}
-    objects = fit_objects(scene, kw, ck, frames, world_T_left, phases)
+    phases, unplaced = {}, {}
+    objects = fit_objects(scene, kw, ck, frames, world_T_left, phases, unplaced)
     tm["object_triangulation_procrustes"] = time.perf_counter() - t0
     est = SceneEstimate(statics, corners, objects, frames, world_T_left, {}, phases)
-    return Initialization(est, squares, kw, left_out, unused, tm, relabels)
+    return Initialization(est, squares, kw, left_out, unused, tm, relabels, unplaced)

@@ -115,7 +115,8 @@ def solved_clicks(scene: Scene, meas: Measurements, solution: SceneEstimate, dow
                                    f"{p.tolist()} is not a permutation of its {n_kp} keypoints")
         relabels[(names.index(r["object"]), int(r["frame"]))] = p
     ck = apply_permutations(meas.clicks, relabels)
-    rows = np.flatnonzero(np.isin(ck.frame, solution.rig_frames))
+    placed = [names.index(n) for n in solution.world_T_object if n in names]   # an unplaced object's clicks wait
+    rows = np.flatnonzero(np.isin(ck.frame, solution.rig_frames) & np.isin(ck.obj, placed))
     flagged = summary.get("flagged_clicks", [])
     dropped = [c["line"] for c in flagged if c.get("action") == "dropped"]
     down = np.isin(ck.line, [c["line"] for c in flagged if c.get("action") == "downweighted"])

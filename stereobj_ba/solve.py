@@ -283,7 +283,7 @@ def _flags(scene, meas, est, state: _ClickState, recipe, left_out) -> Flags:
         raw = raw_residuals(scene, meas, est, state.flagged)["clicks"]
         for r, d in zip(state.flagged, raw):
             clicks.append({"line": int(ck.line[r]), "object": names[ck.obj[r]], "frame": int(ck.frame[r]),
-                           "view": ("left", "right")[ck.view[r]], "keypoint": int(scene.annotations.keypoint[r]),
+                           "view": ("left", "right")[ck.view[r]], "keypoint": int(scene.annotations.keypoint[ck.row[r]]),
                            "residual_px": round(float(np.linalg.norm(d)), 3), "action": recipe.outliers.action,
                            "residual_sigmas": round(state.residual.get(int(r), float("nan")), 2)})
     relabels = [{"object": names[o], "frame": int(f), "permutation": [int(x) for x in p]}
@@ -305,6 +305,11 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
     tm["initialize"] = time.perf_counter() - t0
     tm.update({f"initialize.{k}": v for k, v in init.timings.items()})
     left_out = sorted(meas.left_out + init.left_out, key=lambda d: d["frame"])
+    if init.unplaced:            # objects not placeable yet: their clicks wait outside the graph
+        names = list(scene.spec.objects)
+        gone = [names.index(n) for n in init.unplaced]
+        meas = replace(meas, clicks=meas.clicks.select(~np.isin(meas.clicks.obj, gone)))
+        init = replace(init, relabels={k: v for k, v in init.relabels.items() if k[0] not in gone})
 
     if recipe.mode == "sequential":
         est = init.estimate
@@ -338,7 +343,8 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
         "flagged_clicks": flags.clicks,
         "relabels": flags.relabels,
         "frames_solved": int(len(est.rig_frames)),
-        "objects_not_solved": [n for n in scene.spec.objects if n not in est.world_T_object],
+        "objects_not_solved": {n: init.unplaced.get(n, "not placed") for n in scene.spec.objects
+                               if n not in est.world_T_object},
         "frames_left_out": [{"frame": d["frame"], "reason": d["reason"]} for d in left_out],
         "unused_markers": {str(k): v for k, v in init.unused_markers.items()},
         "ignored": meas.ignored,

@@ -261,8 +261,12 @@ def test_simulate_does_not_replace_a_scene_unless_asked(scene_dir, tmp_path):
     before = (d / "scene.json").read_bytes()
     r = CliRunner().invoke(main, ["simulate", str(d), "--seed", "9", "--frames", "30"])
     assert r.exit_code == 2 and "--overwrite" in r.output and (d / "scene.json").read_bytes() == before
+    (d / "images" / "rig" / "left").mkdir(parents=True)
+    (d / "images" / "rig" / "left" / "000000.png").write_bytes(b"an old scene's picture")
+    (d / "detections" / "static_9.jsonl").write_text("")
     r = CliRunner().invoke(main, ["simulate", str(d), "--seed", "9", "--frames", "30", "--overwrite"])
     assert r.exit_code == 0 and (d / "scene.json").read_bytes() != before
+    assert not (d / "images").exists() and not (d / "detections" / "static_9.jsonl").exists()
 
 
 def test_graph_must_be_the_solve_recipe_when_the_summary_keeps_it(scene_dir, tmp_path):
@@ -276,6 +280,11 @@ def test_graph_must_be_the_solve_recipe_when_the_summary_keeps_it(scene_dir, tmp
     same = tmp_path / "same.toml"
     same.write_text((_recipes_dir() / "default.toml").read_text())
     assert CliRunner().invoke(main, ["covariance", str(d), "--graph", str(same)]).exit_code == 0
+    # a sequential solve's graph is the default recipe's: both name it
+    assert CliRunner().invoke(main, ["solve", str(d), "--graph", "sequential"]).exit_code == 0
+    for g in ("sequential", "default"):
+        r = CliRunner().invoke(main, ["covariance", str(d), "--graph", g])
+        assert r.exit_code == 0, (g, r.output)
 
 
 def test_an_object_without_clicks_is_left_out_and_fps_still_suggests_frames(scene_dir, tmp_path):
@@ -283,9 +292,9 @@ def test_an_object_without_clicks_is_left_out_and_fps_still_suggests_frames(scen
     ann = [x for x in (d / "annotations.jsonl").read_text().splitlines() if '"hammer"' not in x]
     (d / "annotations.jsonl").write_text("\n".join(ann) + "\n")
     r = CliRunner().invoke(main, ["solve", str(d)])
-    assert r.exit_code == 0 and "not solved yet): hammer" in r.output, r.output
+    assert r.exit_code == 0 and "objects not solved yet: hammer (no click" in r.output, r.output
     sol = json.loads((d / "solution" / "solution.json").read_text())
-    assert "hammer" not in sol["objects"] and sol["summary"]["objects_not_solved"] == ["hammer"]
+    assert "hammer" not in sol["objects"] and list(sol["summary"]["objects_not_solved"]) == ["hammer"]
     assert CliRunner().invoke(main, ["covariance", str(d)]).exit_code == 0
     r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "-n", "4"])
     assert r.exit_code == 0 and "method fps" in r.output and "no pose yet" in r.output, r.output

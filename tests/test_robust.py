@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import stereobj_ba as sb
-from stereobj_ba.errors import InitializationError, SolveError
+from stereobj_ba.errors import SolveError
 from stereobj_ba.frames import make_T
 from stereobj_ba.measurements import build_measurements
 from stereobj_ba.simulate import SimNoise, simulate, write_scene
@@ -120,15 +120,25 @@ def test_object_clicked_in_one_frame_and_one_view_uses_pnp(clean):
     assert ev["objects"][name]["keypoint_rmse_mm"] < 10.0                 # one view: depth is weak, but placed
 
 
-def test_object_with_too_few_clicks_is_named(clean):
-    scene, _ = clean
+def test_object_with_too_few_clicks_is_left_out_and_named(clean):
+    """Two clicks cannot place an object: the scene solves without it and says why; its clicks wait
+    (they are not in the graph, not flagged, and covariance and evaluate cope)."""
+    scene, truth = clean
     ann = scene.annotations
-    name = ann.object[0]
+    name = str(ann.object[0])
     m = ann.object == name
     keep = ~m
     keep[np.flatnonzero(m)[:2]] = True
-    with pytest.raises(InitializationError, match=f"object '{name}'"):
-        sb.solve(_subset_clicks(scene, keep))
+    sc = _subset_clicks(scene, keep)
+    r = sb.solve(sc)
+    assert name not in r.estimate.world_T_object and set(r.estimate.world_T_object) == set(scene.spec.objects) - {name}
+    assert "cannot be placed yet: 2 clicks" in r.summary["objects_not_solved"][name]
+    assert r.residuals["clicks"]["count"] == int((~m).sum()) - len(r.flags.clicks)     # flagged ones aside
+    assert not any(c["object"] == name for c in r.flags.clicks)
+    rep = sb.covariance(sc, r.estimate)
+    assert set(rep.objects) == set(r.estimate.world_T_object)
+    ev = sb.evaluate(sc, r.estimate, truth)
+    assert ev["objects"][name] == {"solved": False} and ev["mean_keypoint_rmse_mm"] < 1.0
 
 
 def test_marker_seen_by_one_static_camera_or_none(clean):

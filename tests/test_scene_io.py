@@ -395,10 +395,7 @@ SCENE_JSON_CASES = {
                           "objects.plate.symmetry.keypoint_permutations[0]", ""),
     # the contract lists the symmetries other than the identity, and each must be a rigid one
     "permutation-identity": (_set(["objects", "plate", "symmetry", "keypoint_permutations"], [[0, 1, 2, 3]]),
-                             "objects.plate.symmetry.keypoint_permutations[0]", "the identity is not listed"),
-    "permutation-identity-second": (_set(["objects", "plate", "symmetry", "keypoint_permutations"],
-                                         [[1, 0, 3, 2], [0, 1, 2, 3]]),
-                                    "objects.plate.symmetry.keypoint_permutations[1]", "the identity is not listed"),
+                             "objects.plate.symmetry.keypoint_permutations", "other than the identity"),
     # kp0 <-> kp1 alone is the mirror x -> -x of the plate: not a proper rotation
     "permutation-mirror": (_set(["objects", "plate", "symmetry", "keypoint_permutations"], [[1, 0, 2, 3]]),
                            "objects.plate.symmetry.keypoint_permutations[0]", "matches no rigid symmetry"),
@@ -468,18 +465,18 @@ _PLATE = [[0.05, 0.0, 0.0], [-0.05, 0.0, 0.0], [0.0, 0.03, 0.01], [0.0, -0.03, 0
 
 
 def test_symmetry_permutation_tolerance(tmp_path, scene_files):
-    # plate: RMS radius 0.0415 m, so tolerance 1e-3 x 0.0415 + 1e-6 = 4.25e-5 m RMS; moving
+    # plate: the RMS radius (0.0421 m with kp3 moved) gives tolerance 1e-2 x 0.0421 + 1e-6 = 4.2e-4 m RMS; moving
     # kp3 by d leaves the best 180-degree fit ~0.49 d RMS off
-    assert (sio.SYMMETRY_REL_TOL, sio.SYMMETRY_ABS_TOL_M) == (1e-3, 1e-6)
+    assert (sio.SYMMETRY_REL_TOL, sio.SYMMETRY_ABS_TOL_M) == (1e-2, 1e-6)
     near = copy.deepcopy(_PLATE)
-    near[3][1] -= 5e-5                       # 2.4e-5 m RMS: a float-printing-level slip, accepted
+    near[3][1] -= 5e-4                       # 2.4e-4 m RMS: a CAD rounding-level slip, accepted
     obj = _load_object(tmp_path / "a", copy.deepcopy(scene_files), near, [[1, 0, 3, 2]])
     assert obj.symmetry.keypoint_permutations.tolist() == [[1, 0, 3, 2]]
     far = copy.deepcopy(_PLATE)
-    far[3][1] -= 3e-4                        # 1.5e-4 m RMS: rejected, with the numbers
+    far[3][1] -= 3e-3                        # 1.5e-3 m RMS: rejected, with the numbers
     e = _symmetry_error(tmp_path / "b", scene_files, far, [[1, 0, 3, 2]])
     assert e.key == "objects.thing.symmetry.keypoint_permutations[0]"
-    assert "0.000146" in e.reason and "tolerance 4.25875e-5 m" in e.reason, e.reason
+    assert "0.00146" in e.reason and "tolerance 0.000421914 m" in e.reason, e.reason
 
 
 def test_symmetry_exact_on_huge_and_scaled_keypoints(tmp_path, scene_files):
@@ -512,7 +509,12 @@ def test_symmetry_degenerate_keypoint_sets(tmp_path, scene_files):
     ok("point", [[0.0, 0.0, 0.0]] * 3, [1, 0, 2])
     ok("point-off", [[0.2, -0.1, 0.3]] * 3, [2, 0, 1])
     e = _symmetry_error(tmp_path / "point-id", scene_files, [[0.0, 0.0, 0.0]] * 3, [[0, 1, 2]])
-    assert "the identity is not listed" in e.reason
+    assert "other than the identity" in e.reason
+
+
+def test_a_listed_identity_is_dropped(tmp_path, scene_files):
+    obj = _load_object(tmp_path, scene_files, _PLATE, [[0, 1, 2, 3], [1, 0, 3, 2]])
+    assert obj.symmetry.keypoint_permutations.tolist() == [[1, 0, 3, 2]]
 
 
 def test_symmetry_ok_for_three_fold_and_several_permutations(tmp_path, scene_files):

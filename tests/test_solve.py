@@ -165,3 +165,15 @@ def test_gtsam_messages_name_the_right_variable():
     assert keys.key_in_message(msg, [twin, keys.O(0), k]) == k
     assert keys.key_in_message(f"near (Symbol: {gtsam.DefaultKeyFormatter(k)})", [twin, k]) is None
     assert keys.key_in_message("near variable x5", [keys.X(5), keys.O(0)]) == keys.X(5)
+
+
+def test_no_posable_rig_frame_counts_the_frames_the_rule_left_out(small):
+    scene, _ = small
+    rig = scene.rig
+    _, first = np.unique(rig.frame, return_index=True)          # one tag per frame: fails the valid-frame rule
+    m = np.zeros(len(rig.frame), bool)
+    m[first] = True
+    one = replace(rig, frame=rig.frame[m], view=rig.view[m], tag=rig.tag[m], corners=rig.corners[m], line=rig.line[m])
+    n = len(rig.frame_numbers)
+    with pytest.raises(InitializationError, match=f"lists {n} frame\\(s\\), {n} left out"):
+        sb.solve(replace(scene, rig=one))

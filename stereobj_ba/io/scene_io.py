@@ -21,8 +21,8 @@ Beyond the shapes of the contract the readers check:
 - solution.json's ``summary`` (docs/format-extensions.md) is an object, and the keys
   covariance/suggest read from it (recipe, recipe_source, sigma_scales,
   flagged_clicks, relabels, input_hash, continuous_phases) have their types;
-- a discrete symmetry's permutation is not the identity (the contract leaves it out)
-  and is the permutation of a rigid symmetry: some proper rotation R and translation t
+- a discrete symmetry lists a permutation other than the identity (a listed identity
+  is dropped), and each is the permutation of a rigid symmetry: some proper rotation R and translation t
   map keypoint i onto keypoint p[i] for every i, to within
   ``SYMMETRY_REL_TOL`` x the keypoints' RMS radius about their centroid +
   ``SYMMETRY_ABS_TOL_M`` (RMS over the keypoints of the best, Kabsch, fit).
@@ -73,13 +73,14 @@ FOCAL_RANGE_PX = (1.0, 1e7)          # fx, fy
 SIGMA_RANGE_PX = (1e-4, 1e4)         # a click's sigma_px
 # A discrete symmetry's permutation p must be realised by a proper rigid motion:
 # RMS_i ||R kp[i] + t - kp[p[i]]|| (best fit) <= SYMMETRY_REL_TOL * RMS radius + SYMMETRY_ABS_TOL_M.
-# Relative, so the harm it lets through is bounded in pixels whatever the object's size:
-# a relabelled click set may then sit up to 1e-3 of the object's image radius off
-# (< 0.5 px for an object under 1000 px across), far below click noise. A wrong
-# permutation moves at least two keypoints by their separation: swapping any one pair
-# of the simulator's objects (small, paperlike, seeds 0-5) leaves >= 6e-2 x the radius,
-# while their true symmetries (and data_samples') fit to ~2e-16 x the radius. The absolute 1e-6 m is float round-off for tiny or coincident keypoint sets.
-SYMMETRY_REL_TOL = 1e-3
+# Relative, so it means the same whatever the object's size. 1e-2 accepts CAD keypoints
+# rounded to 1 mm or picked off-axis by a fraction of a millimetre (0.4 mm RMS on a 77 mm
+# radius is 5e-3), while a wrong permutation moves at least two keypoints by their
+# separation: swapping any one pair of the simulator's objects (small, paperlike, seeds
+# 0-5) leaves >= 6e-2 x the radius; their true symmetries (and data_samples') fit to
+# ~2e-16 x the radius. The absolute 1e-6 m is float round-off for tiny or coincident sets.
+# A listed identity is dropped (the contract leaves it out; converters often write it).
+SYMMETRY_REL_TOL = 1e-2
 SYMMETRY_ABS_TOL_M = 1e-6
 
 
@@ -415,11 +416,12 @@ def _load_symmetry(ctx: _Ctx, s, kps: np.ndarray, p: str) -> Symmetry:
             if sorted(perm) != list(range(n_kp)):
                 raise ctx.error(key, f"must be a permutation of 0..{n_kp - 1}")
             if perm == list(range(n_kp)):
-                raise ctx.error(key, "the identity is not listed (list only the object's other symmetries)")
+                continue                     # the identity is every object's: not a symmetry to list
             _check_rigid_permutation(ctx, kps, perm, key)
             rows.append(perm)
         if not rows:
-            raise ctx.error(f"{p}.keypoint_permutations", "a discrete symmetry needs at least one permutation")
+            raise ctx.error(f"{p}.keypoint_permutations", "a discrete symmetry needs at least one permutation "
+                                                           "other than the identity")
         return Symmetry("discrete", np.array(rows, np.int64))
     if kind == "continuous":
         axis = ctx.array(ctx.get(s, "axis", path=p), (3,), f"{p}.axis")
