@@ -341,7 +341,7 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
             click.echo(f"{s_.frame:>7}{s_.visible_keypoints:>20}{s_.predicted_keypoint_rmse_m * 1e3:>12.3f}")
     if out[0].predicted_keypoint_rmse_m is None:
         click.echo(f"({name!r} has no pose yet: farthest point sampling of all solved frames; whether it is in view "
-                   f"and the RMSE are known once it is clicked in two frames and solved)")
+                   f"and the RMSE are known once it can be placed: 3 keypoints clicked in two views, or 4 in one)")
 
 
 @main.command()

@@ -333,7 +333,7 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
     if name not in solution.world_T_object:
         if method == "information":
             raise StereoObjBAError(f"object {name!r} is not in the solution: the information method needs its pose "
-                                   f"(click it in two frames and solve), or use --method fps")
+                                   f"(click 3 keypoints in two views or 4 in one, and solve), or use --method fps")
         # not placed yet: the paper's way, over every solved frame (where it is in view is not known)
         pos = solution.world_T_left[:, :3, 3]
         seeds = solution.world_T_left[np.searchsorted(solution.rig_frames, done[np.isin(done, solution.rig_frames)]), :3, 3]
