@@ -282,6 +282,11 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
         rep.timings["monte_carlo"] = time.perf_counter() - t0
     write_json_atomic(sol_dir / "covariance.json", json_safe(report_to_json(rep)), indent=None)
     click.echo(format_report(rep, sc))
+    waiting = (sol.extra.get("summary") or {}).get("objects_not_solved") or {}
+    if waiting:
+        click.echo("not solved yet (no labeling error): " + "; ".join(
+            f"{n} ({why})" for n, why in (waiting.items() if isinstance(waiting, dict) else
+                                          ((n, "not placed") for n in waiting))))
     if html_path:
         from .measurements import build_measurements
         from .report import html_report
@@ -300,7 +305,8 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
 @click.option("-n", "k", type=click.IntRange(min=1), default=5, show_default=True, help="How many frames.")
 @click.option("--method", type=click.Choice(["fps", "information"]), default=None,
               help="fps: the paper's farthest point sampling of camera positions; information: the frames whose "
-                   "clicks would shrink the object's keypoint covariance most (default once it has clicks in 2 frames).")
+                   "clicks would shrink the object's keypoint covariance most (default once it has clicks in 2 frames "
+                   "and is solved).")
 @click.option("--solution", "solution_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Directory holding solution.json (default: SCENE/solution).")
 @click.option("--right-view-p", type=click.FloatRange(0, 1), default=0.6, show_default=True, callback=_finite,
@@ -379,15 +385,20 @@ def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_obj
 
     from .simulate import SimNoise, simulate as run, write_scene
 
-    if (Path(out) / "scene.json").exists() and not overwrite:
-        raise StereoObjBAError(f"{out}: already holds a scene (scene.json); pass --overwrite to replace it")
+    held = [n for n in ("scene.json", "images", "detections", "models", "annotations.jsonl")
+            if os.path.lexists(Path(out) / n)]
+    if held and not overwrite:
+        raise StereoObjBAError(f"{out}: already holds a scene's files ({', '.join(held)}); pass --overwrite to "
+                               f"replace them")
     stale = [Path(out) / d for d in ("images", "detections", "models")] if overwrite else []
     noise = SimNoise.noiseless() if noiseless else SimNoise().scaled(noise_scale)
     noise = replace(noise, outlier_click_fraction=outliers, swapped_symmetric_fraction=swaps)
     t0 = time.perf_counter()
     sim = run(preset, seed, noise, n_frames=n_frames, continuous_object=continuous_object)
     for d in stale:              # the old scene's own files go, so nothing of it mixes with the new one
-        if d.is_dir():
+        if d.is_symlink() or d.is_file():
+            d.unlink()
+        elif d.is_dir():
             shutil.rmtree(d)
     write_scene(sim, out)
     sc = sim.scene

@@ -397,7 +397,10 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
     if rig_sigmas:
         t0 = time.perf_counter()
         for f in solution.rig_frames:
-            rig_sig[int(f)] = float(np.sqrt(np.trace(np.asarray(bt.marginalCovariance(keys.X(int(f))))[3:, 3:])))
+            try:
+                rig_sig[int(f)] = float(np.sqrt(np.trace(np.asarray(bt.marginalCovariance(keys.X(int(f))))[3:, 3:])))
+            except RuntimeError:            # a frame GTSAM cannot marginalise alone: no sigma to plot (null)
+                rig_sig[int(f)] = float("nan")
         tm["rig_sigmas"] = time.perf_counter() - t0
     return CovarianceReport(objects, statics, noise, scales, fixed_sigmas, frame_covs, tm, None, rig_sig, bt, recipe)
 

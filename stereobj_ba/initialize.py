@@ -562,6 +562,13 @@ def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, f
                 if phases_out is not None:
                     phases_out[name] = ph
                 continue
+            # its labels agree only within a frame: keypoints triangulated across frames would place it wrong
+            why = ("cannot be placed yet: a continuous-symmetry object needs one frame whose clicks give its pose "
+                   "(4 keypoints in one view, or 3 in both views)")
+            if unplaced_out is None:
+                raise InitializationError(f"object {name!r}: {why}")
+            unplaced_out[name] = why
+            continue
         kw = keypoints_world[name]
         ok = np.all(np.isfinite(kw), 1)
         if ok.sum() >= 3:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 
 import pytest
@@ -309,3 +310,33 @@ def test_a_scene_without_rig_frames_says_so(scene_dir, tmp_path):
     (d / "detections" / "rig.jsonl").write_text("")
     r = CliRunner().invoke(main, ["solve", str(d)])
     assert r.exit_code == 2 and "no rig frame could be posed" in r.output and len(r.output.strip().splitlines()) == 1
+
+
+def test_html_report_when_a_rig_frame_cannot_be_marginalised_alone(tmp_path):
+    """data_samples/small with bracket placed from its first 4 clicks (one view of frame 25): GTSAM
+    cannot marginalise that rig frame alone; the report plots no sigma for it instead of failing."""
+    from pathlib import Path
+    d = tmp_path / "scene"
+    shutil.copytree(Path(__file__).resolve().parent.parent / "data_samples" / "small", d,
+                    ignore=shutil.ignore_patterns("solution"))
+    rows = [json.loads(x) for x in (d / "annotations.jsonl").read_text().splitlines() if x.strip()]
+    rows = [r for r in rows if r["object"] != "bracket"] + [r for r in rows if r["object"] == "bracket"][:4]
+    assert {(r["frame"], r["view"]) for r in rows[-4:]} == {(25, "left")}
+    (d / "annotations.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    r = CliRunner().invoke(main, ["covariance", str(d), "--html", str(tmp_path / "r.html")])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "r.html").read_text().lower().startswith("<!doctype html")
+    cov = json.loads((d / "solution" / "covariance.json").read_text())
+    assert "bracket" in cov["objects"]
+
+
+def test_simulate_refuses_a_folder_with_another_scenes_files(tmp_path):
+    out = tmp_path / "o"
+    (out / "images").mkdir(parents=True)
+    r = CliRunner().invoke(main, ["simulate", str(out), "--frames", "20"])
+    assert r.exit_code == 2 and "images" in r.output and "--overwrite" in r.output, r.output
+    (out / "images").rmdir()
+    (out / "images").symlink_to(tmp_path)                   # a link is removed, never what it points at
+    r = CliRunner().invoke(main, ["simulate", str(out), "--frames", "20", "--overwrite"])
+    assert r.exit_code == 0 and not os.path.lexists(out / "images") and tmp_path.is_dir(), r.output

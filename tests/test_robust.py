@@ -216,3 +216,20 @@ def test_covariance_keeps_downweighted_clicks_downweighted(tmp_path_factory):
     est = rep.noise["clicks"].estimated_sigma_px
     assert est == pytest.approx(truth.extra["noise"]["click_px"], rel=0.15)
     assert est == pytest.approx(r.summary["noise"]["clicks"]["estimated_sigma_px"], rel=0.05)
+
+
+def test_continuous_object_is_not_placed_from_clicks_spread_over_frames(tmp_path_factory):
+    """A body of revolution's labels agree only within a frame: 3 left-view clicks in each of two frames
+    give no frame's pose, and triangulating across frames would place it wrongly: it waits."""
+    scene, truth = _make(tmp_path_factory, "cont_few", 2, continuous_object=True)
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "continuous")
+    ann = scene.annotations
+    m = (ann.object == name) & (ann.view == 0)
+    frames = np.unique(ann.frame[m])[:2]
+    keep = ann.object != name
+    for f in frames:
+        keep[np.flatnonzero(m & (ann.frame == f))[:3]] = True
+    r = sb.solve(_subset_clicks(scene, keep))
+    assert name not in r.estimate.world_T_object
+    assert "continuous-symmetry" in r.summary["objects_not_solved"][name]
+    assert sb.evaluate(scene, r.estimate, truth)["mean_keypoint_rmse_mm"] < 1.0

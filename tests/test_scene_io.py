@@ -465,18 +465,18 @@ _PLATE = [[0.05, 0.0, 0.0], [-0.05, 0.0, 0.0], [0.0, 0.03, 0.01], [0.0, -0.03, 0
 
 
 def test_symmetry_permutation_tolerance(tmp_path, scene_files):
-    # plate: the RMS radius (0.0421 m with kp3 moved) gives tolerance 1e-2 x 0.0421 + 1e-6 = 4.2e-4 m RMS; moving
+    # plate: the RMS radius (~0.042 m with kp3 moved) gives tolerance 1e-2 x 0.042 + 1e-3 = 1.4e-3 m RMS; moving
     # kp3 by d leaves the best 180-degree fit ~0.49 d RMS off
-    assert (sio.SYMMETRY_REL_TOL, sio.SYMMETRY_ABS_TOL_M) == (1e-2, 1e-6)
+    assert (sio.SYMMETRY_REL_TOL, sio.SYMMETRY_ABS_TOL_M) == (1e-2, 1e-3)
     near = copy.deepcopy(_PLATE)
     near[3][1] -= 5e-4                       # 2.4e-4 m RMS: a CAD rounding-level slip, accepted
     obj = _load_object(tmp_path / "a", copy.deepcopy(scene_files), near, [[1, 0, 3, 2]])
     assert obj.symmetry.keypoint_permutations.tolist() == [[1, 0, 3, 2]]
     far = copy.deepcopy(_PLATE)
-    far[3][1] -= 3e-3                        # 1.5e-3 m RMS: rejected, with the numbers
+    far[3][1] -= 6e-3                        # 2.9e-3 m RMS: rejected, with the numbers
     e = _symmetry_error(tmp_path / "b", scene_files, far, [[1, 0, 3, 2]])
     assert e.key == "objects.thing.symmetry.keypoint_permutations[0]"
-    assert "0.00146" in e.reason and "tolerance 0.000421914 m" in e.reason, e.reason
+    assert "0.00293" in e.reason and "tolerance 0.00142682 m" in e.reason, e.reason
 
 
 def test_symmetry_exact_on_huge_and_scaled_keypoints(tmp_path, scene_files):
@@ -1040,3 +1040,20 @@ def test_atomic_write_success_leaves_no_temp(tmp_path):
     assert json.loads((tmp_path / "sub" / "x.json").read_text()) == {"a": 1}
     assert (tmp_path / "sub" / "y.jsonl").read_text() == '{"a":1}\n{"b":2}\n'
     assert _leftovers(tmp_path / "sub") == []
+
+
+def test_symmetry_accepts_cad_keypoints_rounded_to_a_millimetre(tmp_path, scene_files):
+    """The simulator's 2-fold twinpost, scaled to 0.6, turned 20 deg off its axes and rounded to 1 mm
+    (as a CAD export may write it): its symmetry still passes; a wrong swap still fails."""
+    from stereobj_ba.frames import rodrigues
+    from stereobj_ba.simulate import simulate
+    obj = simulate("small", 0).scene.spec.objects["twinpost"]
+    perm = obj.symmetry.keypoint_permutations[0].tolist()
+    R = rodrigues(np.array([np.radians(20.0), 0.0, 0.0]))
+    kps = np.round(0.6 * obj.keypoints @ R.T + 0.0004, 3)
+    ok = _load_object(tmp_path / "ok", copy.deepcopy(scene_files), kps.tolist(), [perm])
+    assert ok.symmetry.keypoint_permutations.tolist() == [perm]
+    wrong = list(range(len(perm)))
+    wrong[0], wrong[1] = 1, 0
+    e = _symmetry_error(tmp_path / "bad", scene_files, kps.tolist(), [wrong])
+    assert "matches no rigid symmetry" in e.reason

@@ -73,15 +73,16 @@ FOCAL_RANGE_PX = (1.0, 1e7)          # fx, fy
 SIGMA_RANGE_PX = (1e-4, 1e4)         # a click's sigma_px
 # A discrete symmetry's permutation p must be realised by a proper rigid motion:
 # RMS_i ||R kp[i] + t - kp[p[i]]|| (best fit) <= SYMMETRY_REL_TOL * RMS radius + SYMMETRY_ABS_TOL_M.
-# Relative, so it means the same whatever the object's size. 1e-2 accepts CAD keypoints
-# rounded to 1 mm or picked off-axis by a fraction of a millimetre (0.4 mm RMS on a 77 mm
-# radius is 5e-3), while a wrong permutation moves at least two keypoints by their
-# separation: swapping any one pair of the simulator's objects (small, paperlike, seeds
-# 0-5) leaves >= 6e-2 x the radius; their true symmetries (and data_samples') fit to
-# ~2e-16 x the radius. The absolute 1e-6 m is float round-off for tiny or coincident sets.
+# 1e-2 of the RMS radius plus 1 mm: CAD keypoints rounded to 1 mm in a frame not aligned
+# with the symmetry miss by up to ~1 mm RMS whatever the object's size, and picking a point
+# off-axis by a fraction of a millimetre adds 5e-3 of a 77 mm radius; a wrong permutation
+# moves at least two keypoints by their separation: swapping any one pair of the
+# simulator's objects (small, paperlike, seeds 0-5) leaves >= 6e-2 x the radius (>= 4 mm);
+# their true symmetries (and data_samples') fit to ~2e-16 x the radius. Below ~2 cm of
+# radius the 1 mm allowance dominates and a wrong permutation of close keypoints may pass.
 # A listed identity is dropped (the contract leaves it out; converters often write it).
 SYMMETRY_REL_TOL = 1e-2
-SYMMETRY_ABS_TOL_M = 1e-6
+SYMMETRY_ABS_TOL_M = 1e-3
 
 
 # --------------------------------------------------------------------------- validation
