@@ -81,18 +81,27 @@ def _check_fresh(scene: Path, sc, sol, sol_path: Path, given=None):
                                f"annotations.jsonl or the recipe changed since): run 'stereobj-ba solve {scene}' again")
 
 
+def _fresh_solution(scene: Path, sc, solution_dir: Path | None, graph: str | None):
+    """SCENE's solution (from solution_dir, default SCENE/solution), read with the scene's spec and
+    refused if stale; with the --graph recipe, if given. Returns (solution, its path, that recipe or None)."""
+    from .io.scene_io import load_solution
+    from .recipe import load_recipe
+    path = (solution_dir or scene / "solution") / "solution.json"
+    sol = load_solution(path, sc.spec)
+    given = load_recipe(graph) if graph else None
+    _check_fresh(scene, sc, sol, path, given)
+    return sol, path, given
+
+
 def _graph_recipe(sol, given):
     """The recipe of the graph covariance and suggestions are built on: --graph if given, else the solve's
     (a sequential solve's graph is the default recipe's)."""
-    from dataclasses import replace
-
-    from .recipe import load_recipe, parse_recipe, solved_recipe
+    from .recipe import load_recipe, solved_recipe
     settings = (sol.extra.get("summary") or {}).get("recipe_settings")
     if given is None or isinstance(settings, dict):
-        def bare(r):
-            return replace(r, source="", name="", description="")
         # the solve's recipe, or the graph built for it (a sequential solve's is the default recipe's)
-        if given is not None and bare(given) not in (bare(parse_recipe(settings, "summary")), bare(solved_recipe(sol))):
+        if given is not None and given.settings_only() not in (solved_recipe(sol, joint=False).settings_only(),
+                                                              solved_recipe(sol).settings_only()):
             raise StereoObjBAError(f"--graph {given.source}: not the recipe the solution was solved with (its "
                                    f"summary keeps that one); solve again with it to use it")
         return solved_recipe(sol)
@@ -201,13 +210,10 @@ def evaluate(scene, solution_dir, as_json, graph):
     import json
 
     from .evaluate import evaluate as run, format_evaluation
-    from .io.scene_io import load_ground_truth, load_scene, load_solution
+    from .io.scene_io import load_ground_truth, load_scene
 
     sc = load_scene(scene)
-    sol_path = (solution_dir or scene / "solution") / "solution.json"
-    sol = load_solution(sol_path, sc.spec)
-    from .recipe import load_recipe
-    _check_fresh(scene, sc, sol, sol_path, load_recipe(graph) if graph else None)
+    sol, _, _ = _fresh_solution(scene, sc, solution_dir, graph)
     gt = load_ground_truth(scene / "ground_truth.json")
     ev = run(sc, sol, gt)
     click.echo(json.dumps(ev, indent=1) if as_json else format_evaluation(ev))
@@ -251,16 +257,13 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
     """
     from .covariance import covariance as run, report_to_json
     from .io.atomic import json_safe, write_json_atomic, write_text_atomic
-    from .io.scene_io import load_scene, load_solution
-    from .recipe import load_recipe
+    from .io.scene_io import load_scene
     from .report import format_report
 
     frames = _parse_frames(frames)
-    sol_dir = solution_dir or scene / "solution"
     sc = load_scene(scene)
-    sol = load_solution(sol_dir / "solution.json", sc.spec)
-    given = load_recipe(graph) if graph else None
-    _check_fresh(scene, sc, sol, sol_dir / "solution.json", given)
+    sol, sol_path, given = _fresh_solution(scene, sc, solution_dir, graph)
+    sol_dir = sol_path.parent
     if isinstance(frames, list):
         missing = sorted(set(frames) - set(int(f) for f in sol.rig_frames))
         if missing:
@@ -319,17 +322,12 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
     Example: stereobj-ba suggest-frames data_samples/small --object hammer -n 5
     """
     from .covariance import covariance as run_covariance
-    from .io.scene_io import load_scene, load_solution
-    from .recipe import load_recipe
-    from .suggest import suggest_frames
+    from .io.scene_io import load_scene
+    from .suggest import default_method, suggest_frames
 
     sc = load_scene(scene)
-    sol_path = (solution_dir or scene / "solution") / "solution.json"
-    sol = load_solution(sol_path, sc.spec)
-    given = load_recipe(graph) if graph else None
-    _check_fresh(scene, sc, sol, sol_path, given)
-    used = method or ("information" if len(set(sc.annotations.frame[sc.annotations.object == name])) >= 2
-                      and name in sol.world_T_object else "fps")
+    sol, _, given = _fresh_solution(scene, sc, solution_dir, graph)
+    used = method or default_method(sc, sol, name)
     report = None
     if name in sc.spec.objects and name in sol.world_T_object:
         recipe = _graph_recipe(sol, given)

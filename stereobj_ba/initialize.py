@@ -550,6 +550,12 @@ def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, f
     click in a posed frame yet, or too few) is left out, its reason in ``unplaced_out`` (without it:
     InitializationError); the rest of the scene solves without it."""
     out = {}
+
+    def wait(name, why):
+        if unplaced_out is None:
+            raise InitializationError(f"object {name!r}: {why}")
+        unplaced_out[name] = why
+
     for oi, (name, obj) in enumerate(scene.spec.objects.items()):
         if ck is not None and frames is not None and not np.any((ck.obj == oi) & np.isin(ck.frame, frames)):
             if unplaced_out is not None:
@@ -563,11 +569,8 @@ def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, f
                     phases_out[name] = ph
                 continue
             # its labels agree only within a frame: keypoints triangulated across frames would place it wrong
-            why = ("cannot be placed yet: a continuous-symmetry object needs one frame whose clicks give its pose "
-                   "(4 keypoints in one view, or 3 in both views)")
-            if unplaced_out is None:
-                raise InitializationError(f"object {name!r}: {why}")
-            unplaced_out[name] = why
+            wait(name, "cannot be placed yet: a continuous-symmetry object needs one frame whose clicks give its "
+                       "pose (4 keypoints in one view, or 3 in both views)")
             continue
         kw = keypoints_world[name]
         ok = np.all(np.isfinite(kw), 1)
@@ -580,12 +583,9 @@ def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, f
             out[name] = poses[max(counts, key=counts.get)]
             continue
         n_clicks = int(np.sum(ck.obj == oi)) if ck is not None else 0
-        why = (f"cannot be placed yet: {n_clicks} clicks, {int(ok.sum())} keypoints clicked in two or more views of "
-               f"posed frames and no view with 4 clicked keypoints (Procrustes needs 3 triangulated keypoints, "
-               f"PnP 4 clicks in one view)")
-        if unplaced_out is None:
-            raise InitializationError(f"object {name!r}: {why}")
-        unplaced_out[name] = why
+        wait(name, f"cannot be placed yet: {n_clicks} clicks, {int(ok.sum())} keypoints clicked in two or more views "
+                   f"of posed frames and no view with 4 clicked keypoints (Procrustes needs 3 triangulated keypoints, "
+                   f"PnP 4 clicks in one view)")
     return out
 
 

@@ -106,6 +106,11 @@ class GraphRecipe:
     def with_noise(self, **kw) -> "GraphRecipe":
         return replace(self, noise=replace(self.noise, **kw))
 
+    def settings_only(self) -> "GraphRecipe":
+        """The recipe without what it is called or where its file is: two recipes with equal
+        ``settings_only()`` build the same graph."""
+        return replace(self, source="", name="", description="")
+
 
 def _section(cls, data, where: str):
     if not isinstance(data, dict):

@@ -74,8 +74,7 @@ def input_hash(scene: Scene, recipe: GraphRecipe) -> str:
         if p.exists():
             h.update(p.name.encode())
             h.update(p.read_bytes())
-    # the settings, not what the recipe is called or where its file is
-    h.update(repr(replace(recipe, source="", name="", description="")).encode())
+    h.update(repr(recipe.settings_only()).encode())
     return h.hexdigest()
 
 

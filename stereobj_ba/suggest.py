@@ -319,6 +319,12 @@ def candidate_frames(scene: Scene, solution: SceneEstimate, name: str) -> np.nda
     return frames[(vis.sum(1) >= WELL_IN_VIEW * n_kp) & ~np.isin(frames, done)]
 
 
+def default_method(scene: Scene, solution: SceneEstimate, name: str) -> str:
+    """"information" once the object is solved and clicked in two frames, else "fps"."""
+    done = np.unique(scene.annotations.frame[scene.annotations.object == name])
+    return "information" if len(done) >= 2 and name in solution.world_T_object else "fps"
+
+
 def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, method: str | None = None,
                    report: CovarianceReport | None = None, right_p: float = RIGHT_VIEW_P) -> list[Suggestion]:
     """The next ``k`` frames to annotate for object ``name`` (see module docstring)."""
@@ -326,8 +332,7 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
         raise StereoObjBAError(f"unknown object {name!r} (scene.json lists {sorted(scene.spec.objects)})")
     ann = scene.annotations
     done = np.unique(ann.frame[ann.object == name])
-    if method is None:
-        method = "information" if len(done) >= 2 and name in solution.world_T_object else "fps"
+    method = method or default_method(scene, solution, name)
     if method not in ("fps", "information"):
         raise StereoObjBAError(f"unknown method {method!r} (fps, information)")
     if name not in solution.world_T_object:
