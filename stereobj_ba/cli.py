@@ -154,8 +154,6 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
     if rl:
         lines.append(f"symmetric click sets read with a permutation ({len(rl)}): " + ", ".join(
             f"{r['object']} frame {r['frame']}" for r in rl[:8]) + (" ..." if len(rl) > 8 else ""))
-    if s.get("objects_not_solved"):
-        lines.append("objects not solved yet: " + "; ".join(f"{n} ({why})" for n, why in s["objects_not_solved"].items()))
     if s.get("unused_markers"):
         lines.append("markers not used: " + ", ".join(f"{k} ({v})" for k, v in s["unused_markers"].items()))
     if s.get("ignored"):
@@ -285,11 +283,6 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
         rep.timings["monte_carlo"] = time.perf_counter() - t0
     write_json_atomic(sol_dir / "covariance.json", json_safe(report_to_json(rep)), indent=None)
     click.echo(format_report(rep, sc))
-    waiting = (sol.extra.get("summary") or {}).get("objects_not_solved") or {}
-    if waiting:
-        click.echo("not solved yet (no labeling error): " + "; ".join(
-            f"{n} ({why})" for n, why in (waiting.items() if isinstance(waiting, dict) else
-                                          ((n, "not placed") for n in waiting))))
     if html_path:
         from .measurements import build_measurements
         from .report import html_report

@@ -288,21 +288,29 @@ def test_graph_must_be_the_solve_recipe_when_the_summary_keeps_it(scene_dir, tmp
         assert r.exit_code == 0, (g, r.output)
 
 
-def test_an_object_without_clicks_is_left_out_and_fps_still_suggests_frames(scene_dir, tmp_path):
+def test_an_object_without_clicks_is_solved_around_but_never_written_without_a_pose(scene_dir, tmp_path):
+    """poses.jsonl lists every object of the scene (the contract): the CLI refuses to write a solution
+    without one, leaving the earlier one whole; the library solves the rest, and FPS suggests frames."""
+    import stereobj_ba as sb
+    from stereobj_ba.suggest import suggest_frames
     d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    before = {p.name: p.read_bytes() for p in (d / "solution").iterdir() if p.is_file()}
     ann = [x for x in (d / "annotations.jsonl").read_text().splitlines() if '"hammer"' not in x]
     (d / "annotations.jsonl").write_text("\n".join(ann) + "\n")
     r = CliRunner().invoke(main, ["solve", str(d)])
-    assert r.exit_code == 0 and "objects not solved yet: hammer (no click" in r.output, r.output
-    sol = json.loads((d / "solution" / "solution.json").read_text())
-    assert "hammer" not in sol["objects"] and list(sol["summary"]["objects_not_solved"]) == ["hammer"]
-    assert CliRunner().invoke(main, ["covariance", str(d)]).exit_code == 0
-    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "-n", "4"])
-    assert r.exit_code == 0 and "method fps" in r.output and "no pose yet" in r.output, r.output
-    frames = [int(x.split()[0]) for x in r.output.splitlines() if x.strip() and x.split()[0].isdigit()]
-    assert len(set(frames)) == 4 and set(frames) <= {int(f) for f in sol["rig"]["world_T_left"]}
-    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "--method", "information"])
-    assert r.exit_code == 2 and "--method fps" in r.output
+    assert r.exit_code == 2 and "object 'hammer': no click in a posed rig frame yet" in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1
+    assert {p.name: p.read_bytes() for p in (d / "solution").iterdir() if p.is_file()} == before
+    assert not (d / "solution" / "previous").exists()
+    sc = sb.load_scene(d)
+    res = sb.solve(sc)
+    assert "hammer" not in res.estimate.world_T_object and list(res.summary["objects_not_solved"]) == ["hammer"]
+    out = suggest_frames(sc, res.estimate, "hammer", 4)
+    assert len({s.frame for s in out}) == 4 and all(s.predicted_keypoint_rmse_m is None for s in out)
+    assert {s.frame for s in out} <= set(res.estimate.rig_frames.tolist())
+    with pytest.raises(sb.StereoObjBAError, match="--method fps"):
+        suggest_frames(sc, res.estimate, "hammer", 4, "information")
 
 
 def test_a_scene_without_rig_frames_says_so(scene_dir, tmp_path):

@@ -15,6 +15,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from ..errors import StereoObjBAError
 from .atomic import dumps, json_safe, write_text_atomic
 from .scene_io import SOLUTION_FORMAT, estimate_to_json, flags_to_json, poses_rows
 
@@ -54,6 +55,13 @@ def write_solution(result, out: str | Path) -> dict:
     ``out`` and then renamed into place, solution.json last.
     """
     out = Path(out)
+    waiting = result.summary.get("objects_not_solved") or {}
+    if waiting:      # poses.jsonl must list every object of the scene in every line (docs/scene-format.md)
+        n, why = next(iter(waiting.items()))
+        raise StereoObjBAError(f"object {n!r}: {why}" + (f" (and {len(waiting) - 1} more object(s) not solved)"
+                                                         if len(waiting) > 1 else "")
+                               + "; a solution lists every object of scene.json: click it, or leave it out of "
+                                 "scene.json for now")
     sol = estimate_to_json(result.estimate, SOLUTION_FORMAT)
     if "summary" in sol:
         sol["summary"] = json_safe(sol["summary"])
