@@ -158,6 +158,10 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
         lines.append("markers not used: " + ", ".join(f"{k} ({v})" for k, v in s["unused_markers"].items()))
     if s.get("ignored"):
         lines.append("ignored: " + ", ".join(f"{v} {k}" for k, v in s["ignored"].items()))
+    w = s.get("warm_start")
+    if w:
+        lines.append(f"warm start from the earlier solution: {w['rig_frames']} rig frames and "
+                     f"{len(w['objects'])} object{'s' if len(w['objects']) != 1 else ''} kept, the rest seeded anew")
     if io.get("previous_kept"):
         lines.append(f"the earlier solution (other inputs) was kept in {out / 'previous'}")
     return "\n".join(lines)
@@ -169,14 +173,17 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
               help="Recipe: a shipped name (default, sequential) or a .toml path.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Output directory (default: SCENE/solution).")
-def solve(scene, graph, out):
+@click.option("--warm", is_flag=True,
+              help="Start from the earlier solution in the output directory, if there is one (a re-solve after "
+                   "new clicks: only new rig frames and objects are seeded, LM starts near the optimum).")
+def solve(scene, graph, out, warm):
     """Solve SCENE: write solution/solution.json, poses.jsonl and flags.json.
 
     Example: stereobj-ba solve data_samples/small --graph sequential
     """
     t0 = time.perf_counter()
     from .io.outputs import write_solution
-    from .io.scene_io import load_scene
+    from .io.scene_io import load_scene, load_solution
     from .recipe import load_recipe
     from .solve import solve as run
 
@@ -184,8 +191,9 @@ def solve(scene, graph, out):
     sc = load_scene(scene)
     out = out or scene / "solution"
     _writable_dir(out)
+    start = load_solution(out / "solution.json", sc.spec) if warm and (out / "solution.json").is_file() else None
     t_load = time.perf_counter() - t0
-    result = run(sc, recipe)
+    result = run(sc, recipe, start=start)
     t1 = time.perf_counter()
     result.summary["timings_s"]["load"] = round(t_load, 4)
     io = write_solution(result, out)

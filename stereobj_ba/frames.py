@@ -166,3 +166,17 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     c = np.where(small, 1.0 / 12.0 + th**2 / 720.0, (1 - ths * np.sin(ths) / (2 * (1 - np.cos(ths)))) / ths**2)
     Vinv = np.eye(3) - 0.5 * W + c * (W @ W)
     return np.concatenate([w, np.einsum("...ij,...j->...i", Vinv, T[..., :3, 3])], -1)
+
+
+def corner_points(corners: dict, tag: np.ndarray, corner: np.ndarray) -> np.ndarray:
+    """(n, 3) points ``corners[tag[i]][corner[i]]`` of a tag -> (4, 3) table (every tag must be in it)."""
+    tag = np.asarray(tag, np.int64)
+    if len(tag) == 0:
+        return np.zeros((0, 3))
+    ids = np.array(sorted(corners), np.int64)
+    table = np.array([corners[int(t)] for t in ids], float).reshape(-1, 4, 3)
+    i = np.searchsorted(ids, tag)
+    if np.any(i >= len(ids)) or np.any(ids[np.minimum(i, len(ids) - 1)] != tag):
+        missing = tag[(i >= len(ids)) | (ids[np.minimum(i, len(ids) - 1)] != tag)][0]
+        raise KeyError(int(missing))
+    return table[i, np.asarray(corner, np.int64)]

@@ -20,13 +20,14 @@ import cv2
 import numpy as np
 
 from .errors import InitializationError
-from .frames import inv_T, kabsch, se3_exp, se3_log, skew, tag_corners_local, transform_points
+from .frames import corner_points, inv_T, kabsch, se3_exp, se3_log, skew, tag_corners_local, transform_points
 from .measurements import Measurements
 from .scene import BOARD, LEFT, MARKERS, RIGHT, Scene, SceneEstimate
 
 PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP, cv2.SOLVEPNP_EPNP, cv2.SOLVEPNP_ITERATIVE)
 # per rig frame: planar IPPE and SQPnP (SQPnP alone fails on coplanar table markers); the previous frame competes
 RIG_PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP)
+STALE_FACTOR, STALE_PX = 2.0, 2.0   # a warm start's object pose is not used if its click RMS > 2 x the seed's + 2 px
 MAX_FRAME_RMS_PX = 10.0   # a rig frame whose best pose reprojects worse than this (whitened RMS x sigma) is left out
 
 
@@ -49,6 +50,7 @@ class Initialization:
     timings: dict[str, float] = field(default_factory=dict)
     relabels: dict = field(default_factory=dict)      # (object index, frame) -> keypoint permutation
     unplaced: dict[str, str] = field(default_factory=dict)   # object -> why it could not be placed
+    warm: dict | None = None      # with a start: what of it seeded this ({"rig_frames", "objects"})
 
 
 # --------------------------------------------------------------------------- projection helpers
@@ -328,14 +330,16 @@ def init_markers(scene: Scene, meas: Measurements, world_T_static: dict[str, np.
     return corners, squares, unused
 
 
-def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarray]):
-    """world_T_left (F, 4, 4) for the valid frames that PnP can pose; frames; left-out list."""
+def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarray], skip=None):
+    """world_T_left (F, 4, 4) for the valid frames that PnP can pose; frames; left-out list.
+    ``skip``: frames not to pose (a warm start has them)."""
     rc = meas.rig
     usable = np.isin(rc.tag, list(marker_world))
+    if skip is not None and len(skip):
+        usable &= ~np.isin(rc.frame, skip)
     frame, view, tag, corner = rc.frame[usable], rc.view[usable], rc.tag[usable], rc.corner[usable]
     uv, S = rc.uv[usable], rc.sqrt_info[usable]
-    wp_table = {t: c for t, c in marker_world.items()}
-    wp = np.array([wp_table[t][c] for t, c in zip(tag, corner)]).reshape(-1, 3)
+    wp = corner_points(marker_world, tag, corner)
     rig = scene.spec.rig
     K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
     cam_T_left2 = np.array([np.eye(4), inv_T(rig.left_T_right)])
@@ -593,19 +597,81 @@ def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, f
     return out
 
 
-def sequential_pipeline(scene: Scene, meas: Measurements, resolve_symmetry: bool = True) -> Initialization:
-    """Run the paper's five stages; returns :class:`Initialization`."""
+def _frame_rms(scene: Scene, meas: Measurements, marker_world: dict, frames: np.ndarray, world_T_left: np.ndarray):
+    """Per frame, the RMS (ideal px per axis) of its marker corners reprojected through world_T_left
+    (inf if one is behind its camera)."""
+    rc = meas.rig
+    m = np.flatnonzero(np.isin(rc.frame, frames) & np.isin(rc.tag, list(marker_world)))
+    rig = scene.spec.rig
+    K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
+    cTl = np.array([np.eye(4), inv_T(rig.left_T_right)])[rc.view[m]]
+    fi = np.searchsorted(frames, rc.frame[m])
+    wp = corner_points(marker_world, rc.tag[m], rc.corner[m])
+    cTw = cTl @ inv_T(world_T_left[fi])
+    pc = np.einsum("nij,nj->ni", cTw[:, :3, :3], wp) + cTw[:, :3, 3]
+    front = pc[:, 2] > 1e-9
+    uv, _ = project_ideal(np.where(front[:, None], pc, 1.0), K2[rc.view[m]])
+    e2 = np.where(front, np.sum((uv - rc.uv[m]) ** 2, 1), np.inf)
+    n = np.bincount(fi, minlength=len(frames))
+    return np.sqrt(np.bincount(fi, e2, minlength=len(frames)) / np.maximum(2 * n, 1))
+
+
+def _click_rms(scene: Scene, ck, oi: int, frames: np.ndarray, world_T_left: np.ndarray, T: np.ndarray, phases):
+    """RMS (ideal px per axis) of object oi's clicks in the posed frames for the pose T (inf if behind)."""
+    rows = np.flatnonzero((ck.obj == oi) & np.isin(ck.frame, frames))
+    if len(rows) == 0:
+        return 0.0
+    obj = list(scene.spec.objects.values())[oi]
+    cTw, K = _click_cameras(scene, ck, rows, frames, world_T_left)
+    kp = obj.keypoints[ck.keypoint[rows]]
+    Tf = np.array([obj.pose_in_frame(T, phases, int(f)) for f in ck.frame[rows]])
+    wp = np.einsum("nij,nj->ni", Tf[:, :3, :3], kp) + Tf[:, :3, 3]
+    pc = np.einsum("nij,nj->ni", cTw[:, :3, :3], wp) + cTw[:, :3, 3]
+    if np.any(pc[:, 2] <= 1e-9):
+        return np.inf
+    uv, _ = project_ideal(pc, K)
+    return float(np.sqrt(np.mean((uv - ck.uv[rows]) ** 2)))
+
+
+def sequential_pipeline(scene: Scene, meas: Measurements, resolve_symmetry: bool = True,
+                        start: SceneEstimate | None = None) -> Initialization:
+    """Run the paper's five stages; returns :class:`Initialization`.
+
+    ``start`` (a warm start, e.g. the previous solve's estimate): wherever it has a static camera, a
+    marker, a rig frame or an object that these stages would seed, its value is taken instead; only the
+    rest is seeded here (PnP of the rig frames it lacks, triangulation of objects it lacks). Which frames,
+    markers and objects take part is decided by the measurements exactly as without it."""
     tm = {}
     t0 = time.perf_counter()
     statics = init_static_cameras(scene, meas)
+    if start is not None:
+        statics = {n: np.array(start.world_T_static.get(n, T)) for n, T in statics.items()}
     tm["static_pnp"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     corners, squares, unused = init_markers(scene, meas, statics)
     if not corners:
         raise InitializationError("no marker could be triangulated from the static cameras (marker-phase frames)")
+    if start is not None:
+        for t in corners:
+            if t in start.marker_corners_world:
+                corners[t] = np.array(start.marker_corners_world[t])
+                squares[t] = kabsch(tag_corners_local(scene.spec.markers[t]), corners[t])
     tm["marker_triangulation"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    world_T_left, frames, left_out = init_rig(scene, meas, corners)
+    if start is None:
+        world_T_left, frames, left_out = init_rig(scene, meas, corners)
+    else:
+        # the start's frames that are still valid and still see a marker in use keep their poses
+        seen = np.unique(meas.rig.frame[np.isin(meas.rig.tag, list(corners))])
+        kept = np.isin(start.rig_frames, seen)
+        # ... and reproject their corners as a posed frame must (else PnP poses them again: a stale start)
+        kept[kept] = _frame_rms(scene, meas, corners, start.rig_frames[kept],
+                                np.asarray(start.world_T_left)[kept]) <= MAX_FRAME_RMS_PX
+        T_new, f_new, left_out = init_rig(scene, meas, corners, skip=start.rig_frames[kept])
+        frames = np.concatenate([start.rig_frames[kept], f_new])
+        order = np.argsort(frames, kind="stable")
+        frames = frames[order].astype(np.int64)
+        world_T_left = np.concatenate([np.asarray(start.world_T_left)[kept], T_new])[order]
     if len(frames) == 0:
         n = len(scene.rig.frame_numbers)
         out = sorted(meas.left_out + left_out, key=lambda d: d["frame"])
@@ -620,6 +686,30 @@ def sequential_pipeline(scene: Scene, meas: Measurements, resolve_symmetry: bool
     kw = triangulate_keypoints(scene, meas, frames, world_T_left, ck)
     phases, unplaced = {}, {}
     objects = fit_objects(scene, kw, ck, frames, world_T_left, phases, unplaced)
+    kept_objects = []
+    if start is not None:
+        for n in objects:
+            if n not in start.world_T_object:
+                continue
+            ph = None
+            if n in phases:       # a continuous object's phases are relative to its pose: all or none
+                old = start.phases.get(n, {})
+                if not all(f in old for f in phases[n]):
+                    continue
+                ph = {f: old[f] for f in phases[n]}
+            # the start's pose unless it fits the object's clicks far worse than the fresh seed (a stale
+            # start; the seed fits the clicks alone, so it may fit them a little better than an optimum)
+            T = np.array(start.world_T_object[n])
+            oi = list(scene.spec.objects).index(n)
+            if (_click_rms(scene, ck, oi, frames, world_T_left, T, ph) >
+                    STALE_FACTOR * _click_rms(scene, ck, oi, frames, world_T_left, objects[n], phases.get(n))
+                    + STALE_PX):
+                continue
+            objects[n] = T
+            if ph is not None:
+                phases[n] = ph
+            kept_objects.append(n)
     tm["object_triangulation_procrustes"] = time.perf_counter() - t0
     est = SceneEstimate(statics, corners, objects, frames, world_T_left, {}, phases)
-    return Initialization(est, squares, kw, left_out, unused, tm, relabels, unplaced)
+    warm = None if start is None else {"rig_frames": int(kept.sum()), "objects": sorted(kept_objects)}
+    return Initialization(est, squares, kw, left_out, unused, tm, relabels, unplaced, warm)

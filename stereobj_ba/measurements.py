@@ -159,7 +159,9 @@ def valid_rig_frames(scene: Scene, recipe: GraphRecipe, known: np.ndarray):
     return frames[ok], left_out
 
 
-def rig_corners(scene: Scene, recipe: GraphRecipe, ignored: dict):
+def rig_corners(scene: Scene, recipe: GraphRecipe, ignored: dict, previous: "RigCorners | None" = None):
+    """``previous``: an earlier build's table for the same scene spec; its ideal coordinates are taken
+    if it holds exactly these corners (the undistortion is most of this function's time)."""
     det = scene.rig
     known = np.isin(det.tag, list(scene.spec.markers))
     if (~known).any():
@@ -173,6 +175,10 @@ def rig_corners(scene: Scene, recipe: GraphRecipe, ignored: dict):
     line = np.repeat(det.line[keep], 4)
     uv_raw = det.corners[keep].reshape(-1, 2)
     sigma = np.full(len(frame), recipe.noise.rig_corner_px)
+    p = previous
+    if p is not None and all(np.array_equal(a, b) for a, b in ((p.frame, frame), (p.view, view), (p.tag, tag),
+                                                                (p.corner, corner), (p.uv_raw, uv_raw), (p.sigma_px, sigma))):
+        return RigCorners(frame, view, tag, corner, uv_raw, p.uv, sigma, p.sqrt_info, line), valid, left_out
     uv = np.zeros_like(uv_raw)
     S = np.zeros((len(frame), 2, 2))
     for v, cname in ((LEFT, scene.spec.rig.left), (RIGHT, scene.spec.rig.right)):
@@ -196,11 +202,12 @@ def clicks(scene: Scene, recipe: GraphRecipe) -> Clicks:
                   ann.line.copy(), np.arange(len(ann)))
 
 
-def build_measurements(scene: Scene, recipe: GraphRecipe) -> Measurements:
-    """All measurement tables of a scene under a recipe's noise and valid-frame rule."""
+def build_measurements(scene: Scene, recipe: GraphRecipe, previous: "Measurements | None" = None) -> Measurements:
+    """All measurement tables of a scene under a recipe's noise and valid-frame rule. ``previous``: an
+    earlier build's tables for the same scene spec (see :func:`rig_corners`)."""
     ignored: dict[str, int] = {}
     st = static_corners(scene, recipe, ignored)
-    rc, valid, left_out = rig_corners(scene, recipe, ignored)
+    rc, valid, left_out = rig_corners(scene, recipe, ignored, previous.rig if previous is not None else None)
     ck = clicks(scene, recipe)
     orphan = int(np.sum(~np.isin(ck.frame, scene.rig.frame_numbers)))
     if orphan:   # a click on a frame that rig.jsonl does not list can never be used: say so

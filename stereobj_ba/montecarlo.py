@@ -18,7 +18,7 @@ import numpy as np
 
 from .clickgeom import click_cameras, click_world_points
 from .covariance import CovarianceReport, _graph_at
-from .frames import inv_T, se3_log
+from .frames import corner_points, inv_T, se3_log
 from .initialize import project_ideal
 from .measurements import build_measurements
 from .recipe import solved_recipe
@@ -46,7 +46,7 @@ def predicted_ideal(scene: Scene, meas, sol: SceneEstimate, click_rows) -> dict:
     rc = meas.rig
     r = rows["rig_corners"]
     fi = np.searchsorted(sol.rig_frames, rc.frame[r])
-    wp = np.array([sol.marker_corners_world[t][c] for t, c in zip(rc.tag[r], rc.corner[r])]).reshape(-1, 3)
+    wp = corner_points(sol.marker_corners_world, rc.tag[r], rc.corner[r])
     out["rig_corners"] = (r, _proj(c_T_l[rc.view[r]] @ inv_T(sol.world_T_left[fi]), wp, K2[rc.view[r]]))
     ck = meas.clicks
     r = rows["clicks"]

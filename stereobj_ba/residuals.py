@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from .clickgeom import click_cameras, click_world_points
-from .frames import inv_T
+from .frames import corner_points, inv_T
 from .measurements import Measurements
 from .scene import BOARD, Scene, SceneEstimate
 
@@ -46,7 +46,7 @@ def residuals(scene: Scene, meas: Measurements, est: SceneEstimate, click_rows=N
                 wp = np.array([board[t][c] for t, c in zip(st.tag[m], st.corner[m])]).reshape(-1, 3)
             else:
                 m &= np.isin(st.tag, list(est.marker_corners_world))
-                wp = np.array([est.marker_corners_world[t][c] for t, c in zip(st.tag[m], st.corner[m])]).reshape(-1, 3)
+                wp = corner_points(est.marker_corners_world, st.tag[m], st.corner[m])
             cTw = np.broadcast_to(inv_T(est.world_T_static[n]), (int(m.sum()), 4, 4))
             res[m] = _project_raw(scene.camera(n), cTw, wp) - st.uv_raw[m]
     used = (st.target == BOARD) | np.isin(st.tag, list(est.marker_corners_world))
@@ -57,7 +57,7 @@ def residuals(scene: Scene, meas: Measurements, est: SceneEstimate, click_rows=N
     m = np.isin(rc.frame, est.rig_frames) & np.isin(rc.tag, list(est.marker_corners_world))
     res = np.zeros((int(m.sum()), 2))
     fi = np.searchsorted(est.rig_frames, rc.frame[m])
-    wp = np.array([est.marker_corners_world[t][c] for t, c in zip(rc.tag[m], rc.corner[m])]).reshape(-1, 3)
+    wp = corner_points(est.marker_corners_world, rc.tag[m], rc.corner[m])
     for v, cname in enumerate((rig.left, rig.right)):
         sel = rc.view[m] == v
         cTw = cam_T_left[v] @ inv_T(est.world_T_left[fi[sel]])

@@ -231,27 +231,65 @@ class _ClickState:
         return np.where(np.isin(rows, self.flagged), factor, 1.0)
 
 
-def _joint(scene, meas0, recipe, init, tm):
+def _reusable(old, scene, meas, recipe, init, scales) -> dict:
+    """Fragments of an earlier solve's final graph that this build would make again unchanged: the
+    tag-corner families and the markers' squares, when the recipe, the rig frames, the markers in use,
+    those measurements and their sigma scales are all the same."""
+    if not isinstance(old, SolveResult) or old.bundle is None or old.measurements is None or old.initialization is None:
+        return {}
+    from .graph.build import spec_digest
+    if repr(old.recipe.settings_only()) != repr(recipe.settings_only()) or old.bundle.spec_digest != spec_digest(scene):
+        return {}
+    if sorted(old.initialization.world_T_marker) != sorted(init.world_T_marker):
+        return {}
+    ob = old.bundle
+    frags = {f.family: f for f in ob.fragments}
+
+    def same(a, b, fields):
+        return all(np.array_equal(getattr(a, x), getattr(b, x)) for x in fields)
+
+    out = {}
+    if ob.sigma_scales.get("markers", 1.0) == 1.0 and "markers" in frags:
+        out["markers"] = frags["markers"]
+    for fam, a, b, extra in (("static_corners", old.measurements.static, meas.static, ("cam", "target")),
+                             ("rig_corners", old.measurements.rig, meas.rig, ("frame", "view"))):
+        if (fam in frags and ob.sigma_scales.get(fam, 1.0) == scales.get(fam, 1.0)
+                and same(a, b, extra + ("tag", "corner", "uv", "sqrt_info"))
+                and (fam != "rig_corners" or np.array_equal(old.estimate.rig_frames, init.estimate.rig_frames))):
+            out[fam] = frags[fam]
+    return out
+
+
+def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_from=None):
     """Joint LM, then until nothing changes: re-read symmetric click sets, test every click,
-    re-estimate each family's noise; rebuild only what changed and re-solve from where it is."""
+    re-estimate each family's noise; rebuild only what changed and re-solve from where it is.
+    A warm start's sigma scales ``scales0`` (else 1) and flagged click rows ``flagged0`` (else none)
+    are where this fixed-point iteration starts."""
     from .graph.build import clicks_fragment
     from .robust import apply_permutations, best_permutations, click_outliers, compose
 
     n_kp = {i: len(o.keypoints) for i, o in enumerate(scene.spec.objects.values())}
-    state = _ClickState(dict(init.relabels), np.zeros(0, int), {})
-    meas = replace(meas0, clicks=apply_permutations(meas0.clicks, state.labels))
     frames = init.estimate.rig_frames
     out = recipe.outliers
+    flagged0 = np.zeros(0, int) if flagged0 is None or not out.enabled else np.asarray(flagged0, int)
+    state = _ClickState(dict(init.relabels), flagged0[np.isin(meas0.clicks.frame[flagged0], frames)], {})
+    meas = replace(meas0, clicks=apply_permutations(meas0.clicks, state.labels))
     t0 = time.perf_counter()
     check_cheirality(scene, meas, init.estimate)
-    bundle = build_graph(scene, meas, recipe, init.estimate, init.world_T_marker)
+    scales = {f: float((scales0 or {}).get(f, 1.0)) for f in FAMILIES}
+    reuse = _reusable(reuse_from, scene, meas, recipe, init, scales)
+    bundle = build_graph(scene, meas, recipe, init.estimate, init.world_T_marker, sigma_scales=scales, reuse=reuse)
+    if len(state.flagged):
+        used = state.used_rows(meas, frames, out.action)
+        rs = state.row_sigma(used, out.action, out.downweight)
+        bundle.builders["clicks"] = lambda sc: clicks_fragment(scene, meas, recipe, frames, used, sc, rs)
+        bundle = bundle.with_sigma_scales(scales, force=("clicks",))
     tm["build"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    values, it, e0, e1, status = optimize(bundle, recipe, scene)
+    values, it, e0, e1, status = optimize(bundle, recipe, scene, warm=scales0 is not None or len(state.flagged) > 0)
     tm["optimize"] = time.perf_counter() - t0
     markers = sorted(init.world_T_marker)
     est = extract_estimate(scene, values, init.estimate, markers)
-    scales = {f: 1.0 for f in FAMILIES}
     rounds = 1
     for _ in range(MAX_ROUNDS - 1):
         changed_clicks = False
@@ -299,7 +337,7 @@ def _joint(scene, meas0, recipe, init, tm):
     reason = (f"Levenberg-Marquardt, {it} iterations, error {e0:.6g} -> {e1:.6g}" if rounds == 1 else
               f"Levenberg-Marquardt, {it} iterations in {rounds} rounds, first error {e0:.6g}, final error "
               f"{e1:.6g} with the final sigmas and clicks")
-    return est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used
+    return est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used, sorted(reuse)
 
 
 def _flags(scene, meas, est, state: _ClickState, recipe, left_out) -> Flags:
@@ -320,16 +358,48 @@ def _flags(scene, meas, est, state: _ClickState, recipe, left_out) -> Flags:
                  frames=[{"frame": d["frame"], "reason": d["reason"]} for d in left_out])
 
 
-def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
-    """Solve a scene with a recipe (name, path or GraphRecipe). See module docstring."""
+def _start_state(start: SceneEstimate | None, recipe: GraphRecipe, scene: Scene, meas: Measurements):
+    """A warm start's sigma scales (if the recipe estimates them; else None) and the rows of meas.clicks
+    its summary flagged (matched by object, frame, view and keypoint as the file labels them)."""
+    if start is None:
+        return None, None
+    summ = start.extra.get("summary", {})
+    got = summ.get("sigma_scales") or {}
+    scales = {f: float(got[f]) for f in FAMILIES
+              if isinstance(got.get(f), (int, float)) and 0 < got[f] < np.inf} if recipe.noise.estimate else {}
+    flagged = {(d.get("object"), d.get("frame"), d.get("view"), d.get("keypoint"))
+               for d in summ.get("flagged_clicks") or [] if isinstance(d, dict)}
+    ann, ck = scene.annotations, meas.clicks
+    rows = [r for r in range(len(ck)) if (str(ann.object[ck.row[r]]), int(ck.frame[r]), ("left", "right")[ck.view[r]],
+                                          int(ann.keypoint[ck.row[r]])) in flagged] if flagged else []
+    return scales or {}, np.array(rows, int)
+
+
+def solve(scene: Scene, recipe: GraphRecipe | str = "default",
+          start: SolveResult | SceneEstimate | None = None) -> SolveResult:
+    """Solve a scene with a recipe (name, path or GraphRecipe). See module docstring.
+
+    ``start``: a warm start, e.g. the previous solve of this scene before the annotator's latest clicks
+    (a SolveResult, or a SceneEstimate such as ``load_solution``'s). Its poses seed LM wherever it has
+    them, so only new rig frames are posed by PnP and only new objects triangulated; what is solved, the
+    outlier test and the noise estimation are the same as without it, and so is the optimum LM reaches
+    from a good seed. Ignored by the sequential recipe (the paper's pipeline is the answer there)."""
     if not isinstance(recipe, GraphRecipe):
         recipe = load_recipe(recipe)
+    if recipe.mode == "sequential":
+        start = None
+    start_result = start if isinstance(start, SolveResult) else None
+    if start_result is not None:
+        start = start.estimate
     tm = {}
     t0 = time.perf_counter()
-    meas = build_measurements(scene, recipe)
+    from .graph.build import spec_digest
+    same_spec = (start_result is not None and start_result.bundle is not None
+                 and start_result.bundle.spec_digest == spec_digest(scene))
+    meas = build_measurements(scene, recipe, start_result.measurements if same_spec else None)
     tm["measurements"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    init = sequential_pipeline(scene, meas, resolve_symmetry=recipe.symmetry.resolve)
+    init = sequential_pipeline(scene, meas, resolve_symmetry=recipe.symmetry.resolve, start=start)
     tm["initialize"] = time.perf_counter() - t0
     tm.update({f"initialize.{k}": v for k, v in init.timings.items()})
     left_out = sorted(meas.left_out + init.left_out, key=lambda d: d["frame"])
@@ -339,6 +409,7 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
         meas = replace(meas, clicks=meas.clicks.select(~np.isin(meas.clicks.obj, gone)))
         init = replace(init, relabels={k: v for k, v in init.relabels.items() if k[0] not in gone})
 
+    scales0, flagged0 = _start_state(start, recipe, scene, meas)
     if recipe.mode == "sequential":
         est = init.estimate
         status, reason, it, e0, e1, bundle, values = "sequential", "the paper's pipeline, no joint optimisation", 0, \
@@ -348,9 +419,10 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
         state = _ClickState(dict(init.relabels), np.zeros(0, int), {})
         meas = replace(meas, clicks=apply_permutations(meas.clicks, state.labels))
         used = np.flatnonzero(np.isin(meas.clicks.frame, est.rig_frames))
+        reused = []
     else:
-        est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used = \
-            _joint(scene, meas, recipe, init, tm)
+        est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used, reused = \
+            _joint(scene, meas, recipe, init, tm, scales0, flagged0, reuse_from=start_result)
     t0 = time.perf_counter()
     res = residual_summary(residuals(scene, meas, est, np.setdiff1d(used, state.flagged)))
     labels = pose_labels(est, scene.spec.objects)
@@ -377,6 +449,10 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default") -> SolveResult:
         "unused_markers": {str(k): v for k, v in init.unused_markers.items()},
         "ignored": meas.ignored,
         "timings_s": {k: round(v, 4) for k, v in tm.items()},
+        "warm_start": None if init.warm is None else {
+            "from": "solve" if start_result is not None else "estimate", **init.warm,
+            "flagged_clicks": int(len(flagged0)) if flagged0 is not None else 0,
+            "fragments_reused": reused, "measurements_reused": bool(same_spec and meas.rig.uv is start_result.measurements.rig.uv)},
         "input_hash": input_hash(scene, recipe),
     }
     est = replace(est, extra={"summary": summary})

@@ -31,7 +31,7 @@ import numpy as np
 from .camera import ideal_sqrt_information
 from .covariance import CovarianceReport, keypoint_jacobian
 from .errors import StereoObjBAError
-from .frames import inv_T, skew, transform_points
+from .frames import corner_points, inv_T, skew, transform_points
 from .initialize import project_ideal
 from .io.mesh import load_mesh
 from .measurements import build_measurements
@@ -92,7 +92,7 @@ def _rig_regression(scene: Scene, meas, sol: SceneEstimate, frames: np.ndarray, 
     C = np.zeros((len(frames), 6, nz))
     if len(m):
         Tl = sol.world_T_left[np.searchsorted(sol.rig_frames, rc.frame[m])]
-        wp = np.array([sol.marker_corners_world[t][c] for t, c in zip(rc.tag[m], rc.corner[m])])
+        wp = corner_points(sol.marker_corners_world, rc.tag[m], rc.corner[m])
         cTl = c_T_l[rc.view[m]]
         S = rc.sqrt_info[m] / scale
         JX = _dX(wp, Tl, cTl, K2[rc.view[m]], S)

@@ -35,17 +35,19 @@ class GraphBundle:
     offsets: dict[str, int] = field(default_factory=dict)   # family -> index of its first factor in graph
     builders: dict = field(default_factory=dict, repr=False)  # family -> sigma_scale -> Fragment
     sigma_scales: dict = field(default_factory=dict)
+    spec_digest: str = ""     # of the scene spec it was built for (cameras, rig, markers): see build_graph's reuse
 
     def with_fragment(self, frag: Fragment) -> "GraphBundle":
         """The same bundle with one family's fragment replaced (e.g. clicks relabelled or dropped)."""
         frags = [frag if f.family == frag.family else f for f in self.fragments]
         graph, offsets = compose(frags)
-        return GraphBundle(graph, self.values, frags, offsets, self.builders, self.sigma_scales)
+        return GraphBundle(graph, self.values, frags, offsets, self.builders, self.sigma_scales, self.spec_digest)
 
     def with_fragments(self, frags: list[Fragment]) -> "GraphBundle":
         """The same bundle with these fragments (e.g. one more family), composed anew."""
         graph, offsets = compose(frags)
-        return GraphBundle(graph, self.values, list(frags), offsets, self.builders, self.sigma_scales)
+        return GraphBundle(graph, self.values, list(frags), offsets, self.builders, self.sigma_scales,
+                           self.spec_digest)
 
     def with_sigma_scales(self, scales: dict[str, float], force=()) -> "GraphBundle":
         """Rebuild the families whose sigma scale changed (and those in ``force``)."""
@@ -55,7 +57,8 @@ class GraphBundle:
                  else f for f in self.fragments]
         graph, offsets = compose(frags)
         return GraphBundle(graph, self.values, frags, offsets, self.builders,
-                           {**self.sigma_scales, **{k: scales[k] for k in self.builders if k in scales}})
+                           {**self.sigma_scales, **{k: scales[k] for k in self.builders if k in scales}},
+                           self.spec_digest)
 
 
 def compose(fragments: list[Fragment]):
@@ -329,13 +332,15 @@ def clicked_keypoints(scene: Scene, meas: Measurements, frames, click_rows=None)
 
 
 def build_graph(scene: Scene, meas: Measurements, recipe: GraphRecipe, est: SceneEstimate,
-                world_T_marker: dict[int, np.ndarray], click_rows=None, sigma_scales: dict[str, float] | None = None
-                ) -> GraphBundle:
+                world_T_marker: dict[int, np.ndarray], click_rows=None, sigma_scales: dict[str, float] | None = None,
+                reuse: dict[str, Fragment] | None = None) -> GraphBundle:
     """The joint graph of a scene around an estimate (usually the sequential pipeline's).
 
     Args:
         click_rows: rows of meas.clicks to use (default: all in posed frames).
         sigma_scales: family -> factor multiplying that family's sigmas (variance-component estimates).
+        reuse: family -> a fragment an earlier build made from the same measurements, frames, markers,
+            recipe and sigma scale (the caller checks that), taken instead of building it again.
     """
     scales = sigma_scales or {}
     frames = est.rig_frames
@@ -356,14 +361,10 @@ def build_graph(scene: Scene, meas: Measurements, recipe: GraphRecipe, est: Scen
         "objects": lambda sc: objects_fragment(scene, rigid(sc), clicked, phased),
     }
     used = {f: scales.get(f, 1.0) for f in builders}
-    frags = [
-        builders["static_corners"](used["static_corners"]),
-        builders["markers"](used["markers"]),
-        builders["rig_corners"](used["rig_corners"]),
-        builders["clicks"](used["clicks"]),
-        builders["objects"](used["objects"]),
-        gauge_fragment(scene, recipe, values, clicked, phased),
-    ]
+    reuse = reuse or {}
+    frags = [reuse[f] if f in reuse else builders[f](used[f])
+             for f in ("static_corners", "markers", "rig_corners", "clicks", "objects")]
+    frags.append(gauge_fragment(scene, recipe, values, clicked, phased))
     fixed = []
     fr = recipe.free
     if not fr.static_cameras:
@@ -377,4 +378,11 @@ def build_graph(scene: Scene, meas: Measurements, recipe: GraphRecipe, est: Scen
     if fixed:
         frags.append(fixed_fragment(values, fixed))
     graph, offsets = compose(frags)
-    return GraphBundle(graph, values, frags, offsets, builders, used)
+    return GraphBundle(graph, values, frags, offsets, builders, used, spec_digest(scene))
+
+
+def spec_digest(scene: Scene) -> str:
+    """A digest of the scene's spec (cameras, rig, board, markers, objects): equal specs, equal digests."""
+    import hashlib
+    import pickle
+    return hashlib.sha1(pickle.dumps(scene.spec)).hexdigest()

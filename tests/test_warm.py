@@ -1,0 +1,178 @@
+"""Warm-started re-solves (solve(..., start=previous)): the annotation tool's re-solve after new clicks."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import stereobj_ba as sb
+from stereobj_ba.scene import Annotations
+from stereobj_ba.simulate import simulate, write_scene
+
+
+def _without(scene, name, frame):
+    a = scene.annotations
+    return replace(scene, annotations=a.select(~((a.object == name) & (a.frame == frame))))
+
+
+def _kp_diff_m(scene, a, b):
+    """Largest keypoint distance between two estimates' object poses (m), over the objects both have."""
+    out = 0.0
+    for n in a.world_T_object:
+        kp = scene.spec.objects[n].keypoints
+        pa = kp @ a.world_T_object[n][:3, :3].T + a.world_T_object[n][:3, 3]
+        pb = kp @ b.world_T_object[n][:3, :3].T + b.world_T_object[n][:3, 3]
+        out = max(out, float(np.linalg.norm(pa - pb, axis=1).max()))
+    return out
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    d = tmp_path_factory.mktemp("warm_small")
+    sim = simulate("small", 11, n_frames=80)
+    write_scene(sim, d)
+    return sb.load_scene(d), sim.truth
+
+
+@pytest.fixture(scope="module")
+def cup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("warm_cup")
+    sim = simulate("small", 43, n_frames=80, continuous_object=True)
+    write_scene(sim, d)
+    return sb.load_scene(d), sim.truth
+
+
+def test_a_warm_re_solve_after_new_clicks_reaches_the_cold_optimum(small):
+    scene, truth = small
+    last = int(np.max(scene.annotations.frame[scene.annotations.object == "bracket"]))
+    prev = sb.solve(_without(scene, "bracket", last))
+    cold = sb.solve(scene)
+    warm = sb.solve(scene, start=prev)
+    assert warm.status == cold.status == "converged"
+    assert set(warm.estimate.world_T_object) == set(cold.estimate.world_T_object)
+    np.testing.assert_array_equal(warm.estimate.rig_frames, cold.estimate.rig_frames)
+    assert _kp_diff_m(scene, warm.estimate, cold.estimate) < 2e-5          # 20 um: the noise-scale tolerance
+    assert np.abs(warm.estimate.world_T_left[:, :3, 3] - cold.estimate.world_T_left[:, :3, 3]).max() < 2e-5
+    # the start did the work: no rig frame posed again, the unchanged tag-corner factors reused, fewer iterations
+    assert warm.timings["initialize.rig_pnp"] < 0.5 * cold.timings["initialize.rig_pnp"]
+    w = warm.summary["warm_start"]
+    assert w["fragments_reused"] == ["markers", "rig_corners", "static_corners"] and w["measurements_reused"]
+    assert w["rig_frames"] == len(prev.estimate.rig_frames) and w["objects"] == sorted(prev.estimate.world_T_object)
+    assert cold.summary["warm_start"] is None
+    assert warm.iterations < cold.iterations
+    ev = sb.evaluate(scene, warm.estimate, truth)
+    assert ev["mean_keypoint_rmse_mm"] < 1.0
+
+
+def test_a_warm_start_places_an_object_it_did_not_have(small):
+    scene, _ = small
+    a = scene.annotations
+    prev = sb.solve(replace(scene, annotations=a.select(a.object != "hammer")))
+    assert "hammer" not in prev.estimate.world_T_object
+    warm = sb.solve(scene, start=prev)
+    cold = sb.solve(scene)
+    assert "hammer" in warm.estimate.world_T_object
+    assert _kp_diff_m(scene, warm.estimate, cold.estimate) < 2e-5
+
+
+def test_a_warm_start_read_from_solution_json_and_an_unchanged_scene(small, tmp_path):
+    scene, _ = small
+    first = sb.solve(scene)
+    sb.write_solution(first, tmp_path / "solution")
+    start = sb.load_solution(tmp_path / "solution" / "solution.json", scene.spec)
+    again = sb.solve(scene, start=start)          # nothing changed: LM starts at the optimum, not an error
+    assert again.status == "converged"
+    w = again.summary["warm_start"]                # a SceneEstimate carries no graph or tables to reuse
+    assert w["from"] == "estimate" and w["fragments_reused"] == [] and not w["measurements_reused"]
+    assert _kp_diff_m(scene, again.estimate, first.estimate) < 2e-5
+    same = sb.solve(scene, start=first)
+    assert same.iterations <= 2 and _kp_diff_m(scene, same.estimate, first.estimate) < 2e-5
+
+
+def test_a_changed_camera_model_rebuilds_what_depends_on_it(small):
+    scene, _ = small
+    prev = sb.solve(scene)
+    rig = replace(scene.spec.rig, left_T_right=scene.spec.rig.left_T_right @ np.diag([1.0, 1, 1, 1]))
+    rig.left_T_right[0, 3] += 0.002                               # a 2 mm longer stereo baseline
+    moved = replace(scene, spec=replace(scene.spec, rig=rig))
+    warm = sb.solve(moved, start=prev)
+    cold = sb.solve(moved)
+    w = warm.summary["warm_start"]
+    assert w["fragments_reused"] == [] and not w["measurements_reused"]
+    assert _kp_diff_m(scene, warm.estimate, cold.estimate) < 2e-5
+
+
+def test_a_warm_start_keeps_a_flagged_click_flagged_in_one_round(small):
+    scene, _ = small
+    a = scene.annotations
+    i = int(np.flatnonzero(a.object == "hammer")[5])
+    uv = a.uv.copy()
+    uv[i] += [35.0, -25.0]
+    bad = replace(scene, annotations=replace(a, uv=uv))
+    last = int(np.max(a.frame[a.object == "bracket"]))
+    prev = sb.solve(_without(bad, "bracket", last))
+    assert [c["line"] for c in prev.flags.clicks] == [int(a.line[i])]
+    warm = sb.solve(bad, start=prev)
+    cold = sb.solve(bad)
+    assert [c["line"] for c in warm.flags.clicks] == [c["line"] for c in cold.flags.clicks] == [int(a.line[i])]
+    assert "rounds" not in warm.reason                         # the flag was where the iteration started
+    assert _kp_diff_m(scene, warm.estimate, cold.estimate) < 2e-5
+
+
+def test_a_continuous_object_with_a_new_frame_is_seeded_afresh(cup):
+    scene, _ = cup
+    cont = [n for n, o in scene.spec.objects.items() if o.symmetry.type == "continuous"]
+    assert cont
+    name = cont[0]
+    last = int(np.max(scene.annotations.frame[scene.annotations.object == name]))
+    prev = sb.solve(_without(scene, name, last))
+    warm = sb.solve(scene, start=prev)
+    cold = sb.solve(scene)
+    assert warm.status == "converged"
+    assert _kp_diff_m(scene, warm.estimate, cold.estimate) < 2e-5
+    assert set(warm.estimate.phases[name]) == set(cold.estimate.phases[name])
+
+
+def test_the_sequential_recipe_ignores_a_start(small):
+    scene, _ = small
+    prev = sb.solve(scene)
+    a = sb.solve(scene, "sequential", start=prev)
+    b = sb.solve(scene, "sequential")
+    for n in b.estimate.world_T_object:
+        np.testing.assert_allclose(a.estimate.world_T_object[n], b.estimate.world_T_object[n])
+
+
+def test_clicks_added_as_an_annotation_tool_would_append_them(small):
+    scene, _ = small
+    a = scene.annotations
+    keep = a.frame < 40
+    prev = sb.solve(replace(scene, annotations=a.select(keep)))
+    # the tool appends the new rows (fresh line numbers) and re-solves from what it shows
+    new = a.select(~keep)
+    rows = Annotations(*(np.concatenate([getattr(a.select(keep), f), getattr(new, f)]) for f in a.__dataclass_fields__))
+    rows = replace(rows, line=np.arange(1, len(rows) + 1))
+    sc = replace(scene, annotations=rows)
+    warm = sb.solve(sc, start=prev)
+    cold = sb.solve(sc)
+    assert _kp_diff_m(scene, warm.estimate, cold.estimate) < 2e-5
+
+
+def test_a_stale_start_is_not_trusted_where_it_does_not_fit(small):
+    # rig frames whose start pose does not reproject their corners are posed again by PnP, and an object
+    # whose start pose fits its clicks worse than a fresh seed is seeded afresh
+    from stereobj_ba.frames import se3_exp
+    scene, _ = small
+    prev = sb.solve(scene).estimate
+    T = prev.world_T_left.copy()
+    T[10:15] = T[10:15] @ se3_exp(np.array([0.0, 0.3, 0.0, 0.2, 0.0, 0.0]))
+    O = dict(prev.world_T_object)
+    O["hammer"] = O["hammer"] @ se3_exp(np.array([1.5, 0.0, 0.0, 0.0, 0.3, 0.0]))
+    stale = replace(prev, world_T_left=T, world_T_object=O)
+    warm = sb.solve(scene, start=stale)
+    cold = sb.solve(scene)
+    w = warm.summary["warm_start"]
+    assert w["rig_frames"] == len(prev.rig_frames) - 5
+    assert w["objects"] == sorted(set(prev.world_T_object) - {"hammer"})
+    assert _kp_diff_m(scene, warm.estimate, cold.estimate) < 2e-5
+    assert np.abs(warm.estimate.world_T_left[:, :3, 3] - cold.estimate.world_T_left[:, :3, 3]).max() < 2e-5
