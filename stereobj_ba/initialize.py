@@ -488,9 +488,12 @@ def object_frame_poses(scene: Scene, ck, frames: np.ndarray, world_T_left: np.nd
 def resolve_symmetric_labels(scene: Scene, ck, frames: np.ndarray, world_T_left: np.ndarray) -> dict:
     """(object index, frame) -> permutation, for discretely symmetric objects, before triangulation.
 
-    Per-frame PnP poses vote: the frame pose closest to all others modulo the symmetries (the
-    medoid) is the reference, and every frame's click set is read with the permutation that
-    fits the reference best.
+    Per-frame PnP poses vote. Modulo the symmetries every frame's pose is close to every other's, so
+    that alone cannot pick the labels: the reference is the frame whose labels, as clicked, agree
+    with the most other frames' (the identity is the permutation that brings those frames closest to
+    it), ties broken by closeness modulo the symmetries (the medoid); every frame's click set is then
+    read with the permutation that fits the reference best. So one swapped frame is relabelled, not
+    all the others.
     """
     from .robust import best_permutations, permutations
     out = {}
@@ -503,10 +506,12 @@ def resolve_symmetric_labels(scene: Scene, ck, frames: np.ndarray, world_T_left:
         perms = permutations(obj)
         kp = obj.keypoints
         P = np.array([transform_points(T, kp[None])[0] for T in poses.values()])          # (F, n, 3)
-        # d[f, g] = min over symmetries of the RMS distance between frame f's twin and frame g
-        d = np.min(np.stack([np.sqrt(np.mean(np.sum((P[:, None, p, :] - P[None, :, :, :]) ** 2, -1), -1))
-                             for p in perms]), 0)
-        ref = list(poses.values())[int(np.argmin(np.sum(np.minimum(d, 0.05), 1)))]
+        # D[p, f, g]: RMS distance between frame f's pose read with permutation p and frame g's
+        D = np.stack([np.sqrt(np.mean(np.sum((P[:, None, p, :] - P[None, :, :, :]) ** 2, -1), -1)) for p in perms])
+        d = D.min(0)
+        agree = np.sum(np.argmin(D, 0) == 0, 1)           # frames whose labels fit frame f's as clicked
+        central = np.sum(np.minimum(d, 0.05), 1)
+        ref = list(poses.values())[int(np.lexsort((central, -agree))[0])]
         est = SceneEstimate({}, {}, {obj.name: ref}, frames, world_T_left)
         rows = np.flatnonzero((ck.obj == oi) & np.isin(ck.frame, frames))
         out.update(best_permutations(scene, est, ck, rows, world_T_object={obj.name: ref}))

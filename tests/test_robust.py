@@ -317,3 +317,28 @@ def test_chi_square_quantiles_used_by_the_click_test():
     from stereobj_ba.robust import chi2_1_quantile, chi2_2_quantile
     assert abs(chi2_1_quantile(0.95) - 3.841459) < 1e-5 and abs(chi2_1_quantile(0.999) - 10.827566) < 1e-5
     assert abs(chi2_2_quantile(0.95) - 5.991465) < 1e-5 and abs(chi2_2_quantile(0.999) - 13.815511) < 1e-5
+
+
+def test_one_swapped_frame_is_the_one_relabelled_whichever_it_is():
+    # every frame's pose is close to every other's modulo the symmetry, so the reference must be chosen by
+    # the labels as clicked: choosing it by closeness alone picked a swapped frame for some frames, and then
+    # every other frame was relabelled (the example scene: 19 of 20 relabels, a 180-degree twin pose)
+    from stereobj_ba.initialize import resolve_symmetric_labels
+    from stereobj_ba.robust import permutations
+    sim = simulate("small", 11, SimNoise(outlier_click_fraction=0.0, swapped_symmetric_fraction=0.0), n_frames=80)
+    scene, truth = sim.scene, sim.truth
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "discrete")
+    oi = list(scene.spec.objects).index(name)
+    perm = permutations(scene.spec.objects[name])[1]
+    a = scene.annotations
+    frames = np.unique(a.frame[a.object == name])
+    assert len(frames) >= 6
+    for F in frames:
+        kp = a.keypoint.copy()
+        m = (a.object == name) & (a.frame == F)
+        kp[m] = np.argsort(perm)[kp[m]]                         # the click at keypoint j labelled perm^-1(j)
+        sc = replace(scene, annotations=replace(a, keypoint=kp))
+        meas = build_measurements(sc, sb.load_recipe("default"))
+        got = resolve_symmetric_labels(sc, meas.clicks, truth.rig_frames, truth.world_T_left)
+        changed = sorted(f for (o, f), p in got.items() if o == oi and not np.array_equal(p, np.arange(len(p))))
+        assert changed == [int(F)], (F, changed)
