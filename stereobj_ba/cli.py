@@ -109,13 +109,16 @@ def _graph_recipe(sol, given):
 
 
 def _writable_dir(path: Path):
-    """Create an output directory now, so that a bad path fails before the work, not after it."""
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        _fail(f"{path}: cannot create the output directory: {e.strerror or e}")
-    if not os.access(path, os.W_OK):
-        _fail(f"{path}: cannot write into the output directory")
+    """Check an output directory now, so that a bad path fails before the work, not after it; it is
+    created only when there is something to write into it (a failed first solve leaves nothing)."""
+    p = path
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if p.exists() and not p.is_dir():
+        _fail(f"{path}: cannot create the output directory: {p} is not a directory")
+    if not os.access(p, os.W_OK | os.X_OK):
+        _fail(f"{path}: cannot write into the output directory" if p == path else
+              f"{path}: cannot create the output directory: {p} is not writable")
 
 
 @click.group(cls=_Group)

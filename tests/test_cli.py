@@ -143,6 +143,24 @@ def test_a_result_that_cannot_be_written_leaves_the_earlier_solution_whole(scene
     assert not (sol / "previous").exists() and not [p for p in sol.iterdir() if p.name.startswith(".")]
 
 
+def test_a_failed_solve_leaves_no_output_directory_and_no_staging(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    (d / "annotations.jsonl").write_text("")           # nothing to place: the solve fails, nothing is written
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 2 and not (d / "solution").exists(), r.output
+    d = fresh(scene_dir, tmp_path / "b")
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    sol = d / "solution"
+    before = {p.name: p.read_bytes() for p in sol.iterdir()}
+    (sol / "previous").write_text("a file of the user's, where the earlier solution would go")
+    ann = (d / "annotations.jsonl").read_text().splitlines()
+    (d / "annotations.jsonl").write_text("\n".join(ann[:-1]) + "\n")       # other inputs: previous/ is needed
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 2 and "previous: not a directory" in r.output and len(r.output.strip().splitlines()) == 1
+    assert {p.name: p.read_bytes() for p in sol.iterdir() if p.name != "previous"} == before
+    assert (sol / "previous").read_text().startswith("a file of the user's")
+
+
 def test_a_scene_without_objects_solves_and_writes_valid_json(scene_dir, tmp_path):
     d = fresh(scene_dir, tmp_path)
     spec = json.loads((d / "scene.json").read_text())

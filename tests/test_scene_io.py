@@ -191,8 +191,20 @@ def test_annotations_round_trip(tmp_path):
 def test_annotations_blank_lines_keep_line_numbers(tmp_path):
     p = tmp_path / "annotations.jsonl"
     row = {"object": "hammer", "frame": 1, "view": "left", "keypoint": 0, "uv": [1.0, 2.0]}
-    p.write_text(json.dumps(row) + "\n\n" + json.dumps(row) + "\n")
+    p.write_text(json.dumps(row) + "\n\n" + json.dumps({**row, "keypoint": 1}) + "\n")
     assert sio.load_annotations(p).line.tolist() == [1, 3]
+
+
+def test_a_keypoint_clicked_twice_in_one_view_is_refused(tmp_path):
+    p = tmp_path / "annotations.jsonl"
+    row = {"object": "hammer", "frame": 1, "view": "left", "keypoint": 0, "uv": [1.0, 2.0]}
+    other = [{**row, "view": "right"}, {**row, "frame": 2}, {**row, "keypoint": 1}]
+    p.write_text("".join(json.dumps(r) + "\n" for r in [row, *other]))
+    assert len(sio.load_annotations(p)) == 4                   # another view, frame or keypoint: fine
+    p.write_text("".join(json.dumps(r) + "\n" for r in [row, *other, {**row, "uv": [30.0, 2.0]}]))
+    with pytest.raises(SceneFormatError, match=r"annotations.jsonl:5: key 'keypoint': .*keypoint 0 in frame 1 "
+                                               r"\(left\) is already clicked on line 1"):
+        sio.load_annotations(p)
 
 
 def _estimate(extra):
@@ -347,6 +359,13 @@ _reflect = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, -1, 0], [0, 0, 0, 1]]
 _nan, _inf = float("nan"), float("inf")
 _huge = 99999999999999999999           # >= 2**63: numpy's int64 cannot hold it
 
+def _rename_camera(old, new):
+    def f(d):
+        d["cameras"][new] = d["cameras"].pop(old)
+        d["static_cameras"] = [new if c == old else c for c in d["static_cameras"]]
+    return f
+
+
 SCENE_JSON_CASES = {
     "wrong-version": (_set(["format"], "stereobj-ba.scene/2"), "format", "unsupported version"),
     "not-a-scene": (_set(["format"], "stereobj-ba.solution/1"), "format", ""),
@@ -422,6 +441,12 @@ SCENE_JSON_CASES = {
     "cy-far-outside": (_set(["cameras", "static_2", "K", 1, 2], -2000.0), "cameras.static_2.K", "cy"),
     # the world is defined by the board seen by the static cameras
     "static-empty": (_set(["static_cameras"], []), "static_cameras", "at least one static camera"),
+    # a camera's name is a file name (detections/<camera>.jsonl, images/<camera>/) inside the scene
+    "camera-path": (_rename_camera("static_2", "../other/detections/static_2"), "cameras.../other/detections/static_2",
+                    "plain file name"),
+    "camera-dot": (_rename_camera("static_2", ".hidden"), "cameras..hidden", "plain file name"),
+    "camera-empty": (_rename_camera("static_1", ""), "cameras.", "plain file name"),
+    "static-named-rig": (_rename_camera("static_2", "rig"), "static_cameras[1]", "detections/rig.jsonl"),
 }
 
 
@@ -576,11 +601,12 @@ JSONL_CASES = {
     "static-missing-target": (S2, 1, _row_del(1, ["target"]), "target", "missing"),
     "static-missing-tags": (S2, 1, _row_del(1, ["tags"]), "tags", "missing"),
     "static-target-wall": (S1, 2, _row_set(2, ["target"], "wall"), "target", "wall"),
-    "static-three-corners": (S1, 0, _row_set(0, ["tags", "2"], _3c), "tags.2", "4 corners"),
+    "static-three-corners": (S1, 0, _row_set(0, ["tags", "2"], _3c), "tags.2", "got 3 corners"),
     "static-corner-string": (S1, 1, _row_set(1, ["tags", "1", 2, 0], "809.5"), "tags.1", "number"),
     "static-corner-nan": (S2, 0, _row_set(0, ["tags", "2", 3, 1], _nan), "tags.2", "finite"),
     "static-corner-infinity": (S2, 0, _row_set(0, ["tags", "0", 0, 0], -_inf), "tags.0", "finite"),
-    "static-corner-3-coords": (S2, 1, _row_set(1, ["tags", "5", 0], [1.0, 2.0, 3.0]), "tags.5", ""),
+    "static-corner-3-coords": (S2, 1, _row_set(1, ["tags", "5", 0], [1.0, 2.0, 3.0]), "tags.5",
+                               "corner 0 is [1.0, 2.0, 3.0], not [u, v]"),
     "static-tag-id": (S2, 1, _row_set(1, ["tags", "five"], [[1, 2], [3, 2], [3, 4], [1, 4]]), "tags.five", ""),
     "static-duplicate-frame": (S1, 2, _row_set(2, ["frame"], 0), "frame", "twice"),
     "static-not-object": (S2, 2, _row_raw(2, "[8, 9]"), None, "object"),

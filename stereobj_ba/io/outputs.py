@@ -34,16 +34,23 @@ def keep_previous(out: Path, new_hash: str) -> bool:
     if not (out / "solution.json").exists() or _stored_hash(out) == new_hash:
         return False
     prev = out / "previous"
+    if prev.exists() and (not prev.is_dir() or prev.is_symlink()):
+        raise StereoObjBAError(f"{prev}: not a directory; the earlier solution is kept there before a new one is "
+                               f"written: move it away")
     staging = out / ".previous.tmp"
     if staging.exists():
         shutil.rmtree(staging)
     staging.mkdir()
-    for name in OUTPUT_FILES:
-        if (out / name).exists():
-            shutil.copy2(out / name, staging / name)
-    if prev.exists():
-        shutil.rmtree(prev)
-    os.replace(staging, prev)
+    try:
+        for name in OUTPUT_FILES:
+            if (out / name).exists():
+                shutil.copy2(out / name, staging / name)
+        if prev.exists():
+            shutil.rmtree(prev)
+        os.replace(staging, prev)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
     return True
 
 

@@ -323,6 +323,9 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
     cameras = {}
     for cname, c in ctx.get(d, "cameras", dict).items():
         p = f"cameras.{cname}"
+        if not _plain_name(cname):       # it names detections/<camera>.jsonl and images/<camera>/
+            raise ctx.error(p, f"camera name {cname!r} must be a plain file name (no '/', '\\', NUL or "
+                               f"leading '.'; not empty)")
         ctx.check_type(c, dict, p)
         w = ctx.get(c, "width", int, p)
         h = ctx.get(c, "height", int, p)
@@ -349,6 +352,9 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
         ctx.check_type(s, str, f"static_cameras[{i}]")
         if s not in cameras:
             raise ctx.error(f"static_cameras[{i}]", f"camera {s!r} is not in 'cameras'")
+        if s == "rig":
+            raise ctx.error(f"static_cameras[{i}]", "a static camera cannot be called 'rig' (its detections "
+                                                    "would be detections/rig.jsonl, the rig's file)")
     if len(set(statics)) != len(statics):
         raise ctx.error("static_cameras", "lists a camera twice")
     if not statics:
@@ -509,8 +515,14 @@ def _tags_block(ctx: _Ctx, tags, name: str, frame: int, ids: list, corners: list
     for key, c in tags.items():
         tid = ctx.tag_id(key, f"{name}.{key}")
         if not _is_corners(c):
-            n = len(c) if isinstance(c, list) else None
-            raise ctx.error(f"{name}.{key}", "a tag needs 4 corners [[u, v] x4]" + (f", got {n}" if n is not None else ""))
+            got = ""
+            if isinstance(c, list) and len(c) != 4:
+                got = f", got {len(c)} corners"
+            elif isinstance(c, list):
+                bad = next((i for i, q in enumerate(c) if not (isinstance(q, list) and len(q) == 2)), None)
+                if bad is not None:
+                    got = f"; corner {bad} is {json.dumps(c[bad])[:40]}, not [u, v]"
+            raise ctx.error(f"{name}.{key}", "a tag needs 4 corners [[u, v] x4]" + got)
         for q in c:
             for v in q:
                 ctx.check_type(v, float, f"{name}.{key}")
@@ -629,12 +641,17 @@ def save_rig_detections(det: RigDetections, path: str | Path) -> None:
     write_jsonl_atomic(path, rows)
 
 
+def _plain_name(name: str) -> bool:
+    return bool(name) and not name.startswith(".") and not any(ch in name for ch in "/\\\0")
+
+
 # --------------------------------------------------------------------------- annotations
 def load_annotations(path: str | Path, spec: SceneSpec | None = None) -> Annotations:
     """Read annotations.jsonl; with ``spec``, objects and keypoint indices are checked."""
     path = Path(path)
     ctx = _Ctx(path)
     obj_, frame, view, kp, uv, sig, lines = [], [], [], [], [], [], []
+    seen: dict[tuple, int] = {}
     for ln, o in _iter_jsonl(path):
         ctx.line = ln
         name = ctx.get(o, "object", str)
@@ -660,6 +677,10 @@ def load_annotations(path: str | Path, spec: SceneSpec | None = None) -> Annotat
             lo, hi = SIGMA_RANGE_PX
             if not lo <= s <= hi:
                 raise ctx.error("sigma_px", f"{_g(s)} px is implausible (must be within [{_g(lo)}, {_g(hi)}] px)")
+        first = seen.setdefault((name, f, vname, k), ln)
+        if first != ln:                          # one click per keypoint, frame and view
+            raise ctx.error("keypoint", f"object {name!r} keypoint {k} in frame {f} ({vname}) is already clicked "
+                                        f"on line {first}")
         obj_.append(name)
         frame.append(f)
         view.append(VIEW_NAMES.index(vname))
