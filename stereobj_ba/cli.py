@@ -87,6 +87,9 @@ def _fresh_solution(scene: Path, sc, solution_dir: Path | None, graph: str | Non
     from .io.scene_io import load_solution
     from .recipe import load_recipe
     path = (solution_dir or scene / "solution") / "solution.json"
+    if not path.exists():
+        _fail(f"{path}: file not found (run 'stereobj-ba solve {scene}"
+              + (f" --out {solution_dir}" if solution_dir else "") + "' first)")
     sol = load_solution(path, sc.spec)
     given = load_recipe(graph) if graph else None
     _check_fresh(scene, sc, sol, path, given)
@@ -106,6 +109,20 @@ def _graph_recipe(sol, given):
                                    f"summary keeps that one); solve again with it to use it")
         return solved_recipe(sol)
     return load_recipe("default") if given.mode == "sequential" else given
+
+
+def _only_with(option: str, needs: str, ok: bool, param: str | None = None) -> None:
+    """Refuse an option given on the command line where it would do nothing (say so, not ignore it)."""
+    src = click.get_current_context().get_parameter_source(param or option.lstrip("-").replace("-", "_"))
+    if src == click.core.ParameterSource.COMMANDLINE and not ok:
+        raise click.UsageError(f"{option} does nothing without {needs}")
+
+
+def _note_missing_models(sc, what: str) -> None:
+    """One line naming the objects whose scene.json model file is missing (a typo would go unseen)."""
+    gone = [(n, o.model) for n, o in sc.spec.objects.items() if not (Path(sc.root) / o.model).exists()]
+    if gone:
+        click.echo("note: model file not found for " + ", ".join(f"{n!r} ({m})" for n, m in gone) + f": {what}")
 
 
 def _writable_dir(path: Path):
@@ -132,15 +149,19 @@ def main():
 
 def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
     lines = [f"solved {out / 'solution.json'} with recipe '{s['recipe']}': {s['status']} ({s['reason']})"]
-    lines.append(f"{'family':<16}{'count':>8}{'RMS px':>9}{'max px':>9}")
+    lines.append(f"{'family':<16}{'points':>8}{'RMS px':>9}{'max px':>9}")
     for fam, r in s["residuals"].items():
         lines.append(f"{fam:<16}{r['count']:>8}{r['rms_px']:>9.3f}{r['max_px']:>9.3f}")
     if s.get("noise"):
+        def used(f, n):
+            sc = s.get("sigma_scales", {}).get(f, 1.0)
+            if abs(sc - 1) <= 1e-12:
+                return "solved with the recipe's"
+            return f"solved with {n['recipe_sigma_px'] * sc:.3g}"
         lines.append("noise (px): " + "; ".join(
-            f"{f} recipe {n['recipe_sigma_px']:.3g} -> estimated {n['estimated_sigma_px']:.3g}"
-            for f, n in s["noise"].items() if n["measurements"]) + (
-            "  (solved with the estimated sigmas)" if any(abs(v - 1) > 1e-12 for v in s["sigma_scales"].values())
-            else ""))
+            f"{f} recipe {n['recipe_sigma_px']:.3g} -> estimated {n['estimated_sigma_px']:.3g}, {used(f, n)}"
+            for f, n in s["noise"].items() if n["measurements"] and n["estimated_sigma_px"] is not None)
+            + "  (an estimate within 2 % of the sigma solved with is not applied)")
     t = s["timings_s"]
     stages = [k for k in t if "." not in k]
     lines.append("time: " + ", ".join(f"{k} {t[k]:.2f} s" for k in stages) + f"; wall {wall:.2f} s")
@@ -202,6 +223,7 @@ def solve(scene, graph, out, warm):
     io = write_solution(result, out)
     result.summary["timings_s"]["write"] = round(time.perf_counter() - t1, 4)
     click.echo(_format_summary(result.summary, time.perf_counter() - t0, out, io))
+    _note_missing_models(sc, "occlusion in suggest-frames, ADD in evaluate and covariance")
 
 
 @main.command()
@@ -226,6 +248,8 @@ def evaluate(scene, solution_dir, as_json, graph):
     gt = load_ground_truth(scene / "ground_truth.json")
     ev = run(sc, sol, gt)
     click.echo(json.dumps(ev, indent=1) if as_json else format_evaluation(ev))
+    if not as_json:
+        _note_missing_models(sc, "no ADD: '-'")
 
 
 def _parse_frames(value):
@@ -264,6 +288,7 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
 
     Example: stereobj-ba covariance data_samples/small --html /tmp/report.html --monte-carlo 50
     """
+    _only_with("--workers", "--monte-carlo", mc is not None)
     from .covariance import covariance as run, report_to_json
     from .io.atomic import json_safe, write_json_atomic, write_text_atomic
     from .io.scene_io import load_scene
@@ -294,6 +319,7 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
         rep.timings["monte_carlo"] = time.perf_counter() - t0
     write_json_atomic(sol_dir / "covariance.json", json_safe(report_to_json(rep)), indent=None)
     click.echo(format_report(rep, sc))
+    _note_missing_models(sc, "its expected ADD is over its keypoints, not its mesh")
     if html_path:
         from .measurements import build_measurements
         from .report import html_report
@@ -333,7 +359,8 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
     sol, _, given = _fresh_solution(scene, sc, solution_dir, graph)
     used = method or default_method(sc, sol, name)
     report = None
-    if name in sc.spec.objects and name in sol.world_T_object:
+    sequential = (sol.extra.get("summary") or {}).get("status") == "sequential"
+    if name in sc.spec.objects and name in sol.world_T_object and not (sequential and used == "fps"):
         recipe = _graph_recipe(sol, given)
         report = run_covariance(sc, sol, recipe)
     out = suggest_frames(sc, sol, name, k, used, report=report, right_p=right_view_p)
@@ -343,13 +370,17 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
     click.echo(f"next frames for {name!r} (method {used}; predicted keypoint RMSE after clicking each and those above):")
     click.echo(f"{'frame':>7}{'visible kps (left)':>20}{'kp RMSE mm':>12}")
     for s_ in out:
-        if s_.predicted_keypoint_rmse_m is None:
-            click.echo(f"{s_.frame:>7}{'?':>20}{'?':>12}")
-        else:
-            click.echo(f"{s_.frame:>7}{s_.visible_keypoints:>20}{s_.predicted_keypoint_rmse_m * 1e3:>12.3f}")
-    if out[0].predicted_keypoint_rmse_m is None:
+        vis = "?" if s_.visible_keypoints is None else s_.visible_keypoints
+        rmse = "-" if s_.predicted_keypoint_rmse_m is None else f"{s_.predicted_keypoint_rmse_m * 1e3:.3f}"
+        click.echo(f"{s_.frame:>7}{vis:>20}{rmse:>12}")
+    if out[0].visible_keypoints is None:
         click.echo(f"({name!r} has no pose yet: farthest point sampling of all solved frames; whether it is in view "
                    f"and the RMSE are known once it can be placed: 3 keypoints clicked in two views, or 4 in one)")
+    elif out[0].predicted_keypoint_rmse_m is None:
+        click.echo("(a sequential solution: no covariance to predict the RMSE with; solve with the default recipe)")
+    if len(out) < k:
+        click.echo(f"(only {len(out)} frame{'s' if len(out) != 1 else ''} left to suggest: unannotated solved "
+                   f"frames with 60% of the keypoints in view)")
 
 
 @main.command()
@@ -382,6 +413,9 @@ def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_obj
 
     Example: stereobj-ba simulate /tmp/scene --preset paperlike --seed 1
     """
+    for opt, param in (("--static-images", None), ("--jpeg", "jpeg_quality"), ("--no-detections", None),
+                       ("--workers", None)):
+        _only_with(opt, "--images", images, param)
     import shutil
     from dataclasses import replace
 
@@ -445,6 +479,8 @@ def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear
 
     Example: stereobj-ba detect data_samples/rendered && stereobj-ba solve data_samples/rendered
     """
+    for opt in ("--thorough", "--linear-images"):
+        _only_with(opt, "--detector hybrid", detector == "hybrid")
     from .detect import detect_scene
 
     vids = []          # (camera, (path, fps)) pairs: the library names a camera given twice, aliases included

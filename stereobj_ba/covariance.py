@@ -374,6 +374,11 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
         recipe = solved_recipe(solution)
     elif not isinstance(recipe, GraphRecipe):
         recipe = load_recipe(recipe)
+    if summary.get("status") == "sequential" or recipe.mode == "sequential":
+        raise StereoObjBAError(
+            f"the solution was made by the sequential recipe {summary.get('recipe', recipe.name)!r} (the paper's "
+            f"step-by-step pipeline, no joint optimisation): the joint graph's covariance is not its labeling "
+            f"error and would understate it; solve with the default recipe for an error you can trust")
     # the clicks as the solve left them (relabels, dropped and downweighted clicks); the noise
     # estimate leaves every flagged click out, as the solve's does
     meas, click_rows, noise_rows = solved_clicks(scene, build_measurements(scene, recipe), solution,

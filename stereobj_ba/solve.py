@@ -336,7 +336,7 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
     noise = _noise_of(scene, meas, est, np.setdiff1d(used, state.flagged))
     reason = (f"Levenberg-Marquardt, {it} iterations, error {e0:.6g} -> {e1:.6g}" if rounds == 1 else
               f"Levenberg-Marquardt, {it} iterations in {rounds} rounds, first error {e0:.6g}, final error "
-              f"{e1:.6g} with the final sigmas and clicks")
+              f"{e1:.6g} (not comparable: the final graph has the estimated sigmas and the flagged clicks out)")
     return est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used, sorted(reuse)
 
 

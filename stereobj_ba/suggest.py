@@ -346,6 +346,12 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
     cand = candidate_frames(scene, solution, name)
     if len(cand) == 0 or k <= 0:
         return []
+    sequential = (solution.extra.get("summary") or {}).get("status") == "sequential"
+    if sequential and method == "fps":     # no covariance to predict with (covariance() says why)
+        pos = solution.world_T_left[np.searchsorted(solution.rig_frames, cand), :3, 3]
+        seeds = solution.world_T_left[np.searchsorted(solution.rig_frames, done[np.isin(done, solution.rig_frames)]), :3, 3]
+        _, vis, _ = visible_keypoints(scene, solution, name, 0, cand)
+        return [Suggestion(int(cand[i]), int(vis[i].sum()), None) for i in _fps(pos, seeds, k)]
     if report is None or report.bayes_tree is None:
         from .covariance import covariance
         report = covariance(scene, solution)

@@ -299,11 +299,16 @@ def test_graph_must_be_the_solve_recipe_when_the_summary_keeps_it(scene_dir, tmp
     same = tmp_path / "same.toml"
     same.write_text((_recipes_dir() / "default.toml").read_text())
     assert CliRunner().invoke(main, ["covariance", str(d), "--graph", str(same)]).exit_code == 0
-    # a sequential solve's graph is the default recipe's: both name it
+    # a sequential solution has no joint-graph labeling error: the joint graph's would understate it
     assert CliRunner().invoke(main, ["solve", str(d), "--graph", "sequential"]).exit_code == 0
     for g in ("sequential", "default"):
         r = CliRunner().invoke(main, ["covariance", str(d), "--graph", g])
-        assert r.exit_code == 0, (g, r.output)
+        assert r.exit_code == 2 and "sequential" in r.output and "understate" in r.output, (g, r.output)
+        assert len(r.output.strip().splitlines()) == 1
+    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "-n", "2", "--method", "information"])
+    assert r.exit_code == 2 and "understate" in r.output, r.output
+    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "-n", "2", "--method", "fps"])
+    assert r.exit_code == 0 and "frame" in r.output, r.output
 
 
 def test_an_object_without_clicks_is_solved_around_but_never_written_without_a_pose(scene_dir, tmp_path):
@@ -366,3 +371,35 @@ def test_simulate_refuses_a_folder_with_another_scenes_files(tmp_path):
     (out / "images").symlink_to(tmp_path)                   # a link is removed, never what it points at
     r = CliRunner().invoke(main, ["simulate", str(out), "--frames", "20", "--overwrite"])
     assert r.exit_code == 0 and not os.path.lexists(out / "images") and tmp_path.is_dir(), r.output
+
+
+def test_a_missing_model_file_is_named(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    spec = json.loads((d / "scene.json").read_text())
+    spec["objects"]["hammer"]["model"] = "models/nosuch.ply"
+    (d / "scene.json").write_text(json.dumps(spec))
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 0 and "note: model file not found for 'hammer' (models/nosuch.ply)" in r.output, r.output
+    r = CliRunner().invoke(main, ["covariance", str(d)])
+    assert r.exit_code == 0 and "'hammer' (models/nosuch.ply): its expected ADD is over its keypoints" in r.output
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["covariance", "{scene}", "--workers", "3"], "--workers does nothing without --monte-carlo"),
+    (["simulate", "{tmp}/sim", "--jpeg", "75"], "--jpeg does nothing without --images"),
+    (["simulate", "{tmp}/sim", "--static-images", "1"], "--static-images does nothing without --images"),
+    (["simulate", "{tmp}/sim", "--workers", "1"], "--workers does nothing without --images"),
+    (["detect", "{scene}", "--detector", "apriltag3", "--thorough"], "--thorough does nothing without --detector hybrid"),
+])
+def test_an_option_that_would_do_nothing_is_refused(scene_dir, tmp_path, args, needle):
+    args = [a.replace("{scene}", str(scene_dir)).replace("{tmp}", str(tmp_path)) for a in args]
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 2 and needle in r.output and len(r.output.strip().splitlines()) == 1, r.output
+    assert not (tmp_path / "sim").exists()
+
+
+def test_commands_that_need_a_solution_say_to_solve_first(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    for cmd in (["covariance", str(d)], ["evaluate", str(d)], ["suggest-frames", str(d), "--object", "hammer"]):
+        r = CliRunner().invoke(main, cmd)
+        assert r.exit_code == 2 and f"file not found (run 'stereobj-ba solve {d}' first)" in r.output, r.output
