@@ -32,6 +32,7 @@ _LAZY = {
     "detect_tags": "detect", "detect_scene": "detect", "TagDetection": "detect",
     "suggest_frames": "suggest", "Suggestion": "suggest",
     "monte_carlo": "montecarlo",
+    "Session": "session", "ClickPrediction": "session", "ClickResult": "session",
 }
 
 
@@ -44,8 +45,8 @@ def __getattr__(name):
 
 
 __all__ = [
-    "Annotations", "CovarianceReport", "Flags", "GraphRecipe", "InitializationError", "PoseLabels", "RecipeError",
-    "RigDetections", "Scene", "SceneEstimate", "SceneFormatError", "SceneSpec", "SolveError", "SolveResult",
+    "Annotations", "ClickPrediction", "ClickResult", "CovarianceReport", "Flags", "GraphRecipe", "InitializationError", "PoseLabels", "RecipeError",
+    "RigDetections", "Scene", "SceneEstimate", "SceneFormatError", "SceneSpec", "Session", "SolveError", "SolveResult",
     "StaticDetections", "StereoObjBAError", "Suggestion", "TagDetection", "UnderconstrainedError", "covariance",
     "detect_scene", "detect_tags", "evaluate", "load_annotations", "load_flags", "load_ground_truth", "load_poses",
     "load_recipe", "load_rig_detections", "load_scene", "load_scene_spec", "load_solution", "load_static_detections",

@@ -1,0 +1,441 @@
+"""A live annotation session: the solve's graph in iSAM2, clicks added and removed one at a time.
+
+Inside an annotation tool the annotator clicks one keypoint at a time and wants the object's pose,
+the predicted position of the next keypoint and its uncertainty ellipse at once. A batch re-solve of a
+2,100-frame scene takes ~1 s warm-started (``solve(..., start=...)``), ~3-4 s cold; this keeps the
+solve's joint graph in iSAM2 (GTSAM's incremental smoother) and adds each click as one projection
+factor, so only the cliques from that frame's rig pose to the root are re-factorised
+(``python bench/bench_session.py``).
+
+Example:
+    >>> import stereobj_ba as sb
+    >>> scene = sb.load_scene("data_samples/small")                      # doctest: +SKIP
+    >>> s = sb.Session(scene)                                            # solves it first
+    >>> p = s.predict("hammer", frame=40, view="left")                   # where to click, 2x2 px covariances
+    >>> r = s.add_click("hammer", 40, "left", 3, p.uv[3] + [0.4, -0.2])  # one factor, ~30 ms
+    >>> r.flagged, r.residual_sigmas, s.world_T_object("hammer")
+    >>> s.resolve()                                                      # the full solve (outliers, sigmas)
+
+What the session does per click is what the batch solve does with the same clicks, except three things
+that only a full solve re-examines, so ``resolve()`` (a warm-started batch solve) runs them:
+- the noise scales stay the solve's;
+- the outlier test of a new click is predictive (its residual against the current estimate, with the
+  prediction's covariance plus the click noise, chi-square with 2 dof at the recipe's confidence); an
+  earlier click is not tested again;
+- symmetric click sets are read with the solve's relabels; a new frame's labels are taken as clicked.
+A click the session cannot add as one factor (the object is not placed yet; a continuous-symmetry
+object's new frame or keypoint; iSAM2 refusing the update) triggers ``resolve()`` itself, and its
+result says so (``how == "re-solved"``); one that no solve could use yet (a frame no solve posed, or
+an unplaced object's first two clicks) is kept for later (``how == "waiting"``).
+
+Click ids: the scene's annotation rows are 0..n-1, new clicks get n, n+1, ... and keep their ids
+through ``resolve()``. ``annotations`` is the current click set (lines 1..n in that order), to save.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import gtsam
+import numpy as np
+
+from . import keys
+from .camera import ideal_sqrt_information
+from .covariance import _dims, _joint, keypoint_jacobian
+from .errors import StereoObjBAError
+from .frames import inv_T
+from .graph.build import _cal, noise_models
+from .initialize import project_ideal
+from .scene import Annotations, Scene, SceneEstimate
+from .solve import SolveResult, extract_estimate, pose_labels, solve
+
+VIEWS = ("left", "right")
+WILDFIRE = 1e-9           # see _adopt
+
+
+@dataclass(frozen=True)
+class ClickPrediction:
+    """Where an object's keypoints should be clicked in one frame and view.
+
+    keypoint: (n,) ids; uv: (n, 2) raw pixels; cov: (n, 2, 2) raw px^2, the prediction's covariance
+    from the pose uncertainty (add the click noise sigma_px^2 I to judge a click); visible: (n,) in
+    the image and in front of the camera (occlusion by the meshes is not checked here);
+    free: (n,) a continuous-symmetry object's keypoint off its axis in a frame without its clicks (its
+    place around the axis is the annotator's choice: cov leaves that out).
+    """
+
+    frame: int
+    view: str
+    keypoint: np.ndarray
+    uv: np.ndarray
+    cov: np.ndarray
+    visible: np.ndarray
+    free: np.ndarray
+    sigma_px: float          # the click noise the solve estimated (raw px, per axis)
+
+
+@dataclass(frozen=True)
+class ClickResult:
+    """What adding a click did. how: "incremental" (one iSAM2 update) or "re-solved" (resolve()).
+    residual_px / residual_sigmas: the click against its prediction before it was added (raw px; the
+    predictive test's sqrt(chi2)); flagged: the test put it out (dropped) or downweighted it."""
+
+    id: int
+    how: str
+    flagged: bool
+    residual_px: float | None
+    residual_sigmas: float | None
+    seconds: float
+
+
+@dataclass
+class _Click:
+    object: str
+    frame: int
+    view: int
+    keypoint: int
+    uv: np.ndarray
+    sigma_px: float          # nan: the recipe's
+    removed: bool = False
+    flagged: bool = False
+    factor: int | None = None            # its projection factor's index in iSAM2 (None: not in the graph)
+
+
+def _chi2_2_quantile(p: float) -> float:
+    return -2.0 * math.log1p(-p)
+
+
+class Session:
+    """A solved scene kept live for an annotation tool (module docstring)."""
+
+    def __init__(self, scene: Scene, result: SolveResult | None = None, recipe="default",
+                 relinearize_threshold: float = 0.01):
+        self.scene = scene
+        self.relinearize_threshold = relinearize_threshold
+        a = scene.annotations
+        self._clicks = [_Click(str(a.object[i]), int(a.frame[i]), int(a.view[i]), int(a.keypoint[i]),
+                               np.array(a.uv[i], float), float(a.sigma_px[i])) for i in range(len(a))]
+        if result is None:
+            result = solve(scene, recipe)
+        self._adopt(result)
+
+    # ----------------------------------------------------------------- the graph
+    def _adopt(self, result: SolveResult) -> None:
+        """Take a solve's graph into a new iSAM2 and map every click to its factor."""
+        if result.bundle is None or result.values is None:
+            raise StereoObjBAError("a live session needs a joint solve (the sequential recipe builds no graph)")
+        self.result = result
+        self.recipe = result.recipe
+        self._names = list(self.scene.spec.objects)
+        summ = result.summary
+        self._scale = float(summ.get("sigma_scales", {}).get("clicks", 1.0))
+        self._relabels = {(r["object"], int(r["frame"])): np.asarray(r["permutation"]) for r in result.flags.relabels}
+        self._frames = set(int(f) for f in result.estimate.rig_frames)
+        self._markers = sorted(result.initialization.world_T_marker)
+        p = gtsam.ISAM2Params()
+        p.setFactorization("CHOLESKY")
+        p.setRelinearizeThreshold(_thresholds(self.relinearize_threshold))
+        p.relinearizeSkip = 1
+        # back-substitution stops where the change is below the wildfire threshold: GTSAM's default 1e-3
+        # (m, rad) is the size of our whole error budget
+        gn = gtsam.ISAM2GaussNewtonParams()
+        gn.setWildfireThreshold(WILDFIRE)
+        p.setOptimizationParams(gn)
+        self.isam = gtsam.ISAM2(p)
+        bundle = result.bundle
+        res = self.isam.update(bundle.graph, result.values)
+        idx = list(res.getNewFactorsIndices())
+        live = [i for i, c in enumerate(self._clicks) if not c.removed]
+        for c in self._clicks:
+            c.factor, c.flagged = None, False
+        flagged = {(d["object"], int(d["frame"]), d["view"], int(d["keypoint"])) for d in result.flags.clicks}
+        for i in live:
+            c = self._clicks[i]
+            c.flagged = (c.object, c.frame, VIEWS[c.view], c.keypoint) in flagged
+        # the clicks fragment's factors -> measurement rows -> annotation rows -> click ids
+        ck = result.measurements.clicks
+        frag = next(f for f in bundle.fragments if f.family == "clicks")
+        off = bundle.offsets["clicks"]
+        for j, row in enumerate(frag.rows):
+            self._clicks[live[int(ck.row[row])]].factor = idx[off + j]
+        self._estimate = None
+
+    def _solve_scene(self) -> Scene:
+        return replace(self.scene, annotations=self.annotations)
+
+    def resolve(self) -> SolveResult:
+        """The full solve of the current clicks (warm-started from the session's), taken as the new graph."""
+        r = solve(self._solve_scene(), self.recipe, start=self.result)
+        self.scene = self._solve_scene()
+        self._adopt(r)
+        return r
+
+    # ----------------------------------------------------------------- reading
+    @property
+    def annotations(self) -> Annotations:
+        """The current clicks, in id order without the removed ones, lines 1..n."""
+        cs = [c for c in self._clicks if not c.removed]
+        n = len(cs)
+        return Annotations(np.array([c.object for c in cs], dtype=str) if cs else np.zeros(0, "U1"),
+                           np.array([c.frame for c in cs], np.int64), np.array([c.view for c in cs], np.int8),
+                           np.array([c.keypoint for c in cs], np.int64),
+                           np.array([c.uv for c in cs], float).reshape(-1, 2),
+                           np.array([c.sigma_px for c in cs], float), np.arange(1, n + 1, dtype=np.int64))
+
+    @property
+    def estimate(self) -> SceneEstimate:
+        """Every pose as the session has it now."""
+        if self._estimate is None:
+            self._estimate = extract_estimate(self.scene, self.isam.calculateEstimate(), self.result.estimate,
+                                              self._markers)
+        return self._estimate
+
+    def world_T_object(self, name: str) -> np.ndarray | None:
+        oi = self._object_index(name)
+        k = keys.O(oi)
+        return self.isam.calculateEstimatePose3(k).matrix() if self.isam.valueExists(k) else None
+
+    def left_T_object(self, name: str, frame: int) -> np.ndarray | None:
+        """The label of one object in one frame (None: not placed, or the frame not solved)."""
+        T = self.world_T_object(name)
+        if T is None or int(frame) not in self._frames:
+            return None
+        return inv_T(self.isam.calculateEstimatePose3(keys.X(int(frame))).matrix()) @ T
+
+    def labels(self):
+        return pose_labels(self.estimate, self.scene.spec.objects)
+
+    def click_state(self, click_id: int) -> dict:
+        c = self._click(click_id)
+        return {"object": c.object, "frame": c.frame, "view": VIEWS[c.view], "keypoint": c.keypoint,
+                "uv": c.uv.tolist(), "in_graph": c.factor is not None, "flagged": c.flagged}
+
+    # ----------------------------------------------------------------- predicting
+    def _object_index(self, name: str) -> int:
+        if name not in self.scene.spec.objects:
+            raise StereoObjBAError(f"unknown object {name!r} (scene.json lists {sorted(self.scene.spec.objects)})")
+        return self._names.index(name)
+
+    def _view(self, view) -> int:
+        if view not in VIEWS:
+            raise StereoObjBAError(f"view must be 'left' or 'right', got {view!r}")
+        return VIEWS.index(view)
+
+    def _pose_key(self, oi: int, frame: int):
+        """The pose a click of object oi in frame is projected through (a continuous object's phased
+        frame has its own), and whether that frame's phase is known."""
+        obj = self.scene.spec.objects[self._names[oi]]
+        if obj.symmetry.type == "continuous":
+            q = keys.Q(oi, int(frame))
+            if self.isam.valueExists(q):
+                return q, True
+            return keys.O(oi), False
+        return keys.O(oi), True
+
+    def _predict_ideal(self, oi: int, frame: int, view: int, kps: np.ndarray):
+        """Ideal-pixel predictions (n, 2), their covariances (n, 2, 2) and in-front flags (n,)."""
+        rig = self.scene.spec.rig
+        cam = self.scene.camera(rig.left if view == 0 else rig.right)
+        pk, _ = self._pose_key(oi, frame)
+        xk = keys.X(int(frame))
+        T = self.isam.calculateEstimatePose3(pk).matrix()
+        Tl = self.isam.calculateEstimatePose3(xk).matrix()
+        cTl = np.eye(4) if view == 0 else inv_T(rig.left_T_right)
+        cTw = cTl @ inv_T(Tl)
+        obj = self.scene.spec.objects[self._names[oi]]
+        local = obj.keypoints[kps]
+        wp = local @ T[:3, :3].T + T[:3, 3]
+        pc = wp @ cTw[:3, :3].T + cTw[:3, 3]
+        front = pc[:, 2] > 1e-9
+        uv, Juv = project_ideal(np.where(front[:, None], pc, 1.0), cam.K)
+        p_left = (wp - Tl[:3, 3]) @ Tl[:3, :3]                           # the point in the left camera frame
+        dpl = np.concatenate([_skew(p_left), -np.broadcast_to(np.eye(3), (len(wp), 3, 3))], 2)
+        JX = Juv @ cTl[:3, :3] @ dpl                                     # d uv / d xi_X (right perturbation)
+        JO = Juv @ cTw[:3, :3] @ keypoint_jacobian(T, local)              # d uv / d xi_O
+        J = np.concatenate([JO, JX], 2)
+        S = _joint(self.isam, [pk, xk], [_dims(pk), _dims(xk)])
+        return uv, J @ S @ np.swapaxes(J, 1, 2), front, cam
+
+    def predict(self, name: str, frame: int, view: str = "left") -> ClickPrediction:
+        """Predicted click positions of every keypoint of ``name`` in one frame and view (raw px), with
+        their covariances: the uncertainty ellipses an annotation tool draws."""
+        oi = self._object_index(name)
+        v = self._view(view)
+        frame = int(frame)
+        if not self.isam.valueExists(keys.O(oi)):
+            raise StereoObjBAError(f"object {name!r} is not placed yet: click 3 keypoints in two views or 4 in one")
+        if frame not in self._frames:
+            raise StereoObjBAError(f"frame {frame} is not a solved rig frame")
+        obj = self.scene.spec.objects[name]
+        kps = np.arange(len(obj.keypoints))
+        uv_i, cov_i, front, cam = self._predict_ideal(oi, frame, v, kps)
+        D = cam.raw_from_ideal_jacobian(uv_i)
+        uv = cam.project_normalized((uv_i - cam.K[:2, 2]) / cam.K[[0, 1], [0, 1]])
+        cov = D @ cov_i @ np.swapaxes(D, 1, 2)
+        inside = front & (uv[:, 0] >= -0.5) & (uv[:, 1] >= -0.5) & (uv[:, 0] <= cam.width - 0.5) & \
+            (uv[:, 1] <= cam.height - 0.5)
+        _, phased = self._pose_key(oi, frame)
+        free = np.zeros(len(kps), bool)
+        if obj.symmetry.type == "continuous" and not phased:
+            a, p = obj.symmetry.axis, obj.symmetry.point
+            off_axis = np.linalg.norm(np.cross(obj.keypoints - p, a / np.linalg.norm(a)), axis=1) > 1e-6
+            free = off_axis
+        return ClickPrediction(frame, view, kps, uv, cov, inside, free, self._sigma_px(name))
+
+    def _sigma_px(self, name: str, sigma_px: float = float("nan")) -> float:
+        base = self.recipe.noise.click_px if not np.isfinite(sigma_px) else sigma_px
+        return float(base * self._scale)
+
+    # ----------------------------------------------------------------- editing
+    def _click(self, click_id: int) -> _Click:
+        if not 0 <= int(click_id) < len(self._clicks) or self._clicks[int(click_id)].removed:
+            raise StereoObjBAError(f"no click with id {click_id} in this session")
+        return self._clicks[int(click_id)]
+
+    def add_click(self, name: str, frame: int, view: str, keypoint: int, uv, sigma_px: float | None = None
+                  ) -> ClickResult:
+        """Add one click (raw pixels) and update the poses; see the module docstring for what is tested."""
+        import time
+        t0 = time.perf_counter()
+        oi = self._object_index(name)
+        v = self._view(view)
+        obj = self.scene.spec.objects[name]
+        frame, keypoint = int(frame), int(keypoint)
+        if not 0 <= keypoint < len(obj.keypoints):
+            raise StereoObjBAError(f"object {name!r} has keypoints 0..{len(obj.keypoints) - 1}, got {keypoint}")
+        uv = np.asarray(uv, float).reshape(2)
+        cam = self.scene.camera(self.scene.spec.rig.left if v == 0 else self.scene.spec.rig.right)
+        if not np.all(np.isfinite(uv)) or not (-cam.width <= uv[0] <= 2 * cam.width and
+                                               -cam.height <= uv[1] <= 2 * cam.height):
+            raise StereoObjBAError(f"click {uv.tolist()} is not a pixel of the {cam.width}x{cam.height} {view} image")
+        if sigma_px is not None and not (np.isfinite(sigma_px) and sigma_px > 0):
+            raise StereoObjBAError(f"sigma_px must be a positive number, got {sigma_px!r}")
+        for i, c in enumerate(self._clicks):
+            if not c.removed and (c.object, c.frame, c.view, c.keypoint) == (name, frame, v, keypoint):
+                raise StereoObjBAError(f"object {name!r} keypoint {keypoint} in frame {frame} ({view}) is already "
+                                       f"clicked (id {i}): move_click or remove_click it")
+        c = _Click(name, frame, v, keypoint, uv, float("nan") if sigma_px is None else float(sigma_px))
+        self._clicks.append(c)
+        cid = len(self._clicks) - 1
+        self._estimate = None
+        if frame not in self._frames:      # not a posed rig frame: it waits for a solve that poses it
+            return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0)
+        n_obj = sum(1 for x in self._clicks if not x.removed and x.object == name and x.frame in self._frames)
+        if not self.isam.valueExists(keys.O(oi)) and n_obj < 3:    # no solve can place it from fewer
+            return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0)
+        try:
+            done = self._add_factor(c, oi)
+        except RuntimeError:
+            done = None
+        if done is None:
+            self.resolve()
+            c = self._clicks[cid]
+            return ClickResult(cid, "re-solved", c.flagged, None, None, time.perf_counter() - t0)
+        r_px, r_sig = done
+        return ClickResult(cid, "incremental", c.flagged, r_px, r_sig, time.perf_counter() - t0)
+
+    def _add_factor(self, c: _Click, oi: int):
+        """One projection factor (and, for a new keypoint, its rigid tie) into iSAM2; None if the click
+        needs a solve. Returns (residual px, residual sigmas) against the prediction."""
+        obj = self.scene.spec.objects[c.object]
+        if not self.isam.valueExists(keys.O(oi)):
+            return None
+        pk, phased = self._pose_key(oi, c.frame)
+        cont = obj.symmetry.type == "continuous"
+        if cont and not phased:
+            return None
+        kp = c.keypoint
+        perm = self._relabels.get((c.object, c.frame))
+        if perm is not None:
+            kp = int(perm[kp])
+        point = keys.R(oi, c.frame, kp) if cont else keys.K(oi, kp)
+        if cont and not self.isam.valueExists(point):
+            return None
+        rig = self.scene.spec.rig
+        cam = self.scene.camera(rig.left if c.view == 0 else rig.right)
+        z = cam.to_ideal(c.uv[None])[0]
+        sig = self._sigma_px(c.object, c.sigma_px)
+        S = ideal_sqrt_information(cam, z[None], np.array([sig]))[0]
+        # the predictive test: the residual against the current estimate, with the prediction's covariance
+        pred, P, front, _ = self._predict_ideal(oi, c.frame, c.view, np.array([kp]))
+        if not front[0]:
+            return None
+        r = z - pred[0]
+        Sinv = np.linalg.inv(S)
+        C = P[0] + Sinv @ Sinv.T
+        d2 = float(r @ np.linalg.solve(C, r))
+        D = cam.raw_from_ideal_jacobian(pred)[0]
+        r_px = float(np.linalg.norm(D @ r))
+        out = self.recipe.outliers
+        c.flagged = bool(out.enabled and d2 > _chi2_2_quantile(out.confidence))
+        if c.flagged and out.action == "dropped":
+            return r_px, math.sqrt(d2)
+        if c.flagged:
+            S = S / out.downweight
+        g = gtsam.NonlinearFactorGraph()
+        vals = gtsam.Values()
+        if not self.isam.valueExists(point):          # a keypoint not clicked before: its rigid tie first
+            T = self.isam.calculateEstimatePose3(keys.O(oi)).matrix()
+            local = obj.keypoints[kp]
+            nm = gtsam.noiseModel.Isotropic.Sigma(3, self.recipe.noise.rigid_m)
+            g.add(gtsam.ReferenceFrameFactorPoint3Pose3(keys.P(oi, kp), keys.O(oi), point, nm))
+            g.add(gtsam.PriorFactorPoint3(keys.P(oi, kp), local, nm))
+            vals.insert(keys.P(oi, kp), local)
+            vals.insert(point, T[:3, :3] @ local + T[:3, 3])
+        nm = noise_models(S[None], self.recipe.robust["clicks"])[0]
+        args = (z, nm, keys.X(c.frame), point, _cal(cam.K), False, False)
+        if c.view == 1:
+            args = args + (gtsam.Pose3(rig.left_T_right),)
+        g.add(gtsam.GenericProjectionFactorCal3_S2(*args))
+        res = self.isam.update(g, vals)
+        c.factor = int(list(res.getNewFactorsIndices())[-1])
+        return r_px, math.sqrt(d2)
+
+    def settle(self, updates: int = 1) -> None:
+        """More iSAM2 steps without new clicks (relinearise, re-solve), e.g. while the tool is idle: each
+        update is one Gauss-Newton step from where the last left off (bench/bench_session.py: one brings
+        the objects from ~3-6 um to ~1-3 um of the batch optimum of the same graph)."""
+        for _ in range(int(updates)):
+            self.isam.update()
+        self._estimate = None
+
+    def remove_click(self, click_id: int) -> str:
+        """Take a click out; "incremental" or "re-solved" (iSAM2 refused: e.g. the object lost its pose)."""
+        c = self._click(click_id)
+        c.removed = True
+        self._estimate = None
+        if c.factor is None:
+            return "incremental"
+        try:
+            self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [c.factor])
+            c.factor = None
+            return "incremental"
+        except RuntimeError:
+            self.resolve()
+            return "re-solved"
+
+    def move_click(self, click_id: int, uv) -> ClickResult:
+        """Move a click to other pixels (remove and add: it gets a new id)."""
+        c = self._click(click_id)
+        how = self.remove_click(click_id)
+        r = self.add_click(c.object, c.frame, VIEWS[c.view], c.keypoint, uv,
+                           None if not np.isfinite(c.sigma_px) else c.sigma_px)
+        return replace(r, how="re-solved" if how == "re-solved" else r.how)
+
+
+def _thresholds(rig: float):
+    """iSAM2's relinearization thresholds per variable kind: the objects, their keypoints and the markers'
+    corners always (the 1e-6 m rigid ties make a stale linearization cost tens of microns: measured
+    20 um against LM on the same graph at 0.01), the rig frames and static cameras beyond ``rig``."""
+    m = gtsam.ISAM2ThresholdMap()
+    for ch, dim, th in ((keys.OBJECT, 6, 0.0), (keys.PHASED, 6, 0.0), (keys.KEYPOINT, 3, 0.0),
+                        (keys.KEYPOINT_CAD, 3, 0.0), (keys.PHASED_KP, 3, 0.0), (keys.MARKER, 6, rig),
+                        (keys.MARKER_PT, 3, rig), (keys.MARKER_LOCAL, 3, rig), (keys.BOARD_PT, 3, rig),
+                        (keys.RIG, 6, rig), (keys.STATIC, 6, rig)):
+        m.insert((ch, np.full(dim, th)))
+    return m
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    from .frames import skew
+    return skew(v)

@@ -1,0 +1,217 @@
+"""The live session (iSAM2): clicks one at a time, predicted click positions and their ellipses."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+import pytest
+
+import stereobj_ba as sb
+from stereobj_ba import keys
+from stereobj_ba.covariance import joint_marginal
+from stereobj_ba.errors import StereoObjBAError
+from stereobj_ba.frames import inv_T, se3_exp
+from stereobj_ba.graph.build import elimination_ordering
+from stereobj_ba.simulate import simulate, write_scene
+
+VIEWS = ("left", "right")
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    d = tmp_path_factory.mktemp("session_small")
+    sim = simulate("small", 11, n_frames=80)
+    write_scene(sim, d)
+    return sb.load_scene(d), sim.truth
+
+
+def _split(scene, name, n_frames=1):
+    """The scene without the object's last n annotated frames, and those frames' clicks."""
+    a = scene.annotations
+    fr = np.unique(a.frame[a.object == name])[-n_frames:]
+    m = (a.object == name) & np.isin(a.frame, fr)
+    return replace(scene, annotations=a.select(~m)), a.select(m)
+
+
+def _add_all(s, new):
+    return [s.add_click(str(new.object[i]), int(new.frame[i]), VIEWS[new.view[i]], int(new.keypoint[i]), new.uv[i])
+            for i in range(len(new))]
+
+
+def _kp(scene, name, T):
+    kp = scene.spec.objects[name].keypoints
+    return kp @ T[:3, :3].T + T[:3, 3]
+
+
+def test_clicks_added_one_by_one_reach_the_batch_optimum_of_the_same_graph(small):
+    scene, truth = small
+    base, new = _split(scene, "bracket", 2)
+    s = sb.Session(base)
+    before = s.world_T_object("bracket").copy()
+    out = _add_all(s, new)
+    assert all(r.how == "incremental" and not r.flagged for r in out)
+    assert all(r.residual_sigmas is not None and r.residual_sigmas < 5 for r in out)
+    s.settle()
+    # Gauss-Newton to convergence on exactly the factors iSAM2 holds
+    g, est = s.isam.getFactorsUnsafe(), s.isam.calculateEstimate()
+    p = gtsam.GaussNewtonParams()
+    p.setRelativeErrorTol(1e-14)
+    p.setLinearSolverType("SEQUENTIAL_CHOLESKY")
+    p.setOrdering(elimination_ordering(est))
+    opt = gtsam.GaussNewtonOptimizer(g, est, p).optimize()
+    o = keys.O(list(scene.spec.objects).index("bracket"))
+    T = s.world_T_object("bracket")
+    assert np.abs(_kp(scene, "bracket", T) - _kp(scene, "bracket", opt.atPose3(o).matrix())).max() < 5e-6
+    assert np.abs(_kp(scene, "bracket", T) - _kp(scene, "bracket", before)).max() > 2e-5      # it did move
+    # and the batch solve of all the clicks agrees (its noise scales and tests may differ a little)
+    full = sb.solve(scene)
+    assert np.abs(_kp(scene, "bracket", T) - _kp(scene, "bracket", full.estimate.world_T_object["bracket"])).max() < 3e-5
+    ev = sb.evaluate(scene, s.estimate, truth)
+    assert ev["objects"]["bracket"]["keypoint_rmse_mm"] < 1.0
+    # the labels are left_T_object of the session's poses
+    f = int(new.frame[0])
+    np.testing.assert_allclose(s.left_T_object("bracket", f),
+                               inv_T(s.estimate.world_T_left[list(s.estimate.rig_frames).index(f)]) @ T, atol=1e-12)
+
+
+def _numeric_prediction_cov(scene, result, report, name, frame, view):
+    """J Sigma J^T by central differences of the raw projection through GTSAM's retractions."""
+    oi = list(scene.spec.objects).index(name)
+    O = gtsam.Pose3(result.estimate.world_T_object[name])
+    X = gtsam.Pose3(result.estimate.world_T_left[list(result.estimate.rig_frames).index(frame)])
+    rig = scene.spec.rig
+    cam = scene.camera(rig.left if view == "left" else rig.right)
+    cTl = np.eye(4) if view == "left" else inv_T(rig.left_T_right)
+    kp = scene.spec.objects[name].keypoints
+
+    def proj(Om, Xm):
+        pc = (cTl @ inv_T(Xm) @ Om @ np.c_[kp, np.ones(len(kp))].T).T[:, :3]
+        return cam.project(pc)
+    h = 1e-7
+    J = np.zeros((len(kp), 2, 12))
+    for j in range(12):
+        d = np.zeros(6)
+        d[j % 6] = h
+        if j < 6:
+            up, dn = proj(O.retract(d).matrix(), X.matrix()), proj(O.retract(-d).matrix(), X.matrix())
+        else:
+            up, dn = proj(O.matrix(), X.retract(d).matrix()), proj(O.matrix(), X.retract(-d).matrix())
+        J[:, :, j] = (up - dn) / (2 * h)
+    S = joint_marginal(report, [keys.O(oi), keys.X(frame)])
+    return proj(O.matrix(), X.matrix()), J @ S @ np.swapaxes(J, 1, 2)
+
+
+def test_predicted_clicks_and_ellipses_are_the_projection_and_its_covariance(small):
+    scene, _ = small
+    r = sb.solve(scene)
+    rep = sb.covariance(scene, r.estimate)
+    s = sb.Session(scene, r)
+    for name, frame, view in (("hammer", 7, "left"), ("twinpost", 40, "right"), ("bracket", 61, "left")):
+        p = s.predict(name, frame, view)
+        uv, cov = _numeric_prediction_cov(scene, r, rep, name, frame, view)
+        np.testing.assert_allclose(p.uv, uv, atol=1e-6)
+        # the same graph's marginals (the report adds 1 m / 1 rad priors on the objects and uses the same
+        # estimated sigmas): the ellipses agree to 2 %
+        np.testing.assert_allclose(p.cov, cov, rtol=0.02, atol=1e-4 * np.abs(cov).max())
+        assert p.cov.shape == (len(p.keypoint), 2, 2) and np.all(np.linalg.eigvalsh(p.cov) > 0)
+        assert p.visible.dtype == bool and not p.free.any()
+        assert 0.5 < p.sigma_px < 2.0
+
+
+def test_a_gross_click_is_flagged_before_it_moves_anything(small):
+    scene, _ = small
+    base, new = _split(scene, "hammer")
+    s = sb.Session(base)
+    T0 = s.world_T_object("hammer").copy()
+    p = s.predict("hammer", int(new.frame[0]), "left")
+    k = int(new.keypoint[new.view == 0][0])
+    r = s.add_click("hammer", int(new.frame[0]), "left", k, p.uv[k] + [30.0, -20.0])
+    assert r.flagged and r.how == "incremental" and r.residual_px > 30 and r.residual_sigmas > 10
+    assert not s.click_state(r.id)["in_graph"]                           # the recipe drops flagged clicks
+    np.testing.assert_allclose(s.world_T_object("hammer"), T0, atol=1e-12)
+    ok = s.add_click("hammer", int(new.frame[0]), "left", (k + 1) % 5, p.uv[(k + 1) % 5] + [0.5, 0.3])
+    assert not ok.flagged and s.click_state(ok.id)["in_graph"]
+    full = s.resolve()                                                   # the batch solve agrees
+    assert [(c["frame"], c["keypoint"]) for c in full.flags.clicks] == [(int(new.frame[0]), k)]
+    assert s.click_state(r.id)["flagged"] and not s.click_state(r.id)["in_graph"]
+
+
+def test_removing_a_click_undoes_it(small):
+    scene, _ = small
+    base, new = _split(scene, "twinpost")
+    s = sb.Session(base)
+    T0 = s.world_T_object("twinpost").copy()
+    out = _add_all(s, new)
+    assert np.abs(_kp(scene, "twinpost", s.world_T_object("twinpost")) - _kp(scene, "twinpost", T0)).max() > 1e-5
+    for r in reversed(out):
+        assert s.remove_click(r.id) == "incremental"
+    s.settle()
+    assert np.abs(_kp(scene, "twinpost", s.world_T_object("twinpost")) - _kp(scene, "twinpost", T0)).max() < 3e-6
+    assert len(s.annotations) == len(base.annotations)
+    with pytest.raises(StereoObjBAError, match="no click with id"):
+        s.remove_click(out[0].id)
+    moved = s.move_click(0, scene.annotations.uv[0] + [0.5, 0.0])
+    assert moved.how == "incremental" and moved.id == len(s._clicks) - 1 and len(s.annotations) == len(base.annotations)
+
+
+def test_an_object_is_placed_by_a_solve_once_it_has_enough_clicks(small):
+    scene, _ = small
+    a = scene.annotations
+    s = sb.Session(replace(scene, annotations=a.select(a.object != "hammer")))
+    assert s.world_T_object("hammer") is None
+    with pytest.raises(StereoObjBAError, match="not placed yet"):
+        s.predict("hammer", 3, "left")
+    h = a.select(a.object == "hammer")
+    hows = [r.how for r in _add_all(s, h.select(h.frame <= np.unique(h.frame)[1]))]
+    # two clicks cannot place it (no solve is tried), then solves until it is placed, then one factor each
+    assert hows[:2] == ["waiting", "waiting"] and hows[2] == "re-solved", hows
+    first = hows.index("incremental")
+    assert set(hows[2:first]) == {"re-solved"} and set(hows[first:]) == {"incremental"}
+    assert s.world_T_object("hammer") is not None
+    # click ids and what they hold survive a solve
+    states = [s.click_state(i) for i in range(len(s._clicks))]
+    s.resolve()
+    for i, st in enumerate(states):
+        now = s.click_state(i)
+        assert {k: v for k, v in now.items() if k != "in_graph"} == {k: v for k, v in st.items() if k != "in_graph"}
+        assert now["in_graph"]
+
+
+def test_bad_clicks_are_refused_with_a_reason(small):
+    scene, _ = small
+    s = sb.Session(scene)
+    a = scene.annotations
+    with pytest.raises(StereoObjBAError, match="unknown object"):
+        s.add_click("anvil", 3, "left", 0, [10.0, 10.0])
+    with pytest.raises(StereoObjBAError, match="keypoints 0"):
+        s.add_click("hammer", 3, "left", 99, [10.0, 10.0])
+    with pytest.raises(StereoObjBAError, match="view"):
+        s.add_click("hammer", 3, "middle", 0, [10.0, 10.0])
+    with pytest.raises(StereoObjBAError, match="not a pixel"):
+        s.add_click("hammer", 3, "left", 0, [np.nan, 10.0])
+    with pytest.raises(StereoObjBAError, match="already clicked"):
+        s.add_click(str(a.object[0]), int(a.frame[0]), VIEWS[a.view[0]], int(a.keypoint[0]), a.uv[0])
+    r = s.add_click("hammer", 10_000, "left", 0, [10.0, 10.0])       # a frame no solve has posed: it waits
+    assert r.how == "waiting" and not s.click_state(r.id)["in_graph"]
+
+
+def test_a_continuous_objects_new_frame_is_re_solved(tmp_path):
+    sim = simulate("small", 43, n_frames=60, continuous_object=True)
+    write_scene(sim, tmp_path)
+    scene = sb.load_scene(tmp_path)
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "continuous")
+    base, new = _split(scene, name)
+    s = sb.Session(base)
+    f = int(new.frame[0])
+    p = s.predict(name, f, "left")
+    assert p.free.any()                                  # its rim keypoints: anywhere around the axis
+    r = _add_all(s, new)
+    assert r[0].how == "re-solved" and all(x.how == "incremental" for x in r[1:])
+    assert not s.predict(name, f, "left").free.any()    # the frame has its phase now
+
+
+def test_the_session_needs_a_joint_solve(small):
+    scene, _ = small
+    with pytest.raises(StereoObjBAError, match="joint solve"):
+        sb.Session(scene, sb.solve(scene, "sequential"))
