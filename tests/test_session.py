@@ -11,7 +11,7 @@ import stereobj_ba as sb
 from stereobj_ba import keys
 from stereobj_ba.covariance import joint_marginal
 from stereobj_ba.errors import StereoObjBAError
-from stereobj_ba.frames import inv_T, se3_exp
+from stereobj_ba.frames import inv_T
 from stereobj_ba.graph.build import elimination_ordering
 from stereobj_ba.simulate import simulate, write_scene
 
