@@ -243,8 +243,10 @@ def evaluate(scene, solution_dir, as_json, graph):
     from .evaluate import evaluate as run, format_evaluation
     from .io.scene_io import load_ground_truth, load_scene
 
+    from .covariance import check_solution_fits
     sc = load_scene(scene)
     sol, _, _ = _fresh_solution(scene, sc, solution_dir, graph)
+    check_solution_fits(sc, sol)
     gt = load_ground_truth(scene / "ground_truth.json")
     ev = run(sc, sol, gt)
     click.echo(json.dumps(ev, indent=1) if as_json else format_evaluation(ev))

@@ -447,6 +447,8 @@ SCENE_JSON_CASES = {
     "camera-dot": (_rename_camera("static_2", ".hidden"), "cameras..hidden", "plain file name"),
     "camera-empty": (_rename_camera("static_1", ""), "cameras.", "plain file name"),
     "static-named-rig": (_rename_camera("static_2", "rig"), "static_cameras[1]", "detections/rig.jsonl"),
+    "board-size-mm": (_set(["board", "tags", "0", "size"], 70.3), "board.tags.0.size", "sizes are in metres"),
+    "marker-size-tiny": (_set(["markers", "3", "size"], 1e-4), "markers.3.size", "implausible"),
 }
 
 

@@ -71,6 +71,7 @@ FLAGS_FORMAT = "stereobj-ba.flags/1"
 INT64_MIN, INT64_MAX = -(2 ** 63), 2 ** 63 - 1
 FOCAL_RANGE_PX = (1.0, 1e7)          # fx, fy
 SIGMA_RANGE_PX = (1e-4, 1e4)         # a click's sigma_px
+TAG_SIZE_RANGE_M = (1e-3, 5.0)       # a tag's black square side (metres: 70.3 is millimetres by mistake)
 # A discrete symmetry's permutation p must be realised by a proper rigid motion:
 # RMS_i ||R kp[i] + t - kp[p[i]]|| (best fit) <= SYMMETRY_REL_TOL * RMS radius + SYMMETRY_ABS_TOL_M.
 # 1e-2 of the RMS radius plus 1 mm: CAD keypoints rounded to 1 mm in a frame not aligned
@@ -378,7 +379,7 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
         p = f"board.tags.{key}"
         tid = ctx.tag_id(key, p)
         ctx.check_type(t, dict, p)
-        board[tid] = BoardTag(ctx.positive(ctx.get(t, "size", path=p), f"{p}.size"),
+        board[tid] = BoardTag(_tag_size(ctx, ctx.get(t, "size", path=p), f"{p}.size"),
                               ctx.rigid(ctx.get(t, "world_T_tag", path=p), f"{p}.world_T_tag"))
     if not board:
         raise ctx.error("board.tags", "the board has no tags")
@@ -388,7 +389,7 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
         p = f"markers.{key}"
         tid = ctx.tag_id(key, p)
         ctx.check_type(m, dict, p)
-        markers[tid] = ctx.positive(ctx.get(m, "size", path=p), f"{p}.size")
+        markers[tid] = _tag_size(ctx, ctx.get(m, "size", path=p), f"{p}.size")
 
     objects = {}
     for oname, o in ctx.get(d, "objects", dict).items():
@@ -639,6 +640,15 @@ def save_rig_detections(det: RigDetections, path: str | Path) -> None:
             row[vname] = {str(int(det.tag[i])): det.corners[i].tolist() for i in sel}
         rows.append(row)
     write_jsonl_atomic(path, rows)
+
+
+def _tag_size(ctx, value, key: str) -> float:
+    v = ctx.positive(value, key)
+    lo, hi = TAG_SIZE_RANGE_M
+    if not lo <= v <= hi:
+        raise ctx.error(key, f"{_g(v)} m is implausible for a tag's side (must be within [{_g(lo)}, {_g(hi)}] m: "
+                             f"sizes are in metres)")
+    return v
 
 
 def _plain_name(name: str) -> bool:
