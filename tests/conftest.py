@@ -152,3 +152,14 @@ def few_clicks(scene, name: str, n: int, offset=None):
         uv[k] += offset
         a = replace(a, uv=uv)
     return replace(scene, annotations=a), k
+
+
+@pytest.fixture(scope="session")
+def small(tmp_path_factory):
+    """A small simulated scene (seed 11, 80 rig frames) and its truth, shared read-only by the test modules."""
+    import stereobj_ba as sb
+    from stereobj_ba.simulate import simulate, write_scene
+    d = tmp_path_factory.mktemp("small")
+    sim = simulate("small", 11, n_frames=80)
+    write_scene(sim, d)
+    return sb.load_scene(d), sim.truth

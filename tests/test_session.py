@@ -18,14 +18,6 @@ from stereobj_ba.simulate import simulate, write_scene
 VIEWS = ("left", "right")
 
 
-@pytest.fixture(scope="module")
-def small(tmp_path_factory):
-    d = tmp_path_factory.mktemp("session_small")
-    sim = simulate("small", 11, n_frames=80)
-    write_scene(sim, d)
-    return sb.load_scene(d), sim.truth
-
-
 def _split(scene, name, n_frames=1):
     """The scene without the object's last n annotated frames, and those frames' clicks."""
     a = scene.annotations

@@ -18,14 +18,6 @@ from stereobj_ba.solve import extract_estimate, optimize
 
 
 @pytest.fixture(scope="module")
-def small(tmp_path_factory):
-    d = tmp_path_factory.mktemp("small")
-    sim = simulate("small", 11, n_frames=80)
-    write_scene(sim, d)
-    return sb.load_scene(d), sim.truth
-
-
-@pytest.fixture(scope="module")
 def noiseless(tmp_path_factory):
     d = tmp_path_factory.mktemp("noiseless")
     sim = simulate("small", 5, SimNoise.noiseless(), n_frames=60)

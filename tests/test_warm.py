@@ -28,14 +28,6 @@ def _kp_diff_m(scene, a, b):
 
 
 @pytest.fixture(scope="module")
-def small(tmp_path_factory):
-    d = tmp_path_factory.mktemp("warm_small")
-    sim = simulate("small", 11, n_frames=80)
-    write_scene(sim, d)
-    return sb.load_scene(d), sim.truth
-
-
-@pytest.fixture(scope="module")
 def cup(tmp_path_factory):
     d = tmp_path_factory.mktemp("warm_cup")
     sim = simulate("small", 43, n_frames=80, continuous_object=True)
