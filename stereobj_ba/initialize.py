@@ -27,7 +27,7 @@ from .scene import BOARD, LEFT, MARKERS, RIGHT, Scene, SceneEstimate
 PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP, cv2.SOLVEPNP_EPNP, cv2.SOLVEPNP_ITERATIVE)
 # per rig frame: planar IPPE and SQPnP (SQPnP alone fails on coplanar table markers); the previous frame competes
 RIG_PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP)
-STALE_FACTOR, STALE_PX = 2.0, 2.0   # a warm start's object pose is not used if its click RMS > 2 x the seed's + 2 px
+STALE_FACTOR, STALE_PX = 2.0, 2.0   # a warm start's value is not used if its RMS > 2 x a fresh seed's + 2 px
 MAX_FRAME_RMS_PX = 10.0   # a rig frame whose best pose reprojects worse than this (whitened RMS x sigma) is left out
 
 
@@ -621,6 +621,44 @@ def _frame_rms(scene: Scene, meas: Measurements, marker_world: dict, frames: np.
     return np.sqrt(np.bincount(fi, e2, minlength=len(frames)) / np.maximum(2 * n, 1))
 
 
+def _stale(rms_start: float, rms_fresh: float) -> bool:
+    """A warm start's value fits its measurements far worse than a fresh seed (the seed fits them alone,
+    so it may fit them a little better than an optimum does)."""
+    return not rms_start <= STALE_FACTOR * rms_fresh + STALE_PX
+
+
+def _reproject_rms(K: np.ndarray, cam_T_world: np.ndarray, wp: np.ndarray, uv: np.ndarray) -> float:
+    pc = wp @ cam_T_world[:3, :3].T + cam_T_world[:3, 3]
+    if len(pc) == 0:
+        return 0.0
+    if np.any(pc[:, 2] <= 1e-9):
+        return np.inf
+    pred, _ = project_ideal(pc, K)
+    return float(np.sqrt(np.mean((pred - uv) ** 2)))
+
+
+def _static_rms(scene: Scene, meas: Measurements, cname: str, world_T_cam: np.ndarray) -> float:
+    """RMS (ideal px per axis) of a static camera's board corners for the pose world_T_cam."""
+    st = meas.static
+    m = (st.cam == scene.spec.static_cameras.index(cname)) & (st.target == BOARD)
+    board = scene.spec.board_corners_world()
+    wp = np.array([board[t][c] for t, c in zip(st.tag[m], st.corner[m])]).reshape(-1, 3)
+    return _reproject_rms(scene.camera(cname).K, inv_T(np.asarray(world_T_cam)), wp, st.uv[m])
+
+
+def _marker_rms(scene: Scene, meas: Measurements, statics: dict, tag: int, corners: np.ndarray) -> float:
+    """RMS (ideal px per axis) of a marker's corners in the static cameras for the world corners given."""
+    st = meas.static
+    e2, n = 0.0, 0
+    for ci, cname in enumerate(scene.spec.static_cameras):
+        m = (st.cam == ci) & (st.target == MARKERS) & (st.tag == tag)
+        if m.any():
+            r = _reproject_rms(scene.camera(cname).K, inv_T(statics[cname]), np.asarray(corners)[st.corner[m]],
+                               st.uv[m])
+            e2, n = e2 + r ** 2 * int(m.sum()), n + int(m.sum())
+    return float(np.sqrt(e2 / n)) if n else 0.0
+
+
 def _click_rms(scene: Scene, ck, oi: int, frames: np.ndarray, world_T_left: np.ndarray, T: np.ndarray, phases):
     """RMS (ideal px per axis) of object oi's clicks in the posed frames for the pose T (inf if behind)."""
     rows = np.flatnonzero((ck.obj == oi) & np.isin(ck.frame, frames))
@@ -649,16 +687,21 @@ def sequential_pipeline(scene: Scene, meas: Measurements, resolve_symmetry: bool
     tm = {}
     t0 = time.perf_counter()
     statics = init_static_cameras(scene, meas)
-    if start is not None:
-        statics = {n: np.array(start.world_T_static.get(n, T)) for n, T in statics.items()}
+    if start is not None:           # the start's pose of a static camera unless it fits the board far worse
+        for n in statics:
+            if n in start.world_T_static and not _stale(_static_rms(scene, meas, n, start.world_T_static[n]),
+                                                         _static_rms(scene, meas, n, statics[n])):
+                statics[n] = np.array(start.world_T_static[n])
     tm["static_pnp"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     corners, squares, unused = init_markers(scene, meas, statics)
     if not corners:
         raise InitializationError("no marker could be triangulated from the static cameras (marker-phase frames)")
-    if start is not None:
+    if start is not None:           # and of a marker unless its corners fit the static cameras far worse
         for t in corners:
-            if t in start.marker_corners_world:
+            if t in start.marker_corners_world and not _stale(
+                    _marker_rms(scene, meas, statics, t, start.marker_corners_world[t]),
+                    _marker_rms(scene, meas, statics, t, corners[t])):
                 corners[t] = np.array(start.marker_corners_world[t])
                 squares[t] = kabsch(tag_corners_local(scene.spec.markers[t]), corners[t])
     tm["marker_triangulation"] = time.perf_counter() - t0
@@ -706,9 +749,8 @@ def sequential_pipeline(scene: Scene, meas: Measurements, resolve_symmetry: bool
             # start; the seed fits the clicks alone, so it may fit them a little better than an optimum)
             T = np.array(start.world_T_object[n])
             oi = list(scene.spec.objects).index(n)
-            if (_click_rms(scene, ck, oi, frames, world_T_left, T, ph) >
-                    STALE_FACTOR * _click_rms(scene, ck, oi, frames, world_T_left, objects[n], phases.get(n))
-                    + STALE_PX):
+            if _stale(_click_rms(scene, ck, oi, frames, world_T_left, T, ph),
+                      _click_rms(scene, ck, oi, frames, world_T_left, objects[n], phases.get(n))):
                 continue
             objects[n] = T
             if ph is not None:

@@ -130,6 +130,7 @@ class Session:
         summ = result.summary
         self._scale = float(summ.get("sigma_scales", {}).get("clicks", 1.0))
         self._relabels = {(r["object"], int(r["frame"])): np.asarray(r["permutation"]) for r in result.flags.relabels}
+        self._test_scale = self._robust_scale(result)
         self._frames = set(int(f) for f in result.estimate.rig_frames)
         self._markers = sorted(result.initialization.world_T_marker)
         p = gtsam.ISAM2Params()
@@ -159,6 +160,29 @@ class Session:
         for j, row in enumerate(frag.rows):
             self._clicks[live[int(ck.row[row])]].factor = idx[off + j]
         self._estimate = None
+
+    def _robust_scale(self, result: SolveResult) -> float:
+        """The click scale the batch outlier test judges with (robust.click_outliers: the median of the
+        studentized residuals of the solve's final fit), so the predictive test agrees with it."""
+        out = self.recipe.outliers
+        ck = result.measurements.clicks
+        if not out.enabled or len(ck) == 0:
+            return self._scale
+        from .robust import apply_permutations, click_outliers
+        names = self._names
+        relabels = {(names.index(o), f): p for (o, f), p in self._relabels.items()}
+        ck = apply_permutations(ck, relabels)
+        rows = np.flatnonzero(np.isin(ck.frame, result.estimate.rig_frames))
+        if len(rows) == 0:
+            return self._scale
+        flagged = {(d["object"], int(d["frame"]), d["view"], int(d["keypoint"])) for d in result.flags.clicks}
+        ann = self.scene.annotations
+        was = np.array([(str(ann.object[ck.row[r]]), int(ck.frame[r]), VIEWS[ck.view[r]], int(ann.keypoint[ck.row[r]]))
+                        in flagged for r in rows])
+        w = np.where(was, 0.0 if out.action == "dropped" else out.downweight ** -2, 1.0)
+        _, _, scale = click_outliers(self.scene, result.estimate, ck, rows, out.confidence, weight=w,
+                                     objects_free=self.recipe.free.objects)
+        return float(scale)
 
     def _solve_scene(self) -> Scene:
         return replace(self.scene, annotations=self.annotations)
@@ -224,10 +248,12 @@ class Session:
     def _pose_key(self, oi: int, frame: int):
         """The pose a click of object oi in frame is projected through (a continuous object's phased
         frame has its own), and whether that frame's phase is known."""
-        obj = self.scene.spec.objects[self._names[oi]]
+        name = self._names[oi]
+        obj = self.scene.spec.objects[name]
         if obj.symmetry.type == "continuous":
             q = keys.Q(oi, int(frame))
-            if self.isam.valueExists(q):
+            # a frame's own pose holds its phase only while the frame has clicks (else a 1-rad prior holds it)
+            if self.isam.valueExists(q) and self._frame_clicked(name, int(frame)):
                 return q, True
             return keys.O(oi), False
         return keys.O(oi), True
@@ -328,7 +354,11 @@ class Session:
         except RuntimeError:
             done = None
         if done is None:
-            self.resolve()
+            try:
+                self.resolve()
+            except StereoObjBAError:
+                c.removed = True                   # the click that broke the solve is not kept
+                raise
             c = self._clicks[cid]
             return ClickResult(cid, "re-solved", c.flagged, None, None, time.perf_counter() - t0)
         r_px, r_sig = done
@@ -354,14 +384,15 @@ class Session:
         rig = self.scene.spec.rig
         cam = self.scene.camera(rig.left if c.view == 0 else rig.right)
         z = cam.to_ideal(c.uv[None])[0]
-        sig = self._sigma_px(c.object, c.sigma_px)
-        S = ideal_sqrt_information(cam, z[None], np.array([sig]))[0]
+        base = self.recipe.noise.click_px if not np.isfinite(c.sigma_px) else c.sigma_px
+        S = ideal_sqrt_information(cam, z[None], np.array([base * self._scale]))[0]     # the graph's noise
+        S_test = ideal_sqrt_information(cam, z[None], np.array([base * self._test_scale]))[0]
         # the predictive test: the residual against the current estimate, with the prediction's covariance
         pred, P, front, _ = self._predict_ideal(oi, c.frame, c.view, np.array([kp]))
         if not front[0]:
             return None
         r = z - pred[0]
-        Sinv = np.linalg.inv(S)
+        Sinv = np.linalg.inv(S_test)
         C = P[0] + Sinv @ Sinv.T
         d2 = float(r @ np.linalg.solve(C, r))
         D = cam.raw_from_ideal_jacobian(pred)[0]
@@ -399,11 +430,17 @@ class Session:
             self.isam.update()
         self._estimate = None
 
+    def _frame_clicked(self, name: str, frame: int) -> bool:
+        return any(not x.removed and x.object == name and x.frame == frame for x in self._clicks)
+
     def remove_click(self, click_id: int) -> str:
         """Take a click out; "incremental" or "re-solved" (iSAM2 refused: e.g. the object lost its pose)."""
         c = self._click(click_id)
         c.removed = True
         self._estimate = None
+        if not self._frame_clicked(c.object, c.frame):
+            # the frame's click set is gone: the solve's relabel of it no longer applies to new clicks
+            self._relabels.pop((c.object, c.frame), None)
         if c.factor is None:
             return "incremental"
         try:

@@ -273,6 +273,7 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
     out = recipe.outliers
     flagged0 = np.zeros(0, int) if flagged0 is None or not out.enabled else np.asarray(flagged0, int)
     state = _ClickState(dict(init.relabels), flagged0[np.isin(meas0.clicks.frame[flagged0], frames)], {})
+    n_flag0 = len(state.flagged)
     meas = replace(meas0, clicks=apply_permutations(meas0.clicks, state.labels))
     t0 = time.perf_counter()
     check_cheirality(scene, meas, init.estimate)
@@ -291,6 +292,7 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
     markers = sorted(init.world_T_marker)
     est = extract_estimate(scene, values, init.estimate, markers)
     rounds = 1
+    seen, frozen = [tuple(state.flagged)], False          # the flagged sets the fits have had
     for _ in range(MAX_ROUNDS - 1):
         changed_clicks = False
         rows_all = np.flatnonzero(np.isin(meas.clicks.frame, frames))
@@ -300,16 +302,26 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
                 state.labels = compose(state.labels, new, n_kp)
                 meas = replace(meas0, clicks=apply_permutations(meas0.clicks, state.labels))
                 changed_clicks = True
-        if out.enabled and len(rows_all):
+        if out.enabled and len(rows_all) and not frozen:
             was = np.isin(rows_all, state.flagged)          # the fit that gave est left these out / downweighted
             w = np.where(was, 0.0 if out.action == "dropped" else out.downweight ** -2, 1.0)
             flag, e, _ = click_outliers(scene, est, meas.clicks, rows_all, out.confidence, weight=w,
                                         objects_free=recipe.free.objects)
             flagged = rows_all[flag]
             if not np.array_equal(flagged, state.flagged):
+                if tuple(flagged) in seen:
+                    # a cycle (a click at the test's threshold flagged while in the fit, passed while out):
+                    # only the clicks flagged in every state of it stay flagged (a gross error is flagged in
+                    # and out alike), whichever state the iteration started from
+                    cyc = seen[seen.index(tuple(flagged)):]
+                    for c in cyc:
+                        flagged = flagged[np.isin(flagged, np.asarray(c, int))]
+                    frozen = True
                 state.flagged = flagged
                 changed_clicks = True
-            state.residual = {int(r): float(np.sqrt(x)) for r, x in zip(rows_all[flag], e[flag])}
+                seen.append(tuple(flagged))
+            e_of = dict(zip(rows_all.tolist(), e.tolist()))
+            state.residual = {int(r): float(np.sqrt(e_of[int(r)])) for r in state.flagged if int(r) in e_of}
         used = state.used_rows(meas, frames, out.action if out.enabled else "none")
         noise = _noise_of(scene, meas, est, np.setdiff1d(used, state.flagged))
         moved = {}
@@ -337,7 +349,7 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
     reason = (f"Levenberg-Marquardt, {it} iterations, error {e0:.6g} -> {e1:.6g}" if rounds == 1 else
               f"Levenberg-Marquardt, {it} iterations in {rounds} rounds, first error {e0:.6g}, final error "
               f"{e1:.6g} (not comparable: the final graph has the estimated sigmas and the flagged clicks out)")
-    return est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used, sorted(reuse)
+    return est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used, sorted(reuse), n_flag0
 
 
 def _flags(scene, meas, est, state: _ClickState, recipe, left_out) -> Flags:
@@ -419,9 +431,9 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default",
         state = _ClickState(dict(init.relabels), np.zeros(0, int), {})
         meas = replace(meas, clicks=apply_permutations(meas.clicks, state.labels))
         used = np.flatnonzero(np.isin(meas.clicks.frame, est.rig_frames))
-        reused = []
+        reused, n_flag0 = [], 0
     else:
-        est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used, reused = \
+        est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used, reused, n_flag0 = \
             _joint(scene, meas, recipe, init, tm, scales0, flagged0, reuse_from=start_result)
     t0 = time.perf_counter()
     res = residual_summary(residuals(scene, meas, est, np.setdiff1d(used, state.flagged)))
@@ -451,7 +463,7 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default",
         "timings_s": {k: round(v, 4) for k, v in tm.items()},
         "warm_start": None if init.warm is None else {
             "from": "solve" if start_result is not None else "estimate", **init.warm,
-            "flagged_clicks": int(len(flagged0)) if flagged0 is not None else 0,
+            "flagged_clicks": int(n_flag0),
             "fragments_reused": reused, "measurements_reused": bool(same_spec and meas.rig.uv is start_result.measurements.rig.uv)},
         "input_hash": input_hash(scene, recipe),
     }

@@ -207,3 +207,72 @@ def test_the_session_needs_a_joint_solve(small):
     scene, _ = small
     with pytest.raises(StereoObjBAError, match="joint solve"):
         sb.Session(scene, sb.solve(scene, "sequential"))
+
+
+def test_the_predictive_test_judges_with_the_batch_tests_click_scale(small):
+    # with the recipe's click sigma twice the true one and no noise estimation, the solve's sigma scale is
+    # 1 but the batch test's robust scale is ~0.5: the session must judge new clicks with the latter too
+    from stereobj_ba.recipe import load_recipe
+    scene, _ = small
+    rec = load_recipe("default")
+    wide = replace(rec, noise=replace(rec.noise, click_px=2.0, estimate=False))
+    tight = replace(rec, noise=replace(rec.noise, click_px=0.5, estimate=False))
+    base, new = _split(scene, "bracket", 2)
+    for recipe in (wide, tight):
+        full = sb.solve(scene, recipe)
+        batch = sum(1 for c in full.flags.clicks if c["object"] == "bracket" and c["frame"] in set(new.frame.tolist()))
+        s = sb.Session(base, recipe=recipe)
+        out = _add_all(s, new)
+        assert sum(r.flagged for r in out) <= batch + 1, (recipe.noise.click_px, [r.residual_sigmas for r in out])
+        assert max(r.residual_sigmas for r in out) < 6
+
+
+def test_a_relabelled_frame_re_clicked_is_read_as_clicked(small):
+    # the solve read a swapped frame of the symmetric object with a permutation; once the annotator
+    # removes that frame's clicks and clicks it again (correctly), the permutation no longer applies
+    from stereobj_ba.robust import permutations
+    scene, _ = small
+    a = scene.annotations
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "discrete")
+    F = int(np.unique(a.frame[a.object == name])[2])
+    m = (a.object == name) & (a.frame == F)
+    kp = a.keypoint.copy()
+    kp[m] = np.argsort(permutations(scene.spec.objects[name])[1])[kp[m]]
+    s = sb.Session(replace(scene, annotations=replace(a, keypoint=kp)))
+    assert (name, F) in s._relabels
+    for i in np.flatnonzero(m):
+        s.remove_click(int(i))
+    out = [s.add_click(name, F, VIEWS[a.view[i]], int(a.keypoint[i]), a.uv[i]) for i in np.flatnonzero(m)]
+    assert not any(r.flagged for r in out) and all(r.how == "incremental" for r in out)
+    assert not s.resolve().flags.relabels
+
+
+def test_a_continuous_objects_frame_without_clicks_is_free_again(tmp_path):
+    sim = simulate("small", 43, n_frames=60, continuous_object=True)
+    write_scene(sim, tmp_path)
+    scene = sb.load_scene(tmp_path)
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "continuous")
+    a = scene.annotations
+    F = int(np.unique(a.frame[a.object == name])[0])
+    s = sb.Session(scene)
+    assert not s.predict(name, F, "left").free.any()
+    for i in np.flatnonzero((a.object == name) & (a.frame == F)):
+        s.remove_click(int(i))
+    assert s.predict(name, F, "left").free.any()
+
+
+def test_a_click_whose_solve_fails_is_not_kept(small, monkeypatch):
+    scene, _ = small
+    a = scene.annotations
+    s = sb.Session(replace(scene, annotations=a.select(a.object != "hammer")))
+    h = a.select(a.object == "hammer")
+    n = len(s.annotations)
+
+    def broken(*args, **kw):
+        raise sb.SolveError("a solve that fails")
+    monkeypatch.setattr(s, "resolve", broken)
+    for i in range(2):
+        s.add_click("hammer", int(h.frame[i]), VIEWS[h.view[i]], int(h.keypoint[i]), h.uv[i])
+    with pytest.raises(sb.SolveError):
+        s.add_click("hammer", int(h.frame[2]), VIEWS[h.view[2]], int(h.keypoint[2]), h.uv[2])
+    assert len(s.annotations) == n + 2

@@ -168,3 +168,51 @@ def test_a_stale_start_is_not_trusted_where_it_does_not_fit(small):
     assert w["objects"] == sorted(set(prev.world_T_object) - {"hammer"})
     assert _kp_diff_m(scene, warm.estimate, cold.estimate) < 2e-5
     assert np.abs(warm.estimate.world_T_left[:, :3, 3] - cold.estimate.world_T_left[:, :3, 3]).max() < 2e-5
+
+
+def test_a_start_from_another_scene_or_with_moved_markers_is_not_trusted(small, tmp_path):
+    # its static cameras and markers are checked against the static detections like the rest: a start
+    # whose markers or cameras do not fit is seeded afresh, so the answer is the cold one
+    from stereobj_ba.frames import se3_exp
+    scene, _ = small
+    cold = sb.solve(scene)
+    e = cold.estimate
+    t0 = sorted(e.marker_corners_world)[0]
+    moved = {t: c + ([0.1, 0.0, 0.0] if t == t0 else 0.0) for t, c in e.marker_corners_world.items()}
+    turned = {n: T @ se3_exp(np.array([0.3, 0, 0, 0, 0, 0])) for n, T in e.world_T_static.items()}
+    other_sim = simulate("small", 12, n_frames=80)
+    write_scene(other_sim, tmp_path / "other")
+    other = sb.solve(sb.load_scene(tmp_path / "other")).estimate
+    for start in (replace(e, marker_corners_world=moved), replace(e, world_T_static=turned), other):
+        warm = sb.solve(scene, start=start)
+        assert warm.status == "converged"
+        np.testing.assert_array_equal(warm.estimate.rig_frames, e.rig_frames)
+        assert _kp_diff_m(scene, warm.estimate, e) < 2e-5
+
+
+def test_repeated_warm_re_solves_of_an_unchanged_scene_keep_their_flags(tmp_path):
+    # a click at the test's threshold (flagged while in the fit, passed while out) made the click test
+    # cycle; where the cycle was cut depended on the start, so warm re-solves flipped its flag each time
+    sim = simulate("small", 11, n_frames=60)
+    write_scene(sim, tmp_path)
+    scene = sb.load_scene(tmp_path)
+    r = sb.solve(scene)
+    flags = [c["line"] for c in r.flags.clicks]
+    for _ in range(3):
+        r = sb.solve(scene, start=r)
+        assert [c["line"] for c in r.flags.clicks] == flags
+
+
+def test_warm_start_reports_the_flagged_clicks_it_started_from(small):
+    from stereobj_ba.recipe import load_recipe
+    scene, _ = small
+    a = scene.annotations
+    i = int(np.flatnonzero(a.object == "hammer")[5])
+    uv = a.uv.copy()
+    uv[i] += [35.0, -25.0]
+    bad = replace(scene, annotations=replace(a, uv=uv))
+    prev = sb.solve(bad)
+    assert sb.solve(bad, start=prev).summary["warm_start"]["flagged_clicks"] == 1
+    rec = load_recipe("default")
+    off = replace(rec, outliers=replace(rec.outliers, enabled=False))
+    assert sb.solve(bad, off, start=prev).summary["warm_start"]["flagged_clicks"] == 0
