@@ -77,8 +77,10 @@ def _check_fresh(scene: Path, sc, sol, sol_path: Path, given=None):
             raise
         recipe = given
     if input_hash(sc, recipe) != stored:
+        out = "" if Path(sol_path).parent == Path(scene) / "solution" else f" --out {Path(sol_path).parent}"
         raise StereoObjBAError(f"{sol_path}: made from other inputs than {scene} has now (scene.json, detections/, "
-                               f"annotations.jsonl or the recipe changed since): run 'stereobj-ba solve {scene}' again")
+                               f"annotations.jsonl or the recipe changed since): run 'stereobj-ba solve {scene}{out}' "
+                               f"again")
 
 
 def _fresh_solution(scene: Path, sc, solution_dir: Path | None, graph: str | None):
@@ -94,6 +96,20 @@ def _fresh_solution(scene: Path, sc, solution_dir: Path | None, graph: str | Non
     given = load_recipe(graph) if graph else None
     _check_fresh(scene, sc, sol, path, given)
     return sol, path, given
+
+
+def _fits(sc, sol, path: Path, needs_covariance: bool) -> None:
+    """The solution belongs to the scene (and, if its covariance is needed, is not a sequential one):
+    else one line naming the solution's file."""
+    from .covariance import check_solution_fits
+    try:
+        check_solution_fits(sc, sol)
+    except StereoObjBAError as e:
+        raise StereoObjBAError(f"{path}: {e}") from None
+    if needs_covariance and (sol.extra.get("summary") or {}).get("status") == "sequential":
+        raise StereoObjBAError(f"{path}: made by the sequential recipe (the paper's step-by-step pipeline, no joint "
+                               f"optimisation): the joint graph's covariance is not its labeling error and would "
+                               f"understate it; solve with the default recipe for an error you can trust")
 
 
 def _graph_recipe(sol, given):
@@ -128,6 +144,8 @@ def _note_missing_models(sc, what: str) -> None:
 def _writable_dir(path: Path):
     """Check an output directory now, so that a bad path fails before the work, not after it; it is
     created only when there is something to write into it (a failed first solve leaves nothing)."""
+    if path.is_symlink() and not path.exists():
+        _fail(f"{path}: cannot create the output directory: it is a symbolic link to nothing")
     p = path
     while not p.exists() and p != p.parent:
         p = p.parent
@@ -158,10 +176,15 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
             if abs(sc - 1) <= 1e-12:
                 return "solved with the recipe's"
             return f"solved with {n['recipe_sigma_px'] * sc:.3g}"
+        applies = s.get("status") != "sequential" and (s.get("recipe_settings") or {}).get("noise", {}).get(
+            "estimate", True) is not False
+        why = ("an estimate within 2 % of the sigma solved with is not applied" if applies else
+               "the sequential recipe applies no estimate" if s.get("status") == "sequential" else
+               "the recipe applies no estimate: noise.estimate = false")
         lines.append("noise (px): " + "; ".join(
             f"{f} recipe {n['recipe_sigma_px']:.3g} -> estimated {n['estimated_sigma_px']:.3g}, {used(f, n)}"
             for f, n in s["noise"].items() if n["measurements"] and n["estimated_sigma_px"] is not None)
-            + "  (an estimate within 2 % of the sigma solved with is not applied)")
+            + f"  ({why})")
     t = s["timings_s"]
     stages = [k for k in t if "." not in k]
     lines.append("time: " + ", ".join(f"{k} {t[k]:.2f} s" for k in stages) + f"; wall {wall:.2f} s")
@@ -212,10 +235,20 @@ def solve(scene, graph, out, warm):
     from .solve import solve as run
 
     recipe = load_recipe(graph)
+    if warm and recipe.mode == "sequential":
+        raise click.UsageError("--warm does nothing with a sequential recipe (it runs no joint optimisation)")
     sc = load_scene(scene)
     out = out or scene / "solution"
     _writable_dir(out)
-    start = load_solution(out / "solution.json", sc.spec) if warm and (out / "solution.json").is_file() else None
+    prev = out / "previous"
+    if prev.exists() and (not prev.is_dir() or prev.is_symlink()):     # found now, not after the solve
+        _fail(f"{prev}: not a directory; the earlier solution is kept there before a new one is written: move it away")
+    start, warm_note = None, None
+    if warm and (out / "solution.json").is_file():
+        try:
+            start = load_solution(out / "solution.json", sc.spec)
+        except StereoObjBAError as e:     # an unreadable earlier solution: solve cold (it is kept in previous/)
+            warm_note = f"--warm: the earlier solution could not be read ({e}); solved without it"
     t_load = time.perf_counter() - t0
     result = run(sc, recipe, start=start)
     t1 = time.perf_counter()
@@ -223,6 +256,8 @@ def solve(scene, graph, out, warm):
     io = write_solution(result, out)
     result.summary["timings_s"]["write"] = round(time.perf_counter() - t1, 4)
     click.echo(_format_summary(result.summary, time.perf_counter() - t0, out, io))
+    if warm_note:
+        click.echo(warm_note)
     _note_missing_models(sc, "occlusion in suggest-frames, ADD in evaluate and covariance")
 
 
@@ -243,10 +278,9 @@ def evaluate(scene, solution_dir, as_json, graph):
     from .evaluate import evaluate as run, format_evaluation
     from .io.scene_io import load_ground_truth, load_scene
 
-    from .covariance import check_solution_fits
     sc = load_scene(scene)
-    sol, _, _ = _fresh_solution(scene, sc, solution_dir, graph)
-    check_solution_fits(sc, sol)
+    sol, sol_path, _ = _fresh_solution(scene, sc, solution_dir, graph)
+    _fits(sc, sol, sol_path, needs_covariance=False)
     gt = load_ground_truth(scene / "ground_truth.json")
     ev = run(sc, sol, gt)
     click.echo(json.dumps(ev, indent=1) if as_json else format_evaluation(ev))
@@ -299,6 +333,7 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
     frames = _parse_frames(frames)
     sc = load_scene(scene)
     sol, sol_path, given = _fresh_solution(scene, sc, solution_dir, graph)
+    _fits(sc, sol, sol_path, needs_covariance=True)
     sol_dir = sol_path.parent
     if isinstance(frames, list):
         missing = sorted(set(frames) - set(int(f) for f in sol.rig_frames))
@@ -358,10 +393,14 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
     from .suggest import default_method, suggest_frames
 
     sc = load_scene(scene)
-    sol, _, given = _fresh_solution(scene, sc, solution_dir, graph)
+    sol, sol_path, given = _fresh_solution(scene, sc, solution_dir, graph)
     used = method or default_method(sc, sol, name)
     report = None
     sequential = (sol.extra.get("summary") or {}).get("status") == "sequential"
+    if sequential and used == "information":
+        raise StereoObjBAError(f"{sol_path}: a sequential solution has no covariance to choose frames by "
+                               f"information with (the joint graph's would understate its error): use --method fps, "
+                               f"or solve with the default recipe")
     if name in sc.spec.objects and name in sol.world_T_object and not (sequential and used == "fps"):
         recipe = _graph_recipe(sol, given)
         report = run_covariance(sc, sol, recipe)
@@ -381,8 +420,9 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
     elif out[0].predicted_keypoint_rmse_m is None:
         click.echo("(a sequential solution: no covariance to predict the RMSE with; solve with the default recipe)")
     if len(out) < k:
-        click.echo(f"(only {len(out)} frame{'s' if len(out) != 1 else ''} left to suggest: unannotated solved "
-                   f"frames with 60% of the keypoints in view)")
+        click.echo(f"(only {len(out)} frame{'s' if len(out) != 1 else ''} left to suggest: " +
+                   ("solved frames)" if out[0].visible_keypoints is None else
+                    "unannotated solved frames with 60% of the keypoints in view)"))
 
 
 @main.command()

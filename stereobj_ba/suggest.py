@@ -320,7 +320,10 @@ def candidate_frames(scene: Scene, solution: SceneEstimate, name: str) -> np.nda
 
 
 def default_method(scene: Scene, solution: SceneEstimate, name: str) -> str:
-    """"information" once the object is solved and clicked in two frames, else "fps"."""
+    """"information" once the object is solved and clicked in two frames, else "fps" (always for a
+    sequential solution: it has no covariance to predict with)."""
+    if (solution.extra.get("summary") or {}).get("status") == "sequential":
+        return "fps"
     done = np.unique(scene.annotations.frame[scene.annotations.object == name])
     return "information" if len(done) >= 2 and name in solution.world_T_object else "fps"
 
@@ -347,6 +350,10 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
     if len(cand) == 0 or k <= 0:
         return []
     sequential = (solution.extra.get("summary") or {}).get("status") == "sequential"
+    if sequential and method == "information":
+        raise StereoObjBAError("a sequential solution has no covariance to choose frames by information with (the "
+                               "joint graph's would understate its error): use --method fps, or solve with the "
+                               "default recipe")
     if sequential and method == "fps":     # no covariance to predict with (covariance() says why)
         pos = solution.world_T_left[np.searchsorted(solution.rig_frames, cand), :3, 3]
         seeds = solution.world_T_left[np.searchsorted(solution.rig_frames, done[np.isin(done, solution.rig_frames)]), :3, 3]

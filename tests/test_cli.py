@@ -306,9 +306,15 @@ def test_graph_must_be_the_solve_recipe_when_the_summary_keeps_it(scene_dir, tmp
         assert r.exit_code == 2 and "sequential" in r.output and "understate" in r.output, (g, r.output)
         assert len(r.output.strip().splitlines()) == 1
     r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "-n", "2", "--method", "information"])
-    assert r.exit_code == 2 and "understate" in r.output, r.output
-    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "-n", "2", "--method", "fps"])
-    assert r.exit_code == 0 and "frame" in r.output, r.output
+    assert r.exit_code == 2 and "understate" in r.output and "--method fps" in r.output, r.output
+    assert "solution.json" in r.output
+    for extra in (["--method", "fps"], []):           # fps is also the default for a sequential solution
+        r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "-n", "2"] + extra)
+        assert r.exit_code == 0 and "method fps" in r.output and "a sequential solution" in r.output, r.output
+    r = CliRunner().invoke(main, ["solve", str(d), "--graph", "sequential", "--warm"])
+    assert r.exit_code == 2 and "--warm does nothing with a sequential recipe" in r.output, r.output
+    r = CliRunner().invoke(main, ["solve", str(d), "--graph", "sequential"])
+    assert "the sequential recipe applies no estimate" in r.output, r.output
 
 
 def test_an_object_without_clicks_is_solved_around_but_never_written_without_a_pose(scene_dir, tmp_path):
@@ -403,3 +409,30 @@ def test_commands_that_need_a_solution_say_to_solve_first(scene_dir, tmp_path):
     for cmd in (["covariance", str(d)], ["evaluate", str(d)], ["suggest-frames", str(d), "--object", "hammer"]):
         r = CliRunner().invoke(main, cmd)
         assert r.exit_code == 2 and f"file not found (run 'stereobj-ba solve {d}' first)" in r.output, r.output
+
+
+def test_warm_with_an_unreadable_earlier_solution_solves_cold(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    (d / "solution" / "solution.json").write_text('{"format": "stereobj-ba.solution/1", "static')
+    r = CliRunner().invoke(main, ["solve", str(d), "--warm"])
+    assert r.exit_code == 0 and "--warm: the earlier solution could not be read" in r.output, r.output
+    assert json.loads((d / "solution" / "solution.json").read_text())["summary"]["warm_start"] is None
+    assert (d / "solution" / "previous" / "solution.json").read_text().startswith('{"format"')
+    r = CliRunner().invoke(main, ["solve", str(d), "--warm"])
+    assert r.exit_code == 0 and "warm start from the earlier solution" in r.output, r.output
+
+
+def test_output_problems_are_found_before_the_solve(scene_dir, tmp_path, monkeypatch):
+    import importlib
+    solve_mod = importlib.import_module("stereobj_ba.solve")
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    (d / "solution" / "previous").write_text("the user's")
+    called = []
+    monkeypatch.setattr(solve_mod, "solve", lambda *a, **k: called.append(1))
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 2 and "previous: not a directory" in r.output and not called, r.output
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere" / "x")
+    r = CliRunner().invoke(main, ["solve", str(d), "--out", str(tmp_path / "dangling")])
+    assert r.exit_code == 2 and "symbolic link to nothing" in r.output and not called, r.output

@@ -195,15 +195,15 @@ def test_annotations_blank_lines_keep_line_numbers(tmp_path):
     assert sio.load_annotations(p).line.tolist() == [1, 3]
 
 
-def test_a_keypoint_clicked_twice_in_one_view_is_refused(tmp_path):
+def test_a_click_copied_twice_is_refused(tmp_path):
     p = tmp_path / "annotations.jsonl"
     row = {"object": "hammer", "frame": 1, "view": "left", "keypoint": 0, "uv": [1.0, 2.0]}
-    other = [{**row, "view": "right"}, {**row, "frame": 2}, {**row, "keypoint": 1}]
+    other = [{**row, "view": "right"}, {**row, "frame": 2}, {**row, "keypoint": 1}, {**row, "uv": [1.5, 2.0]}]
     p.write_text("".join(json.dumps(r) + "\n" for r in [row, *other]))
-    assert len(sio.load_annotations(p)) == 4                   # another view, frame or keypoint: fine
-    p.write_text("".join(json.dumps(r) + "\n" for r in [row, *other, {**row, "uv": [30.0, 2.0]}]))
-    with pytest.raises(SceneFormatError, match=r"annotations.jsonl:5: key 'keypoint': .*keypoint 0 in frame 1 "
-                                               r"\(left\) is already clicked on line 1"):
+    assert len(sio.load_annotations(p)) == 5           # another view, frame, keypoint or pixel: a measurement
+    p.write_text("".join(json.dumps(r) + "\n" for r in [row, *other, {**row, "sigma_px": 2.0}]))
+    with pytest.raises(SceneFormatError, match=r"annotations.jsonl:6: key 'keypoint': .*keypoint 0 in frame 1 "
+                                               r"\(left\) at the same pixel repeats line 1"):
         sio.load_annotations(p)
 
 
@@ -363,7 +363,20 @@ def _rename_camera(old, new):
     def f(d):
         d["cameras"][new] = d["cameras"].pop(old)
         d["static_cameras"] = [new if c == old else c for c in d["static_cameras"]]
+        for side in ("left", "right"):
+            if d["rig"][side] == old:
+                d["rig"][side] = new
     return f
+
+
+def test_camera_names_that_name_no_file_are_free(tmp_path, scene_files):
+    # rig cameras name no file (detections/rig.jsonl, images/rig/left|right): any name; a static camera's
+    # names its detections file, so only path separators and '.'/'..' are refused
+    _rename_camera("left", "zed/left")(scene_files["scene.json"])
+    _rename_camera("static_2", ".tripod_b")(scene_files["scene.json"])
+    scene_files["detections/.tripod_b.jsonl"] = scene_files.pop("detections/static_2.jsonl")
+    spec = sio.load_scene(write_scene(tmp_path, scene_files)).spec
+    assert spec.rig.left == "zed/left" and spec.static_cameras[1] == ".tripod_b"
 
 
 SCENE_JSON_CASES = {
@@ -442,10 +455,11 @@ SCENE_JSON_CASES = {
     # the world is defined by the board seen by the static cameras
     "static-empty": (_set(["static_cameras"], []), "static_cameras", "at least one static camera"),
     # a camera's name is a file name (detections/<camera>.jsonl, images/<camera>/) inside the scene
-    "camera-path": (_rename_camera("static_2", "../other/detections/static_2"), "cameras.../other/detections/static_2",
+    "camera-path": (_rename_camera("static_2", "../other/detections/static_2"), "static_cameras[1]",
                     "plain file name"),
-    "camera-dot": (_rename_camera("static_2", ".hidden"), "cameras..hidden", "plain file name"),
-    "camera-empty": (_rename_camera("static_1", ""), "cameras.", "plain file name"),
+    "camera-dotdot": (_rename_camera("static_2", ".."), "static_cameras[1]", "plain file name"),
+    "camera-empty": (_rename_camera("static_1", ""), "cameras", "empty or holds a control character"),
+    "camera-newline": (_rename_camera("left", "a/\nb"), "cameras", "control character"),
     "static-named-rig": (_rename_camera("static_2", "rig"), "static_cameras[1]", "detections/rig.jsonl"),
     "board-size-mm": (_set(["board", "tags", "0", "size"], 70.3), "board.tags.0.size", "sizes are in metres"),
     "marker-size-tiny": (_set(["markers", "3", "size"], 1e-4), "markers.3.size", "implausible"),

@@ -323,10 +323,9 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
 
     cameras = {}
     for cname, c in ctx.get(d, "cameras", dict).items():
+        if not cname or any(ord(ch) < 32 or ch == "\x7f" for ch in cname):
+            raise ctx.error("cameras", f"camera name {cname!r} is empty or holds a control character")
         p = f"cameras.{cname}"
-        if not _plain_name(cname):       # it names detections/<camera>.jsonl and images/<camera>/
-            raise ctx.error(p, f"camera name {cname!r} must be a plain file name (no '/', '\\', NUL or "
-                               f"leading '.'; not empty)")
         ctx.check_type(c, dict, p)
         w = ctx.get(c, "width", int, p)
         h = ctx.get(c, "height", int, p)
@@ -353,6 +352,9 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
         ctx.check_type(s, str, f"static_cameras[{i}]")
         if s not in cameras:
             raise ctx.error(f"static_cameras[{i}]", f"camera {s!r} is not in 'cameras'")
+        if not _plain_name(s):           # it names detections/<camera>.jsonl and images/<camera>/
+            raise ctx.error(f"static_cameras[{i}]", f"a static camera's name {s!r} must be a plain file name "
+                                                    f"(no '/', '\\' or NUL; not '.' or '..')")
         if s == "rig":
             raise ctx.error(f"static_cameras[{i}]", "a static camera cannot be called 'rig' (its detections "
                                                     "would be detections/rig.jsonl, the rig's file)")
@@ -652,7 +654,7 @@ def _tag_size(ctx, value, key: str) -> float:
 
 
 def _plain_name(name: str) -> bool:
-    return bool(name) and not name.startswith(".") and not any(ch in name for ch in "/\\\0")
+    return bool(name) and name not in (".", "..") and not any(ch in name for ch in "/\\\0")
 
 
 # --------------------------------------------------------------------------- annotations
@@ -687,10 +689,10 @@ def load_annotations(path: str | Path, spec: SceneSpec | None = None) -> Annotat
             lo, hi = SIGMA_RANGE_PX
             if not lo <= s <= hi:
                 raise ctx.error("sigma_px", f"{_g(s)} px is implausible (must be within [{_g(lo)}, {_g(hi)}] px)")
-        first = seen.setdefault((name, f, vname, k), ln)
-        if first != ln:                          # one click per keypoint, frame and view
-            raise ctx.error("keypoint", f"object {name!r} keypoint {k} in frame {f} ({vname}) is already clicked "
-                                        f"on line {first}")
+        first = seen.setdefault((name, f, vname, k, float(p[0]), float(p[1])), ln)
+        if first != ln:     # a copy would count twice; another click of it (a second annotator) is a measurement
+            raise ctx.error("keypoint", f"object {name!r} keypoint {k} in frame {f} ({vname}) at the same pixel "
+                                        f"repeats line {first}")
         obj_.append(name)
         frame.append(f)
         view.append(VIEW_NAMES.index(vname))
