@@ -64,16 +64,26 @@ class SolveResult:
 
 
 def input_hash(scene: Scene, recipe: GraphRecipe) -> str:
-    """sha256 over the scene's input files and the recipe (recognises a stale solution)."""
+    """sha256 over the scene's input files, its clicks and the recipe (recognises a stale solution).
+
+    The clicks are hashed as the scene holds them (object, frame, view, keypoint, pixels, sigma, line),
+    not as annotations.jsonl's bytes: a solve of clicks an annotation tool holds in memory (a live
+    Session) is not taken for a solve of the file until the file holds them too."""
     h = hashlib.sha256()
     root = Path(scene.root)
     det = root / "detections"
-    files = [root / "scene.json", root / "annotations.jsonl", det / "rig.jsonl"]
+    files = [root / "scene.json", det / "rig.jsonl"]
     files += [det / f"{cam}.jsonl" for cam in scene.spec.static_cameras]      # what load_scene reads, no more
     for p in files:
         if p.exists():
             h.update(p.name.encode())
             h.update(p.read_bytes())
+    a = scene.annotations
+    h.update(b"annotations")
+    h.update("\0".join(str(o) for o in a.object).encode())
+    for arr, dt in ((a.frame, np.int64), (a.view, np.int64), (a.keypoint, np.int64), (a.uv, np.float64),
+                    (a.sigma_px, np.float64), (a.line, np.int64)):
+        h.update(np.ascontiguousarray(arr, dt).tobytes())
     h.update(repr(recipe.settings_only()).encode())
     return h.hexdigest()
 

@@ -276,3 +276,24 @@ def test_a_click_whose_solve_fails_is_not_kept(small, monkeypatch):
     with pytest.raises(sb.SolveError):
         s.add_click("hammer", int(h.frame[2]), VIEWS[h.view[2]], int(h.keypoint[2]), h.uv[2])
     assert len(s.annotations) == n + 2
+
+
+def test_a_session_solution_is_fresh_only_for_the_clicks_it_was_solved_from(tmp_path):
+    import shutil
+
+    from click.testing import CliRunner
+
+    from stereobj_ba.cli import main
+    from pathlib import Path
+    src = Path(__file__).resolve().parents[1] / "data_samples" / "small"
+    shutil.copytree(src, tmp_path / "s", ignore=shutil.ignore_patterns("solution"))
+    scene = sb.load_scene(tmp_path / "s")
+    s = sb.Session(scene)
+    p = s.predict("hammer", 40, "left")
+    s.add_click("hammer", 40, "left", 3, p.uv[3] + [0.4, 0.2])
+    sb.write_solution(s.resolve(), tmp_path / "s" / "solution")
+    r = CliRunner().invoke(main, ["covariance", str(tmp_path / "s")])
+    assert r.exit_code == 2 and "made from other inputs" in r.output, r.output      # the file lacks the click
+    sb.save_annotations(s.annotations, tmp_path / "s" / "annotations.jsonl")
+    r = CliRunner().invoke(main, ["covariance", str(tmp_path / "s")])
+    assert r.exit_code == 0, r.output
