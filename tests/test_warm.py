@@ -16,6 +16,15 @@ def _without(scene, name, frame):
     return replace(scene, annotations=a.select(~((a.object == name) & (a.frame == frame))))
 
 
+def _with_gross_click(scene):
+    """The scene with one hammer click moved 43 px, and that click's row."""
+    a = scene.annotations
+    i = int(np.flatnonzero(a.object == "hammer")[5])
+    uv = a.uv.copy()
+    uv[i] += [35.0, -25.0]
+    return replace(scene, annotations=replace(a, uv=uv)), i
+
+
 def _kp_diff_m(scene, a, b):
     """Largest keypoint distance between two estimates' object poses (m), over the objects both have."""
     out = 0.0
@@ -98,10 +107,7 @@ def test_a_changed_camera_model_rebuilds_what_depends_on_it(small):
 def test_a_warm_start_keeps_a_flagged_click_flagged_in_one_round(small):
     scene, _ = small
     a = scene.annotations
-    i = int(np.flatnonzero(a.object == "hammer")[5])
-    uv = a.uv.copy()
-    uv[i] += [35.0, -25.0]
-    bad = replace(scene, annotations=replace(a, uv=uv))
+    bad, i = _with_gross_click(scene)
     last = int(np.max(a.frame[a.object == "bracket"]))
     prev = sb.solve(_without(bad, "bracket", last))
     assert [c["line"] for c in prev.flags.clicks] == [int(a.line[i])]
@@ -206,11 +212,7 @@ def test_repeated_warm_re_solves_of_an_unchanged_scene_keep_their_flags(tmp_path
 def test_warm_start_reports_the_flagged_clicks_it_started_from(small):
     from stereobj_ba.recipe import load_recipe
     scene, _ = small
-    a = scene.annotations
-    i = int(np.flatnonzero(a.object == "hammer")[5])
-    uv = a.uv.copy()
-    uv[i] += [35.0, -25.0]
-    bad = replace(scene, annotations=replace(a, uv=uv))
+    bad, _ = _with_gross_click(scene)
     prev = sb.solve(bad)
     assert sb.solve(bad, start=prev).summary["warm_start"]["flagged_clicks"] == 1
     rec = load_recipe("default")
