@@ -149,10 +149,10 @@ class Session:
         live = [i for i, c in enumerate(self._clicks) if not c.removed]
         for c in self._clicks:
             c.factor, c.flagged = None, False
-        flagged = {(d["object"], int(d["frame"]), d["view"], int(d["keypoint"])) for d in result.flags.clicks}
-        for i in live:
-            c = self._clicks[i]
-            c.flagged = (c.object, c.frame, VIEWS[c.view], c.keypoint) in flagged
+        flagged = {int(d["line"]) for d in result.flags.clicks}      # lines of the scene the solve read
+        lines = self.scene.annotations.line
+        for r, i in enumerate(live):
+            self._clicks[i].flagged = int(lines[r]) in flagged
         # the clicks fragment's factors -> measurement rows -> annotation rows -> click ids
         ck = result.measurements.clicks
         frag = next(f for f in bundle.fragments if f.family == "clicks")
@@ -175,10 +175,8 @@ class Session:
         rows = np.flatnonzero(np.isin(ck.frame, result.estimate.rig_frames))
         if len(rows) == 0:
             return self._scale
-        flagged = {(d["object"], int(d["frame"]), d["view"], int(d["keypoint"])) for d in result.flags.clicks}
-        ann = self.scene.annotations
-        was = np.array([(str(ann.object[ck.row[r]]), int(ck.frame[r]), VIEWS[ck.view[r]], int(ann.keypoint[ck.row[r]]))
-                        in flagged for r in rows])
+        flagged = {int(d["line"]) for d in result.flags.clicks}
+        was = np.isin(ck.line[rows], list(flagged))
         w = np.where(was, 0.0 if out.action == "dropped" else out.downweight ** -2, 1.0)
         _, _, scale = click_outliers(self.scene, result.estimate, ck, rows, out.confidence, weight=w,
                                      objects_free=self.recipe.free.objects)
