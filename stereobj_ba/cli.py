@@ -66,7 +66,7 @@ def _check_fresh(scene: Path, sc, sol, sol_path: Path, given=None):
     stands in only for an older solution whose recipe cannot be found."""
     from .errors import RecipeError
     from .recipe import solved_recipe
-    from .solve import input_hash
+    from .solve import input_hash, legacy_input_hash
     stored = (sol.extra.get("summary") or {}).get("input_hash")
     if not stored:
         return
@@ -78,6 +78,10 @@ def _check_fresh(scene: Path, sc, sol, sol_path: Path, given=None):
         recipe = given
     if input_hash(sc, recipe) != stored:
         out = "" if Path(sol_path).parent == Path(scene) / "solution" else f" --out {Path(sol_path).parent}"
+        if legacy_input_hash(sc, recipe) == stored:
+            raise StereoObjBAError(f"{sol_path}: made by an earlier stereobj-ba, whose input hash covered "
+                                   f"annotations.jsonl's bytes (the inputs are unchanged): run 'stereobj-ba solve "
+                                   f"{scene}{out}' again")
         raise StereoObjBAError(f"{sol_path}: made from other inputs than {scene} has now (scene.json, detections/, "
                                f"annotations.jsonl or the recipe changed since): run 'stereobj-ba solve {scene}{out}' "
                                f"again")
@@ -241,7 +245,7 @@ def solve(scene, graph, out, warm):
     out = out or scene / "solution"
     _writable_dir(out)
     prev = out / "previous"
-    if prev.exists() and (not prev.is_dir() or prev.is_symlink()):     # found now, not after the solve
+    if prev.is_symlink() or (prev.exists() and not prev.is_dir()):     # found now, not after the solve
         _fail(f"{prev}: not a directory; the earlier solution is kept there before a new one is written: move it away")
     start, warm_note = None, None
     if warm and (out / "solution.json").is_file():
@@ -394,6 +398,7 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
 
     sc = load_scene(scene)
     sol, sol_path, given = _fresh_solution(scene, sc, solution_dir, graph)
+    _fits(sc, sol, sol_path, needs_covariance=False)
     used = method or default_method(sc, sol, name)
     report = None
     sequential = (sol.extra.get("summary") or {}).get("status") == "sequential"

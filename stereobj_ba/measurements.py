@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import CameraModel, ideal_sqrt_information
+from .errors import StereoObjBAError
 from .recipe import GraphRecipe
 from .scene import BOARD, LEFT, RIGHT, Scene
 
@@ -191,6 +192,15 @@ def clicks(scene: Scene, recipe: GraphRecipe) -> Clicks:
     ann = scene.annotations
     names = list(scene.spec.objects)
     obj = np.array([names.index(o) for o in ann.object], np.int64) if len(ann) else np.zeros(0, np.int64)
+    if len(ann):       # one click per keypoint, frame and view (the reader says so for a file; this for Annotations)
+        key = np.stack([obj, ann.frame, ann.view.astype(np.int64), ann.keypoint], 1)
+        _, first, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
+        if np.any(counts > 1):
+            dup = np.flatnonzero(~np.isin(np.arange(len(ann)), first))[0]
+            same = np.flatnonzero(np.all(key == key[dup], 1))[0]
+            raise StereoObjBAError(f"annotations.jsonl:{ann.line[dup]}: key 'keypoint': object {ann.object[dup]!r} "
+                                   f"keypoint {ann.keypoint[dup]} in frame {ann.frame[dup]} "
+                                   f"({('left', 'right')[ann.view[dup]]}) is already clicked on line {ann.line[same]}")
     sigma = np.where(np.isnan(ann.sigma_px), recipe.noise.click_px, ann.sigma_px)
     uv = np.zeros_like(ann.uv)
     S = np.zeros((len(ann), 2, 2))

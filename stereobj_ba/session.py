@@ -332,8 +332,12 @@ class Session:
         if not np.all(np.isfinite(uv)) or not (-cam.width <= uv[0] <= 2 * cam.width and
                                                -cam.height <= uv[1] <= 2 * cam.height):
             raise StereoObjBAError(f"click {uv.tolist()} is not a pixel of the {cam.width}x{cam.height} {view} image")
-        if sigma_px is not None and not (np.isfinite(sigma_px) and sigma_px > 0):
-            raise StereoObjBAError(f"sigma_px must be a positive number, got {sigma_px!r}")
+        from .io.scene_io import SIGMA_RANGE_PX
+        if frame < 0:
+            raise StereoObjBAError(f"frame must be a non-negative frame number, got {frame}")
+        if sigma_px is not None and not (np.isfinite(sigma_px) and SIGMA_RANGE_PX[0] <= sigma_px <= SIGMA_RANGE_PX[1]):
+            raise StereoObjBAError(f"sigma_px must be within [{SIGMA_RANGE_PX[0]:g}, {SIGMA_RANGE_PX[1]:g}] px, "
+                                   f"got {sigma_px!r}")
         for i, c in enumerate(self._clicks):
             if not c.removed and (c.object, c.frame, c.view, c.keypoint) == (name, frame, v, keypoint):
                 raise StereoObjBAError(f"object {name!r} keypoint {keypoint} in frame {frame} ({view}) is already "

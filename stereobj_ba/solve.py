@@ -63,6 +63,22 @@ class SolveResult:
         return self.estimate.extra["summary"]
 
 
+def legacy_input_hash(scene: Scene, recipe: GraphRecipe) -> str:
+    """The input hash of solutions made before the clicks were hashed as held (annotations.jsonl's bytes):
+    only to tell such a solution apart from one of other inputs."""
+    h = hashlib.sha256()
+    root = Path(scene.root)
+    det = root / "detections"
+    files = [root / "scene.json", root / "annotations.jsonl", det / "rig.jsonl"]
+    files += [det / f"{cam}.jsonl" for cam in scene.spec.static_cameras]
+    for p in files:
+        if p.exists():
+            h.update(p.name.encode())
+            h.update(p.read_bytes())
+    h.update(repr(recipe.settings_only()).encode())
+    return h.hexdigest()
+
+
 def input_hash(scene: Scene, recipe: GraphRecipe) -> str:
     """sha256 over the scene's input files, its clicks and the recipe (recognises a stale solution).
 
@@ -390,7 +406,9 @@ def _start_state(start: SceneEstimate | None, recipe: GraphRecipe, scene: Scene,
     scales = {f: float(got[f]) for f in FAMILIES
               if isinstance(got.get(f), (int, float)) and 0 < got[f] < np.inf} if recipe.noise.estimate else {}
     flagged = {(d.get("object"), d.get("frame"), d.get("view"), d.get("keypoint"))
-               for d in summ.get("flagged_clicks") or [] if isinstance(d, dict)}
+               for d in summ.get("flagged_clicks") or [] if isinstance(d, dict)
+               and isinstance(d.get("object"), str) and isinstance(d.get("view"), str)
+               and all(isinstance(d.get(k), int) and not isinstance(d.get(k), bool) for k in ("frame", "keypoint"))}
     ann, ck = scene.annotations, meas.clicks
     rows = [r for r in range(len(ck)) if (str(ann.object[ck.row[r]]), int(ck.frame[r]), ("left", "right")[ck.view[r]],
                                           int(ann.keypoint[ck.row[r]])) in flagged] if flagged else []

@@ -433,6 +433,35 @@ def test_output_problems_are_found_before_the_solve(scene_dir, tmp_path, monkeyp
     monkeypatch.setattr(solve_mod, "solve", lambda *a, **k: called.append(1))
     r = CliRunner().invoke(main, ["solve", str(d)])
     assert r.exit_code == 2 and "previous: not a directory" in r.output and not called, r.output
+    (d / "solution" / "previous").unlink()
+    (d / "solution" / "previous").symlink_to(tmp_path / "nowhere")
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 2 and "previous: not a directory" in r.output and not called, r.output
     (tmp_path / "dangling").symlink_to(tmp_path / "nowhere" / "x")
     r = CliRunner().invoke(main, ["solve", str(d), "--out", str(tmp_path / "dangling")])
     assert r.exit_code == 2 and "symbolic link to nothing" in r.output and not called, r.output
+
+
+def test_an_earlier_versions_solution_is_named_as_such(scene_dir, tmp_path):
+    from stereobj_ba.io.scene_io import load_scene
+    from stereobj_ba.recipe import load_recipe
+    from stereobj_ba.solve import legacy_input_hash
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    p = d / "solution" / "solution.json"
+    sol = json.loads(p.read_text())
+    sol["summary"]["input_hash"] = legacy_input_hash(load_scene(d), load_recipe("default"))
+    p.write_text(json.dumps(sol))
+    r = CliRunner().invoke(main, ["evaluate", str(d)])
+    assert r.exit_code == 2 and "made by an earlier stereobj-ba" in r.output and "inputs are unchanged" in r.output
+
+
+def test_a_malformed_flag_in_the_earlier_solution_does_not_break_a_warm_solve(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    p = d / "solution" / "solution.json"
+    sol = json.loads(p.read_text())
+    sol["summary"]["flagged_clicks"] = [{"line": 3, "action": "dropped", "frame": {"a": 1}, "object": ["x"]}]
+    p.write_text(json.dumps(sol))
+    r = CliRunner().invoke(main, ["solve", str(d), "--warm"])
+    assert r.exit_code == 0 and "Traceback" not in r.output, r.output

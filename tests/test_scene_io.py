@@ -195,16 +195,19 @@ def test_annotations_blank_lines_keep_line_numbers(tmp_path):
     assert sio.load_annotations(p).line.tolist() == [1, 3]
 
 
-def test_a_click_copied_twice_is_refused(tmp_path):
+def test_a_keypoint_clicked_twice_in_one_view_is_refused(tmp_path):
+    # a second click of it (a copy, a re-click, a second annotator's) would count twice and, among an object's
+    # first few, pass the placement rule (distinct keypoints) that it does not meet
     p = tmp_path / "annotations.jsonl"
     row = {"object": "hammer", "frame": 1, "view": "left", "keypoint": 0, "uv": [1.0, 2.0]}
-    other = [{**row, "view": "right"}, {**row, "frame": 2}, {**row, "keypoint": 1}, {**row, "uv": [1.5, 2.0]}]
+    other = [{**row, "view": "right"}, {**row, "frame": 2}, {**row, "keypoint": 1}]
     p.write_text("".join(json.dumps(r) + "\n" for r in [row, *other]))
-    assert len(sio.load_annotations(p)) == 5           # another view, frame, keypoint or pixel: a measurement
-    p.write_text("".join(json.dumps(r) + "\n" for r in [row, *other, {**row, "sigma_px": 2.0}]))
-    with pytest.raises(SceneFormatError, match=r"annotations.jsonl:6: key 'keypoint': .*keypoint 0 in frame 1 "
-                                               r"\(left\) at the same pixel repeats line 1"):
-        sio.load_annotations(p)
+    assert len(sio.load_annotations(p)) == 4           # another view, frame or keypoint: fine
+    for again in ({**row, "uv": [1.5, 2.0]}, {**row, "sigma_px": 2.0}):
+        p.write_text("".join(json.dumps(r) + "\n" for r in [row, *other, again]))
+        with pytest.raises(SceneFormatError, match=r"annotations.jsonl:5: key 'keypoint': .*keypoint 0 in frame 1 "
+                                                   r"\(left\) is already clicked on line 1"):
+            sio.load_annotations(p)
 
 
 def _estimate(extra):

@@ -184,6 +184,10 @@ def test_bad_clicks_are_refused_with_a_reason(small):
         s.add_click("hammer", 3, "left", 0, [np.nan, 10.0])
     with pytest.raises(StereoObjBAError, match="already clicked"):
         s.add_click(str(a.object[0]), int(a.frame[0]), VIEWS[a.view[0]], int(a.keypoint[0]), a.uv[0])
+    with pytest.raises(StereoObjBAError, match="non-negative"):
+        s.add_click("hammer", -3, "left", 0, [10.0, 10.0])
+    with pytest.raises(StereoObjBAError, match="sigma_px must be within"):
+        s.add_click("hammer", 3, "left", 0, [10.0, 10.0], sigma_px=1e-6)
     r = s.add_click("hammer", 10_000, "left", 0, [10.0, 10.0])       # a frame no solve has posed: it waits
     assert r.how == "waiting" and not s.click_state(r.id)["in_graph"]
 

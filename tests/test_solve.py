@@ -204,3 +204,16 @@ def test_no_posable_rig_frame_counts_the_frames_the_rule_left_out(small):
     n = len(rig.frame_numbers)
     with pytest.raises(InitializationError, match=f"lists {n} frame\\(s\\), {n} left out"):
         sb.solve(replace(scene, rig=one))
+
+
+def test_annotations_made_in_memory_with_a_keypoint_clicked_twice_are_refused(small):
+    # the reader refuses the file; an annotation tool's in-memory Annotations meet the same rule
+    from stereobj_ba.scene import Annotations
+    scene, _ = small
+    a = scene.annotations
+    twice = Annotations(*(np.concatenate([getattr(a, f), getattr(a, f)[:1]]) for f in a.__dataclass_fields__))
+    twice = replace(twice, uv=twice.uv + np.r_[np.zeros((len(a), 2)), [[0.6, 0.0]]],
+                    line=np.arange(1, len(twice) + 1))
+    with pytest.raises(sb.StereoObjBAError, match=rf"annotations.jsonl:{len(a) + 1}: key 'keypoint'.*already clicked "
+                                                  r"on line 1"):
+        sb.solve(replace(scene, annotations=twice))

@@ -34,7 +34,7 @@ def keep_previous(out: Path, new_hash: str) -> bool:
     if not (out / "solution.json").exists() or _stored_hash(out) == new_hash:
         return False
     prev = out / "previous"
-    if prev.exists() and (not prev.is_dir() or prev.is_symlink()):
+    if prev.is_symlink() or (prev.exists() and not prev.is_dir()):
         raise StereoObjBAError(f"{prev}: not a directory; the earlier solution is kept there before a new one is "
                                f"written: move it away")
     staging = out / ".previous.tmp"

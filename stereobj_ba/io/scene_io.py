@@ -689,10 +689,11 @@ def load_annotations(path: str | Path, spec: SceneSpec | None = None) -> Annotat
             lo, hi = SIGMA_RANGE_PX
             if not lo <= s <= hi:
                 raise ctx.error("sigma_px", f"{_g(s)} px is implausible (must be within [{_g(lo)}, {_g(hi)}] px)")
-        first = seen.setdefault((name, f, vname, k, float(p[0]), float(p[1])), ln)
-        if first != ln:     # a copy would count twice; another click of it (a second annotator) is a measurement
-            raise ctx.error("keypoint", f"object {name!r} keypoint {k} in frame {f} ({vname}) at the same pixel "
-                                        f"repeats line {first}")
+        first = seen.setdefault((name, f, vname, k), ln)
+        if first != ln:     # one click per keypoint, frame and view: a copy would count twice
+            raise ctx.error("keypoint", f"object {name!r} keypoint {k} in frame {f} ({vname}) is already clicked on "
+                                        f"line {first} (one click per keypoint, frame and view: merge re-clicks or a "
+                                        f"second annotator's clicks into one)")
         obj_.append(name)
         frame.append(f)
         view.append(VIEW_NAMES.index(vname))
