@@ -48,6 +48,8 @@ class _Group(click.Group):
 
 
 def _fail(message: str):
+    # one line whatever a name or value in the message holds (a newline, U+2028, ...)
+    message = "".join(ch if ch.isprintable() or ch == " " else ch.encode("unicode_escape").decode() for ch in message)
     click.echo(f"stereobj-ba: error: {message}", err=True)
     sys.exit(EXIT_USER_ERROR)
 

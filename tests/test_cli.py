@@ -465,3 +465,13 @@ def test_a_malformed_flag_in_the_earlier_solution_does_not_break_a_warm_solve(sc
     p.write_text(json.dumps(sol))
     r = CliRunner().invoke(main, ["solve", str(d), "--warm"])
     assert r.exit_code == 0 and "Traceback" not in r.output, r.output
+
+
+def test_an_error_is_one_line_whatever_its_message_holds(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    spec = json.loads((d / "scene.json").read_text())
+    spec["objects"]["ham\u2028mer\nx"] = spec["objects"].pop("hammer")
+    (d / "scene.json").write_text(json.dumps(spec))
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 2, r.output
+    assert len(r.output.strip().splitlines()) == 1 and "\u2028" not in r.output, repr(r.output)

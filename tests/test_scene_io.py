@@ -463,6 +463,7 @@ SCENE_JSON_CASES = {
     "camera-dotdot": (_rename_camera("static_2", ".."), "static_cameras[1]", "plain file name"),
     "camera-empty": (_rename_camera("static_1", ""), "cameras", "empty or holds a control character"),
     "camera-newline": (_rename_camera("left", "a/\nb"), "cameras", "control character"),
+    "camera-line-separator": (_rename_camera("static_1", "a\u2028b"), "cameras", "control character"),
     "static-named-rig": (_rename_camera("static_2", "rig"), "static_cameras[1]", "detections/rig.jsonl"),
     "board-size-mm": (_set(["board", "tags", "0", "size"], 70.3), "board.tags.0.size", "sizes are in metres"),
     "marker-size-tiny": (_set(["markers", "3", "size"], 1e-4), "markers.3.size", "implausible"),

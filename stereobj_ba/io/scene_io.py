@@ -323,7 +323,7 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
 
     cameras = {}
     for cname, c in ctx.get(d, "cameras", dict).items():
-        if not cname or any(ord(ch) < 32 or ch == "\x7f" for ch in cname):
+        if not cname or not cname.isprintable():
             raise ctx.error("cameras", f"camera name {cname!r} is empty or holds a control character")
         p = f"cameras.{cname}"
         ctx.check_type(c, dict, p)
