@@ -660,7 +660,8 @@ def _marker_rms(scene: Scene, meas: Measurements, statics: dict, tag: int, corne
 
 
 def _click_rms(scene: Scene, ck, oi: int, frames: np.ndarray, world_T_left: np.ndarray, T: np.ndarray, phases):
-    """RMS (ideal px per axis) of object oi's clicks in the posed frames for the pose T (inf if behind)."""
+    """The median residual (ideal px per axis) of object oi's clicks in the posed frames for the pose T
+    (inf if one is behind its camera)."""
     rows = np.flatnonzero((ck.obj == oi) & np.isin(ck.frame, frames))
     if len(rows) == 0:
         return 0.0
@@ -673,7 +674,8 @@ def _click_rms(scene: Scene, ck, oi: int, frames: np.ndarray, world_T_left: np.n
     if np.any(pc[:, 2] <= 1e-9):
         return np.inf
     uv, _ = project_ideal(pc, K)
-    return float(np.sqrt(np.mean((uv - ck.uv[rows]) ** 2)))
+    # robust (the median click's residual, per axis): one gross click must not excuse a wrong start pose
+    return float(np.median(np.linalg.norm(uv - ck.uv[rows], axis=1)) / np.sqrt(2))
 
 
 def sequential_pipeline(scene: Scene, meas: Measurements, resolve_symmetry: bool = True,

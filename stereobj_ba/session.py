@@ -71,7 +71,8 @@ class ClickPrediction:
     cov: np.ndarray
     visible: np.ndarray
     free: np.ndarray
-    sigma_px: float          # the click noise the solve estimated (raw px, per axis)
+    sigma_px: float          # the recipe's click noise times the solve's scale (raw px, per axis)
+    permutation: np.ndarray | None = None   # the solve read this frame's labels so: label k is keypoint p[k]
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,7 @@ class _Click:
     removed: bool = False
     flagged: bool = False
     factor: int | None = None            # its projection factor's index in iSAM2 (None: not in the graph)
+    solved: bool = False                 # the last full solve had it
 
 
 def _chi2_2_quantile(p: float) -> float:
@@ -120,21 +122,59 @@ class Session:
         self._adopt(result)
 
     # ----------------------------------------------------------------- the graph
-    def _adopt(self, result: SolveResult) -> None:
-        """Take a solve's graph into a new iSAM2 and map every click to its factor."""
+    def _adopt(self, result: SolveResult, scene: Scene | None = None) -> None:
+        """Take a solve (of ``scene``, default the session's) into a new iSAM2 and map every click to its
+        factor. All or nothing: if it raises, the session is as it was."""
+        scene = self.scene if scene is None else scene
         if result.bundle is None or result.values is None:
             raise StereoObjBAError("a live session needs a joint solve (the sequential recipe builds no graph)")
-        self.result = result
-        self.recipe = result.recipe
-        self._names = list(self.scene.spec.objects)
-        summ = result.summary
-        self._scale = float(summ.get("sigma_scales", {}).get("clicks", 1.0))
-        self._relabels = {(r["object"], int(r["frame"])): np.asarray(r["permutation"]) for r in result.flags.relabels}
-        self._test_scale = self._robust_scale(result)
+        from .solve import input_hash
+        if result.summary.get("input_hash") != input_hash(scene, result.recipe):
+            raise StereoObjBAError("the solve result is not of this scene's clicks and files (its input hash differs): "
+                                   "pass the result of solve(scene), or no result")
+        names = list(scene.spec.objects)
+        relabels = {(r["object"], int(r["frame"])): np.asarray(r["permutation"]) for r in result.flags.relabels}
+        bundle = result.bundle
+        # Cholesky, as the batch solve; QR where Cholesky loses a pivot to the stiff ties (an object placed
+        # from its first 4 clicks in one view, as covariance.py does; slower, so only then)
+        for factorization in ("CHOLESKY", "QR"):
+            try:
+                isam = self._new_isam(factorization)
+                res = isam.update(bundle.graph, result.values)
+                break
+            except RuntimeError as e:
+                err = e
+        else:
+            raise StereoObjBAError(f"iSAM2 cannot factorise the solve's graph ({str(err).strip().splitlines()[0]})")
+        idx = list(res.getNewFactorsIndices())
+        live = [i for i, c in enumerate(self._clicks) if not c.removed]
+        flagged = {int(d["line"]) for d in result.flags.clicks}      # lines of the scene the solve read
+        lines = scene.annotations.line
+        factor = {}
+        ck = result.measurements.clicks                 # clicks fragment -> measurement rows -> annotation rows
+        frag = next(f for f in bundle.fragments if f.family == "clicks")
+        off = bundle.offsets["clicks"]
+        for j, row in enumerate(frag.rows):
+            factor[live[int(ck.row[row])]] = idx[off + j]
+        test_scale = self._robust_scale(result, scene, names, relabels)
+        # commit
+        self.scene, self.result, self.recipe, self.isam = scene, result, result.recipe, isam
+        self._factorization, self._names, self._relabels, self._test_scale = factorization, names, relabels, test_scale
+        self._scale = float(result.summary.get("sigma_scales", {}).get("clicks", 1.0))
         self._frames = set(int(f) for f in result.estimate.rig_frames)
         self._markers = sorted(result.initialization.world_T_marker)
+        for c in self._clicks:
+            c.factor, c.flagged = None, False
+        for r, i in enumerate(live):
+            self._clicks[i].flagged = int(lines[r]) in flagged
+            self._clicks[i].factor = factor.get(i)
+            self._clicks[i].solved = True
+        self._broken = False
+        self._estimate = None
+
+    def _new_isam(self, factorization: str):
         p = gtsam.ISAM2Params()
-        p.setFactorization("CHOLESKY")
+        p.setFactorization(factorization)
         p.setRelinearizeThreshold(_thresholds(self.relinearize_threshold))
         p.relinearizeSkip = 1
         # back-substitution stops where the change is below the wildfire threshold: GTSAM's default 1e-3
@@ -142,54 +182,37 @@ class Session:
         gn = gtsam.ISAM2GaussNewtonParams()
         gn.setWildfireThreshold(WILDFIRE)
         p.setOptimizationParams(gn)
-        self.isam = gtsam.ISAM2(p)
-        bundle = result.bundle
-        res = self.isam.update(bundle.graph, result.values)
-        idx = list(res.getNewFactorsIndices())
-        live = [i for i, c in enumerate(self._clicks) if not c.removed]
-        for c in self._clicks:
-            c.factor, c.flagged = None, False
-        flagged = {int(d["line"]) for d in result.flags.clicks}      # lines of the scene the solve read
-        lines = self.scene.annotations.line
-        for r, i in enumerate(live):
-            self._clicks[i].flagged = int(lines[r]) in flagged
-        # the clicks fragment's factors -> measurement rows -> annotation rows -> click ids
-        ck = result.measurements.clicks
-        frag = next(f for f in bundle.fragments if f.family == "clicks")
-        off = bundle.offsets["clicks"]
-        for j, row in enumerate(frag.rows):
-            self._clicks[live[int(ck.row[row])]].factor = idx[off + j]
-        self._estimate = None
+        return gtsam.ISAM2(p)
 
-    def _robust_scale(self, result: SolveResult) -> float:
+    def _robust_scale(self, result: SolveResult, scene: Scene, names, relabels) -> float:
         """The click scale the batch outlier test judges with (robust.click_outliers: the median of the
         studentized residuals of the solve's final fit), so the predictive test agrees with it."""
-        out = self.recipe.outliers
+        out = result.recipe.outliers
         ck = result.measurements.clicks
+        fallback = float(result.summary.get("sigma_scales", {}).get("clicks", 1.0))
         if not out.enabled or len(ck) == 0:
-            return self._scale
+            return fallback
         from .robust import apply_permutations, click_outliers
-        names = self._names
-        relabels = {(names.index(o), f): p for (o, f), p in self._relabels.items()}
-        ck = apply_permutations(ck, relabels)
+        ck = apply_permutations(ck, {(names.index(o), f): p for (o, f), p in relabels.items()})
         rows = np.flatnonzero(np.isin(ck.frame, result.estimate.rig_frames))
         if len(rows) == 0:
-            return self._scale
+            return fallback
         flagged = {int(d["line"]) for d in result.flags.clicks}
         was = np.isin(ck.line[rows], list(flagged))
         w = np.where(was, 0.0 if out.action == "dropped" else out.downweight ** -2, 1.0)
-        _, _, scale = click_outliers(self.scene, result.estimate, ck, rows, out.confidence, weight=w,
-                                     objects_free=self.recipe.free.objects)
+        _, _, scale = click_outliers(scene, result.estimate, ck, rows, out.confidence, weight=w,
+                                     objects_free=result.recipe.free.objects)
         return float(scale)
 
     def _solve_scene(self) -> Scene:
         return replace(self.scene, annotations=self.annotations)
 
     def resolve(self) -> SolveResult:
-        """The full solve of the current clicks (warm-started from the session's), taken as the new graph."""
-        r = solve(self._solve_scene(), self.recipe, start=self.result)
-        self.scene = self._solve_scene()
-        self._adopt(r)
+        """The full solve of the current clicks (warm-started from the session's), taken as the new graph.
+        If it fails (a StereoObjBAError), the session is as it was."""
+        scene = self._solve_scene()
+        r = solve(scene, self.recipe, start=self.result)
+        self._adopt(r, scene)
         return r
 
     # ----------------------------------------------------------------- reading
@@ -285,6 +308,8 @@ class Session:
         their covariances: the uncertainty ellipses an annotation tool draws."""
         oi = self._object_index(name)
         v = self._view(view)
+        if not isinstance(frame, (int, np.integer)) or isinstance(frame, bool):
+            raise StereoObjBAError(f"frame must be an integer, got {frame!r}")
         frame = int(frame)
         if not self.isam.valueExists(keys.O(oi)):
             raise StereoObjBAError(f"object {name!r} is not placed yet: click 3 keypoints in two views or 4 in one")
@@ -304,7 +329,10 @@ class Session:
             a, p = obj.symmetry.axis, obj.symmetry.point
             off_axis = np.linalg.norm(np.cross(obj.keypoints - p, a / np.linalg.norm(a)), axis=1) > 1e-6
             free = off_axis
-        return ClickPrediction(frame, view, kps, uv, cov, inside, free, self._sigma_px(name))
+        perm = self._relabels.get((name, frame))
+        if perm is not None:               # in the frame's labels as the solve reads them (add_click's)
+            uv, cov, inside, free = uv[perm], cov[perm], inside[perm], free[perm]
+        return ClickPrediction(frame, view, kps, uv, cov, inside, free, self._sigma_px(name), perm)
 
     def _sigma_px(self, name: str, sigma_px: float = float("nan")) -> float:
         base = self.recipe.noise.click_px if not np.isfinite(sigma_px) else sigma_px
@@ -316,28 +344,48 @@ class Session:
             raise StereoObjBAError(f"no click with id {click_id} in this session")
         return self._clicks[int(click_id)]
 
-    def add_click(self, name: str, frame: int, view: str, keypoint: int, uv, sigma_px: float | None = None
-                  ) -> ClickResult:
-        """Add one click (raw pixels) and update the poses; see the module docstring for what is tested."""
-        import time
-        t0 = time.perf_counter()
+    def _check_click(self, name: str, frame, view: str, keypoint, uv, sigma_px) -> tuple:
+        """A click's arguments checked (StereoObjBAError naming what is wrong): (oi, view index, frame, keypoint, uv)."""
         oi = self._object_index(name)
         v = self._view(view)
         obj = self.scene.spec.objects[name]
+        if not all(isinstance(x, (int, np.integer)) and not isinstance(x, bool) for x in (frame, keypoint)):
+            raise StereoObjBAError(f"frame and keypoint must be integers, got {frame!r} and {keypoint!r}")
         frame, keypoint = int(frame), int(keypoint)
         if not 0 <= keypoint < len(obj.keypoints):
             raise StereoObjBAError(f"object {name!r} has keypoints 0..{len(obj.keypoints) - 1}, got {keypoint}")
+        if frame < 0:
+            raise StereoObjBAError(f"frame must be a non-negative frame number, got {frame}")
         uv = np.asarray(uv, float).reshape(2)
         cam = self.scene.camera(self.scene.spec.rig.left if v == 0 else self.scene.spec.rig.right)
         if not np.all(np.isfinite(uv)) or not (-cam.width <= uv[0] <= 2 * cam.width and
                                                -cam.height <= uv[1] <= 2 * cam.height):
             raise StereoObjBAError(f"click {uv.tolist()} is not a pixel of the {cam.width}x{cam.height} {view} image")
         from .io.scene_io import SIGMA_RANGE_PX
-        if frame < 0:
-            raise StereoObjBAError(f"frame must be a non-negative frame number, got {frame}")
         if sigma_px is not None and not (np.isfinite(sigma_px) and SIGMA_RANGE_PX[0] <= sigma_px <= SIGMA_RANGE_PX[1]):
             raise StereoObjBAError(f"sigma_px must be within [{SIGMA_RANGE_PX[0]:g}, {SIGMA_RANGE_PX[1]:g}] px, "
                                    f"got {sigma_px!r}")
+        return oi, v, frame, keypoint, uv
+
+    def _placeable(self, name: str) -> bool:
+        """Whether a solve could place an unplaced object from its clicks: 4 keypoints in one view of one
+        frame, or 3 keypoints each clicked in two views or frames (initialize's rule)."""
+        obs = {}
+        for x in self._clicks:
+            if not x.removed and x.object == name and x.frame in self._frames:
+                obs.setdefault(x.keypoint, set()).add((x.frame, x.view))
+        per_view = {}
+        for k, fv in obs.items():
+            for key in fv:
+                per_view[key] = per_view.get(key, 0) + 1
+        return max(per_view.values(), default=0) >= 4 or sum(len(fv) >= 2 for fv in obs.values()) >= 3
+
+    def add_click(self, name: str, frame: int, view: str, keypoint: int, uv, sigma_px: float | None = None
+                  ) -> ClickResult:
+        """Add one click (raw pixels) and update the poses; see the module docstring for what is tested."""
+        import time
+        t0 = time.perf_counter()
+        oi, v, frame, keypoint, uv = self._check_click(name, frame, view, keypoint, uv, sigma_px)
         for i, c in enumerate(self._clicks):
             if not c.removed and (c.object, c.frame, c.view, c.keypoint) == (name, frame, v, keypoint):
                 raise StereoObjBAError(f"object {name!r} keypoint {keypoint} in frame {frame} ({view}) is already "
@@ -348,23 +396,38 @@ class Session:
         self._estimate = None
         if frame not in self._frames:      # not a posed rig frame: it waits for a solve that poses it
             return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0)
-        n_obj = sum(1 for x in self._clicks if not x.removed and x.object == name and x.frame in self._frames)
-        if not self.isam.valueExists(keys.O(oi)) and n_obj < 3:    # no solve can place it from fewer
+        if not self.isam.valueExists(keys.O(oi)) and not self._placeable(name):    # no solve could place it yet
             return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0)
         try:
             done = self._add_factor(c, oi)
-        except RuntimeError:
+        except RuntimeError:               # iSAM2 refused the update: its state is not to be trusted
+            self._broken = True
             done = None
+        if done is not None and c.flagged and self._doubted(name, frame):
+            done = None                    # the object's pose, not the clicks, is likely wrong: a full solve
         if done is None:
             try:
                 self.resolve()
             except StereoObjBAError:
-                c.removed = True                   # the click that broke the solve is not kept
+                c.removed = True           # the click that broke the solve is not kept
+                if self._broken:
+                    self.resolve()         # and the session is rebuilt without it
                 raise
             c = self._clicks[cid]
             return ClickResult(cid, "re-solved", c.flagged, None, None, time.perf_counter() - t0)
         r_px, r_sig = done
         return ClickResult(cid, "incremental", c.flagged, r_px, r_sig, time.perf_counter() - t0)
+
+    def _doubted(self, name: str, frame: int) -> bool:
+        """More likely a wrong pose or a wrong reading of the labels than so many bad clicks: three or more
+        of the object's clicks flagged since its last solve and at least a quarter of its clicks (e.g. it
+        was placed with a mistake among its first clicks), or at least half of one frame's new clicks (e.g.
+        a symmetric object's frame clicked in its twin's labels, which a solve relabels)."""
+        mine = [x for x in self._clicks if not x.removed and x.object == name]
+        new = sum(1 for x in mine if x.flagged and not x.solved)
+        here = [x for x in mine if x.frame == frame and not x.solved]
+        bad_here = sum(1 for x in here if x.flagged)
+        return (new >= 3 and new >= 0.25 * len(mine)) or (bad_here >= 3 and bad_here >= 0.5 * len(here))
 
     def _add_factor(self, c: _Click, oi: int):
         """One projection factor (and, for a new keypoint, its rigid tie) into iSAM2; None if the click
@@ -440,6 +503,7 @@ class Session:
         c = self._click(click_id)
         c.removed = True
         self._estimate = None
+        relabel = self._relabels.get((c.object, c.frame))
         if not self._frame_clicked(c.object, c.frame):
             # the frame's click set is gone: the solve's relabel of it no longer applies to new clicks
             self._relabels.pop((c.object, c.frame), None)
@@ -450,16 +514,29 @@ class Session:
             c.factor = None
             return "incremental"
         except RuntimeError:
+            self._broken = True
+        try:
             self.resolve()
-            return "re-solved"
+        except StereoObjBAError:
+            c.removed = False              # not removed after all: the session as it was
+            if relabel is not None:
+                self._relabels[(c.object, c.frame)] = relabel
+            self.resolve()
+            raise
+        return "re-solved"
 
     def move_click(self, click_id: int, uv) -> ClickResult:
-        """Move a click to other pixels (remove and add: it gets a new id)."""
+        """Move a click to other pixels (remove and add: it gets a new id). All or nothing."""
         c = self._click(click_id)
+        sigma = None if not np.isfinite(c.sigma_px) else c.sigma_px
+        self._check_click(c.object, c.frame, VIEWS[c.view], c.keypoint, uv, sigma)
         how = self.remove_click(click_id)
-        r = self.add_click(c.object, c.frame, VIEWS[c.view], c.keypoint, uv,
-                           None if not np.isfinite(c.sigma_px) else c.sigma_px)
+        r = self.add_click(c.object, c.frame, VIEWS[c.view], c.keypoint, uv, sigma)
         return replace(r, how="re-solved" if how == "re-solved" else r.how)
+
+    def click_ids(self) -> list[int]:
+        """The ids of the current clicks, in the order of ``annotations``."""
+        return [i for i, c in enumerate(self._clicks) if not c.removed]
 
 
 def _thresholds(rig: float):

@@ -156,10 +156,12 @@ def test_an_object_is_placed_by_a_solve_once_it_has_enough_clicks(small):
         s.predict("hammer", 3, "left")
     h = a.select(a.object == "hammer")
     hows = [r.how for r in _add_all(s, h.select(h.frame <= np.unique(h.frame)[1]))]
-    # two clicks cannot place it (no solve is tried), then solves until it is placed, then one factor each
-    assert hows[:2] == ["waiting", "waiting"] and hows[2] == "re-solved", hows
+    # no solve is tried before the clicks could place it (4 keypoints in one view, or 3 in two views), then
+    # one places it, then one factor each
+    w = hows.index("re-solved")
+    assert w >= 2 and set(hows[:w]) == {"waiting"}, hows
     first = hows.index("incremental")
-    assert set(hows[2:first]) == {"re-solved"} and set(hows[first:]) == {"incremental"}
+    assert first == w + 1 and set(hows[first:]) == {"incremental"}, hows
     assert s.world_T_object("hammer") is not None
     # click ids and what they hold survive a solve
     states = [s.click_state(i) for i in range(len(s._clicks))]
@@ -275,11 +277,17 @@ def test_a_click_whose_solve_fails_is_not_kept(small, monkeypatch):
     def broken(*args, **kw):
         raise sb.SolveError("a solve that fails")
     monkeypatch.setattr(s, "resolve", broken)
-    for i in range(2):
-        s.add_click("hammer", int(h.frame[i]), VIEWS[h.view[i]], int(h.keypoint[i]), h.uv[i])
-    with pytest.raises(sb.SolveError):
-        s.add_click("hammer", int(h.frame[2]), VIEWS[h.view[2]], int(h.keypoint[2]), h.uv[2])
-    assert len(s.annotations) == n + 2
+    kept = 0
+    for i in range(len(h)):
+        try:
+            r = s.add_click("hammer", int(h.frame[i]), VIEWS[h.view[i]], int(h.keypoint[i]), h.uv[i])
+        except sb.SolveError:
+            break
+        assert r.how == "waiting"
+        kept += 1
+    else:
+        raise AssertionError("no click asked for a solve")
+    assert kept >= 2 and len(s.annotations) == n + kept        # the click whose solve failed is not kept
 
 
 def test_a_session_solution_is_fresh_only_for_the_clicks_it_was_solved_from(tmp_path):
@@ -301,3 +309,68 @@ def test_a_session_solution_is_fresh_only_for_the_clicks_it_was_solved_from(tmp_
     sb.save_annotations(s.annotations, tmp_path / "s" / "annotations.jsonl")
     r = CliRunner().invoke(main, ["covariance", str(tmp_path / "s")])
     assert r.exit_code == 0, r.output
+
+
+def _truth_uv(scene, truth, name, frame, view):
+    rig = scene.spec.rig
+    cam = scene.camera(rig.left if view == "left" else rig.right)
+    i = int(np.searchsorted(truth.rig_frames, frame))
+    Tc = truth.world_T_left[i] @ (np.eye(4) if view == "left" else rig.left_T_right)
+    kp = scene.spec.objects[name].keypoints
+    pc = (inv_T(Tc) @ truth.world_T_object[name] @ np.c_[kp, np.ones(len(kp))].T).T[:, :3]
+    return cam.project(pc), pc[:, 2] > 0
+
+
+def test_an_object_placed_from_nothing_survives_a_mistake_among_its_first_clicks(small):
+    # 4 clicks in one view placed it (iSAM2's Cholesky lost a pivot there: QR takes over), the second 30 px
+    # off: the pose is wrong and the good clicks after it are flagged, until three of them make the
+    # session doubt the pose and re-solve; then it is right and only the mistake stays flagged
+    scene, truth = small
+    a = scene.annotations
+    s = sb.Session(replace(scene, annotations=a.select(a.object != "bracket")))
+    f = int(np.unique(a.frame[a.object == "bracket"])[2])
+    uv, front = _truth_uv(scene, truth, "bracket", f, "left")
+    rng = np.random.default_rng(0)
+    out = []
+    for j, k in enumerate(np.flatnonzero(front)[:9]):
+        out.append(s.add_click("bracket", f, "left", int(k), uv[k] + rng.normal(0, 0.7, 2) + ([30.0, 0] if j == 1 else 0)))
+    assert "re-solved" in [r.how for r in out]
+    s.resolve()
+    assert [i for i in s.click_ids() if s.click_state(i)["flagged"]] == [out[1].id]
+    err = np.abs(_kp(scene, "bracket", s.world_T_object("bracket")) - _kp(scene, "bracket", truth.world_T_object["bracket"]))
+    assert err.max() < 0.02
+
+
+def test_a_symmetric_frame_clicked_in_its_twins_labels_is_relabelled(small):
+    from stereobj_ba.robust import permutations
+    scene, truth = small
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "discrete")
+    base, new = _split(scene, name)
+    f = int(new.frame[0])
+    perm = permutations(scene.spec.objects[name])[1]
+    s = sb.Session(base)
+    uv, front = _truth_uv(scene, truth, name, f, "left")
+    out = [s.add_click(name, f, "left", int(np.argsort(perm)[k]), uv[k] + [0.3, -0.2]) for k in np.flatnonzero(front)]
+    hows = [r.how for r in out]
+    assert "re-solved" in hows and all(h == "incremental" for h in hows[hows.index("re-solved") + 1:])
+    assert not any(r.flagged for r in out[hows.index("re-solved"):])
+    p = s.predict(name, f, "left")
+    assert p.permutation is not None
+    k0 = int(np.flatnonzero(front)[0])                      # predict speaks the frame's labels, as add_click
+    np.testing.assert_allclose(p.uv[np.argsort(perm)[k0]], uv[k0], atol=3.0)
+
+
+def test_a_session_refuses_a_result_of_other_clicks_and_moves_all_or_nothing(small):
+    scene, _ = small
+    a = scene.annotations
+    other = sb.solve(replace(scene, annotations=a.select(np.arange(len(a)) >= 5)))
+    with pytest.raises(StereoObjBAError, match="not of this scene's clicks"):
+        sb.Session(scene, other)
+    s = sb.Session(scene)
+    n = len(s.annotations)
+    with pytest.raises(StereoObjBAError, match="not a pixel"):
+        s.move_click(3, [np.nan, 1.0])
+    assert len(s.annotations) == n and s.click_state(3)["in_graph"]
+    with pytest.raises(StereoObjBAError, match="integer"):
+        s.predict("hammer", 19.7, "left")
+    assert s.click_ids() == list(range(n))
