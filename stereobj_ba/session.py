@@ -77,9 +77,10 @@ class ClickPrediction:
 
 @dataclass(frozen=True)
 class ClickResult:
-    """What adding a click did. how: "incremental" (one iSAM2 update) or "re-solved" (resolve()).
-    residual_px / residual_sigmas: the click against its prediction before it was added (raw px; the
-    predictive test's sqrt(chi2)); flagged: the test put it out (dropped) or downweighted it."""
+    """What adding a click did. how: "incremental" (one iSAM2 update), "re-solved" (resolve()) or
+    "waiting" (kept for a later solve; ``why`` says why). residual_px / residual_sigmas: the click against
+    its prediction before it was added (raw px; the predictive test's sqrt(chi2)); flagged: the test put
+    it out (dropped) or downweighted it; changed: the ids of other clicks whose flag a re-solve changed."""
 
     id: int
     how: str
@@ -87,6 +88,8 @@ class ClickResult:
     residual_px: float | None
     residual_sigmas: float | None
     seconds: float
+    why: str | None = None
+    changed: tuple = ()
 
 
 @dataclass
@@ -395,9 +398,11 @@ class Session:
         cid = len(self._clicks) - 1
         self._estimate = None
         if frame not in self._frames:      # not a posed rig frame: it waits for a solve that poses it
-            return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0)
+            return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0,
+                               f"frame {frame} is not a rig frame the solve posed")
         if not self.isam.valueExists(keys.O(oi)) and not self._placeable(name):    # no solve could place it yet
-            return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0)
+            return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0,
+                               f"{name!r} is not placed yet: it needs 4 keypoints in one view or 3 in two views")
         try:
             done = self._add_factor(c, oi)
         except RuntimeError:               # iSAM2 refused the update: its state is not to be trusted
@@ -406,6 +411,7 @@ class Session:
         if done is not None and c.flagged and self._doubted(name, frame):
             done = None                    # the object's pose, not the clicks, is likely wrong: a full solve
         if done is None:
+            before = {i: x.flagged for i, x in enumerate(self._clicks) if not x.removed and i != cid}
             try:
                 self.resolve()
             except StereoObjBAError:
@@ -414,7 +420,8 @@ class Session:
                     self.resolve()         # and the session is rebuilt without it
                 raise
             c = self._clicks[cid]
-            return ClickResult(cid, "re-solved", c.flagged, None, None, time.perf_counter() - t0)
+            changed = tuple(i for i, f in before.items() if self._clicks[i].flagged != f)
+            return ClickResult(cid, "re-solved", c.flagged, None, None, time.perf_counter() - t0, None, changed)
         r_px, r_sig = done
         return ClickResult(cid, "incremental", c.flagged, r_px, r_sig, time.perf_counter() - t0)
 

@@ -191,7 +191,7 @@ def test_bad_clicks_are_refused_with_a_reason(small):
     with pytest.raises(StereoObjBAError, match="sigma_px must be within"):
         s.add_click("hammer", 3, "left", 0, [10.0, 10.0], sigma_px=1e-6)
     r = s.add_click("hammer", 10_000, "left", 0, [10.0, 10.0])       # a frame no solve has posed: it waits
-    assert r.how == "waiting" and not s.click_state(r.id)["in_graph"]
+    assert r.how == "waiting" and not s.click_state(r.id)["in_graph"] and "not a rig frame" in r.why
 
 
 def test_a_continuous_objects_new_frame_is_re_solved(tmp_path):
@@ -335,6 +335,9 @@ def test_an_object_placed_from_nothing_survives_a_mistake_among_its_first_clicks
     for j, k in enumerate(np.flatnonzero(front)[:9]):
         out.append(s.add_click("bracket", f, "left", int(k), uv[k] + rng.normal(0, 0.7, 2) + ([30.0, 0] if j == 1 else 0)))
     assert "re-solved" in [r.how for r in out]
+    assert out[0].how == "waiting" and "not placed yet" in out[0].why
+    resolved = [r for r in out if r.how == "re-solved"]
+    assert any(out[j].id in r.changed for r in resolved for j in range(2, 9))   # good clicks un-flagged
     s.resolve()
     assert [i for i in s.click_ids() if s.click_state(i)["flagged"]] == [out[1].id]
     err = np.abs(_kp(scene, "bracket", s.world_T_object("bracket")) - _kp(scene, "bracket", truth.world_T_object["bracket"]))
