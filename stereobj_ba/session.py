@@ -48,6 +48,7 @@ from .graph.build import _cal, noise_models
 from .initialize import project_ideal
 from .scene import Annotations, Scene, SceneEstimate
 from .solve import SolveResult, extract_estimate, pose_labels, solve
+from .suggest import rig_pose_jacobian
 
 VIEWS = ("left", "right")
 WILDFIRE = 1e-9           # see _adopt
@@ -297,10 +298,11 @@ class Session:
         wp = local @ T[:3, :3].T + T[:3, 3]
         pc = wp @ cTw[:3, :3].T + cTw[:3, 3]
         front = pc[:, 2] > 1e-9
-        uv, Juv = project_ideal(np.where(front[:, None], pc, 1.0), cam.K)
-        p_left = (wp - Tl[:3, 3]) @ Tl[:3, :3]                           # the point in the left camera frame
-        dpl = np.concatenate([_skew(p_left), -np.broadcast_to(np.eye(3), (len(wp), 3, 3))], 2)
-        JX = Juv @ cTl[:3, :3] @ dpl                                     # d uv / d xi_X (right perturbation)
+        safe = np.where(front[:, None], pc, 1.0)
+        uv, Juv = project_ideal(safe, cam.K)
+        n = len(wp)
+        JX = rig_pose_jacobian(wp, np.broadcast_to(Tl, (n, 4, 4)), np.broadcast_to(cTl, (n, 4, 4)),
+                               np.broadcast_to(cam.K, (n, 3, 3)), np.eye(2))                   # d uv / d xi_X
         JO = Juv @ cTw[:3, :3] @ keypoint_jacobian(T, local)              # d uv / d xi_O
         J = np.concatenate([JO, JX], 2)
         S = _joint(self.isam, [pk, xk], [_dims(pk), _dims(xk)])
@@ -558,7 +560,3 @@ def _thresholds(rig: float):
         m.insert((ch, np.full(dim, th)))
     return m
 
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    from .frames import skew
-    return skew(v)

@@ -95,7 +95,7 @@ def _rig_regression(scene: Scene, meas, sol: SceneEstimate, frames: np.ndarray, 
         wp = corner_points(sol.marker_corners_world, rc.tag[m], rc.corner[m])
         cTl = c_T_l[rc.view[m]]
         S = rc.sqrt_info[m] / scale
-        JX = _dX(wp, Tl, cTl, K2[rc.view[m]], S)
+        JX = rig_pose_jacobian(wp, Tl, cTl, K2[rc.view[m]], S)
         p_left = np.einsum("nji,nj->ni", Tl[:, :3, :3], wp - Tl[:, :3, 3])
         _, Juv = project_ideal(np.einsum("nij,nj->ni", cTl[:, :3, :3], p_left) + cTl[:, :3, 3], K2[rc.view[m]])
         JN = S @ Juv @ cTl[:, :3, :3] @ np.swapaxes(Tl[:, :3, :3], 1, 2)          # d uv / d world corner
@@ -110,7 +110,7 @@ def _rig_regression(scene: Scene, meas, sol: SceneEstimate, frames: np.ndarray, 
     return -P @ C, P, ok
 
 
-def _dX(wp, world_T_left, cam_T_left, K, S):
+def rig_pose_jacobian(wp, world_T_left, cam_T_left, K, S):
     """Whitened d uv / d xi_X (n, 2, 6) of world points for right perturbations of world_T_left."""
     p_left = np.einsum("nji,nj->ni", world_T_left[:, :3, :3], wp - world_T_left[:, :3, 3])
     pc = np.einsum("nij,nj->ni", cam_T_left[:, :3, :3], p_left) + cam_T_left[:, :3, 3]
@@ -148,7 +148,7 @@ def frame_information(scene: Scene, meas, sol: SceneEstimate, name: str, frames:
         K = np.broadcast_to(cam.K, (len(f_i), 3, 3))
         ideal = cam.to_ideal(uv[f_i, k_i])
         S = ideal_sqrt_information(cam, ideal, np.full(len(f_i), click_sigma_px))
-        JX = _dX(kw[k_i], Tl, cTl, K, S)
+        JX = rig_pose_jacobian(kw[k_i], Tl, cTl, K, S)
         cTw = cTl @ inv_T(Tl)
         pc = np.einsum("nij,nj->ni", cTw[:, :3, :3], kw[k_i]) + cTw[:, :3, 3]
         _, Juv = project_ideal(pc, K)
