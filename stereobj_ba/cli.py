@@ -104,18 +104,16 @@ def _fresh_solution(scene: Path, sc, solution_dir: Path | None, graph: str | Non
     return sol, path, given
 
 
-def _fits(sc, sol, path: Path, needs_covariance: bool) -> None:
-    """The solution belongs to the scene (and, if its covariance is needed, is not a sequential one):
-    else one line naming the solution's file."""
-    from .covariance import check_solution_fits
+def _fits(sc, sol, path: Path, joint_for: tuple[str, str] | None = None) -> None:
+    """The solution belongs to the scene and, with ``joint_for`` = (use, instead) of covariance.require_joint,
+    is not a sequential one: else one line naming the solution's file."""
+    from .covariance import check_solution_fits, require_joint
     try:
         check_solution_fits(sc, sol)
+        if joint_for is not None:
+            require_joint(sol, *joint_for)
     except StereoObjBAError as e:
         raise StereoObjBAError(f"{path}: {e}") from None
-    if needs_covariance and (sol.extra.get("summary") or {}).get("status") == "sequential":
-        raise StereoObjBAError(f"{path}: made by the sequential recipe (the paper's step-by-step pipeline, no joint "
-                               f"optimisation): the joint graph's covariance is not its labeling error and would "
-                               f"understate it; solve with the default recipe for an error you can trust")
 
 
 def _graph_recipe(sol, given):
@@ -286,7 +284,7 @@ def evaluate(scene, solution_dir, as_json, graph):
 
     sc = load_scene(scene)
     sol, sol_path, _ = _fresh_solution(scene, sc, solution_dir, graph)
-    _fits(sc, sol, sol_path, needs_covariance=False)
+    _fits(sc, sol, sol_path)
     gt = load_ground_truth(scene / "ground_truth.json")
     ev = run(sc, sol, gt)
     click.echo(json.dumps(ev, indent=1) if as_json else format_evaluation(ev))
@@ -339,7 +337,7 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
     frames = _parse_frames(frames)
     sc = load_scene(scene)
     sol, sol_path, given = _fresh_solution(scene, sc, solution_dir, graph)
-    _fits(sc, sol, sol_path, needs_covariance=True)
+    _fits(sc, sol, sol_path, ("its labeling error", "solve with the default recipe for an error you can trust"))
     sol_dir = sol_path.parent
     if isinstance(frames, list):
         missing = sorted(set(frames) - set(int(f) for f in sol.rig_frames))
@@ -394,21 +392,17 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
 
     Example: stereobj-ba suggest-frames data_samples/small --object hammer -n 5
     """
-    from .covariance import covariance as run_covariance
+    from .covariance import covariance as run_covariance, is_sequential
     from .io.scene_io import load_scene
     from .suggest import default_method, suggest_frames
 
     sc = load_scene(scene)
     sol, sol_path, given = _fresh_solution(scene, sc, solution_dir, graph)
-    _fits(sc, sol, sol_path, needs_covariance=False)
     used = method or default_method(sc, sol, name)
+    _fits(sc, sol, sol_path, ("a frame choice by information", "use --method fps, or solve with the default recipe")
+          if used == "information" else None)
     report = None
-    sequential = (sol.extra.get("summary") or {}).get("status") == "sequential"
-    if sequential and used == "information":
-        raise StereoObjBAError(f"{sol_path}: a sequential solution has no covariance to choose frames by "
-                               f"information with (the joint graph's would understate its error): use --method fps, "
-                               f"or solve with the default recipe")
-    if name in sc.spec.objects and name in sol.world_T_object and not (sequential and used == "fps"):
+    if name in sc.spec.objects and name in sol.world_T_object and not is_sequential(sol):
         recipe = _graph_recipe(sol, given)
         report = run_covariance(sc, sol, recipe)
     out = suggest_frames(sc, sol, name, k, used, report=report, right_p=right_view_p)

@@ -326,6 +326,22 @@ def _clicks_only_covariance(scene: Scene, meas: Measurements, sol: SceneEstimate
 
 
 # --------------------------------------------------------------------------- the report
+def is_sequential(solution: SceneEstimate) -> bool:
+    """Whether the solution was made by a sequential recipe (the paper's pipeline, no joint optimisation)."""
+    return (solution.extra.get("summary") or {}).get("status") == "sequential"
+
+
+def require_joint(solution: SceneEstimate, use: str = "its labeling error",
+                  instead: str = "solve with the default recipe for an error you can trust",
+                  sequential_recipe: bool = False) -> None:
+    """Refuse to use the joint graph's covariance for a sequential solution: it would understate its error."""
+    if is_sequential(solution) or sequential_recipe:
+        name = (solution.extra.get("summary") or {}).get("recipe", "sequential")
+        raise StereoObjBAError(f"the solution was made by the sequential recipe {name!r} (the paper's step-by-step "
+                               f"pipeline, no joint optimisation): the joint graph's covariance is not {use} and "
+                               f"would understate its error; {instead}")
+
+
 def check_solution_fits(scene: Scene, solution: SceneEstimate) -> None:
     """A solution that does not belong to the scene (edited, or of another scene) is a one-line error."""
     def bad(what):
@@ -374,11 +390,7 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
         recipe = solved_recipe(solution)
     elif not isinstance(recipe, GraphRecipe):
         recipe = load_recipe(recipe)
-    if summary.get("status") == "sequential" or recipe.mode == "sequential":
-        raise StereoObjBAError(
-            f"the solution was made by the sequential recipe {summary.get('recipe', recipe.name)!r} (the paper's "
-            f"step-by-step pipeline, no joint optimisation): the joint graph's covariance is not its labeling "
-            f"error and would understate it; solve with the default recipe for an error you can trust")
+    require_joint(solution, sequential_recipe=recipe.mode == "sequential")
     # the clicks as the solve left them (relabels, dropped and downweighted clicks); the noise
     # estimate leaves every flagged click out, as the solve's does
     meas, click_rows, noise_rows = solved_clicks(scene, build_measurements(scene, recipe), solution,

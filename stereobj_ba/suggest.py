@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import ideal_sqrt_information
-from .covariance import CovarianceReport, keypoint_jacobian
+from .covariance import CovarianceReport, is_sequential, keypoint_jacobian, require_joint
 from .errors import StereoObjBAError
 from .frames import corner_points, inv_T, skew, transform_points
 from .initialize import project_ideal
@@ -322,7 +322,7 @@ def candidate_frames(scene: Scene, solution: SceneEstimate, name: str) -> np.nda
 def default_method(scene: Scene, solution: SceneEstimate, name: str) -> str:
     """"information" once the object is solved and clicked in two frames, else "fps" (always for a
     sequential solution: it has no covariance to predict with)."""
-    if (solution.extra.get("summary") or {}).get("status") == "sequential":
+    if is_sequential(solution):
         return "fps"
     done = np.unique(scene.annotations.frame[scene.annotations.object == name])
     return "information" if len(done) >= 2 and name in solution.world_T_object else "fps"
@@ -338,27 +338,26 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
     method = method or default_method(scene, solution, name)
     if method not in ("fps", "information"):
         raise StereoObjBAError(f"unknown method {method!r} (fps, information)")
+
+    def positions(frames):                 # left camera positions of solved frames
+        return solution.world_T_left[np.searchsorted(solution.rig_frames, frames), :3, 3]
+    seeds = positions(done[np.isin(done, solution.rig_frames)])
     if name not in solution.world_T_object:
         if method == "information":
             raise StereoObjBAError(f"object {name!r} is not in the solution: the information method needs its pose "
                                    f"(click 3 keypoints in two views or 4 in one, and solve), or use --method fps")
         # not placed yet: the paper's way, over every solved frame (where it is in view is not known)
-        pos = solution.world_T_left[:, :3, 3]
-        seeds = solution.world_T_left[np.searchsorted(solution.rig_frames, done[np.isin(done, solution.rig_frames)]), :3, 3]
-        return [Suggestion(int(solution.rig_frames[i]), None, None) for i in _fps(pos, seeds, k)] if k > 0 else []
+        return [Suggestion(int(solution.rig_frames[i]), None, None)
+                for i in _fps(solution.world_T_left[:, :3, 3], seeds, k)] if k > 0 else []
     cand = candidate_frames(scene, solution, name)
     if len(cand) == 0 or k <= 0:
         return []
-    sequential = (solution.extra.get("summary") or {}).get("status") == "sequential"
-    if sequential and method == "information":
-        raise StereoObjBAError("a sequential solution has no covariance to choose frames by information with (the "
-                               "joint graph's would understate its error): use --method fps, or solve with the "
-                               "default recipe")
-    if sequential and method == "fps":     # no covariance to predict with (covariance() says why)
-        pos = solution.world_T_left[np.searchsorted(solution.rig_frames, cand), :3, 3]
-        seeds = solution.world_T_left[np.searchsorted(solution.rig_frames, done[np.isin(done, solution.rig_frames)]), :3, 3]
+    order = _fps(positions(cand), seeds, k) if method == "fps" else None
+    if method == "information":
+        require_joint(solution, "a frame choice by information", "use --method fps, or solve with the default recipe")
+    elif is_sequential(solution):          # no covariance to predict the RMSEs with (require_joint says why)
         _, vis, _ = visible_keypoints(scene, solution, name, 0, cand)
-        return [Suggestion(int(cand[i]), int(vis[i].sum()), None) for i in _fps(pos, seeds, k)]
+        return [Suggestion(int(cand[i]), int(vis[i].sum()), None) for i in order]
     if report is None or report.bayes_tree is None:
         from .covariance import covariance
         report = covariance(scene, solution)
@@ -367,9 +366,7 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
                                f"solve first")
     model = InformationModel(scene, solution, name, cand, report, right_p)
     if method == "fps":
-        pos = solution.world_T_left[np.searchsorted(solution.rig_frames, cand), :3, 3]
-        seeds = solution.world_T_left[np.searchsorted(solution.rig_frames, done[np.isin(done, solution.rig_frames)]), :3, 3]
-        order, st, r = _fps(pos, seeds, k), model.start(), []
+        st, r = model.start(), []
         for i in order:
             st = model.add(st, i)
             r.append(model.rmse(st))
