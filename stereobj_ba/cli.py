@@ -233,7 +233,7 @@ def solve(scene, graph, out, warm):
     Example: stereobj-ba solve data_samples/small --graph sequential
     """
     t0 = time.perf_counter()
-    from .io.outputs import write_solution
+    from .io.outputs import check_previous, write_solution
     from .io.scene_io import load_scene, load_solution
     from .recipe import load_recipe
     from .solve import solve as run
@@ -244,9 +244,7 @@ def solve(scene, graph, out, warm):
     sc = load_scene(scene)
     out = out or scene / "solution"
     _writable_dir(out)
-    prev = out / "previous"
-    if prev.is_symlink() or (prev.exists() and not prev.is_dir()):     # found now, not after the solve
-        _fail(f"{prev}: not a directory; the earlier solution is kept there before a new one is written: move it away")
+    check_previous(out)                    # found now, not after the solve
     start, warm_note = None, None
     if warm and (out / "solution.json").is_file():
         try:

@@ -275,7 +275,7 @@ def init_static_cameras(scene: Scene, meas: Measurements) -> dict[str, np.ndarra
             raise InitializationError(
                 f"static camera {cname!r}: {int(m.sum())} board corners detected; it must see the board "
                 f"(detections/{cname}.jsonl frames with target 'board') to be placed in the world")
-        wp = np.array([board[t][c] for t, c in zip(st.tag[m], st.corner[m])])
+        wp = corner_points(board, st.tag[m], st.corner[m])
         K = scene.camera(cname).K
         cam_T_world, err = best_pnp(wp, st.uv[m], K)
         if cam_T_world is None:
@@ -642,7 +642,7 @@ def _static_rms(scene: Scene, meas: Measurements, cname: str, world_T_cam: np.nd
     st = meas.static
     m = (st.cam == scene.spec.static_cameras.index(cname)) & (st.target == BOARD)
     board = scene.spec.board_corners_world()
-    wp = np.array([board[t][c] for t, c in zip(st.tag[m], st.corner[m])]).reshape(-1, 3)
+    wp = corner_points(board, st.tag[m], st.corner[m])
     return _reproject_rms(scene.camera(cname).K, inv_T(np.asarray(world_T_cam)), wp, st.uv[m])
 
 

@@ -43,7 +43,7 @@ def residuals(scene: Scene, meas: Measurements, est: SceneEstimate, click_rows=N
         for target in (0, 1):
             m = (st.cam == ci) & (st.target == target)
             if target == BOARD:
-                wp = np.array([board[t][c] for t, c in zip(st.tag[m], st.corner[m])]).reshape(-1, 3)
+                wp = corner_points(board, st.tag[m], st.corner[m])
             else:
                 m &= np.isin(st.tag, list(est.marker_corners_world))
                 wp = corner_points(est.marker_corners_world, st.tag[m], st.corner[m])

@@ -67,16 +67,21 @@ def legacy_input_hash(scene: Scene, recipe: GraphRecipe) -> str:
     """The input hash of solutions made before the clicks were hashed as held (annotations.jsonl's bytes):
     only to tell such a solution apart from one of other inputs."""
     h = hashlib.sha256()
+    _hash_inputs(h, scene, with_annotations_file=True)
+    h.update(repr(recipe.settings_only()).encode())
+    return h.hexdigest()
+
+
+def _hash_inputs(h, scene: Scene, with_annotations_file: bool) -> None:
+    """Feed scene.json and the detections files load_scene reads (and annotations.jsonl) to ``h``."""
     root = Path(scene.root)
     det = root / "detections"
-    files = [root / "scene.json", root / "annotations.jsonl", det / "rig.jsonl"]
-    files += [det / f"{cam}.jsonl" for cam in scene.spec.static_cameras]
+    files = [root / "scene.json"] + ([root / "annotations.jsonl"] if with_annotations_file else [])
+    files += [det / "rig.jsonl"] + [det / f"{cam}.jsonl" for cam in scene.spec.static_cameras]
     for p in files:
         if p.exists():
             h.update(p.name.encode())
             h.update(p.read_bytes())
-    h.update(repr(recipe.settings_only()).encode())
-    return h.hexdigest()
 
 
 def input_hash(scene: Scene, recipe: GraphRecipe) -> str:
@@ -86,14 +91,7 @@ def input_hash(scene: Scene, recipe: GraphRecipe) -> str:
     not as annotations.jsonl's bytes: a solve of clicks an annotation tool holds in memory (a live
     Session) is not taken for a solve of the file until the file holds them too."""
     h = hashlib.sha256()
-    root = Path(scene.root)
-    det = root / "detections"
-    files = [root / "scene.json", det / "rig.jsonl"]
-    files += [det / f"{cam}.jsonl" for cam in scene.spec.static_cameras]      # what load_scene reads, no more
-    for p in files:
-        if p.exists():
-            h.update(p.name.encode())
-            h.update(p.read_bytes())
+    _hash_inputs(h, scene, with_annotations_file=False)
     a = scene.annotations
     h.update(b"annotations")
     h.update("\0".join(str(o) for o in a.object).encode())

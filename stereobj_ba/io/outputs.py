@@ -29,14 +29,20 @@ def _stored_hash(out: Path) -> str | None:
         return None
 
 
+def check_previous(out: Path) -> Path:
+    """out/previous, where an earlier solution is kept; refused unless it is a directory or absent."""
+    prev = Path(out) / "previous"
+    if prev.is_symlink() or (prev.exists() and not prev.is_dir()):
+        raise StereoObjBAError(f"{prev}: not a directory; the earlier solution is kept there before a new one is "
+                               f"written: move it away")
+    return prev
+
+
 def keep_previous(out: Path, new_hash: str) -> bool:
     """Move an existing solution made from other inputs to out/previous/. Returns True if moved."""
     if not (out / "solution.json").exists() or _stored_hash(out) == new_hash:
         return False
-    prev = out / "previous"
-    if prev.is_symlink() or (prev.exists() and not prev.is_dir()):
-        raise StereoObjBAError(f"{prev}: not a directory; the earlier solution is kept there before a new one is "
-                               f"written: move it away")
+    prev = check_previous(out)
     staging = out / ".previous.tmp"
     if staging.exists():
         shutil.rmtree(staging)
