@@ -337,11 +337,11 @@ class Session:
         perm = self._relabels.get((name, frame))
         if perm is not None:               # in the frame's labels as the solve reads them (add_click's)
             uv, cov, inside, free = uv[perm], cov[perm], inside[perm], free[perm]
-        return ClickPrediction(frame, view, kps, uv, cov, inside, free, self._sigma_px(name), perm)
+        return ClickPrediction(frame, view, kps, uv, cov, inside, free, self._base_sigma() * self._scale, perm)
 
-    def _sigma_px(self, name: str, sigma_px: float = float("nan")) -> float:
-        base = self.recipe.noise.click_px if not np.isfinite(sigma_px) else sigma_px
-        return float(base * self._scale)
+    def _base_sigma(self, sigma_px: float = float("nan")) -> float:
+        """A click's own sigma (px), else the recipe's (nan: the recipe's)."""
+        return float(self.recipe.noise.click_px if not np.isfinite(sigma_px) else sigma_px)
 
     # ----------------------------------------------------------------- editing
     def _click(self, click_id: int) -> _Click:
@@ -458,7 +458,7 @@ class Session:
         rig = self.scene.spec.rig
         cam = self.scene.camera(rig.left if c.view == 0 else rig.right)
         z = cam.to_ideal(c.uv[None])[0]
-        base = self.recipe.noise.click_px if not np.isfinite(c.sigma_px) else c.sigma_px
+        base = self._base_sigma(c.sigma_px)
         S = ideal_sqrt_information(cam, z[None], np.array([base * self._scale]))[0]     # the graph's noise
         S_test = ideal_sqrt_information(cam, z[None], np.array([base * self._test_scale]))[0]
         # the predictive test: the residual against the current estimate, with the prediction's covariance
