@@ -14,7 +14,7 @@ estimate of the joint graph. numpy + OpenCV only; no gtsam here.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -526,7 +526,6 @@ def init_continuous(scene: Scene, ck, frames: np.ndarray, world_T_left: np.ndarr
     the best-supported frame is the object's pose, and every frame's phase is its rotation about
     the axis from there (frames without a PnP pose: the phase that reprojects best, on a 1-degree grid).
     """
-    from .robust import predict_clicks
     obj = list(scene.spec.objects.values())[oi]
     tw = obj.symmetry_twist
     poses = object_frame_poses(scene, ck, frames, world_T_left, oi)
@@ -536,22 +535,63 @@ def init_continuous(scene: Scene, ck, frames: np.ndarray, world_T_left: np.ndarr
     counts = {f: int(np.sum(ck.frame[rows] == f)) for f in poses}
     T = poses[max(counts, key=counts.get)]
     phases = {}
-    est = SceneEstimate({}, {}, {obj.name: T}, frames, world_T_left)
-    grid = np.radians(np.arange(-180, 180, 1.0))
     for f in np.unique(ck.frame[rows]):
         f = int(f)
         if f in poses:
             xi = se3_log(inv_T(T) @ poses[f])
             phases[f] = float(xi @ tw / (tw @ tw))
+    phases.update(fit_frame_phases(scene, ck, rows, frames, world_T_left, oi, T, skip=phases))
+    return T, phases
+
+
+PHASE_GRID = np.radians(np.arange(-180.0, 180.0, 1.0))
+
+
+def points_about_axis(obj, p: np.ndarray, phases: np.ndarray) -> np.ndarray:
+    """Object points (n, 3) rotated about obj's symmetry axis by each phase: (len(phases), n, 3), the
+    points of Exp(phase * symmetry_twist) (Rodrigues about the axis through its point)."""
+    a = obj.symmetry.axis / np.linalg.norm(obj.symmetry.axis)
+    v = p - obj.symmetry.point
+    c, s = np.cos(phases)[:, None, None], np.sin(phases)[:, None, None]
+    return obj.symmetry.point + c * v + s * np.cross(a, v) + (1 - c) * (v @ a)[:, None] * a
+
+
+def fit_phase(obj, world_T_object: np.ndarray, cam_T_world: np.ndarray, K: np.ndarray, keypoints: np.ndarray,
+              uv: np.ndarray, sqrt_info: np.ndarray) -> float:
+    """The phase about a continuous-symmetry object's axis (rad) at which one frame's clicks reproject
+    best: cam_T_world (n, 4, 4) and K (n, 3, 3) per click, keypoints (n,) ids, uv (n, 2) ideal px,
+    sqrt_info (n, 2, 2). A 1-degree grid over the circle, then a 0.01-degree one about its best (LM
+    crawls to turn a frame's pose the last half degree against the rigid ties). A phase that puts a
+    clicked keypoint behind its camera is out."""
+    T = world_T_object
+    local = obj.keypoints[keypoints]
+
+    def cost(phases):
+        pts = points_about_axis(obj, local, phases) @ T[:3, :3].T + T[:3, 3]                    # (G, n, 3)
+        pc = np.einsum("nij,gnj->gni", cam_T_world[:, :3, :3], pts) + cam_T_world[:, :3, 3]
+        front = pc[..., 2] > 1e-9
+        h = np.einsum("nij,gnj->gni", K, np.where(front[..., None], pc, 1.0))
+        e = np.einsum("nij,gnj->gni", sqrt_info, h[..., :2] / h[..., 2:] - uv)
+        return np.where(front, np.sum(e ** 2, -1), 1e12).sum(1)
+
+    best = float(PHASE_GRID[int(np.argmin(cost(PHASE_GRID)))])
+    fine = best + np.radians(np.arange(-1.0, 1.0 + 1e-9, 0.01))
+    return float(fine[int(np.argmin(cost(fine)))])
+
+
+def fit_frame_phases(scene: Scene, ck, rows, frames, world_T_left, oi: int, world_T_object, skip=()) -> dict:
+    """frame -> :func:`fit_phase` for each frame of object oi's click rows (posed frames; not those in skip)."""
+    obj = list(scene.spec.objects.values())[oi]
+    rows = np.asarray(rows, int)
+    rows = rows[(ck.obj[rows] == oi) & np.isin(ck.frame[rows], frames)]
+    out = {}
+    for f in np.unique(ck.frame[rows]):
+        if int(f) in skip:
             continue
         r = rows[ck.frame[rows] == f]
-        cost = []
-        for phi in grid:
-            pred = predict_clicks(scene, replace(est, phases={obj.name: {f: phi}}), ck, r, ck.keypoint[r])
-            e = np.einsum("nij,nj->ni", ck.sqrt_info[r], pred - ck.uv[r])
-            cost.append(np.nansum(e**2))
-        phases[f] = float(grid[int(np.argmin(cost))])
-    return T, phases
+        cTw, K = _click_cameras(scene, ck, r, frames, world_T_left)
+        out[int(f)] = fit_phase(obj, world_T_object, cTw, K, ck.keypoint[r], ck.uv[r], ck.sqrt_info[r])
+    return out
 
 
 def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, frames=None,
@@ -742,15 +782,15 @@ def sequential_pipeline(scene: Scene, meas: Measurements, resolve_symmetry: bool
             if n not in start.world_T_object:
                 continue
             ph = None
-            if n in phases:       # a continuous object's phases are relative to its pose: all or none
-                old = start.phases.get(n, {})
-                if not all(f in old for f in phases[n]):
-                    continue
-                ph = {f: old[f] for f in phases[n]}
-            # the start's pose unless it fits the object's clicks far worse than the fresh seed (a stale
-            # start; the seed fits the clicks alone, so it may fit them a little better than an optimum)
             T = np.array(start.world_T_object[n])
             oi = list(scene.spec.objects).index(n)
+            if n in phases:       # a continuous object's phases are relative to its pose: the start's, and
+                old = start.phases.get(n, {})          # a new frame's fitted to the start's pose
+                ph = {f: old[f] for f in phases[n] if f in old}
+                ph.update(fit_frame_phases(scene, ck, np.flatnonzero(ck.obj == oi), frames, world_T_left, oi, T,
+                                           skip=ph))
+            # the start's pose unless it fits the object's clicks far worse than the fresh seed (a stale
+            # start; the seed fits the clicks alone, so it may fit them a little better than an optimum)
             if _stale(_click_rms(scene, ck, oi, frames, world_T_left, T, ph),
                       _click_rms(scene, ck, oi, frames, world_T_left, objects[n], phases.get(n))):
                 continue

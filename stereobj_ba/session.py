@@ -23,10 +23,13 @@ that only a full solve re-examines, so ``resolve()`` (a warm-started batch solve
   prediction's covariance plus the click noise, chi-square with 2 dof at the recipe's confidence); an
   earlier click is not tested again;
 - symmetric click sets are read with the solve's relabels; a new frame's labels are taken as clicked.
-A click the session cannot add as one factor (the object is not placed yet; a continuous-symmetry
-object's new frame or keypoint; iSAM2 refusing the update) triggers ``resolve()`` itself, and its
-result says so (``how == "re-solved"``); one that no solve could use yet (a frame no solve posed, or
-an unplaced object's first two clicks) is kept for later (``how == "waiting"``).
+A continuous-symmetry object's new frame gets its own pose as the batch graph has it, its phase about
+the axis fitted to the frame's first click (that click's test is then its distance from the keypoint's
+orbit: chi-square with 1 dof). A click the session cannot add as one factor (the object is not placed
+yet; a continuous object's frame whose clicks were all removed; iSAM2 refusing the update) triggers
+``resolve()`` itself, and its result says so (``how == "re-solved"``); one that no solve could use yet
+(a frame no solve posed, or an unplaced object's first two clicks) is kept for later
+(``how == "waiting"``).
 
 Click ids: the scene's annotation rows are 0..n-1, new clicks get n, n+1, ... and keep their ids
 through ``resolve()``. ``annotations`` is the current click set (lines 1..n in that order), to save.
@@ -43,9 +46,9 @@ from . import keys
 from .camera import ideal_sqrt_information
 from .covariance import _dims, _joint, keypoint_jacobian
 from .errors import StereoObjBAError
-from .frames import inv_T
-from .graph.build import _cal, noise_models
-from .initialize import project_ideal
+from .frames import inv_T, se3_exp
+from .graph.build import _cal, noise_models, phase_prior, phased_frame_ties
+from .initialize import fit_phase, points_about_axis, project_ideal
 from .scene import Annotations, Scene, SceneEstimate
 from .solve import SolveResult, extract_estimate, pose_labels, solve
 from .suggest import rig_pose_jacobian
@@ -107,8 +110,12 @@ class _Click:
     solved: bool = False                 # the last full solve had it
 
 
-def _chi2_2_quantile(p: float) -> float:
-    return -2.0 * math.log1p(-p)
+def _chi2_quantile(p: float, dof: int) -> float:
+    """The chi-square quantile at p for 1 or 2 degrees of freedom."""
+    if dof == 2:
+        return -2.0 * math.log1p(-p)
+    from statistics import NormalDist            # (scipy.stats costs 0.2 s to import on a first click)
+    return NormalDist().inv_cdf(0.5 + 0.5 * p) ** 2
 
 
 class Session:
@@ -283,18 +290,22 @@ class Session:
             return keys.O(oi), False
         return keys.O(oi), True
 
-    def _predict_ideal(self, oi: int, frame: int, view: int, kps: np.ndarray):
-        """Ideal-pixel predictions (n, 2), their covariances (n, 2, 2) and in-front flags (n,)."""
+    def _predict_ideal(self, oi: int, frame: int, view: int, kps: np.ndarray, phase: float | None = None):
+        """Ideal-pixel predictions (n, 2), their covariances (n, 2, 2), in-front flags (n,), the camera and,
+        with ``phase``, d uv / d phase (n, 2).
+
+        phase: a continuous object's frame not in the graph yet, at this phase about the axis from
+        world_T_object (the covariance is then world_T_object's and the rig frame's)."""
         rig = self.scene.spec.rig
         cam = self.scene.camera(rig.left if view == 0 else rig.right)
-        pk, _ = self._pose_key(oi, frame)
+        pk = keys.O(oi) if phase is not None else self._pose_key(oi, frame)[0]
         xk = keys.X(int(frame))
         T = self.isam.calculateEstimatePose3(pk).matrix()
         Tl = self.isam.calculateEstimatePose3(xk).matrix()
         cTl = np.eye(4) if view == 0 else inv_T(rig.left_T_right)
         cTw = cTl @ inv_T(Tl)
         obj = self.scene.spec.objects[self._names[oi]]
-        local = obj.keypoints[kps]
+        local = obj.keypoints[kps] if phase is None else points_about_axis(obj, obj.keypoints[kps], np.array([phase]))[0]
         wp = local @ T[:3, :3].T + T[:3, 3]
         pc = wp @ cTw[:3, :3].T + cTw[:3, 3]
         front = pc[:, 2] > 1e-9
@@ -306,7 +317,31 @@ class Session:
         JO = Juv @ cTw[:3, :3] @ keypoint_jacobian(T, local)              # d uv / d xi_O
         J = np.concatenate([JO, JX], 2)
         S = _joint(self.isam, [pk, xk], [_dims(pk), _dims(xk)])
-        return uv, J @ S @ np.swapaxes(J, 1, 2), front, cam
+        dphi = None if phase is None else JO @ obj.symmetry_twist     # Exp(phase tw) and Exp(d tw) commute
+        return uv, J @ S @ np.swapaxes(J, 1, 2), front, cam, dphi
+
+    def _fit_phase(self, oi: int, frame: int, view: int, kp: int, z: np.ndarray, S: np.ndarray) -> float:
+        """The phase about the axis (rad) that puts keypoint kp nearest the click z (ideal px)."""
+        rig = self.scene.spec.rig
+        cam = self.scene.camera(rig.left if view == 0 else rig.right)
+        Tl = self.isam.calculateEstimatePose3(keys.X(int(frame))).matrix()
+        cTw = (np.eye(4) if view == 0 else inv_T(rig.left_T_right)) @ inv_T(Tl)
+        T = self.isam.calculateEstimatePose3(keys.O(oi)).matrix()
+        return fit_phase(self.scene.spec.objects[self._names[oi]], T, cTw[None], cam.K[None], np.array([kp]),
+                         z[None], S[None])
+
+    def _insert_phased_frame(self, oi: int, frame: int, phase: float, g: gtsam.NonlinearFactorGraph,
+                             vals: gtsam.Values) -> None:
+        """A continuous object's new frame as the batch graph has it (build.phased_frame_ties, phase_prior),
+        its pose at ``phase`` about the axis from world_T_object."""
+        obj = self.scene.spec.objects[self._names[oi]]
+        kps = [k for k in range(len(obj.keypoints)) if self.isam.valueExists(keys.P(oi, k))]
+        Q = self.isam.calculateEstimatePose3(keys.O(oi)).matrix() @ se3_exp(phase * obj.symmetry_twist)
+        vals.insert(keys.Q(oi, frame), gtsam.Pose3(Q))
+        for k in kps:
+            vals.insert(keys.R(oi, frame, k), Q[:3, :3] @ obj.keypoints[k] + Q[:3, 3])
+        g.push_back(phased_frame_ties(obj, oi, kps, frame, self.recipe))
+        g.add(phase_prior(obj, oi, frame, gtsam.Pose3(Q)))
 
     def predict(self, name: str, frame: int, view: str = "left") -> ClickPrediction:
         """Predicted click positions of every keypoint of ``name`` in one frame and view (raw px), with
@@ -322,7 +357,7 @@ class Session:
             raise StereoObjBAError(f"frame {frame} is not a solved rig frame")
         obj = self.scene.spec.objects[name]
         kps = np.arange(len(obj.keypoints))
-        uv_i, cov_i, front, cam = self._predict_ideal(oi, frame, v, kps)
+        uv_i, cov_i, front, cam, _ = self._predict_ideal(oi, frame, v, kps)
         D = cam.raw_from_ideal_jacobian(uv_i)
         uv = cam.project_normalized((uv_i - cam.K[:2, 2]) / cam.K[[0, 1], [0, 1]])
         cov = D @ cov_i @ np.swapaxes(D, 1, 2)
@@ -444,16 +479,17 @@ class Session:
         obj = self.scene.spec.objects[c.object]
         if not self.isam.valueExists(keys.O(oi)):
             return None
-        pk, phased = self._pose_key(oi, c.frame)
+        _, phased = self._pose_key(oi, c.frame)
         cont = obj.symmetry.type == "continuous"
-        if cont and not phased:
-            return None
+        new_frame = cont and not phased
+        if new_frame and self.isam.valueExists(keys.Q(oi, c.frame)):
+            return None                    # a frame whose clicks were all removed: a solve re-fits its phase
         kp = c.keypoint
         perm = self._relabels.get((c.object, c.frame))
         if perm is not None:
             kp = int(perm[kp])
         point = keys.R(oi, c.frame, kp) if cont else keys.K(oi, kp)
-        if cont and not self.isam.valueExists(point):
+        if cont and not new_frame and not self.isam.valueExists(point):
             return None
         rig = self.scene.spec.rig
         cam = self.scene.camera(rig.left if c.view == 0 else rig.right)
@@ -461,25 +497,33 @@ class Session:
         base = self._base_sigma(c.sigma_px)
         S = ideal_sqrt_information(cam, z[None], np.array([base * self._scale]))[0]     # the graph's noise
         S_test = ideal_sqrt_information(cam, z[None], np.array([base * self._test_scale]))[0]
+        phase = self._fit_phase(oi, c.frame, c.view, kp, z, S_test) if new_frame else None
         # the predictive test: the residual against the current estimate, with the prediction's covariance
-        pred, P, front, _ = self._predict_ideal(oi, c.frame, c.view, np.array([kp]))
+        pred, P, front, _, dphi = self._predict_ideal(oi, c.frame, c.view, np.array([kp]), phase)
         if not front[0]:
             return None
         r = z - pred[0]
         Sinv = np.linalg.inv(S_test)
-        C = P[0] + Sinv @ Sinv.T
-        d2 = float(r @ np.linalg.solve(C, r))
+        Ci = np.linalg.inv(P[0] + Sinv @ Sinv.T)
+        d2 = float(r @ Ci @ r)
+        dof = 2
+        if dphi is not None and float(dphi[0] @ Ci @ dphi[0]) > 1.0:
+            # the phase was fitted to this click: only its distance from the keypoint's orbit is tested
+            d2 = max(d2 - float(dphi[0] @ Ci @ r) ** 2 / float(dphi[0] @ Ci @ dphi[0]), 0.0)
+            dof = 1
         D = cam.raw_from_ideal_jacobian(pred)[0]
         r_px = float(np.linalg.norm(D @ r))
         out = self.recipe.outliers
-        c.flagged = bool(out.enabled and d2 > _chi2_2_quantile(out.confidence))
+        c.flagged = bool(out.enabled and d2 > _chi2_quantile(out.confidence, dof))
         if c.flagged and out.action == "dropped":
             return r_px, math.sqrt(d2)
         if c.flagged:
             S = S / out.downweight
         g = gtsam.NonlinearFactorGraph()
         vals = gtsam.Values()
-        if not self.isam.valueExists(point):          # a keypoint not clicked before: its rigid tie first
+        if new_frame:                      # the frame's pose about the axis, its keypoints and their ties
+            self._insert_phased_frame(oi, c.frame, phase, g, vals)
+        elif not self.isam.valueExists(point):        # a keypoint not clicked before: its rigid tie first
             T = self.isam.calculateEstimatePose3(keys.O(oi)).matrix()
             local = obj.keypoints[kp]
             nm = gtsam.noiseModel.Isotropic.Sigma(3, self.recipe.noise.rigid_m)

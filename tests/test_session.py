@@ -194,7 +194,7 @@ def test_bad_clicks_are_refused_with_a_reason(small):
     assert r.how == "waiting" and not s.click_state(r.id)["in_graph"] and "not a rig frame" in r.why
 
 
-def test_a_continuous_objects_new_frame_is_re_solved(tmp_path):
+def test_a_continuous_objects_new_frame_is_added_incrementally(tmp_path):
     sim = simulate("small", 43, n_frames=60, continuous_object=True)
     write_scene(sim, tmp_path)
     scene = sb.load_scene(tmp_path)
@@ -205,8 +205,53 @@ def test_a_continuous_objects_new_frame_is_re_solved(tmp_path):
     p = s.predict(name, f, "left")
     assert p.free.any()                                  # its rim keypoints: anywhere around the axis
     r = _add_all(s, new)
-    assert r[0].how == "re-solved" and all(x.how == "incremental" for x in r[1:])
+    # the first click fits the frame's phase (its test: the distance from the keypoint's orbit)
+    assert all(x.how == "incremental" for x in r) and not any(x.flagged for x in r), r
     assert not s.predict(name, f, "left").free.any()    # the frame has its phase now
+    s.settle(3)
+    full = sb.solve(scene)
+    oi = list(scene.spec.objects).index(name)
+    Q = s.isam.calculateEstimatePose3(keys.Q(oi, f)).matrix()
+    Qb = full.values.atPose3(keys.Q(oi, f)).matrix()
+    # the frame's pose (its phase included) is the batch solve's of the same clicks
+    assert np.max(np.abs(_kp(scene, name, Q) - _kp(scene, name, Qb))) < 20e-6
+    assert np.max(np.abs(_kp(scene, name, s.world_T_object(name)) - _kp(scene, name, full.estimate.world_T_object[name]))) < 20e-6
+
+
+def test_a_new_frames_first_click_off_the_keypoints_orbit_is_flagged(tmp_path):
+    sim = simulate("small", 43, n_frames=60, continuous_object=True)
+    write_scene(sim, tmp_path)
+    scene = sb.load_scene(tmp_path)
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "continuous")
+    base, new = _split(scene, name)
+    s = sb.Session(base)
+    p = s.predict(name, int(new.frame[0]), "left")
+    i = next(i for i in range(len(new)) if new.view[i] == 0 and p.free[new.keypoint[i]])
+    good = s.add_click(name, int(new.frame[i]), "left", int(new.keypoint[i]), new.uv[i])
+    assert good.how == "incremental" and not good.flagged and good.residual_sigmas < 3
+    s.remove_click(good.id)
+    s2 = sb.Session(base)
+    # 40 px off: no phase puts the keypoint there
+    bad = s2.add_click(name, int(new.frame[i]), "left", int(new.keypoint[i]),
+                       new.uv[i] + 40.0 * _orbit_normal(s2, name, new, i))
+    assert bad.flagged, bad
+
+
+def _orbit_normal(s, name, new, i):
+    """The image direction across keypoint i's orbit about the axis at its click (unit, raw px)."""
+    f, k = int(new.frame[i]), int(new.keypoint[i])
+    oi = list(s.scene.spec.objects).index(name)
+    from stereobj_ba.initialize import points_about_axis
+    obj = s.scene.spec.objects[name]
+    T = s.world_T_object(name)
+    Tl = s.isam.calculateEstimatePose3(keys.X(f)).matrix()
+    ph = np.radians(np.arange(-180.0, 180.0, 0.5))
+    w = points_about_axis(obj, obj.keypoints[[k]], ph)[:, 0] @ T[:3, :3].T + T[:3, 3]
+    uv = s.scene.camera(s.scene.spec.rig.left).project(w @ inv_T(Tl)[:3, :3].T + inv_T(Tl)[:3, 3])
+    j = int(np.argmin(np.linalg.norm(uv - new.uv[i], axis=1)))
+    t = uv[(j + 1) % len(uv)] - uv[j - 1]
+    assert oi >= 0
+    return np.array([-t[1], t[0]]) / np.linalg.norm(t)
 
 
 def test_the_session_needs_a_joint_solve(small):

@@ -118,18 +118,25 @@ def test_a_warm_start_keeps_a_flagged_click_flagged_in_one_round(small):
     assert _kp_diff_m(scene, warm.estimate, cold.estimate) < 2e-5
 
 
-def test_a_continuous_object_with_a_new_frame_is_seeded_afresh(cup):
+def test_a_continuous_object_keeps_its_pose_and_a_new_frame_gets_its_phase_fitted(cup):
     scene, _ = cup
     cont = [n for n, o in scene.spec.objects.items() if o.symmetry.type == "continuous"]
     assert cont
     name = cont[0]
+    obj = scene.spec.objects[name]
     last = int(np.max(scene.annotations.frame[scene.annotations.object == name]))
     prev = sb.solve(_without(scene, name, last))
     warm = sb.solve(scene, start=prev)
     cold = sb.solve(scene)
     assert warm.status == "converged"
-    assert _kp_diff_m(scene, warm.estimate, cold.estimate) < 2e-5
+    assert name in warm.summary["warm_start"]["objects"]          # kept, not seeded afresh
     assert set(warm.estimate.phases[name]) == set(cold.estimate.phases[name])
+    # each frame's pose as its labels fit it (the phase about the axis is relative to an arbitrary gauge)
+    for f in cold.estimate.phases[name]:
+        kw = [obj.keypoints @ T[:3, :3].T + T[:3, 3] for T in
+              (obj.pose_in_frame(e.world_T_object[name], e.phases[name], f) for e in (warm.estimate, cold.estimate))]
+        assert np.linalg.norm(kw[0] - kw[1], axis=1).max() < 2e-5, f
+    assert warm.summary["iterations"] <= cold.summary["iterations"]
 
 
 def test_the_sequential_recipe_ignores_a_start(small):

@@ -213,16 +213,28 @@ def objects_fragment(scene: Scene, recipe: GraphRecipe, clicked: dict[int, np.nd
                                 [keys.P(oi, int(k)) for k in kps], cad, recipe.noise.rigid_m)
             g.push_back(fr.graph)
             continue
-        twist = obj.symmetry_twist
         for k, lp in zip(kps, cad):
             g.add(gtsam.PriorFactorPoint3(keys.P(oi, int(k)), lp, rigid))
-        tie = _along(twist, FREE_SIGMA, recipe.noise.rigid_m)
         for f in phased.get(oi, []):
-            g.add(gtsam.BetweenFactorPose3(keys.O(oi), keys.Q(oi, int(f)), gtsam.Pose3(), tie))
-            for k in kps:
-                g.add(gtsam.ReferenceFrameFactorPoint3Pose3(keys.P(oi, int(k)), keys.Q(oi, int(f)),
-                                                            keys.R(oi, int(f), int(k)), rigid))
+            g.push_back(phased_frame_ties(obj, oi, kps, int(f), recipe))
     return Fragment("objects", g, np.full(g.size(), -1))
+
+
+def phased_frame_ties(obj, oi: int, kps, f: int, recipe: GraphRecipe) -> gtsam.NonlinearFactorGraph:
+    """A continuous-symmetry object's frame f: its pose Q_f tied to world_T_object except about the
+    axis, and its keypoints R_f,k tied rigidly to Q_f by the CAD points P_k."""
+    g = gtsam.NonlinearFactorGraph()
+    rigid = gtsam.noiseModel.Isotropic.Sigma(3, recipe.noise.rigid_m)
+    g.add(gtsam.BetweenFactorPose3(keys.O(oi), keys.Q(oi, f), gtsam.Pose3(),
+                                   _along(obj.symmetry_twist, FREE_SIGMA, recipe.noise.rigid_m)))
+    for k in kps:
+        g.add(gtsam.ReferenceFrameFactorPoint3Pose3(keys.P(oi, int(k)), keys.Q(oi, f), keys.R(oi, f, int(k)), rigid))
+    return g
+
+
+def phase_prior(obj, oi: int, f: int, value: gtsam.Pose3) -> gtsam.NonlinearFactor:
+    """The weak hold on frame f's phase (its clicks, when they can fix it, outweigh this a millionfold)."""
+    return gtsam.PriorFactorPose3(keys.Q(oi, f), value, _along(obj.symmetry_twist, PHASE_PRIOR_SIGMA, FREE_SIGMA))
 
 
 PHASE_PRIOR_SIGMA = 1.0   # rad: a frame's phase that its clicks cannot fix (e.g. only on-axis points) stays put
@@ -238,9 +250,8 @@ def gauge_fragment(scene: Scene, recipe: GraphRecipe, values: gtsam.Values, clic
             tw = objs[oi].symmetry_twist
             g.add(gtsam.PriorFactorPose3(keys.O(oi), values.atPose3(keys.O(oi)), _along(tw, recipe.noise.rigid_m,
                                                                                       FREE_SIGMA)))
-            weak = _along(tw, PHASE_PRIOR_SIGMA, FREE_SIGMA)
             for f in (phased or {}).get(oi, []):
-                g.add(gtsam.PriorFactorPose3(keys.Q(oi, int(f)), values.atPose3(keys.Q(oi, int(f))), weak))
+                g.add(phase_prior(objs[oi], oi, int(f), values.atPose3(keys.Q(oi, int(f)))))
     return Fragment("gauge", g, np.full(g.size(), -1))
 
 
