@@ -143,7 +143,7 @@ def main():
         err_cold = sb.evaluate(scene, cold.estimate, sim.truth)["objects"][name]["keypoint_rmse_mm"]
         vis = candidate_frames(scene, s.estimate, name)
         if args.continuous:           # its annotated frames (elsewhere its rim keypoints are free about the axis)
-            vis = np.intersect1d(vis, a.frame[a.object == name])
+            vis = np.intersect1d(s.estimate.rig_frames, a.frame[a.object == name])
         pick = vis[np.linspace(0, len(vis) - 1, min(args.calibration_frames, len(vis))).astype(int)]
         nees, n_pred = calibration(s, scene, sim.truth, name, pick)
         t = time.perf_counter()
