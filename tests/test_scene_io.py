@@ -688,6 +688,10 @@ JSONL_CASES = {
                           "'left' and 'right'"),
     "rig-misspelt-right": (RIG, 0, lambda rows: rows[0].__setitem__("rigth", rows[0].pop("right")), "rigth",
                            "no 'right'"),
+    # a misspelt sigma_px: the click would get the recipe's sigma
+    "ann-sigma-misspelt": (ANN, 1, _row_set(1, ["sigma"], 2.5), "sigma", "'sigma_px'"),
+    "ann-sigma-pix": (ANN, 3, _row_set(3, ["sigma_pix"], 0.5), "sigma_pix", "'sigma_px'"),
+    "ann-sig-px": (ANN, 0, _row_set(0, ["sig_px"], 3), "sig_px", "'sigma_px'"),
 }
 
 
@@ -705,6 +709,15 @@ def test_bad_jsonl(tmp_path, scene_files, case):
         assert ei.value.key == key
     assert words in msg, msg
     assert ei.value.line == i + 1
+
+
+def test_annotations_extension_keys_stay_allowed(tmp_path, scene_files):
+    # keys that do not look like sigma_px, or a sigma_px given beside a note about it, are extensions
+    scene_files[ANN][0].update({"annotator": "ab", "image_px": 3, "stamp": 12.5, "size_px": 40})
+    scene_files[ANN][1].update({"sigma_px": 2.0, "sigma_note": "blurred", "sigma_m": 0.001})
+    root = write_scene(tmp_path, scene_files)
+    ann = sio.load_scene(root).annotations
+    assert np.isnan(ann.sigma_px[0]) and ann.sigma_px[1] == 2.0
 
 
 def test_annotations_without_spec_skip_object_check(tmp_path, scene_files):

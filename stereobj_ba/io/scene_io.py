@@ -18,6 +18,9 @@ Beyond the shapes of the contract the readers check:
   tags object ({id: 4 corners}) that does not begin with a view's name is taken for a
   misspelt view and rejected (other unknown keys, "left_refined" say, stay allowed, as
   the contract says);
+- likewise an annotations.jsonl line without "sigma_px" but with a number under a key that
+  looks like it ("sig_px", "sigma_pix", "Sigma_px": difflib's ratio >= 0.8, or "sigma..."):
+  the click would silently get the recipe's sigma;
 - solution.json's ``summary`` (docs/format-extensions.md) is an object, and the keys
   covariance/suggest read from it (recipe, recipe_source, sigma_scales,
   flagged_clicks, relabels, input_hash, continuous_phases) have their types;
@@ -684,6 +687,8 @@ def load_annotations(path: str | Path, spec: SceneSpec | None = None) -> Annotat
         if spec is not None:
             ctx.in_image(p, spec.cameras[getattr(spec.rig, vname)], "uv", "click")
         s = o.get("sigma_px")
+        if "sigma_px" not in o:
+            _misspelt_sigma(ctx, o)
         if "sigma_px" in o:                      # optional, but a plausible positive number when given
             s = ctx.positive(s, "sigma_px")
             lo, hi = SIGMA_RANGE_PX
@@ -704,6 +709,20 @@ def load_annotations(path: str | Path, spec: SceneSpec | None = None) -> Annotat
     return Annotations(np.array(obj_, dtype=str) if obj_ else np.zeros(0, "U1"), np.array(frame, np.int64),
                        np.array(view, np.int8), np.array(kp, np.int64), np.array(uv, float).reshape(-1, 2),
                        np.array(sig, float), np.array(lines, np.int64))
+
+
+_ANNOTATION_KEYS = ("object", "frame", "view", "keypoint", "uv", "sigma_px")
+
+
+def _misspelt_sigma(ctx, o: dict) -> None:
+    """Refuse a number under a key that looks like a misspelt "sigma_px" (module docstring)."""
+    import difflib
+    for k, v in o.items():
+        if k in _ANNOTATION_KEYS or isinstance(v, bool) or not isinstance(v, (int, float)):
+            continue
+        low = k.lower()
+        if low.startswith("sigma") or difflib.SequenceMatcher(None, low, "sigma_px").ratio() >= 0.8:
+            raise ctx.error(k, "unknown key; a click's own standard deviation is 'sigma_px' (pixels)")
 
 
 def annotation_rows(ann: Annotations) -> list[dict]:
