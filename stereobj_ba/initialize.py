@@ -563,24 +563,31 @@ def fit_phase(obj, world_T_object: np.ndarray, cam_T_world: np.ndarray, K: np.nd
     sqrt_info (n, 2, 2). A 1-degree grid over the circle, then a 0.01-degree one about its best (LM
     crawls to turn a frame's pose the last half degree against the rigid ties). A phase that puts a
     clicked keypoint behind its camera is out."""
-    T = world_T_object
-    local = obj.keypoints[keypoints]
-
     def cost(phases):
-        pts = points_about_axis(obj, local, phases) @ T[:3, :3].T + T[:3, 3]                    # (G, n, 3)
-        pc = np.einsum("nij,gnj->gni", cam_T_world[:, :3, :3], pts) + cam_T_world[:, :3, 3]
-        front = pc[..., 2] > 1e-9
-        h = np.einsum("nij,gnj->gni", K, np.where(front[..., None], pc, 1.0))
-        e = np.einsum("nij,gnj->gni", sqrt_info, h[..., :2] / h[..., 2:] - uv)
-        return np.where(front, np.sum(e ** 2, -1), 1e12).sum(1)
+        return phase_costs(obj, world_T_object, cam_T_world, K, keypoints, uv, sqrt_info, phases)
 
     best = float(PHASE_GRID[int(np.argmin(cost(PHASE_GRID)))])
     fine = best + np.radians(np.arange(-1.0, 1.0 + 1e-9, 0.01))
     return float(fine[int(np.argmin(cost(fine)))])
 
 
-def fit_frame_phases(scene: Scene, ck, rows, frames, world_T_left, oi: int, world_T_object, skip=()) -> dict:
-    """frame -> :func:`fit_phase` for each frame of object oi's click rows (posed frames; not those in skip)."""
+def phase_costs(obj, T, cam_T_world, K, keypoints, uv, sqrt_info, phases) -> np.ndarray:
+    """(len(phases),) sum of squared whitened residuals of one frame's clicks at each phase (see
+    :func:`fit_phase`; 1e12 per click behind its camera)."""
+    pts = points_about_axis(obj, obj.keypoints[keypoints], np.asarray(phases, float)) @ T[:3, :3].T + T[:3, 3]
+    pc = np.einsum("nij,gnj->gni", cam_T_world[:, :3, :3], pts) + cam_T_world[:, :3, 3]
+    front = pc[..., 2] > 1e-9
+    h = np.einsum("nij,gnj->gni", K, np.where(front[..., None], pc, 1.0))
+    e = np.einsum("nij,gnj->gni", sqrt_info, h[..., :2] / h[..., 2:] - uv)
+    return np.where(front, np.sum(e ** 2, -1), 1e12).sum(1)
+
+
+def fit_frame_phases(scene: Scene, ck, rows, frames, world_T_left, oi: int, world_T_object, skip=(),
+                     prefer: dict | None = None) -> dict:
+    """frame -> :func:`fit_phase` for each frame of object oi's click rows (posed frames; not those in skip).
+
+    prefer: frame -> a phase kept unless it fits the frame's clicks far worse than the fitted one (RMS px
+    above 2 x the fit's + 2 px, as a warm start's poses: e.g. a phase no click fixed until now)."""
     obj = list(scene.spec.objects.values())[oi]
     rows = np.asarray(rows, int)
     rows = rows[(ck.obj[rows] == oi) & np.isin(ck.frame[rows], frames)]
@@ -590,7 +597,14 @@ def fit_frame_phases(scene: Scene, ck, rows, frames, world_T_left, oi: int, worl
             continue
         r = rows[ck.frame[rows] == f]
         cTw, K = _click_cameras(scene, ck, r, frames, world_T_left)
-        out[int(f)] = fit_phase(obj, world_T_object, cTw, K, ck.keypoint[r], ck.uv[r], ck.sqrt_info[r])
+        args = (obj, world_T_object, cTw, K, ck.keypoint[r], ck.uv[r])
+        phi = fit_phase(*args, ck.sqrt_info[r])
+        if prefer is not None and int(f) in prefer:
+            eye = np.broadcast_to(np.eye(2), (len(r), 2, 2))
+            rms_old, rms_fit = np.sqrt(phase_costs(*args, eye, [prefer[int(f)], phi]) / (2 * len(r)))
+            if not _stale(rms_old, rms_fit):
+                phi = prefer[int(f)]
+        out[int(f)] = float(phi)
     return out
 
 
@@ -784,11 +798,9 @@ def sequential_pipeline(scene: Scene, meas: Measurements, resolve_symmetry: bool
             ph = None
             T = np.array(start.world_T_object[n])
             oi = list(scene.spec.objects).index(n)
-            if n in phases:       # a continuous object's phases are relative to its pose: the start's, and
-                old = start.phases.get(n, {})          # a new frame's fitted to the start's pose
-                ph = {f: old[f] for f in phases[n] if f in old}
-                ph.update(fit_frame_phases(scene, ck, np.flatnonzero(ck.obj == oi), frames, world_T_left, oi, T,
-                                           skip=ph))
+            if n in phases:       # a continuous object's phases are relative to its pose: the start's where
+                ph = fit_frame_phases(scene, ck, np.flatnonzero(ck.obj == oi), frames, world_T_left, oi, T,
+                                      prefer=start.phases.get(n, {}))   # they fit, a new or stale frame's fitted
             # the start's pose unless it fits the object's clicks far worse than the fresh seed (a stale
             # start; the seed fits the clicks alone, so it may fit them a little better than an optimum)
             if _stale(_click_rms(scene, ck, oi, frames, world_T_left, T, ph),

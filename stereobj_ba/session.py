@@ -24,12 +24,13 @@ that only a full solve re-examines, so ``resolve()`` (a warm-started batch solve
   earlier click is not tested again;
 - symmetric click sets are read with the solve's relabels; a new frame's labels are taken as clicked.
 A continuous-symmetry object's new frame gets its own pose as the batch graph has it, its phase about
-the axis fitted to the frame's first click (that click's test is then its distance from the keypoint's
-orbit: chi-square with 1 dof). A click the session cannot add as one factor (the object is not placed
-yet; a continuous object's frame whose clicks were all removed; iSAM2 refusing the update) triggers
-``resolve()`` itself, and its result says so (``how == "re-solved"``); one that no solve could use yet
-(a frame no solve posed, or an unplaced object's first two clicks) is kept for later
-(``how == "waiting"``).
+the axis fitted to the frame's first click off the axis (that click's test is then its distance from
+the keypoint's orbit: chi-square with 1 dof); clicks on the axis before it wait for it and go in with
+it. A click the session cannot add as one factor (the object is not placed yet; a click off the axis
+in a continuous object's frame whose pose no such click fixed, e.g. one posed from the axis alone or
+whose clicks were all removed; iSAM2 refusing the update) triggers ``resolve()`` itself, and its
+result says so (``how == "re-solved"``); one that no solve could use yet (a frame no solve posed, or
+an unplaced object's first two clicks) is kept for later (``how == "waiting"``).
 
 Click ids: the scene's annotation rows are 0..n-1, new clicks get n, n+1, ... and keep their ids
 through ``resolve()``. ``annotations`` is the current click set (lines 1..n in that order), to save.
@@ -108,6 +109,10 @@ class _Click:
     flagged: bool = False
     factor: int | None = None            # its projection factor's index in iSAM2 (None: not in the graph)
     solved: bool = False                 # the last full solve had it
+    waits_for_phase: bool = False        # on a continuous object's axis, in a frame not posed yet
+
+
+_WAIT = "a body of revolution's frame is posed from a click off its axis: this one (on the axis) waits for one"
 
 
 def _chi2_quantile(p: float, dof: int) -> float:
@@ -175,7 +180,7 @@ class Session:
         self._frames = set(int(f) for f in result.estimate.rig_frames)
         self._markers = sorted(result.initialization.world_T_marker)
         for c in self._clicks:
-            c.factor, c.flagged = None, False
+            c.factor, c.flagged, c.waits_for_phase = None, False, False
         for r, i in enumerate(live):
             self._clicks[i].flagged = int(lines[r]) in flagged
             self._clicks[i].factor = factor.get(i)
@@ -284,11 +289,23 @@ class Session:
         obj = self.scene.spec.objects[name]
         if obj.symmetry.type == "continuous":
             q = keys.Q(oi, int(frame))
-            # a frame's own pose holds its phase only while the frame has clicks (else a 1-rad prior holds it)
-            if self.isam.valueExists(q) and self._frame_clicked(name, int(frame)):
+            # a frame's own pose holds its phase only while a click off the axis is in the graph (else only
+            # a 1-rad prior holds it)
+            if self.isam.valueExists(q) and self._phase_fixed(oi, int(frame)):
                 return q, True
             return keys.O(oi), False
         return keys.O(oi), True
+
+    def _off_axis(self, oi: int, keypoint: int) -> bool:
+        obj = self.scene.spec.objects[self._names[oi]]
+        a = obj.symmetry.axis / np.linalg.norm(obj.symmetry.axis)
+        return bool(np.linalg.norm(np.cross(obj.keypoints[keypoint] - obj.symmetry.point, a)) > 1e-6)
+
+    def _phase_fixed(self, oi: int, frame: int) -> bool:
+        """Whether a continuous object's frame has a click off the axis in the graph (which fixes its phase)."""
+        name = self._names[oi]
+        return any(not x.removed and x.factor is not None and x.object == name and x.frame == frame
+                   and self._off_axis(oi, x.keypoint) for x in self._clicks)
 
     def _predict_ideal(self, oi: int, frame: int, view: int, kps: np.ndarray, phase: float | None = None):
         """Ideal-pixel predictions (n, 2), their covariances (n, 2, 2), in-front flags (n,), the camera and,
@@ -366,9 +383,7 @@ class Session:
         _, phased = self._pose_key(oi, frame)
         free = np.zeros(len(kps), bool)
         if obj.symmetry.type == "continuous" and not phased:
-            a, p = obj.symmetry.axis, obj.symmetry.point
-            off_axis = np.linalg.norm(np.cross(obj.keypoints - p, a / np.linalg.norm(a)), axis=1) > 1e-6
-            free = off_axis
+            free = np.array([self._off_axis(oi, int(k)) for k in kps])
         perm = self._relabels.get((name, frame))
         if perm is not None:               # in the frame's labels as the solve reads them (add_click's)
             uv, cov, inside, free = uv[perm], cov[perm], inside[perm], free[perm]
@@ -445,6 +460,8 @@ class Session:
         except RuntimeError:               # iSAM2 refused the update: its state is not to be trusted
             self._broken = True
             done = None
+        if done is _WAIT:
+            return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0, _WAIT)
         if done is not None and c.flagged and self._doubted(name, frame):
             done = None                    # the object's pose, not the clicks, is likely wrong: a full solve
         if done is None:
@@ -481,9 +498,14 @@ class Session:
             return None
         _, phased = self._pose_key(oi, c.frame)
         cont = obj.symmetry.type == "continuous"
-        new_frame = cont and not phased
-        if new_frame and self.isam.valueExists(keys.Q(oi, c.frame)):
-            return None                    # a frame whose clicks were all removed: a solve re-fits its phase
+        new_frame = False
+        if cont and not phased and self._off_axis(oi, c.keypoint):
+            if self.isam.valueExists(keys.Q(oi, c.frame)):
+                return None                # the frame's pose is at a phase no click fixed: a solve re-fits it
+            new_frame = True               # its phase from this click
+        elif cont and not phased and not self.isam.valueExists(keys.Q(oi, c.frame)):
+            c.waits_for_phase = True       # on the axis: the frame's pose waits for a click that fixes its phase
+            return _WAIT
         kp = c.keypoint
         perm = self._relabels.get((c.object, c.frame))
         if perm is not None:
@@ -538,6 +560,12 @@ class Session:
         g.add(gtsam.GenericProjectionFactorCal3_S2(*args))
         res = self.isam.update(g, vals)
         c.factor = int(list(res.getNewFactorsIndices())[-1])
+        if new_frame:                      # the frame's clicks on the axis that waited for its pose
+            for w in self._clicks:
+                if w.waits_for_phase and not w.removed and (w.object, w.frame) == (c.object, c.frame):
+                    w.waits_for_phase = False
+                    if self._add_factor(w, oi) is None:
+                        return None
         return r_px, math.sqrt(d2)
 
     def settle(self, updates: int = 1) -> None:

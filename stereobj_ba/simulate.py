@@ -306,6 +306,7 @@ def _build_object(name: str, prims: list[_Prim], kind: str, rng: np.random.Gener
         for z, rr, angles in ((zb1, rb, [0, 16, 32, 48]), (zb0, rb, [8, 24, 40, 56]), (zf0, rf, [4, 36])):
             for k in angles:
                 kp.append([rr * np.cos(k * step), rr * np.sin(k * step), z])
+        kp.append([0.0, 0.0, zb1])        # the top's centre, on the axis (a bottle's cap): any phase fits it
         kp = np.array(kp) - centre
         # snap to the mesh's own vertices so the keypoints lie exactly on it
         v = np.asarray(mesh.vertices)

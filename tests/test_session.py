@@ -237,6 +237,59 @@ def test_a_new_frames_first_click_off_the_keypoints_orbit_is_flagged(tmp_path):
     assert bad.flagged, bad
 
 
+def _cup(tmp_path):
+    sim = simulate("small", 43, n_frames=60, continuous_object=True)
+    write_scene(sim, tmp_path)
+    scene = sb.load_scene(tmp_path)
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "continuous")
+    obj = scene.spec.objects[name]
+    on_axis = np.linalg.norm(np.cross(obj.keypoints - obj.symmetry.point, obj.symmetry.axis), axis=1) < 1e-6
+    assert on_axis.sum() == 1
+    return scene, name, int(np.flatnonzero(on_axis)[0])
+
+
+def test_a_new_frames_click_on_the_axis_waits_for_one_that_fixes_its_phase(tmp_path):
+    scene, name, axis_kp = _cup(tmp_path)
+    a = scene.annotations
+    # the last frame with a click on the axis, clicked on the axis first
+    F = int(np.max(a.frame[(a.object == name) & (a.keypoint == axis_kp)]))
+    m = (a.object == name) & (a.frame == F)
+    base, new = replace(scene, annotations=a.select(~m)), a.select(m)
+    order = np.argsort(new.keypoint != axis_kp, kind="stable")
+    s = sb.Session(base)
+    n_axis = int(np.sum(new.keypoint == axis_kp))
+    add = [lambda i=i: s.add_click(name, F, VIEWS[new.view[i]], int(new.keypoint[i]), new.uv[i]) for i in order]
+    out = [f() for f in add[:n_axis]]
+    assert all(r.how == "waiting" and "axis" in r.why for r in out)
+    assert s.predict(name, F, "left").free.sum() == len(s.scene.spec.objects[name].keypoints) - 1
+    out += [f() for f in add[n_axis:]]
+    assert all(r.how == "incremental" and not r.flagged for r in out[n_axis:]), out
+    assert not s.predict(name, F, "left").free.any()
+    assert all(s.click_state(r.id)["in_graph"] for r in out)          # the waiting ones went in with the frame
+    s.settle(3)
+    full = sb.solve(scene)
+    oi = list(scene.spec.objects).index(name)
+    Q = s.isam.calculateEstimatePose3(keys.Q(oi, F)).matrix()
+    assert np.max(np.abs(_kp(scene, name, Q) - _kp(scene, name, full.values.atPose3(keys.Q(oi, F)).matrix()))) < 20e-6
+
+
+def test_a_frame_posed_only_on_the_axis_is_re_solved_when_clicked_off_it(tmp_path):
+    scene, name, axis_kp = _cup(tmp_path)
+    a = scene.annotations
+    F = int(np.max(a.frame[(a.object == name) & (a.keypoint == axis_kp)]))
+    off = (a.object == name) & (a.frame == F) & (a.keypoint != axis_kp)
+    base, new = replace(scene, annotations=a.select(~off)), a.select(off)
+    s = sb.Session(base)                  # the solve posed frame F from its click(s) on the axis only
+    oi = list(scene.spec.objects).index(name)
+    assert s.isam.valueExists(keys.Q(oi, F)) and s.predict(name, F, "left").free.any()
+    out = _add_all(s, new)
+    assert out[0].how == "re-solved" and all(r.how == "incremental" for r in out[1:])
+    assert not any(r.flagged for r in out) and not s.result.flags.clicks
+    full = sb.solve(scene)
+    Q = s.isam.calculateEstimatePose3(keys.Q(oi, F)).matrix()
+    assert np.max(np.abs(_kp(scene, name, Q) - _kp(scene, name, full.values.atPose3(keys.Q(oi, F)).matrix()))) < 20e-6
+
+
 def _orbit_normal(s, name, new, i):
     """The image direction across keypoint i's orbit about the axis at its click (unit, raw px)."""
     f, k = int(new.frame[i]), int(new.keypoint[i])

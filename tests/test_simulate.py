@@ -237,10 +237,13 @@ def test_symmetries_and_keypoints():
             # a body of revolution (64-gon): a 1/64 turn maps the vertex set onto itself
             rv = transform_points(make_T(rodrigues([0, 0, 2 * np.pi / 64]), np.zeros(3)), v)
             assert np.max(np.min(np.linalg.norm(rv[:, None] - v[None], axis=2), axis=1)) < 1e-9
-            # keypoints on rims: same-height keypoints have the same radius
-            for z in np.unique(np.round(kp[:, 2], 9)):
-                rr = np.hypot(*kp[np.abs(kp[:, 2] - z) < 1e-9, :2].T)
-                assert np.ptp(rr) < 1e-9
+            # keypoints on rims (same-height ones have the same radius) and one on the axis (the top's centre)
+            r_all = np.hypot(kp[:, 0], kp[:, 1])
+            on_axis = r_all < 1e-9
+            assert on_axis.sum() == 1 and np.isclose(kp[on_axis, 2], kp[:, 2].max())
+            for z in np.unique(np.round(kp[~on_axis, 2], 9)):
+                rr = r_all[~on_axis][np.abs(kp[~on_axis, 2] - z) < 1e-9]
+                assert np.ptp(rr) < 1e-9 and rr.min() > 0.02
 
 
 def test_occluder_ray_cast():

@@ -139,6 +139,34 @@ def test_a_continuous_object_keeps_its_pose_and_a_new_frame_gets_its_phase_fitte
     assert warm.summary["iterations"] <= cold.summary["iterations"]
 
 
+def test_a_frames_phase_no_click_fixed_is_fitted_afresh_once_one_does(cup):
+    # the start posed a frame of the body of revolution from its click on the axis only (any phase fits):
+    # with the frame's rim clicks added, that phase is stale and is fitted to them, not kept
+    scene, _ = cup
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "continuous")
+    obj = scene.spec.objects[name]
+    axis_kp = int(np.flatnonzero(np.hypot(obj.keypoints[:, 0], obj.keypoints[:, 1]) < 1e-9)[0])
+    a = scene.annotations
+    F = int(np.max(a.frame[(a.object == name) & (a.keypoint == axis_kp)]))
+    off = (a.object == name) & (a.frame == F) & (a.keypoint != axis_kp)
+    prev = sb.solve(replace(scene, annotations=a.select(~off)))
+    # the seed: the start's pose, frame F's phase fitted to its rim clicks (LM may or may not find its way
+    # from an arbitrary phase), the other frames' phases the start's
+    from stereobj_ba.initialize import sequential_pipeline
+    from stereobj_ba.measurements import build_measurements
+    seed = sequential_pipeline(scene, build_measurements(scene, sb.load_recipe("default")), start=prev.estimate)
+    assert name in seed.warm["objects"]
+    for f, phi in prev.estimate.phases[name].items():
+        d = np.angle(np.exp(1j * (seed.estimate.phases[name][f] - phi)))
+        assert (abs(d) > np.radians(5)) if f == F else d == 0, (f, np.degrees(d))
+    warm = sb.solve(scene, start=prev)
+    cold = sb.solve(scene)
+    assert name in warm.summary["warm_start"]["objects"] and not warm.flags.clicks
+    kw = [obj.keypoints @ T[:3, :3].T + T[:3, 3] for T in
+          (obj.pose_in_frame(e.world_T_object[name], e.phases[name], F) for e in (warm.estimate, cold.estimate))]
+    assert np.linalg.norm(kw[0] - kw[1], axis=1).max() < 2e-5
+
+
 def test_the_sequential_recipe_ignores_a_start(small):
     scene, _ = small
     prev = sb.solve(scene)
