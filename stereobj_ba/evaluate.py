@@ -1,9 +1,11 @@
 """Score a solution against ground truth (simulated scenes).
 
 Per object: rotation error (deg), translation error (mm), keypoint RMSE (mm,
-world frame), ADD (ADD-S for symmetric objects, mm) over the CAD mesh's
-vertices; for a symmetric object the closest symmetric twin of the truth
-counts. Rig poses: error percentiles. Labels: the keypoint RMSE (mm) of each object's
+world frame), ADD and ADD-S (mm) over the CAD mesh's vertices (``add_mm``,
+``adds_mm``: both for every object with a mesh, so every row has the same keys;
+``add_metric`` names the one the BOP convention reports, "adds" for a symmetric
+object, "add" else); for a symmetric object the closest symmetric twin of the
+truth counts. Rig poses: error percentiles. Labels: the keypoint RMSE (mm) of each object's
 left_T_object labels in the left camera, pooled over its frames.
 
 A metric with nothing to compare (no rig frame in both, an object without a mesh) is left
@@ -98,10 +100,9 @@ def evaluate(scene: Scene, est: SceneEstimate, truth: SceneEstimate) -> dict:
         if pts is not None:
             pe = transform_points(T, pts[None])[0]
             pt = transform_points(Tt, pts[None])[0]
-            if obj.symmetry.type == "none":
-                row["add_mm"] = float(np.mean(np.linalg.norm(pe - pt, axis=1)) * 1e3)
-            else:
-                row["adds_mm"] = float(np.mean(cKDTree(pt).query(pe)[0]) * 1e3)
+            row["add_mm"] = float(np.mean(np.linalg.norm(pe - pt, axis=1)) * 1e3)
+            row["adds_mm"] = float(np.mean(cKDTree(pt).query(pe)[0]) * 1e3)
+            row["add_metric"] = "add" if obj.symmetry.type == "none" else "adds"
         # the labels a network sees: left_T_object in every frame solved in both
         if len(common):
             Le = inv_T(est.world_T_left[ie]) @ T
@@ -164,7 +165,7 @@ def format_evaluation(ev: dict) -> str:
         if not r.get("solved", True):
             lines.append(f"{n:<16}  not solved")
             continue
-        add = r.get("add_mm", r.get("adds_mm"))
+        add = r.get(f"{r.get('add_metric', 'add')}_mm")
         lines.append(f"{n:<16}{_num(r.get('rotation_deg')):>9}{_num(r.get('translation_mm')):>10}"
                      f"{_num(r.get('keypoint_rmse_mm')):>12}{_num(add):>12}{_num(r.get('label_keypoint_rmse_mm')):>13}")
     if ev.get("mean_keypoint_rmse_mm") is not None:

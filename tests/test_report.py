@@ -146,7 +146,11 @@ def test_evaluate_without_mesh_or_objects(solved, tmp_path):
     ev = evaluate(no_mesh, sol, truth)
     _strict(ev)
     r = ev["objects"][name]
-    assert "add_mm" not in r and "adds_mm" not in r and "label_keypoint_rmse_mm" in r
+    assert "add_mm" not in r and "adds_mm" not in r and "add_metric" not in r and "label_keypoint_rmse_mm" in r
+    with_mesh = evaluate(scene, sol, truth)["objects"]
+    for n, row in with_mesh.items():          # both metrics for every object (one schema), ADD-S <= ADD
+        assert row["adds_mm"] <= row["add_mm"] + 1e-9
+        assert row["add_metric"] == ("add" if scene.spec.objects[n].symmetry.type == "none" else "adds")
     text = format_evaluation(ev)
     _no_nan(text)
     assert text.splitlines()[1].split()[4] == "-"
