@@ -120,9 +120,10 @@ def rig_pose_jacobian(wp, world_T_left, cam_T_left, K, S):
 
 
 def frame_information(scene: Scene, meas, sol: SceneEstimate, name: str, frames: np.ndarray, click_sigma_px: float,
-                      right_p: float = RIGHT_VIEW_P):
+                      right_p: float = RIGHT_VIEW_P, left=None):
     """Expected information blocks (F, 6, 6) of clicking each frame's visible keypoints, about
-    [world_T_object, that frame's world_T_left]: H_OO, H_OX, H_XX; and the left-view visible counts (F,)."""
+    [world_T_object, that frame's world_T_left]: H_OO, H_OX, H_XX; and the left-view visible counts (F,).
+    left: (visible, uv) of the frames in the left view if already known (:func:`visible_keypoints`)."""
     obj = scene.spec.objects[name]
     T = sol.world_T_object[name]
     rig = scene.spec.rig
@@ -136,7 +137,7 @@ def frame_information(scene: Scene, meas, sol: SceneEstimate, name: str, frames:
     for v, weight in ((0, 1.0), (1, right_p)):
         if weight <= 0:
             continue
-        _, vis, uv = visible_keypoints(scene, sol, name, v, frames)
+        vis, uv = left if v == 0 and left is not None else visible_keypoints(scene, sol, name, v, frames)[1:]
         if v == 0:
             n_left = vis.sum(1)
         f_i, k_i = np.nonzero(vis)
@@ -190,7 +191,7 @@ class InformationModel:
     """
 
     def __init__(self, scene: Scene, solution: SceneEstimate, name: str, cand: np.ndarray, report: CovarianceReport,
-                 right_p: float = RIGHT_VIEW_P):
+                 right_p: float = RIGHT_VIEW_P, left=None):
         import gtsam
 
         from . import keys
@@ -199,7 +200,7 @@ class InformationModel:
         meas = build_measurements(scene, recipe)
         scale = report.sigma_scales["clicks"]
         sigma_px = float(np.median(meas.clicks.sigma_px)) * scale if len(meas.clicks) else recipe.noise.click_px * scale
-        HOO, HOX, HXX, self.n_left = frame_information(scene, meas, solution, name, self.cand, sigma_px, right_p)
+        HOO, HOX, HXX, self.n_left = frame_information(scene, meas, solution, name, self.cand, sigma_px, right_p, left)
         names = list(scene.spec.objects)
         oi = names.index(name)
         tags = sorted(solution.marker_corners_world)
@@ -312,11 +313,17 @@ class InformationModel:
 
 def candidate_frames(scene: Scene, solution: SceneEstimate, name: str) -> np.ndarray:
     """Solved rig frames with the object well in view in the left image and not yet annotated for it."""
+    return _candidates(scene, solution, name)[0]
+
+
+def _candidates(scene: Scene, solution: SceneEstimate, name: str):
+    """:func:`candidate_frames` and their left-view (visible, uv) (the ray casts are the cost)."""
     ann = scene.annotations
     done = np.unique(ann.frame[ann.object == name])
-    frames, vis, _ = visible_keypoints(scene, solution, name, 0)
+    frames, vis, uv = visible_keypoints(scene, solution, name, 0)
     n_kp = len(scene.spec.objects[name].keypoints)
-    return frames[(vis.sum(1) >= WELL_IN_VIEW * n_kp) & ~np.isin(frames, done)]
+    m = (vis.sum(1) >= WELL_IN_VIEW * n_kp) & ~np.isin(frames, done)
+    return frames[m], (vis[m], uv[m])
 
 
 def default_method(scene: Scene, solution: SceneEstimate, name: str) -> str:
@@ -349,22 +356,21 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
         # not placed yet: the paper's way, over every solved frame (where it is in view is not known)
         return [Suggestion(int(solution.rig_frames[i]), None, None)
                 for i in _fps(solution.world_T_left[:, :3, 3], seeds, k)] if k > 0 else []
-    cand = candidate_frames(scene, solution, name)
+    cand, left = _candidates(scene, solution, name)
     if len(cand) == 0 or k <= 0:
         return []
     order = _fps(positions(cand), seeds, k) if method == "fps" else None
     if method == "information":
         require_joint(solution, "a frame choice by information", "use --method fps, or solve with the default recipe")
     elif is_sequential(solution):          # no covariance to predict the RMSEs with (require_joint says why)
-        _, vis, _ = visible_keypoints(scene, solution, name, 0, cand)
-        return [Suggestion(int(cand[i]), int(vis[i].sum()), None) for i in order]
+        return [Suggestion(int(cand[i]), int(left[0][i].sum()), None) for i in order]
     if report is None or report.bayes_tree is None:
         from .covariance import covariance
         report = covariance(scene, solution)
     if name not in report.objects:
         raise StereoObjBAError(f"object {name!r} has no clicks in the solved frames: annotate it in two frames and "
                                f"solve first")
-    model = InformationModel(scene, solution, name, cand, report, right_p)
+    model = InformationModel(scene, solution, name, cand, report, right_p, left)
     if method == "fps":
         st, r = model.start(), []
         for i in order:
