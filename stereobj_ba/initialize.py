@@ -545,6 +545,7 @@ def init_continuous(scene: Scene, ck, frames: np.ndarray, world_T_left: np.ndarr
 
 
 PHASE_GRID = np.radians(np.arange(-180.0, 180.0, 1.0))
+PHASE_KEEP_CHI2 = 1.0      # a warm start's phase is kept while it fits within this of the fitted one
 
 
 def points_about_axis(obj, p: np.ndarray, phases: np.ndarray) -> np.ndarray:
@@ -586,8 +587,9 @@ def fit_frame_phases(scene: Scene, ck, rows, frames, world_T_left, oi: int, worl
                      prefer: dict | None = None) -> dict:
     """frame -> :func:`fit_phase` for each frame of object oi's click rows (posed frames; not those in skip).
 
-    prefer: frame -> a phase kept unless it fits the frame's clicks far worse than the fitted one (RMS px
-    above 2 x the fit's + 2 px, as a warm start's poses: e.g. a phase no click fixed until now)."""
+    prefer: frame -> a phase kept unless the fitted one fits the frame's clicks better by more than
+    PHASE_KEEP_CHI2 (summed squared whitened residuals): e.g. a phase no click fixed until now, or one a
+    few degrees off, which LM takes many iterations to turn against the rigid ties."""
     obj = list(scene.spec.objects.values())[oi]
     rows = np.asarray(rows, int)
     rows = rows[(ck.obj[rows] == oi) & np.isin(ck.frame[rows], frames)]
@@ -600,9 +602,8 @@ def fit_frame_phases(scene: Scene, ck, rows, frames, world_T_left, oi: int, worl
         args = (obj, world_T_object, cTw, K, ck.keypoint[r], ck.uv[r])
         phi = fit_phase(*args, ck.sqrt_info[r])
         if prefer is not None and int(f) in prefer:
-            eye = np.broadcast_to(np.eye(2), (len(r), 2, 2))
-            rms_old, rms_fit = np.sqrt(phase_costs(*args, eye, [prefer[int(f)], phi]) / (2 * len(r)))
-            if not _stale(rms_old, rms_fit):
+            c_old, c_fit = phase_costs(*args, ck.sqrt_info[r], [prefer[int(f)], phi])
+            if c_old <= c_fit + PHASE_KEEP_CHI2:
                 phi = prefer[int(f)]
         out[int(f)] = float(phi)
     return out

@@ -24,13 +24,15 @@ that only a full solve re-examines, so ``resolve()`` (a warm-started batch solve
   earlier click is not tested again;
 - symmetric click sets are read with the solve's relabels; a new frame's labels are taken as clicked.
 A continuous-symmetry object's new frame gets its own pose as the batch graph has it, its phase about
-the axis fitted to the frame's first click off the axis (that click's test is then its distance from
-the keypoint's orbit: chi-square with 1 dof); clicks on the axis before it wait for it and go in with
-it. A click the session cannot add as one factor (the object is not placed yet; a click off the axis
-in a continuous object's frame whose pose no such click fixed, e.g. one posed from the axis alone or
-whose clicks were all removed; iSAM2 refusing the update) triggers ``resolve()`` itself, and its
-result says so (``how == "re-solved"``); one that no solve could use yet (a frame no solve posed, or
-an unplaced object's first two clicks) is kept for later (``how == "waiting"``).
+the axis fitted to the frame's first click that fixes it (alone, to within PHASE_FIX_SIGMA: a keypoint
+off the axis; that click's test is then its distance from the keypoint's orbit, chi-square with 1 dof).
+Clicks before it that cannot (on or by the axis, or flagged) wait for it and are tested and go in with
+it (``changed`` lists those whose flag it changed); a frame clicked only on the axis waits for
+``resolve()``. A click the session cannot add as one factor (the object is not placed yet; a click that
+fixes the phase of a frame whose pose no such click fixed, e.g. one a solve posed from its axis alone or
+whose clicks were all removed; iSAM2 refusing the update) triggers ``resolve()`` itself, and its result
+says so (``how == "re-solved"``); one that no solve could use yet (a frame no solve posed, or an
+unplaced object's first two clicks) is kept for later (``how == "waiting"``, with ``why``).
 
 Click ids: the scene's annotation rows are 0..n-1, new clicks get n, n+1, ... and keep their ids
 through ``resolve()``. ``annotations`` is the current click set (lines 1..n in that order), to save.
@@ -52,6 +54,7 @@ from .graph.build import _cal, noise_models, phase_prior, phased_frame_ties
 from .initialize import fit_phase, points_about_axis, project_ideal
 from .scene import Annotations, Scene, SceneEstimate
 from .solve import SolveResult, extract_estimate, pose_labels, solve
+from .robust import chi2_1_quantile, chi2_2_quantile
 from .suggest import rig_pose_jacobian
 
 VIEWS = ("left", "right")
@@ -85,7 +88,10 @@ class ClickResult:
     """What adding a click did. how: "incremental" (one iSAM2 update), "re-solved" (resolve()) or
     "waiting" (kept for a later solve; ``why`` says why). residual_px / residual_sigmas: the click against
     its prediction before it was added (raw px; the predictive test's sqrt(chi2)); flagged: the test put
-    it out (dropped) or downweighted it; changed: the ids of other clicks whose flag a re-solve changed."""
+    it out (dropped) or downweighted it; changed: the ids of other clicks whose flag a re-solve changed, or
+    of the waiting clicks of a body of revolution's frame that this click posed (tested then) whose flag
+    it changed. A body of revolution's new frame is posed from a click that fixes its phase: a flagged one
+    does not (it is tested again once a click does)."""
 
     id: int
     how: str
@@ -109,18 +115,13 @@ class _Click:
     flagged: bool = False
     factor: int | None = None            # its projection factor's index in iSAM2 (None: not in the graph)
     solved: bool = False                 # the last full solve had it
-    waits_for_phase: bool = False        # on a continuous object's axis, in a frame not posed yet
+    waits_for_phase: bool = False        # a continuous object's click in a frame not posed yet (see _WAIT)
+    fixes_phase: bool | None = None      # it fixes its frame's phase about the axis (None: not judged yet)
 
 
-_WAIT = "a body of revolution's frame is posed from a click off its axis: this one (on the axis) waits for one"
-
-
-def _chi2_quantile(p: float, dof: int) -> float:
-    """The chi-square quantile at p for 1 or 2 degrees of freedom."""
-    if dof == 2:
-        return -2.0 * math.log1p(-p)
-    from statistics import NormalDist            # (scipy.stats costs 0.2 s to import on a first click)
-    return NormalDist().inv_cdf(0.5 + 0.5 * p) ** 2
+_WAIT = ("a body of revolution's frame is posed from a click that fixes its phase about the axis (a keypoint "
+         "off the axis, sigma <= 0.1 rad): this one waits for one (or resolve())")
+PHASE_FIX_SIGMA = 0.1     # rad: a click fixes its frame's phase if it alone gives it this sigma or less
 
 
 class Session:
@@ -180,7 +181,7 @@ class Session:
         self._frames = set(int(f) for f in result.estimate.rig_frames)
         self._markers = sorted(result.initialization.world_T_marker)
         for c in self._clicks:
-            c.factor, c.flagged, c.waits_for_phase = None, False, False
+            c.factor, c.flagged, c.waits_for_phase, c.fixes_phase = None, False, False, None
         for r, i in enumerate(live):
             self._clicks[i].flagged = int(lines[r]) in flagged
             self._clicks[i].factor = factor.get(i)
@@ -289,10 +290,10 @@ class Session:
         obj = self.scene.spec.objects[name]
         if obj.symmetry.type == "continuous":
             q = keys.Q(oi, int(frame))
-            # a frame's own pose holds its phase only while a click off the axis is in the graph (else only
+            # a frame's own pose holds its phase only while a click that fixes it is in the graph (else only
             # a 1-rad prior holds it)
-            if self.isam.valueExists(q) and self._phase_fixed(oi, int(frame)):
-                return q, True
+            if self.isam.valueExists(q):
+                return q, self._phase_fixed(oi, int(frame))
             return keys.O(oi), False
         return keys.O(oi), True
 
@@ -302,10 +303,35 @@ class Session:
         return bool(np.linalg.norm(np.cross(obj.keypoints[keypoint] - obj.symmetry.point, a)) > 1e-6)
 
     def _phase_fixed(self, oi: int, frame: int) -> bool:
-        """Whether a continuous object's frame has a click off the axis in the graph (which fixes its phase)."""
+        """Whether a continuous object's frame has a click in the graph that fixes its phase."""
         name = self._names[oi]
-        return any(not x.removed and x.factor is not None and x.object == name and x.frame == frame
-                   and self._off_axis(oi, x.keypoint) for x in self._clicks)
+        for x in self._clicks:
+            if not x.removed and x.factor is not None and x.object == name and x.frame == frame:
+                if x.fixes_phase is None:          # a click the solve put in: judged at the frame's pose now
+                    Q = self.isam.calculateEstimatePose3(keys.Q(oi, frame)).matrix()
+                    x.fixes_phase = self._phase_information(oi, x, Q) >= PHASE_FIX_SIGMA ** -2
+                if x.fixes_phase:
+                    return True
+        return False
+
+    def _phase_information(self, oi: int, c: "_Click", pose: np.ndarray, dphi: np.ndarray | None = None) -> float:
+        """1 / sigma^2 (rad^-2) of a frame's phase from click c alone, the frame at ``pose`` (or with its
+        d uv / d phase given): how far the click can fix the phase (none on the axis)."""
+        rig = self.scene.spec.rig
+        cam = self.scene.camera(rig.left if c.view == 0 else rig.right)
+        z = cam.to_ideal(c.uv[None])
+        S = ideal_sqrt_information(cam, z, np.array([self._base_sigma(c.sigma_px) * self._test_scale]))[0]
+        if dphi is None:
+            obj = self.scene.spec.objects[c.object]
+            Tl = self.isam.calculateEstimatePose3(keys.X(c.frame)).matrix()
+            cTw = (np.eye(4) if c.view == 0 else inv_T(rig.left_T_right)) @ inv_T(Tl)
+            p = obj.keypoints[[c.keypoint]]
+            pc = (p @ pose[:3, :3].T + pose[:3, 3]) @ cTw[:3, :3].T + cTw[:3, 3]
+            if pc[0, 2] <= 1e-9:
+                return 0.0
+            _, Juv = project_ideal(pc, cam.K)
+            dphi = (Juv @ cTw[:3, :3] @ keypoint_jacobian(pose, p) @ obj.symmetry_twist)[0]
+        return float(np.sum((S @ dphi) ** 2))
 
     def _predict_ideal(self, oi: int, frame: int, view: int, kps: np.ndarray, phase: float | None = None):
         """Ideal-pixel predictions (n, 2), their covariances (n, 2, 2), in-front flags (n,), the camera and,
@@ -334,7 +360,8 @@ class Session:
         JO = Juv @ cTw[:3, :3] @ keypoint_jacobian(T, local)              # d uv / d xi_O
         J = np.concatenate([JO, JX], 2)
         S = _joint(self.isam, [pk, xk], [_dims(pk), _dims(xk)])
-        dphi = None if phase is None else JO @ obj.symmetry_twist     # Exp(phase tw) and Exp(d tw) commute
+        # d uv / d phase: along the twist at the pose used (Exp(phase tw) and Exp(d tw) commute)
+        dphi = None if obj.symmetry.type != "continuous" else JO @ obj.symmetry_twist
         return uv, J @ S @ np.swapaxes(J, 1, 2), front, cam, dphi
 
     def _fit_phase(self, oi: int, frame: int, view: int, kp: int, z: np.ndarray, S: np.ndarray) -> float:
@@ -455,6 +482,7 @@ class Session:
         if not self.isam.valueExists(keys.O(oi)) and not self._placeable(name):    # no solve could place it yet
             return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0,
                                f"{name!r} is not placed yet: it needs 4 keypoints in one view or 3 in two views")
+        self._flushed = []                 # waiting clicks the update took in whose flag changed
         try:
             done = self._add_factor(c, oi)
         except RuntimeError:               # iSAM2 refused the update: its state is not to be trusted
@@ -462,7 +490,7 @@ class Session:
             done = None
         if done is _WAIT:
             return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0, _WAIT)
-        if done is not None and c.flagged and self._doubted(name, frame):
+        if done is not None and (c.flagged or self._flushed) and self._doubted(name, frame):
             done = None                    # the object's pose, not the clicks, is likely wrong: a full solve
         if done is None:
             before = {i: x.flagged for i, x in enumerate(self._clicks) if not x.removed and i != cid}
@@ -477,7 +505,8 @@ class Session:
             changed = tuple(i for i, f in before.items() if self._clicks[i].flagged != f)
             return ClickResult(cid, "re-solved", c.flagged, None, None, time.perf_counter() - t0, None, changed)
         r_px, r_sig = done
-        return ClickResult(cid, "incremental", c.flagged, r_px, r_sig, time.perf_counter() - t0)
+        return ClickResult(cid, "incremental", c.flagged, r_px, r_sig, time.perf_counter() - t0, None,
+                           tuple(self._flushed))
 
     def _doubted(self, name: str, frame: int) -> bool:
         """More likely a wrong pose or a wrong reading of the labels than so many bad clicks: three or more
@@ -498,14 +527,7 @@ class Session:
             return None
         _, phased = self._pose_key(oi, c.frame)
         cont = obj.symmetry.type == "continuous"
-        new_frame = False
-        if cont and not phased and self._off_axis(oi, c.keypoint):
-            if self.isam.valueExists(keys.Q(oi, c.frame)):
-                return None                # the frame's pose is at a phase no click fixed: a solve re-fits it
-            new_frame = True               # its phase from this click
-        elif cont and not phased and not self.isam.valueExists(keys.Q(oi, c.frame)):
-            c.waits_for_phase = True       # on the axis: the frame's pose waits for a click that fixes its phase
-            return _WAIT
+        new_frame = cont and not self.isam.valueExists(keys.Q(oi, c.frame))     # its pose from this click
         kp = c.keypoint
         perm = self._relabels.get((c.object, c.frame))
         if perm is not None:
@@ -524,19 +546,29 @@ class Session:
         pred, P, front, _, dphi = self._predict_ideal(oi, c.frame, c.view, np.array([kp]), phase)
         if not front[0]:
             return None
+        if cont and not phased:
+            c.fixes_phase = self._phase_information(oi, c, None, dphi[0]) >= PHASE_FIX_SIGMA ** -2
+            if c.fixes_phase and not new_frame:
+                return None                # the frame's pose is at a phase no click fixed: a solve re-fits it
+            if new_frame and not c.fixes_phase:
+                c.waits_for_phase = True   # on (or by) the axis: the frame waits for a click that fixes its phase
+                return _WAIT
         r = z - pred[0]
         Sinv = np.linalg.inv(S_test)
         Ci = np.linalg.inv(P[0] + Sinv @ Sinv.T)
         d2 = float(r @ Ci @ r)
         dof = 2
-        if dphi is not None and float(dphi[0] @ Ci @ dphi[0]) > 1.0:
+        if new_frame:
             # the phase was fitted to this click: only its distance from the keypoint's orbit is tested
             d2 = max(d2 - float(dphi[0] @ Ci @ r) ** 2 / float(dphi[0] @ Ci @ dphi[0]), 0.0)
             dof = 1
         D = cam.raw_from_ideal_jacobian(pred)[0]
         r_px = float(np.linalg.norm(D @ r))
         out = self.recipe.outliers
-        c.flagged = bool(out.enabled and d2 > _chi2_quantile(out.confidence, dof))
+        c.flagged = bool(out.enabled and d2 > (chi2_2_quantile if dof == 2 else chi2_1_quantile)(out.confidence))
+        if c.flagged and new_frame:
+            c.waits_for_phase = True       # not the click to pose its frame from: tested again once one does
+            return r_px, math.sqrt(d2)
         if c.flagged and out.action == "dropped":
             return r_px, math.sqrt(d2)
         if c.flagged:
@@ -560,12 +592,14 @@ class Session:
         g.add(gtsam.GenericProjectionFactorCal3_S2(*args))
         res = self.isam.update(g, vals)
         c.factor = int(list(res.getNewFactorsIndices())[-1])
-        if new_frame:                      # the frame's clicks on the axis that waited for its pose
-            for w in self._clicks:
+        if new_frame:                      # the frame's clicks that waited for its pose, tested now
+            for i, w in enumerate(self._clicks):
                 if w.waits_for_phase and not w.removed and (w.object, w.frame) == (c.object, c.frame):
-                    w.waits_for_phase = False
+                    w.waits_for_phase, was = False, w.flagged
                     if self._add_factor(w, oi) is None:
                         return None
+                    if w.flagged != was:
+                        self._flushed.append(i)
         return r_px, math.sqrt(d2)
 
     def settle(self, updates: int = 1) -> None:

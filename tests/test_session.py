@@ -290,6 +290,67 @@ def test_a_frame_posed_only_on_the_axis_is_re_solved_when_clicked_off_it(tmp_pat
     assert np.max(np.abs(_kp(scene, name, Q) - _kp(scene, name, full.values.atPose3(keys.Q(oi, F)).matrix()))) < 20e-6
 
 
+def _frame_clicks(scene, name, F):
+    a = scene.annotations
+    m = (a.object == name) & (a.frame == F)
+    return replace(scene, annotations=a.select(~m)), a.select(m)
+
+
+def test_a_keypoint_by_the_axis_does_not_pose_a_new_frame(tmp_path):
+    # a keypoint 0.5 mm off the axis has next to no lever on the phase: its click must not pose the frame
+    # (at an all but arbitrary phase, against which the rim clicks after it were flagged)
+    scene, name, axis_kp = _cup(tmp_path)
+    obj = scene.spec.objects[name]
+    kp = obj.keypoints.copy()
+    kp[axis_kp, 0] += 5e-4
+    objects = {**scene.spec.objects, name: replace(obj, keypoints=kp)}
+    scene = replace(scene, spec=replace(scene.spec, objects=objects))
+    a = scene.annotations
+    F = int(np.max(a.frame[(a.object == name) & (a.keypoint == axis_kp)]))
+    base, new = _frame_clicks(scene, name, F)
+    order = np.argsort(new.keypoint != axis_kp, kind="stable")
+    s = sb.Session(base)
+    out = [s.add_click(name, F, VIEWS[new.view[i]], int(new.keypoint[i]), new.uv[i]) for i in order]
+    n_axis = int(np.sum(new.keypoint == axis_kp))
+    assert all(r.how == "waiting" for r in out[:n_axis])
+    assert all(r.how == "incremental" for r in out[n_axis:]) and not any(r.flagged for r in out), out
+
+
+@pytest.mark.parametrize("action", ["dropped", "downweighted"])
+def test_a_flagged_first_click_does_not_pose_a_new_frame(tmp_path, action):
+    from stereobj_ba.recipe import load_recipe
+    scene, name, axis_kp = _cup(tmp_path)
+    rec = load_recipe("default")
+    rec = replace(rec, outliers=replace(rec.outliers, action=action))
+    F = int(np.unique(scene.annotations.frame[scene.annotations.object == name])[-1])
+    base, new = _frame_clicks(scene, name, F)
+    rim = [i for i in range(len(new)) if new.keypoint[i] != axis_kp]
+    s = sb.Session(base, recipe=rec)
+    i0 = rim[0]
+    bad = s.add_click(name, F, VIEWS[new.view[i0]], int(new.keypoint[i0]), new.uv[i0] + [60.0, 60.0])
+    assert bad.flagged and not s.click_state(bad.id)["in_graph"]
+    assert s.predict(name, F, "left").free.any()             # the frame is still unposed
+    out = [s.add_click(name, F, VIEWS[new.view[i]], int(new.keypoint[i]), new.uv[i]) for i in rim[1:]]
+    assert all(r.how == "incremental" and not r.flagged for r in out), out
+    st = s.click_state(bad.id)                                # tested again against the posed frame
+    assert st["flagged"] and st["in_graph"] == (action == "downweighted")
+
+
+def test_a_waiting_click_tested_when_its_frame_is_posed_reports_its_flag(tmp_path):
+    scene, name, axis_kp = _cup(tmp_path)
+    a = scene.annotations
+    F = int(np.max(a.frame[(a.object == name) & (a.keypoint == axis_kp)]))
+    base, new = _frame_clicks(scene, name, F)
+    j = next(i for i in range(len(new)) if new.keypoint[i] == axis_kp)
+    s = sb.Session(base)
+    w = s.add_click(name, F, VIEWS[new.view[j]], axis_kp, new.uv[j] + [50.0, -50.0])      # 70 px off, on the axis
+    assert w.how == "waiting" and not w.flagged
+    i = next(i for i in range(len(new)) if new.keypoint[i] != axis_kp)
+    r = s.add_click(name, F, VIEWS[new.view[i]], int(new.keypoint[i]), new.uv[i])
+    assert r.how == "incremental" and not r.flagged and r.changed == (w.id,)
+    assert s.click_state(w.id)["flagged"]
+
+
 def _orbit_normal(s, name, new, i):
     """The image direction across keypoint i's orbit about the axis at its click (unit, raw px)."""
     f, k = int(new.frame[i]), int(new.keypoint[i])
