@@ -150,6 +150,111 @@ def _lm(graph, values, recipe: GraphRecipe, max_iterations: int):
     return out, opt.iterations()
 
 
+ALIGN_ITERATIONS = 15
+
+
+def align_objects(scene: Scene, meas, recipe: GraphRecipe, values: gtsam.Values, rows: np.ndarray,
+                  row_sigma: np.ndarray | None, sigma_scale: float) -> gtsam.Values:
+    """Each object's pose fitted to its clicks with everything else held (Gauss-Newton on 6 dof, the
+    graph's click noise and robust kernel), its keypoint variables moved with it: the start of the joint
+    LM. On the joint graph LM crawls to turn an object (each step leaves its 1e-6 m keypoint ties
+    violated to second order), e.g. back from a gross click among its first few once the click is out,
+    or from a re-seeded pose; fitted alone the object needs no such steps. A continuous-symmetry
+    object's frames keep their phases relative to it. Returns new Values (the input is not changed)."""
+    from .covariance import keypoint_jacobian
+    from .frames import se3_exp
+    from .graph.build import _kernel
+    from .initialize import project_ideal
+    ck = meas.clicks
+    rows = np.asarray(rows, int)
+    if len(rows) == 0:
+        return values
+    kernel = _kernel(recipe.robust["clicks"])
+    rig = scene.spec.rig
+    K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
+    c_T_l = np.array([np.eye(4), inv_T(rig.left_T_right)])
+    sig = np.full(len(rows), sigma_scale) if row_sigma is None else sigma_scale * np.asarray(row_sigma, float)
+    out = gtsam.Values(values)
+    for oi, (name, obj) in enumerate(scene.spec.objects.items()):
+        if not values.exists(keys.O(oi)):
+            continue
+        m = ck.obj[rows] == oi
+        r = rows[m]
+        if len(r) < 4:
+            continue
+        O = values.atPose3(keys.O(oi)).matrix()
+        cont = obj.symmetry.type == "continuous"
+        # each click's point in the object frame: a continuous object's frame pose is O E_f (E_f kept)
+        E = {}
+        if cont:
+            for f in np.unique(ck.frame[r]):
+                q = keys.Q(oi, int(f))
+                E[int(f)] = inv_T(O) @ values.atPose3(q).matrix() if values.exists(q) else np.eye(4)
+        local = obj.keypoints[ck.keypoint[r]]
+        if cont:
+            Ef = np.array([E[int(f)] for f in ck.frame[r]])
+            local = np.einsum("nij,nj->ni", Ef[:, :3, :3], local) + Ef[:, :3, 3]
+        Tl = np.array([values.atPose3(keys.X(int(f))).matrix() for f in ck.frame[r]])
+        cTw = c_T_l[ck.view[r]] @ inv_T(Tl)
+        Kr = K2[ck.view[r]]
+        S = ck.sqrt_info[r] / sig[m][:, None, None]
+
+        def whitened(T):
+            pc = np.einsum("nij,nj->ni", cTw[:, :3, :3], local @ T[:3, :3].T + T[:3, 3]) + cTw[:, :3, 3]
+            if np.any(pc[:, 2] <= 1e-9):
+                return None, None, None
+            uv, Juv = project_ideal(pc, Kr)
+            return np.einsum("nij,nj->ni", S, uv - ck.uv[r]), Juv, pc
+
+        def cost(e):
+            n = np.linalg.norm(e, axis=1)
+            return float(np.sum(n ** 2 * (np.array([kernel.weight(x) for x in n]) if kernel is not None else 1.0)))
+
+        T = O
+        e, Juv, _ = whitened(T)
+        if e is None:
+            continue
+        c0 = cost(e)
+        for _ in range(ALIGN_ITERATIONS):
+            n = np.linalg.norm(e, axis=1)
+            w = np.array([kernel.weight(x) for x in n]) if kernel is not None else np.ones(len(n))
+            J = S @ Juv @ cTw[:, :3, :3] @ keypoint_jacobian(T, local)               # (n, 2, 6)
+            H = np.einsum("n,nki,nkj->ij", w, J, J)
+            g = np.einsum("n,nki,nk->i", w, J, e)
+            if np.linalg.cond(H) > 1e12:
+                break
+            step = -np.linalg.solve(H, g)
+            for _half in range(8):
+                Tn = T @ se3_exp(step)
+                en, Jn, _ = whitened(Tn)
+                if en is not None and cost(en) < c0:
+                    break
+                step = step / 2
+            else:
+                break
+            T, e, Juv, c0 = Tn, en, Jn, cost(en)
+            if np.linalg.norm(step) < 1e-10:
+                break
+        if T is O:
+            continue
+        out.update(keys.O(oi), gtsam.Pose3(T))
+        for k in range(len(obj.keypoints)):
+            if cont:
+                continue
+            if out.exists(keys.K(oi, k)):
+                out.update(keys.K(oi, k), T[:3, :3] @ obj.keypoints[k] + T[:3, 3])
+        for f, Ef in E.items():
+            q = keys.Q(oi, f)
+            if not out.exists(q):
+                continue
+            Q = T @ Ef
+            out.update(q, gtsam.Pose3(Q))
+            for k in range(len(obj.keypoints)):
+                if out.exists(keys.R(oi, f, k)):
+                    out.update(keys.R(oi, f, k), Q[:3, :3] @ obj.keypoints[k] + Q[:3, 3])
+    return out
+
+
 def optimize(bundle: GraphBundle, recipe: GraphRecipe, scene: Scene, warm: bool = False):
     """Levenberg-Marquardt on a bundle. ``warm``: the start is already an optimum (of other weights),
     so ending without a step is not a failure.
@@ -159,7 +264,8 @@ def optimize(bundle: GraphBundle, recipe: GraphRecipe, scene: Scene, warm: bool 
     object must turn far, e.g. away from a gross click among its first few. If the rigid graph has not
     converged after STIFF_TRY iterations, LM goes on with the ties relaxed RELAX times, then finishes on
     the rigid graph from there (8 clicks with one 50 px off: 595 iterations, 25 s -> 73, 2.8 s;
-    tests/test_solve.py). optimizer.max_iterations bounds each of these LM runs; the status is
+    tests/test_solve.py). :func:`align_objects` before each run mostly spares LM the turn (that case:
+    9 iterations, 0.5 s); this stays for what it does not reach. optimizer.max_iterations bounds each of these LM runs; the status is
     "max_iterations" if any run reached it."""
     o = recipe.optimizer
     first = min(STIFF_TRY, o.max_iterations)
@@ -311,6 +417,11 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
         bundle = bundle.with_sigma_scales(scales, force=("clicks",))
     tm["build"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    used = state.used_rows(meas, frames, out.action if out.enabled else "none")
+    bundle.values = align_objects(scene, meas, recipe, bundle.values, used,
+                                  state.row_sigma(used, out.action, out.downweight), scales["clicks"])
+    tm["align"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     values, it, e0, e1, status = optimize(bundle, recipe, scene, warm=scales0 is not None or len(state.flagged) > 0)
     tm["optimize"] = time.perf_counter() - t0
     markers = sorted(init.world_T_marker)
@@ -360,8 +471,11 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
         bundle.builders["clicks"] = (lambda m, u, r: lambda sc: clicks_fragment(scene, m, recipe, frames, u, sc, r))(
             meas, used, rs)
         bundle = bundle.with_sigma_scales(scales, force=("clicks",) if changed_clicks else ())
-        bundle.values = values
         tm["build"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        bundle.values = align_objects(scene, meas, recipe, values, used, rs, scales["clicks"]) if changed_clicks \
+            else values
+        tm["align"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         values, it2, _, e1, status = optimize(bundle, recipe, scene, warm=True)
         tm["optimize"] += time.perf_counter() - t0

@@ -133,11 +133,12 @@ def test_frames_with_one_tag_in_both_views_are_posed_by_both_views():
 def test_a_gross_click_among_an_objects_first_few_does_not_stall_the_solve():
     # 8 clicks in one view, one 50 px off: the object must turn back once the click is dropped, and on the
     # rigid graph LM crawled (595 iterations, status max_iterations, 25 s) and the unconverged pose got a
-    # good click flagged too; relaxing the ties when stuck converges (73 iterations) with only the bad one
+    # good click flagged too; relaxing the ties when stuck converged in 73 iterations, and fitting the
+    # object alone before each LM run (solve.align_objects) in 9
     sim = simulate("small", 3)
     scene, bad = few_clicks(sim.scene, "twinpost", 8, [40.0, -30.0])
     r = sb.solve(scene)
-    assert r.status == "converged" and r.summary["iterations"] < 150, (r.status, r.summary["iterations"])
+    assert r.status == "converged" and r.summary["iterations"] < 25, (r.status, r.summary["iterations"])
     assert [c["line"] for c in r.flags.clicks] == [int(scene.annotations.line[bad])]
     assert sb.evaluate(scene, r.estimate, sim.truth)["objects"]["twinpost"]["keypoint_rmse_mm"] < 6.0
 
