@@ -167,7 +167,7 @@ def align_objects(scene: Scene, meas, recipe: GraphRecipe, values: gtsam.Values,
     from .initialize import project_ideal
     ck = meas.clicks
     rows = np.asarray(rows, int)
-    if len(rows) == 0:
+    if len(rows) == 0 or not recipe.free.objects:      # held objects stay where the graph's priors hold them
         return values
     kernel = _kernel(recipe.robust["clicks"])
     rig = scene.spec.rig

@@ -218,3 +218,16 @@ def test_annotations_made_in_memory_with_a_keypoint_clicked_twice_are_refused(sm
     with pytest.raises(sb.StereoObjBAError, match=rf"annotations.jsonl:{len(a) + 1}: key 'keypoint'.*already clicked "
                                                   r"on line 1"):
         sb.solve(replace(scene, annotations=twice))
+
+
+def test_held_objects_stay_at_their_seed(small):
+    # recipe free.objects = false: the graph's priors hold the objects where initialisation put them, and
+    # the object alignment before LM must not move them either
+    scene, _ = small
+    rec = sb.load_recipe("default")
+    r = sb.solve(scene, replace(rec, free=replace(rec.free, objects=False)))
+    seed = r.initialization.estimate.world_T_object
+    for n, T in r.estimate.world_T_object.items():
+        kp = scene.spec.objects[n].keypoints
+        d = (kp @ T[:3, :3].T + T[:3, 3]) - (kp @ seed[n][:3, :3].T + seed[n][:3, 3])
+        assert np.abs(d).max() < 1e-6, (n, np.abs(d).max())
