@@ -546,6 +546,7 @@ def init_continuous(scene: Scene, ck, frames: np.ndarray, world_T_left: np.ndarr
 
 PHASE_GRID = np.radians(np.arange(-180.0, 180.0, 1.0))
 PHASE_KEEP_CHI2 = 1.0      # a warm start's phase is kept while it fits within this of the fitted one
+PHASE_CAP_SIGMAS = 10.0    # a click's residual counts up to this many sigmas in a phase's fit
 
 
 def points_about_axis(obj, p: np.ndarray, phases: np.ndarray) -> np.ndarray:
@@ -574,13 +575,14 @@ def fit_phase(obj, world_T_object: np.ndarray, cam_T_world: np.ndarray, K: np.nd
 
 def phase_costs(obj, T, cam_T_world, K, keypoints, uv, sqrt_info, phases) -> np.ndarray:
     """(len(phases),) sum of squared whitened residuals of one frame's clicks at each phase (see
-    :func:`fit_phase`; 1e12 per click behind its camera)."""
+    :func:`fit_phase`), each capped at PHASE_CAP_SIGMAS^2 so a gross click does not pull the phase (one
+    the solve dropped is still among a warm start's clicks); 1e12 per click behind its camera."""
     pts = points_about_axis(obj, obj.keypoints[keypoints], np.asarray(phases, float)) @ T[:3, :3].T + T[:3, 3]
     pc = np.einsum("nij,gnj->gni", cam_T_world[:, :3, :3], pts) + cam_T_world[:, :3, 3]
     front = pc[..., 2] > 1e-9
     h = np.einsum("nij,gnj->gni", K, np.where(front[..., None], pc, 1.0))
     e = np.einsum("nij,gnj->gni", sqrt_info, h[..., :2] / h[..., 2:] - uv)
-    return np.where(front, np.sum(e ** 2, -1), 1e12).sum(1)
+    return np.where(front, np.minimum(np.sum(e ** 2, -1), PHASE_CAP_SIGMAS ** 2), 1e12).sum(1)
 
 
 def fit_frame_phases(scene: Scene, ck, rows, frames, world_T_left, oi: int, world_T_object, skip=(),

@@ -321,6 +321,9 @@ class Session:
         cam = self.scene.camera(rig.left if c.view == 0 else rig.right)
         z = cam.to_ideal(c.uv[None])
         S = ideal_sqrt_information(cam, z, np.array([self._base_sigma(c.sigma_px) * self._test_scale]))[0]
+        out = self.recipe.outliers
+        if c.flagged and out.action == "downweighted":     # in the graph with 1 / downweight^2 of it
+            S = S / out.downweight
         if dphi is None:
             obj = self.scene.spec.objects[c.object]
             Tl = self.isam.calculateEstimatePose3(keys.X(c.frame)).matrix()
@@ -482,7 +485,7 @@ class Session:
         if not self.isam.valueExists(keys.O(oi)) and not self._placeable(name):    # no solve could place it yet
             return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0,
                                f"{name!r} is not placed yet: it needs 4 keypoints in one view or 3 in two views")
-        self._flushed = []                 # waiting clicks the update took in whose flag changed
+        before = {i: x.flagged for i, x in enumerate(self._clicks) if not x.removed and i != cid}
         try:
             done = self._add_factor(c, oi)
         except RuntimeError:               # iSAM2 refused the update: its state is not to be trusted
@@ -490,10 +493,10 @@ class Session:
             done = None
         if done is _WAIT:
             return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0, _WAIT)
-        if done is not None and (c.flagged or self._flushed) and self._doubted(name, frame):
+        flushed = tuple(i for i, f in before.items() if self._clicks[i].flagged != f)   # waiting ones it took in
+        if done is not None and (c.flagged or flushed) and self._doubted(name, frame):
             done = None                    # the object's pose, not the clicks, is likely wrong: a full solve
         if done is None:
-            before = {i: x.flagged for i, x in enumerate(self._clicks) if not x.removed and i != cid}
             try:
                 self.resolve()
             except StereoObjBAError:
@@ -505,8 +508,7 @@ class Session:
             changed = tuple(i for i, f in before.items() if self._clicks[i].flagged != f)
             return ClickResult(cid, "re-solved", c.flagged, None, None, time.perf_counter() - t0, None, changed)
         r_px, r_sig = done
-        return ClickResult(cid, "incremental", c.flagged, r_px, r_sig, time.perf_counter() - t0, None,
-                           tuple(self._flushed))
+        return ClickResult(cid, "incremental", c.flagged, r_px, r_sig, time.perf_counter() - t0, None, flushed)
 
     def _doubted(self, name: str, frame: int) -> bool:
         """More likely a wrong pose or a wrong reading of the labels than so many bad clicks: three or more
@@ -573,6 +575,8 @@ class Session:
             return r_px, math.sqrt(d2)
         if c.flagged:
             S = S / out.downweight
+        if cont:                           # as it goes in (a downweighted click gives less)
+            c.fixes_phase = self._phase_information(oi, c, None, dphi[0]) >= PHASE_FIX_SIGMA ** -2
         g = gtsam.NonlinearFactorGraph()
         vals = gtsam.Values()
         if new_frame:                      # the frame's pose about the axis, its keypoints and their ties
@@ -593,13 +597,11 @@ class Session:
         res = self.isam.update(g, vals)
         c.factor = int(list(res.getNewFactorsIndices())[-1])
         if new_frame:                      # the frame's clicks that waited for its pose, tested now
-            for i, w in enumerate(self._clicks):
+            for w in self._clicks:
                 if w.waits_for_phase and not w.removed and (w.object, w.frame) == (c.object, c.frame):
-                    w.waits_for_phase, was = False, w.flagged
+                    w.waits_for_phase = False
                     if self._add_factor(w, oi) is None:
                         return None
-                    if w.flagged != was:
-                        self._flushed.append(i)
         return r_px, math.sqrt(d2)
 
     def settle(self, updates: int = 1) -> None:

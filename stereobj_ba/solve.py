@@ -162,7 +162,7 @@ def align_objects(scene: Scene, meas, recipe: GraphRecipe, values: gtsam.Values,
     or from a re-seeded pose; fitted alone the object needs no such steps. A continuous-symmetry
     object's frames keep their phases relative to it. Returns new Values (the input is not changed)."""
     from .covariance import keypoint_jacobian
-    from .frames import se3_exp
+    from .frames import se3_exp, se3_log
     from .graph.build import _kernel
     from .initialize import project_ideal
     ck = meas.clicks
@@ -184,15 +184,17 @@ def align_objects(scene: Scene, meas, recipe: GraphRecipe, values: gtsam.Values,
             continue
         O = values.atPose3(keys.O(oi)).matrix()
         cont = obj.symmetry.type == "continuous"
-        # each click's point in the object frame: a continuous object's frame pose is O E_f (E_f kept)
+        # each click's point in the object frame: a continuous object's frame pose is O E_f (E_f kept), for
+        # every frame that has one (a frame whose clicks are all out moves with the object too)
         E = {}
         if cont:
-            for f in np.unique(ck.frame[r]):
+            for f in np.unique(ck.frame[ck.obj == oi]):
                 q = keys.Q(oi, int(f))
-                E[int(f)] = inv_T(O) @ values.atPose3(q).matrix() if values.exists(q) else np.eye(4)
+                if values.exists(q):
+                    E[int(f)] = inv_T(O) @ values.atPose3(q).matrix()
         local = obj.keypoints[ck.keypoint[r]]
         if cont:
-            Ef = np.array([E[int(f)] for f in ck.frame[r]])
+            Ef = np.array([E.get(int(f), np.eye(4)) for f in ck.frame[r]])
             local = np.einsum("nij,nj->ni", Ef[:, :3, :3], local) + Ef[:, :3, 3]
         Tl = np.array([values.atPose3(keys.X(int(f))).matrix() for f in ck.frame[r]])
         cTw = c_T_l[ck.view[r]] @ inv_T(Tl)
@@ -206,9 +208,9 @@ def align_objects(scene: Scene, meas, recipe: GraphRecipe, values: gtsam.Values,
             uv, Juv = project_ideal(pc, Kr)
             return np.einsum("nij,nj->ni", S, uv - ck.uv[r]), Juv, pc
 
-        def cost(e):
+        def cost(e):                   # the graph's: sum of 2 rho(|e|) (|e|^2 without a kernel)
             n = np.linalg.norm(e, axis=1)
-            return float(np.sum(n ** 2 * (np.array([kernel.weight(x) for x in n]) if kernel is not None else 1.0)))
+            return float(2 * sum(kernel.loss(x) for x in n)) if kernel is not None else float(np.sum(n ** 2))
 
         T = O
         e, Juv, _ = whitened(T)
@@ -237,6 +239,13 @@ def align_objects(scene: Scene, meas, recipe: GraphRecipe, values: gtsam.Values,
                 break
         if T is O:
             continue
+        if cont:
+            # the rotation about the axis is the gauge (a prior holds O there): O keeps it, the frames take it
+            xi = se3_log(inv_T(O) @ T)
+            tw = obj.symmetry_twist
+            G = se3_exp(float(xi @ tw / (tw @ tw)) * tw)
+            T = T @ inv_T(G)
+            E = {f: G @ Ef for f, Ef in E.items()}
         out.update(keys.O(oi), gtsam.Pose3(T))
         for k in range(len(obj.keypoints)):
             if cont:

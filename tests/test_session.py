@@ -351,6 +351,44 @@ def test_a_waiting_click_tested_when_its_frame_is_posed_reports_its_flag(tmp_pat
     assert s.click_state(w.id)["flagged"]
 
 
+def test_a_flush_that_re_solves_reports_the_flags_it_changed(tmp_path):
+    # a waiting click on the axis (70 px off) and two waiting flagged rim clicks; the good rim click that
+    # poses the frame flags the axis click too: half the frame flagged, so it re-solves, and the axis
+    # click's new flag is reported
+    scene, name, axis_kp = _cup(tmp_path)
+    a = scene.annotations
+    F = int(np.max(a.frame[(a.object == name) & (a.keypoint == axis_kp)]))
+    base, new = _frame_clicks(scene, name, F)
+    j = next(i for i in range(len(new)) if new.keypoint[i] == axis_kp)
+    rim = [i for i in range(len(new)) if new.keypoint[i] != axis_kp]
+    s = sb.Session(base)
+    w = s.add_click(name, F, VIEWS[new.view[j]], axis_kp, new.uv[j] + [50.0, -50.0])
+    bad = [s.add_click(name, F, VIEWS[new.view[i]], int(new.keypoint[i]), new.uv[i] + [60.0, 60.0]) for i in rim[:2]]
+    assert w.how == "waiting" and all(b.flagged for b in bad)
+    r = s.add_click(name, F, VIEWS[new.view[rim[2]]], int(new.keypoint[rim[2]]), new.uv[rim[2]])
+    assert r.how == "re-solved" and w.id in r.changed and s.click_state(w.id)["flagged"]
+    assert not any(b.id in r.changed for b in bad)          # flagged before and after
+
+
+def test_a_downweighted_click_counts_for_the_phase_as_little_as_it_weighs(tmp_path):
+    from stereobj_ba.recipe import load_recipe
+    scene, name, axis_kp = _cup(tmp_path)
+    rec = load_recipe("default")
+    rec = replace(rec, outliers=replace(rec.outliers, action="downweighted"))
+    F = int(np.unique(scene.annotations.frame[scene.annotations.object == name])[-1])
+    base, new = _frame_clicks(scene, name, F)
+    rim = [i for i in range(len(new)) if new.keypoint[i] != axis_kp]
+    s = sb.Session(base, recipe=rec)
+    i0 = rim[0]
+    bad = s.add_click(name, F, VIEWS[new.view[i0]], int(new.keypoint[i0]), new.uv[i0] + [60.0, 60.0])
+    good = [s.add_click(name, F, VIEWS[new.view[i]], int(new.keypoint[i]), new.uv[i]) for i in rim[1:]]
+    assert s.click_state(bad.id)["in_graph"] and s.click_state(bad.id)["flagged"]
+    for g in good:
+        s.remove_click(g.id)
+    # the downweighted click alone does not fix the frame's phase: its rim keypoints are free again
+    assert s.predict(name, F, "left").free.any()
+
+
 def _orbit_normal(s, name, new, i):
     """The image direction across keypoint i's orbit about the axis at its click (unit, raw px)."""
     f, k = int(new.frame[i]), int(new.keypoint[i])

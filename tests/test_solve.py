@@ -231,3 +231,17 @@ def test_held_objects_stay_at_their_seed(small):
         kp = scene.spec.objects[n].keypoints
         d = (kp @ T[:3, :3].T + T[:3, 3]) - (kp @ seed[n][:3, :3].T + seed[n][:3, 3])
         assert np.abs(d).max() < 1e-6, (n, np.abs(d).max())
+
+
+@pytest.mark.parametrize("kernel", [("huber", 1.345), ("cauchy", 2.0), ("geman_mcclure", 2.0), ("tukey", 4.685)])
+def test_object_alignment_descends_the_graphs_robust_cost(kernel):
+    # align_objects accepts a step by the graph's own robust cost (sum of 2 rho): judged by n^2 w(n) instead,
+    # a redescending kernel's good first step was refused, and with Geman-McClure the gross-click case
+    # took 74 iterations
+    from stereobj_ba.recipe import Kernel
+    sim = simulate("small", 3)
+    scene, bad = few_clicks(sim.scene, "twinpost", 8, [40.0, -30.0])
+    rec = sb.load_recipe("default")
+    rec = replace(rec, robust={**rec.robust, "clicks": Kernel(*kernel)})
+    r = sb.solve(scene, rec)
+    assert r.status == "converged" and r.summary["iterations"] < 25, (kernel, r.summary["iterations"])

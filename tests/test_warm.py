@@ -167,6 +167,59 @@ def test_a_frames_phase_no_click_fixed_is_fitted_afresh_once_one_does(cup):
     assert np.linalg.norm(kw[0] - kw[1], axis=1).max() < 2e-5
 
 
+def test_a_warm_start_keeps_the_phases_of_a_frame_with_a_dropped_gross_click(cup):
+    # the gross click (dropped by the solve) is still among the clicks the start's phases are checked
+    # against: it must not pull the frame's phase away from the solve's
+    from stereobj_ba.initialize import sequential_pipeline
+    from stereobj_ba.measurements import build_measurements
+    scene, _ = cup
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "continuous")
+    a = scene.annotations
+    obj = scene.spec.objects[name]
+    rim = np.flatnonzero((a.object == name) & (np.hypot(*obj.keypoints[a.keypoint][:, :2].T) > 1e-6))
+    uv = a.uv.copy()
+    uv[rim[3]] += [60.0, 60.0]
+    scene = replace(scene, annotations=replace(a, uv=uv))
+    prev = sb.solve(scene)
+    assert [c["line"] for c in prev.flags.clicks] == [int(a.line[rim[3]])]
+    seed = sequential_pipeline(scene, build_measurements(scene, sb.load_recipe("default")), start=prev.estimate)
+    assert seed.estimate.phases[name] == prev.estimate.phases[name]
+
+
+def test_object_alignment_keeps_each_continuous_frame_pose_relative_to_the_object(cup):
+    # align_objects moves a continuous object's every frame with it, also one whose clicks are all out
+    import gtsam
+
+    from stereobj_ba import keys
+    from stereobj_ba.frames import inv_T
+    from stereobj_ba.solve import align_objects
+    scene, _ = cup
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "continuous")
+    oi = list(scene.spec.objects).index(name)
+    r = sb.solve(scene)
+    ck = r.measurements.clicks
+    F = int(np.unique(ck.frame[ck.obj == oi])[1])
+    rows = np.flatnonzero(np.isin(ck.frame, r.estimate.rig_frames) & ~((ck.obj == oi) & (ck.frame == F)))
+    v = gtsam.Values(r.values)
+    D = gtsam.Pose3(gtsam.Rot3.Rx(0.02), np.array([0.003, 0.0, 0.0]))     # the object and its frames moved
+    v.update(keys.O(oi), D.compose(v.atPose3(keys.O(oi))))
+    for f in r.estimate.phases[name]:
+        v.update(keys.Q(oi, f), D.compose(v.atPose3(keys.Q(oi, f))))
+    out = align_objects(scene, r.measurements, r.recipe, v, rows, None, 1.0)
+    On, Oo = out.atPose3(keys.O(oi)).matrix(), v.atPose3(keys.O(oi)).matrix()
+    assert np.abs(On - Oo).max() > 1e-3                     # it did turn the object back
+    # every frame keeps its pose relative to the object up to one common rotation about the axis (the gauge
+    # stays with O, the frames take it): frame F, with no clicks of its own, moved with the object too
+    G = [inv_T(On) @ out.atPose3(keys.Q(oi, f)).matrix() @ inv_T(inv_T(Oo) @ v.atPose3(keys.Q(oi, f)).matrix())
+         for f in r.estimate.phases[name]]
+    tw = scene.spec.objects[name].symmetry_twist
+    from stereobj_ba.frames import se3_log
+    xi = se3_log(G[0])
+    assert np.linalg.norm(xi - (xi @ tw / (tw @ tw)) * tw) < 1e-9
+    assert all(np.abs(g - G[0]).max() < 1e-9 for g in G)
+    assert F in r.estimate.phases[name]
+
+
 def test_the_sequential_recipe_ignores_a_start(small):
     scene, _ = small
     prev = sb.solve(scene)
