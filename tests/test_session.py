@@ -18,6 +18,19 @@ from stereobj_ba.simulate import simulate, write_scene
 VIEWS = ("left", "right")
 
 
+@pytest.fixture(scope="module")
+def cup(tmp_path_factory):
+    """A small scene with a body of revolution (its rim keypoints and one on its axis): (scene, name, axis kp)."""
+    d = tmp_path_factory.mktemp("session_cup")
+    write_scene(simulate("small", 43, n_frames=60, continuous_object=True), d)
+    scene = sb.load_scene(d)
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "continuous")
+    obj = scene.spec.objects[name]
+    on_axis = np.linalg.norm(np.cross(obj.keypoints - obj.symmetry.point, obj.symmetry.axis), axis=1) < 1e-6
+    assert on_axis.sum() == 1
+    return scene, name, int(np.flatnonzero(on_axis)[0])
+
+
 def _split(scene, name, n_frames=1):
     """The scene without the object's last n annotated frames, and those frames' clicks."""
     a = scene.annotations
@@ -194,11 +207,8 @@ def test_bad_clicks_are_refused_with_a_reason(small):
     assert r.how == "waiting" and not s.click_state(r.id)["in_graph"] and "not a rig frame" in r.why
 
 
-def test_a_continuous_objects_new_frame_is_added_incrementally(tmp_path):
-    sim = simulate("small", 43, n_frames=60, continuous_object=True)
-    write_scene(sim, tmp_path)
-    scene = sb.load_scene(tmp_path)
-    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "continuous")
+def test_a_continuous_objects_new_frame_is_added_incrementally(cup):
+    scene, name, _ = cup
     base, new = _split(scene, name)
     s = sb.Session(base)
     f = int(new.frame[0])
@@ -218,11 +228,8 @@ def test_a_continuous_objects_new_frame_is_added_incrementally(tmp_path):
     assert np.max(np.abs(_kp(scene, name, s.world_T_object(name)) - _kp(scene, name, full.estimate.world_T_object[name]))) < 20e-6
 
 
-def test_a_new_frames_first_click_off_the_keypoints_orbit_is_flagged(tmp_path):
-    sim = simulate("small", 43, n_frames=60, continuous_object=True)
-    write_scene(sim, tmp_path)
-    scene = sb.load_scene(tmp_path)
-    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "continuous")
+def test_a_new_frames_first_click_off_the_keypoints_orbit_is_flagged(cup):
+    scene, name, _ = cup
     base, new = _split(scene, name)
     s = sb.Session(base)
     p = s.predict(name, int(new.frame[0]), "left")
@@ -237,19 +244,8 @@ def test_a_new_frames_first_click_off_the_keypoints_orbit_is_flagged(tmp_path):
     assert bad.flagged, bad
 
 
-def _cup(tmp_path):
-    sim = simulate("small", 43, n_frames=60, continuous_object=True)
-    write_scene(sim, tmp_path)
-    scene = sb.load_scene(tmp_path)
-    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "continuous")
-    obj = scene.spec.objects[name]
-    on_axis = np.linalg.norm(np.cross(obj.keypoints - obj.symmetry.point, obj.symmetry.axis), axis=1) < 1e-6
-    assert on_axis.sum() == 1
-    return scene, name, int(np.flatnonzero(on_axis)[0])
-
-
-def test_a_new_frames_click_on_the_axis_waits_for_one_that_fixes_its_phase(tmp_path):
-    scene, name, axis_kp = _cup(tmp_path)
+def test_a_new_frames_click_on_the_axis_waits_for_one_that_fixes_its_phase(cup):
+    scene, name, axis_kp = cup
     a = scene.annotations
     # the last frame with a click on the axis, clicked on the axis first
     F = int(np.max(a.frame[(a.object == name) & (a.keypoint == axis_kp)]))
@@ -273,8 +269,8 @@ def test_a_new_frames_click_on_the_axis_waits_for_one_that_fixes_its_phase(tmp_p
     assert np.max(np.abs(_kp(scene, name, Q) - _kp(scene, name, full.values.atPose3(keys.Q(oi, F)).matrix()))) < 20e-6
 
 
-def test_a_frame_posed_only_on_the_axis_is_re_solved_when_clicked_off_it(tmp_path):
-    scene, name, axis_kp = _cup(tmp_path)
+def test_a_frame_posed_only_on_the_axis_is_re_solved_when_clicked_off_it(cup):
+    scene, name, axis_kp = cup
     a = scene.annotations
     F = int(np.max(a.frame[(a.object == name) & (a.keypoint == axis_kp)]))
     off = (a.object == name) & (a.frame == F) & (a.keypoint != axis_kp)
@@ -296,10 +292,10 @@ def _frame_clicks(scene, name, F):
     return replace(scene, annotations=a.select(~m)), a.select(m)
 
 
-def test_a_keypoint_by_the_axis_does_not_pose_a_new_frame(tmp_path):
+def test_a_keypoint_by_the_axis_does_not_pose_a_new_frame(cup):
     # a keypoint 0.5 mm off the axis has next to no lever on the phase: its click must not pose the frame
     # (at an all but arbitrary phase, against which the rim clicks after it were flagged)
-    scene, name, axis_kp = _cup(tmp_path)
+    scene, name, axis_kp = cup
     obj = scene.spec.objects[name]
     kp = obj.keypoints.copy()
     kp[axis_kp, 0] += 5e-4
@@ -317,9 +313,9 @@ def test_a_keypoint_by_the_axis_does_not_pose_a_new_frame(tmp_path):
 
 
 @pytest.mark.parametrize("action", ["dropped", "downweighted"])
-def test_a_flagged_first_click_does_not_pose_a_new_frame(tmp_path, action):
+def test_a_flagged_first_click_does_not_pose_a_new_frame(cup, action):
     from stereobj_ba.recipe import load_recipe
-    scene, name, axis_kp = _cup(tmp_path)
+    scene, name, axis_kp = cup
     rec = load_recipe("default")
     rec = replace(rec, outliers=replace(rec.outliers, action=action))
     F = int(np.unique(scene.annotations.frame[scene.annotations.object == name])[-1])
@@ -336,8 +332,8 @@ def test_a_flagged_first_click_does_not_pose_a_new_frame(tmp_path, action):
     assert st["flagged"] and st["in_graph"] == (action == "downweighted")
 
 
-def test_a_waiting_click_tested_when_its_frame_is_posed_reports_its_flag(tmp_path):
-    scene, name, axis_kp = _cup(tmp_path)
+def test_a_waiting_click_tested_when_its_frame_is_posed_reports_its_flag(cup):
+    scene, name, axis_kp = cup
     a = scene.annotations
     F = int(np.max(a.frame[(a.object == name) & (a.keypoint == axis_kp)]))
     base, new = _frame_clicks(scene, name, F)
@@ -351,11 +347,11 @@ def test_a_waiting_click_tested_when_its_frame_is_posed_reports_its_flag(tmp_pat
     assert s.click_state(w.id)["flagged"]
 
 
-def test_a_flush_that_re_solves_reports_the_flags_it_changed(tmp_path):
+def test_a_flush_that_re_solves_reports_the_flags_it_changed(cup):
     # a waiting click on the axis (70 px off) and two waiting flagged rim clicks; the good rim click that
     # poses the frame flags the axis click too: half the frame flagged, so it re-solves, and the axis
     # click's new flag is reported
-    scene, name, axis_kp = _cup(tmp_path)
+    scene, name, axis_kp = cup
     a = scene.annotations
     F = int(np.max(a.frame[(a.object == name) & (a.keypoint == axis_kp)]))
     base, new = _frame_clicks(scene, name, F)
@@ -370,9 +366,9 @@ def test_a_flush_that_re_solves_reports_the_flags_it_changed(tmp_path):
     assert not any(b.id in r.changed for b in bad)          # flagged before and after
 
 
-def test_a_downweighted_click_counts_for_the_phase_as_little_as_it_weighs(tmp_path):
+def test_a_downweighted_click_counts_for_the_phase_as_little_as_it_weighs(cup):
     from stereobj_ba.recipe import load_recipe
-    scene, name, axis_kp = _cup(tmp_path)
+    scene, name, axis_kp = cup
     rec = load_recipe("default")
     rec = replace(rec, outliers=replace(rec.outliers, action="downweighted"))
     F = int(np.unique(scene.annotations.frame[scene.annotations.object == name])[-1])
@@ -450,11 +446,8 @@ def test_a_relabelled_frame_re_clicked_is_read_as_clicked(small):
     assert not s.resolve().flags.relabels
 
 
-def test_a_continuous_objects_frame_without_clicks_is_free_again(tmp_path):
-    sim = simulate("small", 43, n_frames=60, continuous_object=True)
-    write_scene(sim, tmp_path)
-    scene = sb.load_scene(tmp_path)
-    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "continuous")
+def test_a_continuous_objects_frame_without_clicks_is_free_again(cup):
+    scene, name, _ = cup
     a = scene.annotations
     F = int(np.unique(a.frame[a.object == name])[0])
     s = sb.Session(scene)
