@@ -330,6 +330,10 @@ def test_a_flagged_first_click_does_not_pose_a_new_frame(cup, action):
     assert all(r.how == "incremental" and not r.flagged for r in out), out
     st = s.click_state(bad.id)                                # tested again against the posed frame
     assert st["flagged"] and st["in_graph"] == (action == "downweighted")
+    for r in out:
+        s.remove_click(r.id)
+    # a downweighted click counts for the phase as little as it weighs: alone it does not fix it
+    assert s.predict(name, F, "left").free.any()
 
 
 def test_a_waiting_click_tested_when_its_frame_is_posed_reports_its_flag(cup):
@@ -364,25 +368,6 @@ def test_a_flush_that_re_solves_reports_the_flags_it_changed(cup):
     r = s.add_click(name, F, VIEWS[new.view[rim[2]]], int(new.keypoint[rim[2]]), new.uv[rim[2]])
     assert r.how == "re-solved" and w.id in r.changed and s.click_state(w.id)["flagged"]
     assert not any(b.id in r.changed for b in bad)          # flagged before and after
-
-
-def test_a_downweighted_click_counts_for_the_phase_as_little_as_it_weighs(cup):
-    from stereobj_ba.recipe import load_recipe
-    scene, name, axis_kp = cup
-    rec = load_recipe("default")
-    rec = replace(rec, outliers=replace(rec.outliers, action="downweighted"))
-    F = int(np.unique(scene.annotations.frame[scene.annotations.object == name])[-1])
-    base, new = _frame_clicks(scene, name, F)
-    rim = [i for i in range(len(new)) if new.keypoint[i] != axis_kp]
-    s = sb.Session(base, recipe=rec)
-    i0 = rim[0]
-    bad = s.add_click(name, F, VIEWS[new.view[i0]], int(new.keypoint[i0]), new.uv[i0] + [60.0, 60.0])
-    good = [s.add_click(name, F, VIEWS[new.view[i]], int(new.keypoint[i]), new.uv[i]) for i in rim[1:]]
-    assert s.click_state(bad.id)["in_graph"] and s.click_state(bad.id)["flagged"]
-    for g in good:
-        s.remove_click(g.id)
-    # the downweighted click alone does not fix the frame's phase: its rim keypoints are free again
-    assert s.predict(name, F, "left").free.any()
 
 
 def _orbit_normal(s, name, new, i):
