@@ -248,9 +248,7 @@ def align_objects(scene: Scene, meas, recipe: GraphRecipe, values: gtsam.Values,
             E = {f: G @ Ef for f, Ef in E.items()}
         out.update(keys.O(oi), gtsam.Pose3(T))
         for k in range(len(obj.keypoints)):
-            if cont:
-                continue
-            if out.exists(keys.K(oi, k)):
+            if not cont and out.exists(keys.K(oi, k)):
                 out.update(keys.K(oi, k), T[:3, :3] @ obj.keypoints[k] + T[:3, 3])
         for f, Ef in E.items():
             q = keys.Q(oi, f)
@@ -274,8 +272,8 @@ def optimize(bundle: GraphBundle, recipe: GraphRecipe, scene: Scene, warm: bool 
     converged after STIFF_TRY iterations, LM goes on with the ties relaxed RELAX times, then finishes on
     the rigid graph from there (8 clicks with one 50 px off: 595 iterations, 25 s -> 73, 2.8 s;
     tests/test_solve.py). :func:`align_objects` before each run mostly spares LM the turn (that case:
-    9 iterations, 0.5 s); this stays for what it does not reach. optimizer.max_iterations bounds each of these LM runs; the status is
-    "max_iterations" if any run reached it."""
+    9 iterations, 0.5 s); this stays for what it does not reach. optimizer.max_iterations bounds each
+    of these LM runs; the status is "max_iterations" if any run reached it."""
     o = recipe.optimizer
     first = min(STIFF_TRY, o.max_iterations)
     try:
