@@ -272,7 +272,7 @@ def optimize(bundle: GraphBundle, recipe: GraphRecipe, scene: Scene, warm: bool 
     converged after STIFF_TRY iterations, LM goes on with the ties relaxed RELAX times, then finishes on
     the rigid graph from there (8 clicks with one 50 px off: 595 iterations, 25 s -> 73, 2.8 s;
     tests/test_solve.py). :func:`align_objects` before each run mostly spares LM the turn (that case:
-    9 iterations, 0.5 s); this stays for what it does not reach. optimizer.max_iterations bounds each
+    7 iterations, 0.4 s); this stays for what it does not reach. optimizer.max_iterations bounds each
     of these LM runs; the status is "max_iterations" if any run reached it."""
     o = recipe.optimizer
     first = min(STIFF_TRY, o.max_iterations)

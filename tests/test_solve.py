@@ -134,7 +134,7 @@ def test_a_gross_click_among_an_objects_first_few_does_not_stall_the_solve():
     # 8 clicks in one view, one 50 px off: the object must turn back once the click is dropped, and on the
     # rigid graph LM crawled (595 iterations, status max_iterations, 25 s) and the unconverged pose got a
     # good click flagged too; relaxing the ties when stuck converged in 73 iterations, and fitting the
-    # object alone before each LM run (solve.align_objects) in 9
+    # object alone before each LM run (solve.align_objects) in 7
     sim = simulate("small", 3)
     scene, bad = few_clicks(sim.scene, "twinpost", 8, [40.0, -30.0])
     r = sb.solve(scene)
