@@ -89,6 +89,9 @@ def _png(fig) -> str:
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
 
 
+MESH_RGB = np.array([0.72, 0.82, 0.97])     # a light steel blue, under the red ellipses and black marks
+
+
 def _draw_mesh(ax, scene, obj, left_T_object, cam) -> None:
     """The object's CAD mesh as seen by the camera (painter's algorithm, shaded by facing)."""
 
@@ -108,9 +111,10 @@ def _draw_mesh(ax, scene, obj, left_T_object, cam) -> None:
     facing = -np.einsum("ij,ij->i", normal, tri.mean(1) / np.linalg.norm(tri.mean(1), axis=1, keepdims=True))
     keep = facing > 0
     order = np.argsort(-tri[keep].mean(1)[:, 2])            # far first
-    shade = 0.55 + 0.4 * facing[keep][order]
-    ax.add_collection(PolyCollection(uv[faces[keep][order]], facecolors=np.c_[shade, shade, shade],
-                                     edgecolors="none", zorder=0))
+    shade = 0.6 + 0.4 * facing[keep][order]                 # a headlight: faces turned away darken
+    rgb = np.outer(shade, MESH_RGB)
+    ax.add_collection(PolyCollection(uv[faces[keep][order]], facecolors=rgb, edgecolors=rgb, linewidths=0.3,
+                                     zorder=0))                # edges in the face's colour: no seams
 
 
 def html_report(rep: CovarianceReport, scene: Scene, solution: SceneEstimate, residuals: dict) -> str:
