@@ -35,7 +35,7 @@ import numpy as np
 
 import stereobj_ba as sb
 from stereobj_ba import keys
-from stereobj_ba.frames import inv_T, make_T, rodrigues
+from stereobj_ba.frames import inv_T
 from stereobj_ba.graph.build import elimination_ordering
 from stereobj_ba.simulate import simulate, write_scene
 from stereobj_ba.suggest import candidate_frames
@@ -59,12 +59,8 @@ def gauss_newton(graph, values):
 
 def true_pose(truth, obj, name, f):
     """The object's true pose as frame f's labels fit it (a body of revolution: in the annotator's phase)."""
-    T = truth.world_T_object[name]
-    phi = truth.extra.get("noise", {}).get("continuous_phase", {}).get(name, {}).get(str(int(f)))
-    if phi is None:
-        return T
-    R = rodrigues(obj.symmetry.axis * phi)
-    return T @ make_T(R, obj.symmetry.point - R @ obj.symmetry.point)
+    phases = truth.extra.get("noise", {}).get("continuous_phase", {}).get(name, {})
+    return obj.pose_in_frame(truth.world_T_object[name], {int(k): v for k, v in phases.items()}, int(f))
 
 
 def calibration(s, scene, truth, name, frames):

@@ -162,9 +162,10 @@ def click_outliers(scene: Scene, est: SceneEstimate, ck: Clicks, rows: np.ndarra
     flip with its own exclusion. Directions of a residual that the fit all but absorbs (covariance
     eigenvalue below TESTABLE, e.g. along the rim for a continuous object's lone click in a frame, whose
     phase takes it) cannot be tested reliably (dividing by a tiny variance magnifies linearisation
-    error); the rest is tested with that many degrees of freedom (2, 1, or 0: never flagged). The graph's robust kernel (Huber) weights are left out of the leverages on purpose:
-    with them, a good click that a gross one pushed beyond the kernel's knee lost its leverage and was
-    flagged with it (the in/out agreement then holds within the knee, not beyond it).
+    error); the rest is tested with that many degrees of freedom (2, 1, or 0: never flagged). The
+    graph's robust kernel (Huber) weights are left out of the leverages on purpose: with them, a good
+    click that a gross one pushed beyond the kernel's knee lost its leverage and was flagged with it
+    (the in/out agreement then holds within the knee, not beyond it).
 
     Returns (flagged mask over rows, studentized squared residuals, robust click scale used). The scale
     (x the recipe's sigmas) is, unless given, sqrt(median(e) / median(chi2_2)) over the clicks tested in

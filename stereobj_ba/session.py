@@ -49,7 +49,7 @@ from . import keys
 from .camera import ideal_sqrt_information
 from .covariance import _dims, _joint, keypoint_jacobian
 from .errors import StereoObjBAError
-from .frames import inv_T, se3_exp
+from .frames import inv_T
 from .graph.build import _cal, noise_models, phase_prior, phased_frame_ties
 from .initialize import fit_phase, points_about_axis, project_ideal
 from .scene import Annotations, Scene, SceneEstimate
@@ -307,7 +307,7 @@ class Session:
         name = self._names[oi]
         for x in self._clicks:
             if not x.removed and x.factor is not None and x.object == name and x.frame == frame:
-                if x.fixes_phase is None:          # a click the solve put in: judged at the frame's pose now
+                if x.fixes_phase is None:          # judged at the frame's pose now, as it is in the graph
                     Q = self.isam.calculateEstimatePose3(keys.Q(oi, frame)).matrix()
                     x.fixes_phase = self._phase_information(oi, x, Q) >= PHASE_FIX_SIGMA ** -2
                 if x.fixes_phase:
@@ -317,8 +317,7 @@ class Session:
     def _phase_information(self, oi: int, c: "_Click", pose: np.ndarray, dphi: np.ndarray | None = None) -> float:
         """1 / sigma^2 (rad^-2) of a frame's phase from click c alone, the frame at ``pose`` (or with its
         d uv / d phase given): how far the click can fix the phase (none on the axis)."""
-        rig = self.scene.spec.rig
-        cam = self.scene.camera(rig.left if c.view == 0 else rig.right)
+        cam = self._camera(c.view)
         z = cam.to_ideal(c.uv[None])
         S = ideal_sqrt_information(cam, z, np.array([self._base_sigma(c.sigma_px) * self._test_scale]))[0]
         out = self.recipe.outliers
@@ -326,15 +325,32 @@ class Session:
             S = S / out.downweight
         if dphi is None:
             obj = self.scene.spec.objects[c.object]
-            Tl = self.isam.calculateEstimatePose3(keys.X(c.frame)).matrix()
-            cTw = (np.eye(4) if c.view == 0 else inv_T(rig.left_T_right)) @ inv_T(Tl)
-            p = obj.keypoints[[c.keypoint]]
-            pc = (p @ pose[:3, :3].T + pose[:3, 3]) @ cTw[:3, :3].T + cTw[:3, 3]
-            if pc[0, 2] <= 1e-9:
+            _, JO, front, _ = self._project(c.frame, c.view, pose, obj.keypoints[[c.keypoint]])
+            if not front[0]:
                 return 0.0
-            _, Juv = project_ideal(pc, cam.K)
-            dphi = (Juv @ cTw[:3, :3] @ keypoint_jacobian(pose, p) @ obj.symmetry_twist)[0]
+            dphi = (JO @ obj.symmetry_twist)[0]
         return float(np.sum((S @ dphi) ** 2))
+
+    def _camera(self, view: int):
+        rig = self.scene.spec.rig
+        return self.scene.camera(rig.left if view == 0 else rig.right)
+
+    def _cam_T_world(self, frame: int, view: int):
+        """(cam_T_world, world_T_left, cam_T_left) of a solved frame's view, at the current estimate."""
+        Tl = self.isam.calculateEstimatePose3(keys.X(int(frame))).matrix()
+        cTl = np.eye(4) if view == 0 else inv_T(self.scene.spec.rig.left_T_right)
+        return cTl @ inv_T(Tl), Tl, cTl
+
+    def _project(self, frame: int, view: int, T: np.ndarray, local: np.ndarray, cam_T_world=None):
+        """Object points (n, 3) at pose T into a frame's view: ideal px (n, 2), d uv / d xi of T (n, 2, 6)
+        (right perturbation), in front (n,), and the world points (n, 3). cam_T_world: the view's, if at
+        hand (else :meth:`_cam_T_world`'s)."""
+        cTw = self._cam_T_world(frame, view)[0] if cam_T_world is None else cam_T_world
+        wp = local @ T[:3, :3].T + T[:3, 3]
+        pc = wp @ cTw[:3, :3].T + cTw[:3, 3]
+        front = pc[:, 2] > 1e-9
+        uv, Juv = project_ideal(np.where(front[:, None], pc, 1.0), self._camera(view).K)
+        return uv, Juv @ cTw[:3, :3] @ keypoint_jacobian(T, local), front, wp
 
     def _predict_ideal(self, oi: int, frame: int, view: int, kps: np.ndarray, phase: float | None = None):
         """Ideal-pixel predictions (n, 2), their covariances (n, 2, 2), in-front flags (n,), the camera and,
@@ -342,25 +358,17 @@ class Session:
 
         phase: a continuous object's frame not in the graph yet, at this phase about the axis from
         world_T_object (the covariance is then world_T_object's and the rig frame's)."""
-        rig = self.scene.spec.rig
-        cam = self.scene.camera(rig.left if view == 0 else rig.right)
+        cam = self._camera(view)
         pk = keys.O(oi) if phase is not None else self._pose_key(oi, frame)[0]
         xk = keys.X(int(frame))
         T = self.isam.calculateEstimatePose3(pk).matrix()
-        Tl = self.isam.calculateEstimatePose3(xk).matrix()
-        cTl = np.eye(4) if view == 0 else inv_T(rig.left_T_right)
-        cTw = cTl @ inv_T(Tl)
+        cTw, Tl, cTl = self._cam_T_world(frame, view)
         obj = self.scene.spec.objects[self._names[oi]]
         local = obj.keypoints[kps] if phase is None else points_about_axis(obj, obj.keypoints[kps], np.array([phase]))[0]
-        wp = local @ T[:3, :3].T + T[:3, 3]
-        pc = wp @ cTw[:3, :3].T + cTw[:3, 3]
-        front = pc[:, 2] > 1e-9
-        safe = np.where(front[:, None], pc, 1.0)
-        uv, Juv = project_ideal(safe, cam.K)
+        uv, JO, front, wp = self._project(frame, view, T, local, cTw)             # JO: d uv / d xi_O
         n = len(wp)
         JX = rig_pose_jacobian(wp, np.broadcast_to(Tl, (n, 4, 4)), np.broadcast_to(cTl, (n, 4, 4)),
                                np.broadcast_to(cam.K, (n, 3, 3)), np.eye(2))                   # d uv / d xi_X
-        JO = Juv @ cTw[:3, :3] @ keypoint_jacobian(T, local)              # d uv / d xi_O
         J = np.concatenate([JO, JX], 2)
         S = _joint(self.isam, [pk, xk], [_dims(pk), _dims(xk)])
         # d uv / d phase: along the twist at the pose used (Exp(phase tw) and Exp(d tw) commute)
@@ -369,13 +377,10 @@ class Session:
 
     def _fit_phase(self, oi: int, frame: int, view: int, kp: int, z: np.ndarray, S: np.ndarray) -> float:
         """The phase about the axis (rad) that puts keypoint kp nearest the click z (ideal px)."""
-        rig = self.scene.spec.rig
-        cam = self.scene.camera(rig.left if view == 0 else rig.right)
-        Tl = self.isam.calculateEstimatePose3(keys.X(int(frame))).matrix()
-        cTw = (np.eye(4) if view == 0 else inv_T(rig.left_T_right)) @ inv_T(Tl)
+        cTw, _, _ = self._cam_T_world(frame, view)
         T = self.isam.calculateEstimatePose3(keys.O(oi)).matrix()
-        return fit_phase(self.scene.spec.objects[self._names[oi]], T, cTw[None], cam.K[None], np.array([kp]),
-                         z[None], S[None])
+        return fit_phase(self.scene.spec.objects[self._names[oi]], T, cTw[None], self._camera(view).K[None],
+                         np.array([kp]), z[None], S[None])
 
     def _insert_phased_frame(self, oi: int, frame: int, phase: float, g: gtsam.NonlinearFactorGraph,
                              vals: gtsam.Values) -> None:
@@ -383,7 +388,7 @@ class Session:
         its pose at ``phase`` about the axis from world_T_object."""
         obj = self.scene.spec.objects[self._names[oi]]
         kps = [k for k in range(len(obj.keypoints)) if self.isam.valueExists(keys.P(oi, k))]
-        Q = self.isam.calculateEstimatePose3(keys.O(oi)).matrix() @ se3_exp(phase * obj.symmetry_twist)
+        Q = obj.pose_in_frame(self.isam.calculateEstimatePose3(keys.O(oi)).matrix(), {frame: phase}, frame)
         vals.insert(keys.Q(oi, frame), gtsam.Pose3(Q))
         for k in kps:
             vals.insert(keys.R(oi, frame, k), Q[:3, :3] @ obj.keypoints[k] + Q[:3, 3])
@@ -442,7 +447,7 @@ class Session:
         if frame < 0:
             raise StereoObjBAError(f"frame must be a non-negative frame number, got {frame}")
         uv = np.asarray(uv, float).reshape(2)
-        cam = self.scene.camera(self.scene.spec.rig.left if v == 0 else self.scene.spec.rig.right)
+        cam = self._camera(v)
         if not np.all(np.isfinite(uv)) or not (-cam.width <= uv[0] <= 2 * cam.width and
                                                -cam.height <= uv[1] <= 2 * cam.height):
             raise StereoObjBAError(f"click {uv.tolist()} is not a pixel of the {cam.width}x{cam.height} {view} image")
@@ -538,7 +543,7 @@ class Session:
         if cont and not new_frame and not self.isam.valueExists(point):
             return None
         rig = self.scene.spec.rig
-        cam = self.scene.camera(rig.left if c.view == 0 else rig.right)
+        cam = self._camera(c.view)
         z = cam.to_ideal(c.uv[None])[0]
         base = self._base_sigma(c.sigma_px)
         S = ideal_sqrt_information(cam, z[None], np.array([base * self._scale]))[0]     # the graph's noise
@@ -549,10 +554,10 @@ class Session:
         if not front[0]:
             return None
         if cont and not phased:
-            c.fixes_phase = self._phase_information(oi, c, None, dphi[0]) >= PHASE_FIX_SIGMA ** -2
-            if c.fixes_phase and not new_frame:
+            fixes = self._phase_information(oi, c, None, dphi[0]) >= PHASE_FIX_SIGMA ** -2
+            if fixes and not new_frame:
                 return None                # the frame's pose is at a phase no click fixed: a solve re-fits it
-            if new_frame and not c.fixes_phase:
+            if new_frame and not fixes:
                 c.waits_for_phase = True   # on (or by) the axis: the frame waits for a click that fixes its phase
                 return _WAIT
         r = z - pred[0]
@@ -575,8 +580,9 @@ class Session:
             return r_px, math.sqrt(d2)
         if c.flagged:
             S = S / out.downweight
-        if cont:                           # as it goes in (a downweighted click gives less)
-            c.fixes_phase = self._phase_information(oi, c, None, dphi[0]) >= PHASE_FIX_SIGMA ** -2
+        # the click that poses its frame fixes its phase; any other is judged when asked, as it is in the
+        # graph (a downweighted one gives less; a waiting one is judged at the pose its frame got)
+        c.fixes_phase = True if new_frame else None
         g = gtsam.NonlinearFactorGraph()
         vals = gtsam.Values()
         if new_frame:                      # the frame's pose about the axis, its keypoints and their ties

@@ -164,15 +164,12 @@ def align_objects(scene: Scene, meas, recipe: GraphRecipe, values: gtsam.Values,
     from .covariance import keypoint_jacobian
     from .frames import se3_exp, se3_log
     from .graph.build import _kernel
-    from .initialize import project_ideal
+    from .initialize import _click_cameras, project_ideal
     ck = meas.clicks
     rows = np.asarray(rows, int)
     if len(rows) == 0 or not recipe.free.objects:      # held objects stay where the graph's priors hold them
         return values
     kernel = _kernel(recipe.robust["clicks"])
-    rig = scene.spec.rig
-    K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
-    c_T_l = np.array([np.eye(4), inv_T(rig.left_T_right)])
     sig = np.full(len(rows), sigma_scale) if row_sigma is None else sigma_scale * np.asarray(row_sigma, float)
     out = gtsam.Values(values)
     for oi, (name, obj) in enumerate(scene.spec.objects.items()):
@@ -196,9 +193,9 @@ def align_objects(scene: Scene, meas, recipe: GraphRecipe, values: gtsam.Values,
         if cont:
             Ef = np.array([E.get(int(f), np.eye(4)) for f in ck.frame[r]])
             local = np.einsum("nij,nj->ni", Ef[:, :3, :3], local) + Ef[:, :3, 3]
-        Tl = np.array([values.atPose3(keys.X(int(f))).matrix() for f in ck.frame[r]])
-        cTw = c_T_l[ck.view[r]] @ inv_T(Tl)
-        Kr = K2[ck.view[r]]
+        frames = np.unique(ck.frame[r])
+        cTw, Kr = _click_cameras(scene, ck, r, frames, np.array([values.atPose3(keys.X(int(f))).matrix()
+                                                                 for f in frames]))
         S = ck.sqrt_info[r] / sig[m][:, None, None]
 
         def whitened(T):
@@ -417,16 +414,14 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
     scales = {f: float((scales0 or {}).get(f, 1.0)) for f in FAMILIES}
     reuse = _reusable(reuse_from, scene, meas, recipe, init, scales)
     bundle = build_graph(scene, meas, recipe, init.estimate, init.world_T_marker, sigma_scales=scales, reuse=reuse)
+    used = state.used_rows(meas, frames, out.action if out.enabled else "none")
+    rs = state.row_sigma(used, out.action, out.downweight)
     if len(state.flagged):
-        used = state.used_rows(meas, frames, out.action)
-        rs = state.row_sigma(used, out.action, out.downweight)
         bundle.builders["clicks"] = lambda sc: clicks_fragment(scene, meas, recipe, frames, used, sc, rs)
         bundle = bundle.with_sigma_scales(scales, force=("clicks",))
     tm["build"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    used = state.used_rows(meas, frames, out.action if out.enabled else "none")
-    bundle.values = align_objects(scene, meas, recipe, bundle.values, used,
-                                  state.row_sigma(used, out.action, out.downweight), scales["clicks"])
+    bundle.values = align_objects(scene, meas, recipe, bundle.values, used, rs, scales["clicks"])
     tm["align"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     values, it, e0, e1, status = optimize(bundle, recipe, scene, warm=scales0 is not None or len(state.flagged) > 0)

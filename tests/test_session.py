@@ -246,11 +246,7 @@ def test_a_new_frames_first_click_off_the_keypoints_orbit_is_flagged(cup):
 
 def test_a_new_frames_click_on_the_axis_waits_for_one_that_fixes_its_phase(cup):
     scene, name, axis_kp = cup
-    a = scene.annotations
-    # the last frame with a click on the axis, clicked on the axis first
-    F = int(np.max(a.frame[(a.object == name) & (a.keypoint == axis_kp)]))
-    m = (a.object == name) & (a.frame == F)
-    base, new = replace(scene, annotations=a.select(~m)), a.select(m)
+    F, base, new = _axis_frame(scene, name, axis_kp)        # clicked on the axis first
     order = np.argsort(new.keypoint != axis_kp, kind="stable")
     s = sb.Session(base)
     n_axis = int(np.sum(new.keypoint == axis_kp))
@@ -292,6 +288,13 @@ def _frame_clicks(scene, name, F):
     return replace(scene, annotations=a.select(~m)), a.select(m)
 
 
+def _axis_frame(scene, name, axis_kp):
+    """The last frame with a click on the axis, the scene without that frame's clicks, and those clicks."""
+    a = scene.annotations
+    F = int(np.max(a.frame[(a.object == name) & (a.keypoint == axis_kp)]))
+    return (F, *_frame_clicks(scene, name, F))
+
+
 def test_a_keypoint_by_the_axis_does_not_pose_a_new_frame(cup):
     # a keypoint 0.5 mm off the axis has next to no lever on the phase: its click must not pose the frame
     # (at an all but arbitrary phase, against which the rim clicks after it were flagged)
@@ -301,9 +304,7 @@ def test_a_keypoint_by_the_axis_does_not_pose_a_new_frame(cup):
     kp[axis_kp, 0] += 5e-4
     objects = {**scene.spec.objects, name: replace(obj, keypoints=kp)}
     scene = replace(scene, spec=replace(scene.spec, objects=objects))
-    a = scene.annotations
-    F = int(np.max(a.frame[(a.object == name) & (a.keypoint == axis_kp)]))
-    base, new = _frame_clicks(scene, name, F)
+    F, base, new = _axis_frame(scene, name, axis_kp)
     order = np.argsort(new.keypoint != axis_kp, kind="stable")
     s = sb.Session(base)
     out = [s.add_click(name, F, VIEWS[new.view[i]], int(new.keypoint[i]), new.uv[i]) for i in order]
@@ -338,9 +339,7 @@ def test_a_flagged_first_click_does_not_pose_a_new_frame(cup, action):
 
 def test_a_waiting_click_tested_when_its_frame_is_posed_reports_its_flag(cup):
     scene, name, axis_kp = cup
-    a = scene.annotations
-    F = int(np.max(a.frame[(a.object == name) & (a.keypoint == axis_kp)]))
-    base, new = _frame_clicks(scene, name, F)
+    F, base, new = _axis_frame(scene, name, axis_kp)
     j = next(i for i in range(len(new)) if new.keypoint[i] == axis_kp)
     s = sb.Session(base)
     w = s.add_click(name, F, VIEWS[new.view[j]], axis_kp, new.uv[j] + [50.0, -50.0])      # 70 px off, on the axis
@@ -356,9 +355,7 @@ def test_a_flush_that_re_solves_reports_the_flags_it_changed(cup):
     # poses the frame flags the axis click too: half the frame flagged, so it re-solves, and the axis
     # click's new flag is reported
     scene, name, axis_kp = cup
-    a = scene.annotations
-    F = int(np.max(a.frame[(a.object == name) & (a.keypoint == axis_kp)]))
-    base, new = _frame_clicks(scene, name, F)
+    F, base, new = _axis_frame(scene, name, axis_kp)
     j = next(i for i in range(len(new)) if new.keypoint[i] == axis_kp)
     rim = [i for i in range(len(new)) if new.keypoint[i] != axis_kp]
     s = sb.Session(base)
