@@ -42,6 +42,8 @@ class _Group(click.Group):
             return super().invoke(ctx)
         except StereoObjBAError as e:
             _fail(str(e))
+        except BrokenPipeError:                # the reader of the output left (`| head`): click stops quietly
+            raise
         except OSError as e:                   # an output path that cannot be written, a full disk
             where = e.filename if e.filename is not None else ""
             _fail(f"{where}: {e.strerror or e}" if where else f"{e.strerror or e}")

@@ -475,3 +475,17 @@ def test_an_error_is_one_line_whatever_its_message_holds(scene_dir, tmp_path):
     r = CliRunner().invoke(main, ["solve", str(d)])
     assert r.exit_code == 2, r.output
     assert len(r.output.strip().splitlines()) == 1 and "\u2028" not in r.output, repr(r.output)
+
+
+def test_output_piped_into_a_reader_that_left_is_not_an_error(scene_dir, tmp_path):
+    # `stereobj-ba evaluate SCENE | head -1`: the pipe closes before the output is written; that is no
+    # user mistake (no "error:" line, no exit 2), the command stops quietly as click does
+    import subprocess
+    import sys
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    p = subprocess.Popen([sys.executable, "-c", "from stereobj_ba.cli import main; main()", "evaluate", str(d)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()
+    err = p.stderr.read().decode()
+    assert p.wait() != 2 and "error" not in err, err
