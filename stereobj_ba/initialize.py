@@ -559,18 +559,46 @@ def points_about_axis(obj, p: np.ndarray, phases: np.ndarray) -> np.ndarray:
 
 
 def fit_phase(obj, world_T_object: np.ndarray, cam_T_world: np.ndarray, K: np.ndarray, keypoints: np.ndarray,
-              uv: np.ndarray, sqrt_info: np.ndarray) -> float:
+              uv: np.ndarray, sqrt_info: np.ndarray, rival_chi2: float | None = None):
     """The phase about a continuous-symmetry object's axis (rad) at which one frame's clicks reproject
     best: cam_T_world (n, 4, 4) and K (n, 3, 3) per click, keypoints (n,) ids, uv (n, 2) ideal px,
     sqrt_info (n, 2, 2). A 1-degree grid over the circle, then a 0.01-degree one about its best (LM
     crawls to turn a frame's pose the last half degree against the rigid ties). A phase that puts a
-    clicked keypoint behind its camera is out."""
+    clicked keypoint behind its camera is out.
+
+    rival_chi2: also return a rival, (phase, rival or None): the best other local minimum of the cost
+    over the circle that fits within rival_chi2 of the best (a rim seen edge-on: its near and far sides
+    project to the same pixels, so one click cannot tell them apart)."""
     def cost(phases):
         return phase_costs(obj, world_T_object, cam_T_world, K, keypoints, uv, sqrt_info, phases)
 
-    best = float(PHASE_GRID[int(np.argmin(cost(PHASE_GRID)))])
+    c = cost(PHASE_GRID)
+    i = int(np.argmin(c))
+    best = float(PHASE_GRID[i])
     fine = best + np.radians(np.arange(-1.0, 1.0 + 1e-9, 0.01))
-    return float(fine[int(np.argmin(cost(fine)))])
+    phase = float(fine[int(np.argmin(cost(fine)))])
+    if rival_chi2 is None:
+        return phase
+    return phase, _rival_minimum(c, i, rival_chi2)
+
+
+def _rival_minimum(c: np.ndarray, i: int, chi2: float) -> float | None:
+    """The phase of the best local minimum of grid costs c (over PHASE_GRID, cyclic) other than the one
+    at i, if it is within chi2 of c[i] and the cost rises by at least 1 (a sigma) between them."""
+    lo = (c < np.roll(c, 1)) & (c <= np.roll(c, -1))
+    best = None
+    for j in np.flatnonzero(lo):
+        if j == i or c[j] > c[i] + chi2:
+            continue
+        # the highest cost on the shorter arc between the two minima: a real hill, not a flat valley
+        a, b = sorted((i, j))
+        arcs = (c[a:b + 1], np.concatenate([c[b:], c[:a + 1]]))
+        hill = min(float(np.max(arc)) for arc in arcs)
+        if hill < max(c[i], c[j]) + 1.0:
+            continue
+        if best is None or c[j] < c[best]:
+            best = j
+    return None if best is None else float(PHASE_GRID[best])
 
 
 def phase_costs(obj, T, cam_T_world, K, keypoints, uv, sqrt_info, phases) -> np.ndarray:

@@ -28,7 +28,9 @@ the axis fitted to the frame's first click that fixes it (alone, to within PHASE
 off the axis; that click's test is then its distance from the keypoint's orbit, chi-square with 1 dof).
 Clicks before it that cannot (on or by the axis, or flagged) wait for it and are tested and go in with
 it (``changed`` lists those whose flag it changed); a frame clicked only on the axis waits for
-``resolve()``. A click the session cannot add as one factor (the object is not placed yet; a click that
+``resolve()``. So does a click that fits two phases (a rim seen edge-on, whose near and far sides
+project alike: another phase within PHASE_RIVAL_CHI2): the next click's phase is fitted with the
+frame's unflagged waiting clicks. A click the session cannot add as one factor (the object is not placed yet; a click that
 fixes the phase of a frame whose pose no such click fixed, e.g. one a solve posed from its axis alone or
 whose clicks were all removed; iSAM2 refusing the update) triggers ``resolve()`` itself, and its result
 says so (``how == "re-solved"``); one that no solve could use yet (a frame no solve posed, or an
@@ -121,6 +123,9 @@ class _Click:
 
 _WAIT = ("a body of revolution's frame is posed from a click that fixes its phase about the axis (a keypoint "
          "off the axis, sigma <= 0.1 rad): this one waits for one (or resolve())")
+_WAIT_RIVAL = ("two phases about the axis fit this frame's clicks (a rim seen edge-on: its near and far sides "
+               "look alike): this one waits for a click that tells them apart (or resolve())")
+PHASE_RIVAL_CHI2 = 3.84   # another phase fitting within this (chi-square 1 dof, 95 %) leaves the frame unposed
 PHASE_FIX_SIGMA = 0.1     # rad: a click fixes its frame's phase if it alone gives it this sigma or less
 
 
@@ -375,12 +380,23 @@ class Session:
         dphi = None if obj.symmetry.type != "continuous" else JO @ obj.symmetry_twist
         return uv, J @ S @ np.swapaxes(J, 1, 2), front, cam, dphi
 
-    def _fit_phase(self, oi: int, frame: int, view: int, kp: int, z: np.ndarray, S: np.ndarray) -> float:
-        """The phase about the axis (rad) that puts keypoint kp nearest the click z (ideal px)."""
-        cTw, _, _ = self._cam_T_world(frame, view)
+    def _fit_phase(self, oi: int, c: "_Click", kp: int, z: np.ndarray, S: np.ndarray):
+        """(phase, rival or None): the phase about the axis (rad) that puts keypoint kp nearest the click z
+        (ideal px, sqrt information S), fitted with the frame's unflagged clicks that wait for its phase
+        (initialize.fit_phase), and another phase that fits them as well (PHASE_RIVAL_CHI2), if any."""
+        clicks = [(c.view, kp, z, S)]
+        for w in self._clicks:
+            if w.waits_for_phase and not w.removed and not w.flagged and (w.object, w.frame) == (c.object, c.frame):
+                cam = self._camera(w.view)
+                zw = cam.to_ideal(w.uv[None])
+                Sw = ideal_sqrt_information(cam, zw, np.array([self._base_sigma(w.sigma_px) * self._test_scale]))[0]
+                clicks.append((w.view, w.keypoint, zw[0], Sw))
         T = self.isam.calculateEstimatePose3(keys.O(oi)).matrix()
-        return fit_phase(self.scene.spec.objects[self._names[oi]], T, cTw[None], self._camera(view).K[None],
-                         np.array([kp]), z[None], S[None])
+        cTw = np.array([self._cam_T_world(c.frame, v)[0] for v, *_ in clicks])
+        K = np.array([self._camera(v).K for v, *_ in clicks])
+        return fit_phase(self.scene.spec.objects[self._names[oi]], T, cTw, K, np.array([x[1] for x in clicks]),
+                         np.array([x[2] for x in clicks]), np.array([x[3] for x in clicks]),
+                         rival_chi2=PHASE_RIVAL_CHI2)
 
     def _insert_phased_frame(self, oi: int, frame: int, phase: float, g: gtsam.NonlinearFactorGraph,
                              vals: gtsam.Values) -> None:
@@ -496,8 +512,8 @@ class Session:
         except RuntimeError:               # iSAM2 refused the update: its state is not to be trusted
             self._broken = True
             done = None
-        if done is _WAIT:
-            return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0, _WAIT)
+        if done is _WAIT or done is _WAIT_RIVAL:
+            return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0, done)
         flushed = tuple(i for i, f in before.items() if self._clicks[i].flagged != f)   # waiting ones it took in
         if done is not None and (c.flagged or flushed) and self._doubted(name, frame):
             done = None                    # the object's pose, not the clicks, is likely wrong: a full solve
@@ -548,7 +564,7 @@ class Session:
         base = self._base_sigma(c.sigma_px)
         S = ideal_sqrt_information(cam, z[None], np.array([base * self._scale]))[0]     # the graph's noise
         S_test = ideal_sqrt_information(cam, z[None], np.array([base * self._test_scale]))[0]
-        phase = self._fit_phase(oi, c.frame, c.view, kp, z, S_test) if new_frame else None
+        phase, rival = self._fit_phase(oi, c, kp, z, S_test) if new_frame else (None, None)
         # the predictive test: the residual against the current estimate, with the prediction's covariance
         pred, P, front, _, dphi = self._predict_ideal(oi, c.frame, c.view, np.array([kp]), phase)
         if not front[0]:
@@ -576,6 +592,9 @@ class Session:
         if c.flagged and new_frame:
             c.waits_for_phase = True       # not the click to pose its frame from: tested again once one does
             return r_px, math.sqrt(d2)
+        if rival is not None:              # it is on the orbit, but at which of two phases: wait for another
+            c.waits_for_phase = True
+            return _WAIT_RIVAL
         if c.flagged and out.action == "dropped":
             return r_px, math.sqrt(d2)
         if c.flagged:

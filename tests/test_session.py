@@ -367,6 +367,82 @@ def test_a_flush_that_re_solves_reports_the_flags_it_changed(cup):
     assert not any(b.id in r.changed for b in bad)          # flagged before and after
 
 
+def _look_at(eye, target, up):
+    """world_T_cam of a camera at eye looking at target (its y axis away from up)."""
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = np.c_[x, np.cross(z, x), z], eye
+    return T
+
+
+@pytest.mark.parametrize("elevation_deg, rival", [(0.0, True), (0.5, True), (5.0, False), (30.0, False)])
+def test_one_click_on_a_rim_seen_edge_on_fits_two_phases(cup, elevation_deg, rival):
+    # seen from its own plane a rim's near and far sides project to the same pixels: one click cannot
+    # tell the two phases apart, and fit_phase says so; from a few degrees above the rim it can
+    from stereobj_ba.initialize import fit_phase, points_about_axis, project_ideal
+    scene, name, _ = cup
+    obj = scene.spec.objects[name]
+    K = scene.camera(scene.spec.rig.left).K
+    a = obj.symmetry.axis / np.linalg.norm(obj.symmetry.axis)
+    side = np.cross(a, [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    e = np.radians(elevation_deg)
+    for kp in range(len(obj.keypoints)):
+        v = obj.keypoints[kp] - obj.symmetry.point
+        if np.linalg.norm(np.cross(v, a)) < 0.02:         # the rims only (not the axis, nor the handle)
+            continue
+        centre = obj.symmetry.point + (v @ a) * a
+        cTw = inv_T(_look_at(centre + 0.5 * (np.cos(e) * side + np.sin(e) * a), centre, a))
+        # clicks where the rim's near and far sides do not meet: not near the ends of its edge-on line
+        ph = np.radians(np.arange(0.0, 360.0, 7.0))
+        ring = points_about_axis(obj, obj.keypoints[[kp]], ph)[:, 0] - centre
+        toward = np.abs(ring @ side) / np.linalg.norm(ring, axis=1)
+        for phi in ph[toward > 0.5][::5]:
+            p = points_about_axis(obj, obj.keypoints[[kp]], np.array([phi]))[0]
+            uv, _ = project_ideal(p @ cTw[:3, :3].T + cTw[:3, 3], K[None])
+            got, other = fit_phase(obj, np.eye(4), cTw[None], K[None], np.array([kp]), uv, np.eye(2)[None],
+                                   rival_chi2=3.84)
+            assert (other is not None) == rival, (kp, phi, other)
+            fits = [np.angle(np.exp(1j * (x - phi))) for x in (got, other) if x is not None]
+            assert min(abs(d) for d in fits) < np.radians(1.5)            # the truth is one of them
+
+
+def test_a_new_frames_click_that_fits_two_phases_waits_and_is_fitted_with_the_next(cup, monkeypatch):
+    # the session side of the test above: a first rim click with a rival phase does not pose the frame;
+    # the next rim click's phase is fitted with it, poses the frame, and the waiting click goes in
+    from stereobj_ba import session as session_mod
+    scene, name, axis_kp = cup
+    F = int(np.unique(scene.annotations.frame[scene.annotations.object == name])[-1])
+    base, new = _frame_clicks(scene, name, F)
+    rim = [i for i in range(len(new)) if new.keypoint[i] != axis_kp]
+    s = sb.Session(base)
+    calls = []
+    real = session_mod.fit_phase
+
+    def first_has_a_rival(*args, **kw):
+        phase, rival = real(*args, **kw)
+        calls.append(len(args[4]))                            # how many clicks the phase was fitted to
+        return phase, (phase + np.pi if len(calls) == 1 else rival)
+
+    monkeypatch.setattr(session_mod, "fit_phase", first_has_a_rival)
+    i0 = rim[0]
+    w = s.add_click(name, F, VIEWS[new.view[i0]], int(new.keypoint[i0]), new.uv[i0])
+    assert w.how == "waiting" and "two phases" in w.why and not w.flagged
+    assert s.predict(name, F, "left").free.any()              # not posed
+    out = [s.add_click(name, F, VIEWS[new.view[i]], int(new.keypoint[i]), new.uv[i]) for i in rim[1:]]
+    assert calls[:2] == [1, 2]                                # the second fit took the waiting click too
+    assert all(r.how == "incremental" and not r.flagged for r in out), out
+    assert s.click_state(w.id)["in_graph"] and not s.click_state(w.id)["flagged"]
+    monkeypatch.undo()
+    s.settle(3)
+    oi = list(scene.spec.objects).index(name)
+    full = sb.solve(replace(scene, annotations=s.annotations))
+    Q = s.isam.calculateEstimatePose3(keys.Q(oi, F)).matrix()
+    assert np.max(np.abs(_kp(scene, name, Q) - _kp(scene, name, full.values.atPose3(keys.Q(oi, F)).matrix()))) < 20e-6
+
+
 def _orbit_normal(s, name, new, i):
     """The image direction across keypoint i's orbit about the axis at its click (unit, raw px)."""
     f, k = int(new.frame[i]), int(new.keypoint[i])
