@@ -112,6 +112,11 @@ class CovarianceReport:
     bayes_tree: object = field(default=None, repr=False, compare=False)       # gtsam.GaussianBayesTree (library use)
     recipe: GraphRecipe | None = field(default=None, repr=False, compare=False)  # the one its graph was built with
 
+    def __getstate__(self):
+        """Pickled without ``bayes_tree`` (GTSAM's Bayes trees do not pickle); what needs it (suggest's
+        information model, joint_marginal) recomputes the covariance or says so."""
+        return {**self.__dict__, "bayes_tree": None}
+
 
 # --------------------------------------------------------------------------- helpers
 def keypoint_jacobian(world_T_object: np.ndarray, object_p: np.ndarray) -> np.ndarray:
@@ -244,6 +249,9 @@ def _qr_determined(bt) -> bool:
 
 def joint_marginal(report: CovarianceReport, ks: list[int]) -> np.ndarray:
     """Joint marginal covariance of graph keys (e.g. [keys.X(f), keys.O(i)]) from a report's Bayes tree."""
+    if report.bayes_tree is None:
+        raise StereoObjBAError("this covariance report has no Bayes tree (it was pickled): compute it again "
+                               "with covariance(scene, estimate) where it is needed")
     return _joint(report.bayes_tree, ks, [_dims(k) for k in ks])
 
 

@@ -141,6 +141,9 @@ class Session:
                                np.array(a.uv[i], float), float(a.sigma_px[i])) for i in range(len(a))]
         if result is None:
             result = solve(scene, recipe)
+        elif result.bundle is None and result.values is not None:     # e.g. unpickled: its graph did not travel
+            self._check_result(result, scene)
+            result = solve(scene, result.recipe, start=result)
         self._adopt(result)
 
     # ----------------------------------------------------------------- the graph
@@ -150,10 +153,7 @@ class Session:
         scene = self.scene if scene is None else scene
         if result.bundle is None or result.values is None:
             raise StereoObjBAError("a live session needs a joint solve (the sequential recipe builds no graph)")
-        from .solve import input_hash
-        if result.summary.get("input_hash") != input_hash(scene, result.recipe):
-            raise StereoObjBAError("the solve result is not of this scene's clicks and files (its input hash differs): "
-                                   "pass the result of solve(scene), or no result")
+        self._check_result(result, scene)
         names = list(scene.spec.objects)
         relabels = {(r["object"], int(r["frame"])): np.asarray(r["permutation"]) for r in result.flags.relabels}
         bundle = result.bundle
@@ -193,6 +193,13 @@ class Session:
             self._clicks[i].solved = True
         self._broken = False
         self._estimate = None
+
+    @staticmethod
+    def _check_result(result: SolveResult, scene: Scene) -> None:
+        from .solve import input_hash
+        if result.summary.get("input_hash") != input_hash(scene, result.recipe):
+            raise StereoObjBAError("the solve result is not of this scene's clicks and files (its input hash differs): "
+                                   "pass the result of solve(scene), or no result")
 
     def _new_isam(self, factorization: str):
         p = gtsam.ISAM2Params()

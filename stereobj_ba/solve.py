@@ -62,6 +62,12 @@ class SolveResult:
     def summary(self) -> dict:
         return self.estimate.extra["summary"]
 
+    def __getstate__(self):
+        """Pickled (e.g. back from a Dask or multiprocessing worker) without ``bundle``: GTSAM's factor
+        graphs do not pickle. Everything else travels; a warm start from it rebuilds what it would have
+        reused, and a live session warm-solves it once to have a graph."""
+        return {**self.__dict__, "bundle": None}
+
 
 def legacy_input_hash(scene: Scene, recipe: GraphRecipe) -> str:
     """The input hash of solutions made before the clicks were hashed as held (annotations.jsonl's bytes):

@@ -245,3 +245,37 @@ def test_object_alignment_descends_the_graphs_robust_cost(kernel):
     rec = replace(rec, robust={**rec.robust, "clicks": Kernel(*kernel)})
     r = sb.solve(scene, rec)
     assert r.status == "converged" and r.summary["iterations"] < 25, (kernel, r.summary["iterations"])
+
+
+def _solve_in_worker(path):
+    s = sb.load_scene(path)
+    r = sb.solve(s)
+    return r, sb.covariance(s, r.estimate)
+
+
+def test_results_come_back_from_a_worker_process(small):
+    # a batch run (Dask, multiprocessing) pickles what a worker returns: results must travel as data;
+    # GTSAM's graph and Bayes tree do not pickle and stay behind, and what needs them says so or rebuilds
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from stereobj_ba import keys
+    from stereobj_ba.covariance import joint_marginal
+    from stereobj_ba.errors import StereoObjBAError
+    scene, _ = small
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        r, rep = pool.submit(_solve_in_worker, str(scene.root)).result()
+    here = sb.solve(scene)
+    assert r.bundle is None and rep.bayes_tree is None
+    for n, T in here.estimate.world_T_object.items():
+        assert np.allclose(r.estimate.world_T_object[n], T, atol=1e-9)
+    assert r.summary["input_hash"] == here.summary["input_hash"] and r.flags == here.flags
+    assert rep.objects["hammer"].keypoint_rmse_m == pytest.approx(
+        sb.covariance(scene, here.estimate).objects["hammer"].keypoint_rmse_m, rel=1e-6)
+    with pytest.raises(StereoObjBAError, match="no Bayes tree"):
+        joint_marginal(rep, [keys.O(0)])
+    again = sb.solve(scene, start=r)                      # a warm start from it
+    assert again.iterations <= here.iterations and again.bundle is not None
+    s = sb.Session(scene, r)                              # a live session from it (warm-solved once)
+    assert np.allclose(s.world_T_object("hammer"), here.estimate.world_T_object["hammer"], atol=1e-7)
+    assert sb.suggest_frames(scene, r.estimate, "hammer", 1, "information", report=rep)
