@@ -1,7 +1,8 @@
 """Score a solution against ground truth (simulated scenes).
 
 Per object: rotation error (deg), translation error (mm), keypoint RMSE (mm,
-world frame), ADD and ADD-S (mm) over the CAD mesh's vertices (``add_mm``,
+world frame), ADD and ADD-S (mm) over the CAD mesh's vertices, every one as the file
+stores them, as the BOP toolkit reads them (``add_mm``,
 ``adds_mm``: both for every object with a mesh, so every row has the same keys;
 ``add_metric`` names the one the BOP convention reports, "adds" for a symmetric
 object, "add" else); for a symmetric object the closest symmetric twin of the
@@ -56,12 +57,14 @@ def closest_twin(obj: ObjectModel, world_T_est: np.ndarray, world_T_true: np.nda
     return min((world_T_true @ S for S in symmetry_transforms(obj)), key=err)
 
 
-def _mesh_points(scene: Scene, obj: ObjectModel, n: int = 2000) -> np.ndarray | None:
-    mesh = load_mesh(scene.root, obj.model, process=True)
+def _mesh_points(scene: Scene, obj: ObjectModel, n: int | None = None) -> np.ndarray | None:
+    """The model's vertices as the file stores them (the BOP toolkit's ADD points): every one, or a fixed
+    random n of them (for an expectation over many poses)."""
+    mesh = load_mesh(scene.root, obj.model, process=False)
     if mesh is None:
         return None
     v = np.asarray(mesh.vertices, float)
-    if len(v) > n:
+    if n is not None and len(v) > n:
         v = v[np.random.default_rng(0).choice(len(v), n, replace=False)]
     return v
 

@@ -498,6 +498,15 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
     return est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used, sorted(reuse), n_flag0
 
 
+def _ignored(meas, left_out) -> dict:
+    """The measurements' counts of what could not be used, with the clicks in frames the solve left out."""
+    out = dict(meas.ignored)
+    n = int(np.sum(np.isin(meas.clicks.frame, [d["frame"] for d in left_out])))
+    if n:
+        out["clicks in frames the solve left out (flags.json frames)"] = n
+    return out
+
+
 def _flags(scene, meas, est, state: _ClickState, recipe, left_out) -> Flags:
     from .residuals import residuals as raw_residuals
     ck = meas.clicks
@@ -607,7 +616,7 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default",
                                if n not in est.world_T_object},
         "frames_left_out": [{"frame": d["frame"], "reason": d["reason"]} for d in left_out],
         "unused_markers": {str(k): v for k, v in init.unused_markers.items()},
-        "ignored": meas.ignored,
+        "ignored": _ignored(meas, left_out),
         "timings_s": {k: round(v, 4) for k, v in tm.items()},
         "warm_start": None if init.warm is None else {
             "from": "solve" if start_result is not None else "estimate", **init.warm,

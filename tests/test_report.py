@@ -164,3 +164,26 @@ def test_evaluate_without_mesh_or_objects(solved, tmp_path):
     _no_nan(format_evaluation(ev))
     # every float in a normal evaluation is finite
     _strict(evaluate(scene, sol, truth))
+
+
+def test_add_is_the_mean_over_every_stored_vertex(solved, tmp_path):
+    # as the BOP toolkit computes it: each vertex the model file stores counts, duplicates and all (no
+    # merging, no subsampling); checked against a hand computation on a model with duplicated vertices
+    import shutil
+
+    import trimesh
+    scene, truth, sol = solved
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "none")
+    obj = scene.spec.objects[name]
+    root = tmp_path / "scene"
+    shutil.copytree(scene.root, root, ignore=shutil.ignore_patterns("solution"))
+    m = trimesh.load(root / obj.model, force="mesh", process=False)
+    v = np.concatenate([m.vertices, m.vertices[:3], m.vertices[:3]])       # three vertices stored 3 times
+    rng = np.random.default_rng(4)
+    v = np.concatenate([v, v[rng.integers(0, len(v), 2500)] + rng.normal(0, 1e-3, (2500, 3))])
+    f = np.concatenate([m.faces, len(m.vertices) + np.array([[0, 1, 2], [3, 4, 5]])])
+    trimesh.Trimesh(v, f, process=False).export(root / obj.model)
+    ev = evaluate(replace(scene, root=root), sol, truth)["objects"][name]
+    Te, Tt = sol.world_T_object[name], truth.world_T_object[name]
+    d = np.linalg.norm((v @ Te[:3, :3].T + Te[:3, 3]) - (v @ Tt[:3, :3].T + Tt[:3, 3]), axis=1)
+    assert ev["add_mm"] == pytest.approx(np.mean(d) * 1e3, rel=1e-9)

@@ -106,6 +106,14 @@ def test_frames_failing_the_rule_are_left_out_with_reason(small):
     assert f in flagged and "1 marker" in flagged[f]
     assert any(d["frame"] == f for d in r.summary["frames_left_out"])
     assert f not in r.labels.frames
+    # a click in the left-out frame is counted as not used (every click is accounted for)
+    a = scene.annotations
+    extra = a.select(np.arange(len(a)) < 1)
+    extra = replace(extra, frame=np.array([f]), line=np.array([len(a) + 1]))
+    clicks = type(a)(*(np.concatenate([getattr(a, k), getattr(extra, k)]) for k in a.__dataclass_fields__))
+    r2 = sb.solve(replace(scene, rig=cut, annotations=clicks))
+    assert r2.summary["ignored"].get("clicks in frames the solve left out (flags.json frames)") == 1
+    assert r2.residuals["clicks"]["count"] + len(r2.flags.clicks) + 1 == len(clicks)
 
 
 def test_frames_with_one_tag_in_both_views_are_posed_by_both_views():
