@@ -24,7 +24,9 @@ class _Group(click.Group):
     """One line on stderr and exit status 2 for every user mistake, command-line ones included."""
 
     def main(self, *args, **kwargs):
+        from .procs import Terminated, sigterm_as_interrupt
         kwargs["standalone_mode"] = False
+        sigterm_as_interrupt()                 # kill PID cleans up as Ctrl-C does (stereobj_ba/procs.py)
         try:
             rv = super().main(*args, **kwargs)
         except click.UsageError as e:          # bad option values, unknown options, missing arguments
@@ -32,7 +34,10 @@ class _Group(click.Group):
             _fail(f"{where}: {' '.join(e.format_message().split())} (see {where} --help)")
         except click.ClickException as e:
             _fail(" ".join(e.format_message().split()))
-        except click.Abort:
+        except click.Abort as e:
+            if isinstance(e.__cause__, Terminated):
+                click.echo("terminated", err=True)
+                sys.exit(143)
             click.echo("aborted", err=True)
             sys.exit(130)
         sys.exit(rv if isinstance(rv, int) else 0)
@@ -297,13 +302,10 @@ def _parse_frames(value):
         return None
     if value == "all":
         return "all"
-    try:
-        out = [int(x) for x in value.split(",") if x.strip()]
-    except ValueError:
-        out = []
-    if not out:
+    parts = [x.strip() for x in value.split(",") if x.strip()]
+    if not parts or not all(x.isascii() and x.isdigit() for x in parts):    # not "1_0", not full-width digits
         raise click.BadParameter("give 'all' or comma-separated frame numbers, e.g. 120,300")
-    return out
+    return list(dict.fromkeys(int(x) for x in parts))                          # each once, in the order given
 
 
 @main.command()
@@ -349,6 +351,7 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
             raise click.BadParameter(f"{html_path}: give a .html path (a report never replaces another file)",
                                      param_hint="'--html'")
         _writable_dir(html_path.parent)
+    _writable_dir(sol_dir)                 # covariance.json goes there: fail now, not after the work
     recipe = _graph_recipe(sol, given)
     rep = run(sc, sol, recipe, fixed_sigmas=fixed_sigmas, frames=frames, rig_sigmas=html_path is not None)
     if mc:
@@ -358,7 +361,7 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
         t0 = time.perf_counter()
         rep = replace(rep, monte_carlo=monte_carlo(sc, sol, rep, mc, workers=workers))
         rep.timings["monte_carlo"] = time.perf_counter() - t0
-    write_json_atomic(sol_dir / "covariance.json", json_safe(report_to_json(rep)), indent=None)
+    write_json_atomic(sol_dir / "covariance.json", json_safe(report_to_json(rep)), indent=None, sweep=True)
     click.echo(format_report(rep, sc))
     _note_missing_models(sc, "its expected ADD is over its keypoints, not its mesh")
     if html_path:
@@ -368,7 +371,7 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
         from .robust import solved_clicks
         recipe = rep.recipe
         meas, rows, _ = solved_clicks(sc, build_measurements(sc, recipe), sol, recipe.outliers.downweight)
-        write_text_atomic(html_path, html_report(rep, sc, sol, residuals(sc, meas, sol, rows)))
+        write_text_atomic(html_path, html_report(rep, sc, sol, residuals(sc, meas, sol, rows)), sweep=True)
         click.echo(f"wrote {html_path}")
     click.echo(f"wrote {sol_dir / 'covariance.json'}")
 
@@ -474,31 +477,52 @@ def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_obj
     noise = replace(noise, outlier_click_fraction=outliers, swapped_symmetric_fraction=swaps)
     t0 = time.perf_counter()
     sim = run(preset, seed, noise, n_frames=n_frames, continuous_object=continuous_object)
-    for d in stale:              # the old scene's own files go, so nothing of it mixes with the new one
-        if d.is_symlink() or d.is_file():
-            d.unlink()
-        elif d.is_dir():
-            shutil.rmtree(d)
-    write_scene(sim, out)
-    sc = sim.scene
-    click.echo(f"wrote {out}: {len(sc.rig.frame_numbers)} rig frames, {len(sc.spec.objects)} objects, "
-               f"{len(sc.annotations)} clicks, {len(sc.spec.markers)} markers ({time.perf_counter() - t0:.1f} s)")
-    if images:
-        from .render import render_scene_images
-        t0 = time.perf_counter()
-        frames = None
-        if static_images:
-            frames = {"rig": [int(f) for f in sc.rig.frame_numbers]}
-            for cam, det in sc.static.items():
-                sel = []
-                for t in (0, 1):
-                    sel += [int(f) for f in det.frame_numbers[det.frame_targets == t][:static_images]]
-                frames[cam] = sel
-        r = render_scene_images(sim, out, frames=frames, workers=workers, seed=seed,
-                                ext="jpg" if jpeg_quality else "png", jpeg_quality=jpeg_quality)
-        click.echo(f"rendered {r['images']} images into {Path(out) / 'images'} ({time.perf_counter() - t0:.1f} s)")
-        if no_detections:
-            shutil.rmtree(Path(out) / "detections")
+    # all or nothing: the scene is written into a staging directory beside OUT, then moved in
+    import tempfile
+
+    from .io.atomic import renamed_error, sweep_stale, temp_prefix
+    out = Path(out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        sweep_stale(out.parent, out.name)         # one a killed run left
+        stage = Path(tempfile.mkdtemp(prefix=temp_prefix(out.name), suffix=".tmp", dir=out.parent))
+    except OSError as e:
+        raise OSError(e.errno, e.strerror, str(out)) from None
+    try:
+        write_scene(sim, stage)
+        sc = sim.scene
+        click.echo(f"wrote {out}: {len(sc.rig.frame_numbers)} rig frames, {len(sc.spec.objects)} objects, "
+                   f"{len(sc.annotations)} clicks, {len(sc.spec.markers)} markers ({time.perf_counter() - t0:.1f} s)")
+        if images:
+            from .render import render_scene_images
+            t0 = time.perf_counter()
+            frames = None
+            if static_images:
+                frames = {"rig": [int(f) for f in sc.rig.frame_numbers]}
+                for cam, det in sc.static.items():
+                    sel = []
+                    for t in (0, 1):
+                        sel += [int(f) for f in det.frame_numbers[det.frame_targets == t][:static_images]]
+                    frames[cam] = sel
+            r = render_scene_images(sim, stage, frames=frames, workers=workers, seed=seed,
+                                    ext="jpg" if jpeg_quality else "png", jpeg_quality=jpeg_quality)
+            click.echo(f"rendered {r['images']} images into {out / 'images'} ({time.perf_counter() - t0:.1f} s)")
+            if no_detections:
+                shutil.rmtree(stage / "detections")
+        out.mkdir(exist_ok=True)
+        for d in stale:          # the old scene's own files go, so nothing of it mixes with the new one
+            if d.is_symlink() or d.is_file():
+                d.unlink()
+            elif d.is_dir():
+                shutil.rmtree(d)
+        for item in sorted(stage.iterdir(), key=lambda p: p.name == "scene.json"):     # scene.json last
+            os.replace(item, out / item.name)
+    except OSError as e:
+        if isinstance(e, BrokenPipeError):
+            raise
+        raise renamed_error(e, stage, out) from None
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
 
 
 @main.command()

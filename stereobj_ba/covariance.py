@@ -47,6 +47,7 @@ WEAK_PRIOR_SIGMA = 1.0        # rad / m on every object pose: keeps elimination 
                               # to the data, whose information is ~1e6 times larger, and subtracted again
 UNOBSERVABLE_REL = 1e-9       # information eigenvalue / largest one below this = unobservable
 RESCALE_TOL = 0.03            # re-linearise with the estimated sigmas if they moved by more than this
+INFLATION_TOL = 0.01          # widen the estimated sigmas for their own uncertainty where it is more than this
 
 
 @dataclass(frozen=True)
@@ -408,7 +409,7 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
     scales = {f: 1.0 for f in FAMILIES} if fixed_sigmas else solved_scales
     tm["measurements"] = time.perf_counter() - t0
 
-    for _ in range(3):
+    def marginals(scales):
         t0 = time.perf_counter()
         bundle = _graph_at(scene, meas, recipe, solution, scales, click_rows)
         tm["build"] = tm.get("build", 0) + time.perf_counter() - t0
@@ -420,6 +421,10 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
         tm["marginals"] = tm.get("marginals", 0) + time.perf_counter() - t0
         objects, kp_cov_by_key, n_unobs = _objects(scene, meas, solution, bundle, root, dims, root_cov, scales,
                                                   click_rows)
+        return bundle, root, gfg, bt, dims, root_cov, objects, kp_cov_by_key, n_unobs
+
+    for attempt in range(3):
+        bundle, root, gfg, bt, dims, root_cov, objects, kp_cov_by_key, n_unobs = marginals(scales)
         lev = _leverages(bundle, gfg, root, root_cov, kp_cov_by_key)
         n_free = 6 * (len(solution.world_T_static) + len(solution.rig_frames) + len(solution.marker_corners_world)
                       + len(objects)) - n_unobs + sum(len(p) for p in solution.phases.values())
@@ -430,9 +435,16 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
         if fixed_sigmas:
             break
         want = {f: noise[f].used_scale for f in FAMILIES}
-        if all(abs(want[f] / scales[f] - 1) <= RESCALE_TOL for f in FAMILIES):
-            break
+        if all(abs(want[f] / scales[f] - 1) <= RESCALE_TOL for f in FAMILIES) or attempt == 2:
+            break                          # (the report's scales are the ones its graph was built with)
         scales = want
+    # an estimated sigma is itself uncertain: from r redundant measurements the pose error is Student-t with
+    # r dof, whose covariance is r / (r - 2) times the Gaussian one with the estimate plugged in
+    # (variance.estimate_inflation); it matters where a family has few (a scene clicked in one frame)
+    t = {f: 1.0 if fixed_sigmas else noise[f].estimate_inflation for f in FAMILIES}
+    if any(t[f] > 1 + INFLATION_TOL for f in FAMILIES):
+        scales = {f: scales[f] * t[f] for f in FAMILIES}
+        bundle, root, gfg, bt, dims, root_cov, objects, kp_cov_by_key, n_unobs = marginals(scales)
 
     statics = {}
     off = np.cumsum([0] + dims)

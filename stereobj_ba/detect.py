@@ -748,7 +748,10 @@ def _target_of(ranges, frame: int) -> str | None:
 _WORKER: dict = {}
 
 
-def _init_worker(detector: str, family: str, params: dict, single_thread: bool) -> None:
+def _init_worker(detector: str, family: str, params: dict, single_thread: bool, parent: int | None = None) -> None:
+    if parent is not None:           # a worker process: it dies with the command (procs.die_with_parent)
+        from .procs import die_with_parent
+        die_with_parent(parent)
     if single_thread:
         cv2.setNumThreads(1)
     _WORKER.update(detector=detector, family=family, params=params)
@@ -805,7 +808,7 @@ class _Runner:
             for t in tasks:
                 if self.pool is None:
                     self.pool = ProcessPoolExecutor(self.workers, multiprocessing.get_context("spawn"),
-                                                    _init_worker, (*self.init_args, True))
+                                                    _init_worker, (*self.init_args, True, os.getpid()))
                 pending.append((t[0][3], self.pool.submit(_detect_task, t)))
                 while len(pending) >= 4 * self.workers:
                     yield pending.popleft()[1].result()
@@ -1211,7 +1214,7 @@ class _Output:
         from .io.atomic import write_jsonl_atomic
 
         try:
-            write_jsonl_atomic(self.path, [_ordered(self.rows[f]) for f in sorted(self.rows)])
+            write_jsonl_atomic(self.path, [_ordered(self.rows[f]) for f in sorted(self.rows)], sweep=True)
         except OSError as e:
             raise StereoObjBAError(f"{self.path}: cannot write ({e.strerror or e})") from None
         self.dirty = False

@@ -76,7 +76,10 @@ def _sample(meas, pred: dict, scales: dict, rng) -> object:
 _STATE = {}
 
 
-def _init_worker(scene, sol, recipe, scales, click_rows, pred, meas):
+def _init_worker(scene, sol, recipe, scales, click_rows, pred, meas, parent: int | None = None):
+    if parent is not None:           # a worker process: it dies with the command (procs.die_with_parent)
+        from .procs import die_with_parent
+        die_with_parent(parent)
     _STATE.update(scene=scene, sol=sol, recipe=recipe, scales=scales, click_rows=click_rows, pred=pred, meas=meas)
 
 
@@ -104,7 +107,8 @@ def monte_carlo(scene: Scene, solution: SceneEstimate, report: CovarianceReport,
         runs = [_run(s) for s in seeds]
     else:
         ctx = mp.get_context("fork")
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=args) as ex:
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                                 initargs=(*args, os.getpid())) as ex:
             runs = list(ex.map(_run, seeds, chunksize=max(1, n // (4 * workers))))
     out = {"samples": n, "objects": {}}
     for oname, oc in report.objects.items():

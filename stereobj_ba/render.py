@@ -915,21 +915,31 @@ def _run_workers(job: _Job, tasks: list, workers: int) -> int:
     deadlock the children, and "spawn" re-runs the caller's unguarded script in every child.
     """
     workers = max(1, min(workers, len(tasks)))
-    with tempfile.TemporaryDirectory(prefix="stereobj-render-") as tmp:
+    from .io.atomic import sweep_stale, temp_prefix
+    sweep_stale(tempfile.gettempdir(), "stereobj-render")        # a job file a killed run left
+    with tempfile.TemporaryDirectory(prefix=temp_prefix("stereobj-render"), suffix=".tmp") as tmp:
         jobfile = Path(tmp) / "job.pkl"
         with open(jobfile, "wb") as f:
             pickle.dump((job, tasks), f, protocol=pickle.HIGHEST_PROTOCOL)
         env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        env["STEREOBJ_BA_PARENT"] = str(os.getpid())
         procs = [subprocess.Popen([sys.executable, "-m", "stereobj_ba.render", "--worker", str(jobfile), str(k),
                                    str(workers)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
                  for k in range(workers)]
         total, errors = 0, []
-        for k, p in enumerate(procs):
-            out, err = p.communicate()
-            if p.returncode != 0:
-                errors.append(f"worker {k} (exit {p.returncode}): {err.decode(errors='replace')[-3000:]}")
-                continue
-            total += int(out.decode().strip().splitlines()[-1])
+        try:
+            for k, p in enumerate(procs):
+                out, err = p.communicate()
+                if p.returncode != 0:
+                    errors.append(f"worker {k} (exit {p.returncode}): {err.decode(errors='replace')[-3000:]}")
+                    continue
+                total += int(out.decode().strip().splitlines()[-1])
+        except BaseException:              # Ctrl-C, SIGTERM: the workers stop with this process
+            for p in procs:
+                p.kill()
+            for p in procs:
+                p.wait()
+            raise
         if errors:
             raise RuntimeError("rendering failed:\n" + "\n".join(errors))
     return total
@@ -940,6 +950,10 @@ def _worker_main(argv: list[str]) -> int:
     if len(argv) != 4 or argv[0] != "--worker":
         print("usage: python -m stereobj_ba.render --worker JOBFILE K N", file=sys.stderr)
         return 2
+    parent = os.environ.get("STEREOBJ_BA_PARENT")
+    if parent and parent.isdigit():        # it dies with the command (procs.die_with_parent)
+        from .procs import die_with_parent
+        die_with_parent(int(parent))
     with open(argv[1], "rb") as f:
         job, tasks = pickle.load(f)
     k, n = int(argv[2]), int(argv[3])

@@ -286,7 +286,7 @@ class Session:
 
     # ----------------------------------------------------------------- predicting
     def _object_index(self, name: str) -> int:
-        if name not in self.scene.spec.objects:
+        if not isinstance(name, str) or name not in self.scene.spec.objects:
             raise StereoObjBAError(f"unknown object {name!r} (scene.json lists {sorted(self.scene.spec.objects)})")
         return self._names.index(name)
 
@@ -453,6 +453,8 @@ class Session:
 
     # ----------------------------------------------------------------- editing
     def _click(self, click_id: int) -> _Click:
+        if not _is_int(click_id):
+            raise StereoObjBAError(f"a click id is an integer, got {click_id!r}")
         if not 0 <= int(click_id) < len(self._clicks) or self._clicks[int(click_id)].removed:
             raise StereoObjBAError(f"no click with id {click_id} in this session")
         return self._clicks[int(click_id)]
@@ -462,20 +464,23 @@ class Session:
         oi = self._object_index(name)
         v = self._view(view)
         obj = self.scene.spec.objects[name]
-        if not all(isinstance(x, (int, np.integer)) and not isinstance(x, bool) for x in (frame, keypoint)):
+        if not (_is_int(frame) and _is_int(keypoint)):
             raise StereoObjBAError(f"frame and keypoint must be integers, got {frame!r} and {keypoint!r}")
         frame, keypoint = int(frame), int(keypoint)
         if not 0 <= keypoint < len(obj.keypoints):
             raise StereoObjBAError(f"object {name!r} has keypoints 0..{len(obj.keypoints) - 1}, got {keypoint}")
-        if frame < 0:
-            raise StereoObjBAError(f"frame must be a non-negative frame number, got {frame}")
-        uv = np.asarray(uv, float).reshape(2)
+        from .io.scene_io import MAX_FRAME
+        if not 0 <= frame <= MAX_FRAME:
+            raise StereoObjBAError(f"frame must be a frame number in [0, {MAX_FRAME:,}], got {frame}")
+        uv = _pixel(uv)
         cam = self._camera(v)
         if not np.all(np.isfinite(uv)) or not (-cam.width <= uv[0] <= 2 * cam.width and
                                                -cam.height <= uv[1] <= 2 * cam.height):
             raise StereoObjBAError(f"click {uv.tolist()} is not a pixel of the {cam.width}x{cam.height} {view} image")
         from .io.scene_io import SIGMA_RANGE_PX
-        if sigma_px is not None and not (np.isfinite(sigma_px) and SIGMA_RANGE_PX[0] <= sigma_px <= SIGMA_RANGE_PX[1]):
+        if sigma_px is not None and not (isinstance(sigma_px, (int, float, np.integer, np.floating))
+                                         and not isinstance(sigma_px, bool) and np.isfinite(sigma_px)
+                                         and SIGMA_RANGE_PX[0] <= sigma_px <= SIGMA_RANGE_PX[1]):
             raise StereoObjBAError(f"sigma_px must be within [{SIGMA_RANGE_PX[0]:g}, {SIGMA_RANGE_PX[1]:g}] px, "
                                    f"got {sigma_px!r}")
         return oi, v, frame, keypoint, uv
@@ -640,6 +645,8 @@ class Session:
         """More iSAM2 steps without new clicks (relinearise, re-solve), e.g. while the tool is idle: each
         update is one Gauss-Newton step from where the last left off (bench/bench_session.py: one brings
         the objects from ~3-6 um to ~1-3 um of the batch optimum of the same graph)."""
+        if not _is_int(updates) or updates < 0:
+            raise StereoObjBAError(f"updates must be a non-negative integer, got {updates!r}")
         for _ in range(int(updates)):
             self.isam.update()
         self._estimate = None
@@ -686,6 +693,21 @@ class Session:
     def click_ids(self) -> list[int]:
         """The ids of the current clicks, in the order of ``annotations``."""
         return [i for i, c in enumerate(self._clicks) if not c.removed]
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+
+def _pixel(uv) -> np.ndarray:
+    """A click's (u, v) as a float array (2,), else StereoObjBAError."""
+    try:
+        a = np.asarray(uv, dtype=float)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.shape != (2,) or isinstance(uv, (str, bytes, dict)):
+        raise StereoObjBAError(f"a click is a pixel (u, v): two numbers, got {uv!r}")
+    return a
 
 
 def _thresholds(rig: float):

@@ -498,6 +498,37 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
     return est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used, sorted(reuse), n_flag0
 
 
+def _undetermined(scene, meas, est, flagged) -> dict[str, str]:
+    """Objects whose clicks that passed the outlier test do not pose them by the placement rule (4
+    keypoints in one view of a frame, or 3 in both views; or, but for a continuous-symmetry object, 3
+    keypoints each clicked in two views): object -> why. E.g. every click at one pixel: the test flags
+    them all, and the pose left is the seed's."""
+    ck = meas.clicks
+    used = np.flatnonzero(np.isin(ck.frame, est.rig_frames))
+    kept = np.setdiff1d(used, flagged)
+    out = {}
+    for oi, (name, obj) in enumerate(scene.spec.objects.items()):
+        if name not in est.world_T_object:
+            continue
+        r = kept[ck.obj[kept] == oi]
+        views = {}
+        for f, v, k in zip(ck.frame[r], ck.view[r], ck.keypoint[r]):
+            views.setdefault((int(f), int(v)), set()).add(int(k))
+        one_view = any(len(ks) >= 4 for ks in views.values())
+        both = any(len(views.get((f, 0), set()) & views.get((f, 1), set())) >= 3 for f, _ in views)
+        seen = {}
+        for (f, v), ks in views.items():
+            for k in ks:
+                seen[k] = seen.get(k, 0) + 1
+        tri = obj.symmetry.type != "continuous" and sum(n >= 2 for n in seen.values()) >= 3
+        if not (one_view or both or tri):
+            n_all = int(np.sum(ck.obj[used] == oi))
+            out[name] = (f"{n_all - len(r)} of its {n_all} clicks in solved frames were flagged by the outlier test, "
+                         f"and the {len(r)} left do not pose it (4 keypoints in one view, or 3 in two views): "
+                         f"check its clicks")
+    return out
+
+
 def _ignored(meas, left_out) -> dict:
     """The measurements' counts of what could not be used, with the clicks in frames the solve left out."""
     out = dict(meas.ignored)
@@ -592,6 +623,11 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default",
     else:
         est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used, reused, n_flag0 = \
             _joint(scene, meas, recipe, init, tm, scales0, flagged0, reuse_from=start_result)
+    lost = _undetermined(scene, meas, est, state.flagged)
+    if lost:                     # the outlier test left too few of an object's clicks to pose it
+        est = replace(est, world_T_object={n: T for n, T in est.world_T_object.items() if n not in lost},
+                      phases={n: p for n, p in est.phases.items() if n not in lost})
+        init = replace(init, unplaced={**init.unplaced, **lost})
     t0 = time.perf_counter()
     res = residual_summary(residuals(scene, meas, est, np.setdiff1d(used, state.flagged)))
     labels = pose_labels(est, scene.spec.objects)

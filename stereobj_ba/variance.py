@@ -26,6 +26,7 @@ import numpy as np
 from .residuals import FAMILIES
 
 MIN_SIGMA_SCALE = 1e-3
+MIN_REDUNDANCY = 4.0      # below it an estimated sigma's own spread is taken as at r = 4 (see estimate_inflation)
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,16 @@ class FamilyNoise:
     def used_scale(self) -> float:
         """The scale the graph is weighted with (module docstring)."""
         return max(self.sigma_scale, MIN_SIGMA_SCALE)
+
+    @property
+    def estimate_inflation(self) -> float:
+        """Factor on the estimated sigma for the covariance: sqrt(r / (r - 2)), the Student-t covariance of
+        a pose whose noise scale was estimated from r redundant measurements (with a flat prior on log
+        sigma); r taken as at least MIN_REDUNDANCY (at most sqrt(2)). 1 where nothing was estimated."""
+        if self.redundancy <= 0 or self.measurements == 0:
+            return 1.0
+        r = max(self.redundancy, MIN_REDUNDANCY)
+        return float(np.sqrt(r / (r - 2.0)))
 
     @property
     def estimated_sigma_px(self) -> float:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
@@ -272,6 +273,9 @@ def test_report_paths_and_frames_are_checked_before_anything_is_written(scene_di
     assert (d / "solution" / "solution.json").read_bytes() == before
     r = CliRunner().invoke(main, ["covariance", str(d), "--frames", ","])
     assert r.exit_code == 2 and "comma-separated frame numbers" in r.output, r.output
+    for odd in ("1_0", "\uff11", "-1", "1e2"):            # int() would read the first two as 10 and 1
+        r = CliRunner().invoke(main, ["covariance", str(d), "--frames", odd])
+        assert r.exit_code == 2 and "comma-separated frame numbers" in r.output, (odd, r.output)
     assert not (d / "solution" / "covariance.json").exists()
 
 
@@ -489,3 +493,66 @@ def test_output_piped_into_a_reader_that_left_is_not_an_error(scene_dir, tmp_pat
     p.stdout.close()
     err = p.stderr.read().decode()
     assert p.wait() != 2 and "error" not in err, err
+
+
+def test_a_read_only_solution_is_refused_before_the_covariance_work(scene_dir, tmp_path, monkeypatch):
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    import importlib
+    cov_mod = importlib.import_module("stereobj_ba.covariance")
+    ran = []
+    monkeypatch.setattr(cov_mod, "covariance", lambda *a, **k: ran.append(1))
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == d / "solution" else real(p, mode))
+    r = CliRunner().invoke(main, ["covariance", str(d)])
+    assert r.exit_code == 2 and "cannot write" in r.output and not ran, r.output
+
+
+def _render_workers_of(pid: int) -> list[int]:
+    """pids of render workers started by process pid (their job file's path holds its pid)."""
+    out = []
+    for p in Path("/proc").iterdir():
+        try:
+            cmd = (p / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"stereobj_ba.render" in cmd and any(f"stereobj-render.{pid}.".encode() in c for c in cmd):
+            out.append(int(p.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="needs /proc to find the workers")
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
+def test_a_killed_command_leaves_no_workers_and_no_half_written_scene(tmp_path, sig):
+    # `kill PID` (a scheduler, timeout) signals the command alone: SIGTERM runs Ctrl-C's clean-up (exit
+    # 143, nothing half-written); after SIGKILL nothing can, but the workers die with it and the next run
+    # removes the staging it left
+    import signal
+    import subprocess
+    import sys
+    import time
+    out = tmp_path / "scene"
+    cmd = [sys.executable, "-c", "from stereobj_ba.cli import main; main()", "simulate", str(out), "--preset",
+           "small", "--seed", "2", "--images", "--static-images", "1", "--workers", "2"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    t0 = time.time()
+    while not _render_workers_of(p.pid) and time.time() - t0 < 60 and p.poll() is None:
+        time.sleep(0.1)
+    assert _render_workers_of(p.pid), "the render workers never started"
+    time.sleep(0.5)
+    p.send_signal(getattr(signal, sig))
+    _, err = p.communicate(timeout=30)
+    t0 = time.time()
+    while _render_workers_of(p.pid) and time.time() - t0 < 10:
+        time.sleep(0.1)
+    assert _render_workers_of(p.pid) == []
+    assert not out.exists()                                   # no half-written scene
+    left = [x.name for x in tmp_path.iterdir()]
+    if sig == "SIGTERM":
+        assert p.returncode == 143 and "terminated" in err.decode(), (p.returncode, err)
+        assert left == [], left
+    else:
+        assert p.returncode == -9 and any(x.startswith(".scene.") for x in left)
+        r = CliRunner().invoke(main, ["simulate", str(out), "--preset", "small", "--seed", "2", "--frames", "20"])
+        assert r.exit_code == 0, r.output
+        assert sorted(x.name for x in tmp_path.iterdir()) == ["scene"]      # the stale staging is gone

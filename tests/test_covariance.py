@@ -203,3 +203,35 @@ def test_a_variable_the_data_does_not_determine_is_named_not_reported():
     scene = simulate("small", 3).scene
     with pytest.raises(sb.UnderconstrainedError, match="rig frame 120"):
         _eliminate(SimpleNamespace(graph=g, values=v), scene, [keys.N(3, c) for c in range(3)])
+
+
+def test_a_click_sigma_estimated_from_few_clicks_widens_the_covariance(small):
+    # each object clicked in one frame and view (5 clicks): the click sigma comes from ~12 redundant
+    # measurements, so the pose error is Student-t; the covariance takes r / (r - 2) of the plug-in one
+    # (bench/bench_sparse_covariance.py measures the calibration this gives)
+    from unittest import mock
+
+    from stereobj_ba.variance import FamilyNoise
+    scene, _ = small
+    a = scene.annotations
+    keep = np.zeros(len(a), bool)
+    for name in np.unique(a.object):
+        m = a.object == name
+        rows = np.flatnonzero(m & (a.frame == np.unique(a.frame[m])[0]) & (a.view == 0))
+        keep[rows[:5]] = True
+    sparse = replace(scene, annotations=replace(a.select(keep), line=np.arange(1, keep.sum() + 1)))
+    r = sb.solve(sparse)
+    rep = sb.covariance(sparse, r.estimate)
+    nz = rep.noise["clicks"]
+    assert 4 < nz.redundancy < 30
+    t = np.sqrt(nz.redundancy / (nz.redundancy - 2))
+    assert rep.sigma_scales["clicks"] == pytest.approx(nz.used_scale * t, rel=0.03)
+    with mock.patch.object(FamilyNoise, "estimate_inflation", property(lambda self: 1.0)):
+        plug_in = sb.covariance(sparse, r.estimate)
+    assert plug_in.sigma_scales["clicks"] == pytest.approx(plug_in.noise["clicks"].used_scale, rel=0.03)
+    for n, o in rep.objects.items():              # the clicks are nearly all of these objects' error
+        ratio = np.trace(o.pose) / np.trace(plug_in.objects[n].pose)
+        assert 1 + 0.7 * (t ** 2 - 1) < ratio < t ** 2 * 1.08, (n, ratio, t)
+    # a fully clicked scene has hundreds: its covariance is the plug-in one
+    full = sb.covariance(scene, sb.solve(scene).estimate)
+    assert full.noise["clicks"].estimate_inflation < 1.01

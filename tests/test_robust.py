@@ -342,3 +342,20 @@ def test_one_swapped_frame_is_the_one_relabelled_whichever_it_is():
         got = resolve_symmetric_labels(sc, meas.clicks, truth.rig_frames, truth.world_T_left)
         changed = sorted(f for (o, f), p in got.items() if o == oi and not np.array_equal(p, np.arange(len(p))))
         assert changed == [int(F)], (F, changed)
+
+
+def test_an_object_whose_clicks_the_test_all_flags_is_not_solved(small, tmp_path):
+    # every click of one object at one pixel: no pose fits them, the test flags them all, and what is
+    # left is the seed's pose: it must not be written as a solved label
+    scene, _ = small
+    a = scene.annotations
+    m = a.object == "hammer"
+    uv = np.where(m[:, None], [300.0, 300.0], a.uv)
+    r = sb.solve(replace(scene, annotations=replace(a, uv=uv)))
+    assert "hammer" not in r.estimate.world_T_object and "hammer" not in r.labels.left_T_object
+    why = r.summary["objects_not_solved"]["hammer"]
+    assert f"{int(m.sum())} of its {int(m.sum())} clicks" in why and "outlier test" in why
+    assert set(r.estimate.world_T_object) == set(scene.spec.objects) - {"hammer"}
+    with pytest.raises(sb.StereoObjBAError, match="hammer.*outlier test"):
+        sb.write_solution(r, tmp_path / "solution")
+    assert not (tmp_path / "solution" / "solution.json").exists()

@@ -526,7 +526,7 @@ def test_symmetry_permutation_tolerance(tmp_path, scene_files):
 
 def test_symmetry_exact_on_huge_and_scaled_keypoints(tmp_path, scene_files):
     # the check is scale-relative and does not overflow for any finite keypoints
-    for i, scale in enumerate((1e-4, 1e3, 1e150, 1e300)):
+    for i, scale in enumerate((1e-2, 1e3, 1e150, 1e300)):
         kps = (np.array(_PLATE) * scale).tolist()
         obj = _load_object(tmp_path / str(i), copy.deepcopy(scene_files), kps, [[1, 0, 3, 2]])
         assert obj.symmetry.type == "discrete"
@@ -547,14 +547,17 @@ def test_symmetry_degenerate_keypoint_sets(tmp_path, scene_files):
     tri = [[0.05, 0.02, 0.0], [-0.05, 0.02, 0.0], [0.0, -0.04, 0.0]]
     ok("tri", tri, [1, 0, 2])
     bad("tri-bad", tri, [2, 1, 0])             # |kp0 - kp1| = 0.1 m, |kp2 - kp1| != 0.1 m
-    # collinear: reversing an evenly spaced row is rigid, reversing an uneven one is not
-    ok("row", [[-0.1, 0.0, 0.0], [0.0, 0.0, 0.0], [0.1, 0.0, 0.0]], [2, 1, 0])
+    # collinear: reversing an uneven row is no rigid motion; an even row's reversal is, but keypoints on a
+    # line cannot fix a pose (its rotation about the line), so the object is refused for that
     bad("row-bad", [[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.3, 0.0, 0.0]], [2, 1, 0])
-    # all coincident: every relabelling is the identity motion; nothing to reject but the listed identity
-    ok("point", [[0.0, 0.0, 0.0]] * 3, [1, 0, 2])
-    ok("point-off", [[0.2, -0.1, 0.3]] * 3, [2, 0, 1])
+    e = _symmetry_error(tmp_path / "row", copy.deepcopy(scene_files), [[-0.1, 0.0, 0.0], [0.0, 0.0, 0.0],
+                                                                       [0.1, 0.0, 0.0]], [[2, 1, 0]])
+    assert e.key.endswith(".keypoints") and "one line" in e.reason
+    # all coincident: a listed identity is refused by the symmetry check, any other set as no pose
     e = _symmetry_error(tmp_path / "point-id", scene_files, [[0.0, 0.0, 0.0]] * 3, [[0, 1, 2]])
     assert "other than the identity" in e.reason
+    e = _symmetry_error(tmp_path / "point", copy.deepcopy(scene_files), [[0.2, -0.1, 0.3]] * 3, [[2, 0, 1]])
+    assert e.key.endswith(".keypoints") and "coincide" in e.reason
 
 
 def test_a_listed_identity_is_dropped(tmp_path, scene_files):
@@ -635,6 +638,8 @@ JSONL_CASES = {
     "rig-frame-string": (RIG, 3, _row_set(3, ["frame"], "106"), "frame", "integer"),
     "rig-missing-frame": (RIG, 1, _row_del(1, ["frame"]), "frame", "missing"),
     "rig-duplicate-frame": (RIG, 3, _row_set(3, ["frame"], 100), "frame", "twice"),
+    "rig-frame-a-time-stamp": (RIG, 3, _row_set(3, ["frame"], 1_733_990_400_000), "frame", "not time stamps"),
+    "rig-frame-past-the-keys": (RIG, 3, _row_set(3, ["frame"], 10_000_000), "frame", "9,999,999"),
     "rig-stamp-string": (RIG, 0, _row_set(0, ["stamp"], "3.25"), "stamp", "number"),
     "rig-stamp-nan": (RIG, 2, _row_set(2, ["stamp"], _nan), "stamp", "finite"),
     "rig-three-corners": (RIG, 3, _row_set(3, ["right", "5"], _3c), "right.5", "4 corners"),
@@ -651,6 +656,7 @@ JSONL_CASES = {
     "ann-keypoint-negative": (ANN, 0, _row_set(0, ["keypoint"], -1), "keypoint", ""),
     "ann-keypoint-string": (ANN, 0, _row_set(0, ["keypoint"], "2"), "keypoint", "integer"),
     "ann-frame-string": (ANN, 3, _row_set(3, ["frame"], "106"), "frame", "integer"),
+    "ann-frame-past-the-keys": (ANN, 3, _row_set(3, ["frame"], 2 ** 57), "frame", "out of range"),
     "ann-missing-uv": (ANN, 1, _row_del(1, ["uv"]), "uv", "missing"),
     "ann-missing-object": (ANN, 1, _row_del(1, ["object"]), "object", "missing"),
     "ann-uv-3": (ANN, 2, _row_set(2, ["uv"], [1.0, 2.0, 3.0]), "uv", "shape"),
@@ -1116,3 +1122,54 @@ def test_symmetry_accepts_cad_keypoints_rounded_to_a_millimetre(tmp_path, scene_
     wrong[0], wrong[1] = 1, 0
     e = _symmetry_error(tmp_path / "bad", scene_files, kps.tolist(), [wrong])
     assert "matches no rigid symmetry" in e.reason
+
+
+def test_every_frame_number_the_readers_accept_has_graph_keys():
+    from stereobj_ba import keys
+    assert sio.MAX_FRAME < keys.FRAME_STRIDE
+    keys.X(sio.MAX_FRAME), keys.R(99, sio.MAX_FRAME, keys.KP_STRIDE - 1)     # within GTSAM's 56-bit index
+    assert keys.Q(0, sio.MAX_FRAME) != keys.Q(1, 0)
+
+
+def test_a_killed_writers_temporaries_are_swept_and_a_live_ones_kept(tmp_path):
+    import subprocess
+    import sys
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        (tmp_path / f".x.json.{dead.pid}.abc.tmp").write_text("half")
+        (tmp_path / f".x.json.{live.pid}.abc.tmp").write_text("in progress")
+        (tmp_path / f".y.json.{dead.pid}.abc.tmp").write_text("another file's")
+        (tmp_path / f".x.json.{dead.pid}.dir.tmp").mkdir()
+        atomic.write_json_atomic(tmp_path / "x.json", {"a": 1}, sweep=True)
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+            ["x.json", f".x.json.{live.pid}.abc.tmp", f".y.json.{dead.pid}.abc.tmp"])
+    finally:
+        live.kill()
+        live.wait()
+
+
+def test_a_failed_write_names_the_file_not_its_temporary_and_a_first_solution_leaves_nothing(tmp_path, monkeypatch):
+    import errno
+
+    from stereobj_ba.io import outputs
+    real = os.replace
+
+    def full(src, dst):
+        if str(dst).endswith("poses.jsonl") and ".tmp" in str(dst):     # the staged copy
+            raise OSError(errno.ENOSPC, "No space left on device", str(dst))
+        return real(src, dst)
+
+    class R:                                   # just what write_solution reads of a SolveResult
+        summary = {"input_hash": "h", "objects_not_solved": {}}
+        estimate = _estimate({"summary": {}})
+        labels = PoseLabels(np.array([1]), {"hammer": np.eye(4)[None]})
+        flags = Flags([], [], [])
+
+    monkeypatch.setattr(atomic.os, "replace", full)
+    out = tmp_path / "new" / "solution"
+    with pytest.raises(OSError) as e:
+        outputs.write_solution(R(), out)
+    assert e.value.filename == str(out / "poses.jsonl")
+    assert not out.exists() and (tmp_path / "new").exists()

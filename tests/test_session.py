@@ -199,7 +199,7 @@ def test_bad_clicks_are_refused_with_a_reason(small):
         s.add_click("hammer", 3, "left", 0, [np.nan, 10.0])
     with pytest.raises(StereoObjBAError, match="already clicked"):
         s.add_click(str(a.object[0]), int(a.frame[0]), VIEWS[a.view[0]], int(a.keypoint[0]), a.uv[0])
-    with pytest.raises(StereoObjBAError, match="non-negative"):
+    with pytest.raises(StereoObjBAError, match="frame number in"):
         s.add_click("hammer", -3, "left", 0, [10.0, 10.0])
     with pytest.raises(StereoObjBAError, match="sigma_px must be within"):
         s.add_click("hammer", 3, "left", 0, [10.0, 10.0], sigma_px=1e-6)
@@ -625,3 +625,36 @@ def test_a_session_refuses_a_result_of_other_clicks_and_moves_all_or_nothing(sma
     with pytest.raises(StereoObjBAError, match="integer"):
         s.predict("hammer", 19.7, "left")
     assert s.click_ids() == list(range(n))
+
+
+def test_every_bad_argument_is_a_stereobj_ba_error_and_changes_nothing(small):
+    # a GUI catches StereoObjBAError: no other exception for a bad argument, and the clicks stay savable
+    scene, _ = small
+    s = sb.Session(scene)
+    before = s.annotations
+    f = int(scene.annotations.frame[0])
+    calls = [
+        lambda: s.add_click("hammer", 2 ** 64, "left", 3, [10.0, 10.0]),      # a frame no int64 holds
+        lambda: s.add_click("hammer", 10_000_000, "left", 3, [10.0, 10.0]),   # past the graph's keys
+        lambda: s.add_click("hammer", f, "left", 3, (1.0, 2.0, 3.0)),
+        lambda: s.add_click("hammer", f, "left", 3, 5.0),
+        lambda: s.add_click("hammer", f, "left", 3, None),
+        lambda: s.add_click("hammer", f, "left", 3, "ab"),
+        lambda: s.add_click("hammer", f, "left", 3, {"u": 1, "v": 2}),
+        lambda: s.add_click("hammer", f, "left", 3, [1 + 2j, 3.0]),
+        lambda: s.add_click("hammer", f, "left", 3, [10.0, 10.0], sigma_px="1"),
+        lambda: s.add_click("hammer", f, "left", 3, [10.0, 10.0], sigma_px=True),
+        lambda: s.add_click(["hammer"], f, "left", 3, [10.0, 10.0]),
+        lambda: s.add_click("hammer", f, ["left"], 3, [10.0, 10.0]),
+        lambda: s.remove_click("x"),
+        lambda: s.remove_click(None),
+        lambda: s.remove_click(1.7),                    # not click 1
+        lambda: s.move_click(0, (1.0, 2.0, 3.0)),
+        lambda: s.settle("a"),
+        lambda: s.settle(-1),
+    ]
+    for i, call in enumerate(calls):
+        with pytest.raises(StereoObjBAError):
+            call()
+        assert s.annotations == before, i
+    sb.save_annotations(s.annotations, scene.root.parent / "annotations_after_bad_calls.jsonl")

@@ -14,17 +14,61 @@ def _umask() -> int:
     return mask
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+def write_text_atomic(path: str | os.PathLike, text: str, sweep: bool = False) -> None:
     """Write ``text`` to ``path`` so that readers see either the old or the new file."""
-    write_bytes_atomic(path, text.encode("utf-8"))
+    write_bytes_atomic(path, text.encode("utf-8"), sweep)
 
 
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temporary file beside it, fsync, rename)."""
+def temp_prefix(name: str) -> str:
+    """The prefix of a temporary beside ``name``: ".NAME.PID." (see :func:`sweep_stale`)."""
+    return f".{name}.{os.getpid()}."
+
+
+def sweep_stale(parent: str | os.PathLike, name: str) -> None:
+    """Remove temporaries of ``name`` in ``parent`` (files or directories ".NAME.PID.*.tmp") left by a
+    writer that was killed (kill -9, a power cut): those whose process is gone. A live writer's stay."""
+    import glob
+    import shutil
+    for p in Path(parent).glob(f".{glob.escape(name)}.*.tmp"):
+        pid = p.name[len(name) + 2:].split(".", 1)[0]
+        if not pid.isdigit() or _alive(int(pid)):
+            continue
+        try:
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+        except OSError:
+            pass
+
+
+def renamed_error(e: OSError, stage: str | os.PathLike, final: str | os.PathLike) -> OSError:
+    """``e`` with a file under a staging directory named as it would be under ``final``."""
+    name = e.filename if isinstance(e.filename, str) else None
+    if name is not None and name.startswith(str(stage)):
+        name = str(final) + name[len(str(stage)):]
+    return OSError(e.errno, e.strerror, name)
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes, sweep: bool = False) -> None:
+    """Write ``data`` to ``path`` atomically (temporary file beside it, fsync, rename). ``sweep``: first
+    remove temporaries of this file that a killed writer left (:func:`sweep_stale`). An OSError names
+    ``path`` (not the temporary)."""
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        if sweep:
+            sweep_stale(path.parent, path.name)
+        fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path.name), suffix=".tmp", dir=path.parent)
     except OSError as e:            # name the file the caller asked for, not our temporary one
         raise OSError(e.errno, e.strerror, str(path)) from None
     try:
@@ -34,11 +78,13 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(e, OSError) and not isinstance(e, BrokenPipeError):
+            raise OSError(e.errno, e.strerror, str(path)) from None
         raise
 
 
@@ -61,9 +107,9 @@ def dumps(obj) -> str:
     return json.dumps(obj, allow_nan=False, separators=(",", ":"))
 
 
-def write_json_atomic(path, obj, indent: int | None = 1) -> None:
-    write_text_atomic(path, json.dumps(obj, allow_nan=False, indent=indent) + "\n")
+def write_json_atomic(path, obj, indent: int | None = 1, sweep: bool = False) -> None:
+    write_text_atomic(path, json.dumps(obj, allow_nan=False, indent=indent) + "\n", sweep)
 
 
-def write_jsonl_atomic(path, rows) -> None:
-    write_text_atomic(path, "".join(dumps(r) + "\n" for r in rows))
+def write_jsonl_atomic(path, rows, sweep: bool = False) -> None:
+    write_text_atomic(path, "".join(dumps(r) + "\n" for r in rows), sweep)

@@ -16,7 +16,7 @@ import tempfile
 from pathlib import Path
 
 from ..errors import StereoObjBAError
-from .atomic import dumps, json_safe, write_text_atomic
+from .atomic import dumps, json_safe, renamed_error, sweep_stale, temp_prefix, write_text_atomic
 from .scene_io import SOLUTION_FORMAT, estimate_to_json, flags_to_json, poses_rows
 
 OUTPUT_FILES = ("solution.json", "poses.jsonl", "flags.json", "covariance.json")
@@ -83,8 +83,13 @@ def write_solution(result, out: str | Path) -> dict:
         "flags.json": json.dumps(json_safe(flags_to_json(result.flags)), allow_nan=False, indent=1) + "\n",
         "solution.json": json.dumps(sol, allow_nan=False) + "\n",
     }
-    out.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".solution.", suffix=".tmp", dir=out))
+    created = not out.exists()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        sweep_stale(out, "solution")       # a staging directory a killed solve left
+        staging = Path(tempfile.mkdtemp(prefix=temp_prefix("solution"), suffix=".tmp", dir=out))
+    except OSError as e:
+        raise OSError(e.errno, e.strerror, str(out)) from None
     try:
         for name, text in texts.items():
             write_text_atomic(staging / name, text)
@@ -94,6 +99,12 @@ def write_solution(result, out: str | Path) -> dict:
             stale_cov.unlink()
         for name in texts:       # solution.json last: a reader that sees it sees its poses and flags
             os.replace(staging / name, out / name)
-    finally:
+    except BaseException as e:
         shutil.rmtree(staging, ignore_errors=True)
+        if created:              # a failed first solve leaves nothing behind
+            shutil.rmtree(out, ignore_errors=True)
+        if isinstance(e, OSError) and not isinstance(e, BrokenPipeError):
+            raise renamed_error(e, staging, out) from None
+        raise
+    shutil.rmtree(staging, ignore_errors=True)
     return {"dir": str(out), "previous_kept": moved}

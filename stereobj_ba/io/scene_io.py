@@ -6,7 +6,7 @@ atomic (temporary file, then rename).
 
 Beyond the shapes of the contract the readers check:
 - every integer fits int64 (and is non-negative where it counts something: frames,
-  tag ids, keypoints; 1-based lines are >= 1);
+  tag ids, keypoints; 1-based lines are >= 1); frame numbers are at most MAX_FRAME;
 - .jsonl files are split at "\n" only (a trailing "\r" is dropped), so U+2028 and the
   like inside a JSON string are text; a byte that is not UTF-8 is reported with its line;
 - plausibility: fx, fy in [1, 1e7] px and the principal point within
@@ -72,11 +72,13 @@ GROUND_TRUTH_FORMAT = "stereobj-ba.ground_truth/1"
 FLAGS_FORMAT = "stereobj-ba.flags/1"
 
 INT64_MIN, INT64_MAX = -(2 ** 63), 2 ** 63 - 1
+MAX_FRAME = 9_999_999       # frame numbers index graph keys (keys.FRAME_STRIDE): 7.7 days at 15 fps
 FOCAL_RANGE_PX = (1.0, 1e7)          # fx, fy
 SIGMA_RANGE_PX = (1e-4, 1e4)         # a click's sigma_px
 TAG_SIZE_RANGE_M = (1e-3, 5.0)       # a tag's black square side (metres: 70.3 is millimetres by mistake)
 # A discrete symmetry's permutation p must be realised by a proper rigid motion:
 # RMS_i ||R kp[i] + t - kp[p[i]]|| (best fit) <= SYMMETRY_REL_TOL * RMS radius + SYMMETRY_ABS_TOL_M.
+KEYPOINT_SPREAD_M = 1e-4     # an object's keypoints must spread this far (RMS) off a line (see _load_spec)
 # 1e-2 of the RMS radius plus 1 mm: CAD keypoints rounded to 1 mm in a frame not aligned
 # with the symmetry miss by up to ~1 mm RMS whatever the object's size, and picking a point
 # off-axis by a fraction of a millimetre adds 5e-3 of a 77 mm radius; a wrong permutation
@@ -175,9 +177,17 @@ class _Ctx:
             raise self.error(name, f"{what} ({_g(u)}, {_g(v)}) is far outside the {W}x{H} image of camera "
                                    f"{cam.name!r} (allowed: u in [{-W}, {2 * W}], v in [{-H}, {2 * H}])")
 
+    def frame(self, value, name: str = "frame") -> int:
+        """A frame number: an integer in [0, MAX_FRAME]."""
+        f = self.integer(value, name)
+        if f > MAX_FRAME:
+            raise self.error(name, f"frame {f} is out of range: frame numbers are counts from 0 up to {MAX_FRAME:,} "
+                                   f"(not time stamps: those go in 'stamp')")
+        return f
+
     def unique_frame(self, obj: dict, seen: set) -> int:
-        """The line's "frame": a non-negative integer not seen before in this file."""
-        f = self.integer(self.get(obj, "frame"), "frame")
+        """The line's "frame": a frame number not seen before in this file."""
+        f = self.frame(self.get(obj, "frame"))
         if f in seen:
             raise self.error("frame", f"frame {f} is listed twice")
         seen.add(f)
@@ -192,6 +202,8 @@ class _Ctx:
             raise self.error(name, f"{what} {key!r} must be a non-negative integer string like '12'")
         if i > INT64_MAX:
             raise self.error(name, f"{what} {_short(key)} is out of range (must fit in 64 bits)")
+        if what == "frame":
+            return self.frame(i, name)
         return i
 
 
@@ -405,6 +417,14 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
         if len(kps) < 3:
             raise ctx.error(f"{p}.keypoints", f"needs at least 3 keypoints, got {len(kps)}")
         sym = _load_symmetry(ctx, o.get("symmetry", {"type": "none"}), kps, f"{p}.symmetry")
+        # the keypoints must fix a pose: spread off a line (a body of revolution's: off a point, its
+        # rotation about the axis being free anyway)
+        spread = np.linalg.svd(kps - kps.mean(0), compute_uv=False) / np.sqrt(len(kps))
+        if spread[0] < KEYPOINT_SPREAD_M:
+            raise ctx.error(f"{p}.keypoints", f"all coincide (within {_g(KEYPOINT_SPREAD_M)} m): they cannot fix a pose")
+        if sym.type != "continuous" and spread[1] < KEYPOINT_SPREAD_M:
+            raise ctx.error(f"{p}.keypoints", f"lie on one line (within {_g(KEYPOINT_SPREAD_M)} m RMS off it): they "
+                                              f"cannot fix the object's rotation about it")
         objects[oname] = ObjectModel(oname, model, kps, sym)
 
     known = {"format", "name", "tag_family", "cameras", "static_cameras", "rig", "board", "markers", "objects"}
@@ -670,7 +690,7 @@ def load_annotations(path: str | Path, spec: SceneSpec | None = None) -> Annotat
     for ln, o in _iter_jsonl(path):
         ctx.line = ln
         name = ctx.get(o, "object", str)
-        f = ctx.integer(ctx.get(o, "frame"), "frame")
+        f = ctx.frame(ctx.get(o, "frame"))
         vname = ctx.get(o, "view", str)
         if vname not in VIEW_NAMES:
             raise ctx.error("view", f"must be 'left' or 'right', got {vname!r}")
@@ -804,7 +824,7 @@ def _check_relabels(ctx: _Ctx, relabels, p: str, spec: SceneSpec | None) -> list
         q = f"{p}[{i}]"
         ctx.check_type(r, dict, q)
         name = ctx.get(r, "object", str, q)
-        ctx.integer(ctx.get(r, "frame", path=q), f"{q}.frame")
+        ctx.frame(ctx.get(r, "frame", path=q), f"{q}.frame")
         perm = ctx.get(r, "permutation", list, q)
         for v in perm:
             ctx.check_type(v, int, f"{q}.permutation")

@@ -1,0 +1,42 @@
+"""Worker processes that do not outlive the command that started them, and SIGTERM taken as Ctrl-C.
+
+A terminal's Ctrl-C reaches the whole process group, but ``kill PID``, ``timeout`` or a job scheduler
+signal the parent alone, and ``kill -9`` lets it do nothing: its workers (detect, Monte Carlo, image
+rendering) would run on under init. So each worker asks the kernel for SIGTERM when its parent dies
+(Linux's PR_SET_PDEATHSIG; elsewhere nothing), and exits at once if the parent is already gone; and the
+command line takes SIGTERM as Ctrl-C, so the same clean-up runs (temporaries removed, detect's
+checkpoint written).
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import sys
+
+_PR_SET_PDEATHSIG = 1
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the main thread is, as Ctrl-C's KeyboardInterrupt would be."""
+
+
+def die_with_parent(parent_pid: int | None) -> None:
+    """In a worker: be sent SIGTERM when the parent (pid ``parent_pid``) dies; exit now if it has."""
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass
+    if parent_pid is not None and os.getppid() != parent_pid:
+        os._exit(1)
+
+
+def sigterm_as_interrupt() -> None:
+    """In the main thread of a command: SIGTERM raises :class:`Terminated`."""
+    def handler(signum, frame):
+        raise Terminated()
+    try:
+        signal.signal(signal.SIGTERM, handler)
+    except ValueError:          # not the main thread (e.g. the CLI called from a test runner's thread)
+        pass
