@@ -257,7 +257,15 @@ def joint_marginal(report: CovarianceReport, ks: list[int]) -> np.ndarray:
 
 
 def _joint(bt, ks: list[int], dims: list[int]) -> np.ndarray:
-    jm = bt.jointMarginalCovariance(gtsam.KeyVector(ks))
+    try:
+        jm = bt.jointMarginalCovariance(gtsam.KeyVector(ks))
+    except RuntimeError:
+        # GTSAM's shortcut for a clique far from the root can call a well-determined variable
+        # indeterminate (the 1e-6 m rigid ties); with a root variable beside it, it takes the other path
+        extra = [k for k in _root_of(bt) if k not in ks][:1]
+        if not extra:
+            raise
+        return _joint(bt, list(ks) + extra, list(dims) + [_dims(extra[0])])[:sum(dims), :sum(dims)]
     n = sum(dims)
     out = np.zeros((n, n))
     off = np.cumsum([0] + dims)
@@ -268,6 +276,11 @@ def _joint(bt, ks: list[int], dims: list[int]) -> np.ndarray:
                 out[off[i]:off[i + 1], off[j]:off[j + 1]] = blk
                 out[off[j]:off[j + 1], off[i]:off[i + 1]] = blk.T
     return out
+
+
+def _root_of(bt) -> list[int]:
+    """The keys of a Bayes tree's root clique(s) (a root has no separator: all are frontal)."""
+    return [int(k) for r in bt.roots() for k in r.conditional().keys()]
 
 
 def _dims(k: int) -> int:
@@ -463,9 +476,13 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
         t0 = time.perf_counter()
         for f in solution.rig_frames:
             try:
-                rig_sig[int(f)] = float(np.sqrt(np.trace(np.asarray(bt.marginalCovariance(keys.X(int(f))))[3:, 3:])))
-            except RuntimeError:            # a frame GTSAM cannot marginalise alone: no sigma to plot (null)
-                rig_sig[int(f)] = float("nan")
+                C = np.asarray(bt.marginalCovariance(keys.X(int(f))))
+            except RuntimeError:            # see _joint: with a root variable beside it
+                try:
+                    C = _joint(bt, [keys.X(int(f))], [6])
+                except RuntimeError:        # still not: no sigma to plot (null)
+                    C = np.full((6, 6), np.nan)
+            rig_sig[int(f)] = float(np.sqrt(np.trace(C[3:, 3:])))
         tm["rig_sigmas"] = time.perf_counter() - t0
     return CovarianceReport(objects, statics, noise, scales, fixed_sigmas, frame_covs, tm, None, rig_sig, bt, recipe)
 

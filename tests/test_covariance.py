@@ -13,6 +13,7 @@ from conftest import few_clicks, nees_over_scenes
 import stereobj_ba as sb
 from stereobj_ba.cli import main
 from stereobj_ba.covariance import (
+    joint_marginal,
     keypoint_covariances,
     keypoint_jacobian,
     report_to_json,
@@ -235,3 +236,33 @@ def test_a_click_sigma_estimated_from_few_clicks_widens_the_covariance(small):
     # a fully clicked scene has hundreds: its covariance is the plug-in one
     full = sb.covariance(scene, sb.solve(scene).estimate)
     assert full.noise["clicks"].estimate_inflation < 1.01
+
+
+def test_every_rig_frame_has_a_marginal_where_gtsams_shortcut_calls_it_indeterminate(tmp_path):
+    # objects clicked in one frame each (5 clicks, left view): GTSAM's single-variable marginal of most rig
+    # frames raises "indeterminate" (its shortcut through the 1e-6 m rigid ties); with a root variable
+    # beside them it does not, and the frame's block is the same
+    from stereobj_ba import keys
+    from stereobj_ba.covariance import _root_of
+    write_scene(simulate("small", 5), tmp_path)
+    scene = sb.load_scene(tmp_path)
+    a = scene.annotations
+    keep = np.zeros(len(a), bool)
+    for name, f in (("bracket", 57), ("hammer", 32), ("twinpost", 61)):
+        keep[np.flatnonzero((a.object == name) & (a.frame == f) & (a.view == 0))[:5]] = True
+    scene = replace(scene, annotations=replace(a.select(keep), line=np.arange(1, keep.sum() + 1)))
+    rep = sb.covariance(scene, sb.solve(scene).estimate, rig_sigmas=True)
+    bt, frames = rep.bayes_tree, sorted(rep.rig_translation_sigma_m)
+    shortcut_fails = []
+    for f in frames:
+        try:
+            bt.marginalCovariance(keys.X(f))
+        except RuntimeError:
+            shortcut_fails.append(f)
+    assert len(shortcut_fails) > 10                          # the case this is about
+    assert all(np.isfinite(v) and v > 0 for v in rep.rig_translation_sigma_m.values())
+    root = _root_of(bt)[0]
+    for f in shortcut_fails[:5]:
+        alone = joint_marginal(rep, [keys.X(f)])
+        assert np.allclose(alone, joint_marginal(rep, [keys.X(f), root])[:6, :6], rtol=1e-9, atol=0)
+        assert rep.rig_translation_sigma_m[f] == pytest.approx(np.sqrt(np.trace(alone[3:, 3:])), rel=1e-9)
