@@ -467,6 +467,8 @@ def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_obj
 
     from .simulate import SimNoise, simulate as run, write_scene
 
+    if os.path.lexists(out) and not Path(out).is_dir():
+        raise StereoObjBAError(f"{out}: not a directory (a scene is written into a directory)")
     held = [n for n in ("scene.json", "images", "detections", "models", "annotations.jsonl")
             if os.path.lexists(Path(out) / n)]
     if held and not overwrite:

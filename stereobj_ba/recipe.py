@@ -146,6 +146,8 @@ def parse_recipe(data: dict, source: str = "<recipe>") -> GraphRecipe:
     for k in ("name", "description", "mode"):
         if k in data and not isinstance(data[k], str):
             raise RecipeError(f"{source}: {k}: expected a string, got {type(data[k]).__name__}")
+    if "name" in data and not (data["name"].strip() and data["name"].isprintable()):
+        raise RecipeError(f"{source}: name: must be printable text on one line, got {data['name']!r}")
     if "robust" in data and not isinstance(data["robust"], dict):
         raise RecipeError(f"{source}: robust: expected a table of families")
     mode = data.get("mode", "joint")
@@ -169,9 +171,17 @@ def parse_recipe(data: dict, source: str = "<recipe>") -> GraphRecipe:
         valid_frames=_section(ValidFrames, data.get("valid_frames", {}), f"{source}: valid_frames"),
         outliers=_outliers(data.get("outliers", {}), source),
         symmetry=_section(Symmetry, data.get("symmetry", {}), f"{source}: symmetry"),
-        optimizer=_section(Optimizer, data.get("optimizer", {}), f"{source}: optimizer"),
+        optimizer=_optimizer(data.get("optimizer", {}), source),
         source=source,
     )
+
+
+def _optimizer(data, source) -> "Optimizer":
+    o = _section(Optimizer, data, f"{source}: optimizer")
+    if not 0 < o.lambda_initial <= o.lambda_upper_bound:
+        raise RecipeError(f"{source}: optimizer: lambda_initial ({o.lambda_initial:g}) must be positive and at most "
+                          f"lambda_upper_bound ({o.lambda_upper_bound:g})")
+    return o
 
 
 MAX_INT = 1_000_000                 # iterations, frame-rule counts: more is a typo, and overflows GTSAM's int
@@ -220,8 +230,10 @@ def load_recipe(name_or_path: str | Path = "default") -> GraphRecipe:
     s = str(name_or_path)
     if s.endswith(".toml") or "/" in s or Path(s).is_file():
         p = Path(s)
-        if not p.is_file():
+        if not p.exists():
             raise RecipeError(f"{p}: recipe file not found")
+        if not p.is_file():
+            raise RecipeError(f"{p}: not a regular file (a recipe is a .toml file)")
         try:
             text = p.read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError) as e:

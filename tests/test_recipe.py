@@ -119,6 +119,10 @@ BAD_MORE = {
     "sigma-tiny": (({"noise": {"click_px": 1e-300}}, "noise.click_px")),
     "rigid-huge": (({"noise": {"rigid_m": 5.0}}, "noise.rigid_m")),
     "iterations-huge": (({"optimizer": {"max_iterations": 2**63 - 1}}, "optimizer.max_iterations")),
+    "name-two-lines": (({"name": "a\nb"}, "name")),           # printed in the solve's one-line summary
+    "name-blank": (({"name": "  "}, "name")),
+    "lambda-bound-below-initial": (({"optimizer": {"lambda_upper_bound": 1e-9}}, "lambda_upper_bound")),
+    "lambda-initial-zero": (({"optimizer": {"lambda_initial": 0.0}}, "lambda_initial")),
 }
 
 
@@ -158,8 +162,11 @@ def test_unknown_recipe_name():
 
 
 def test_missing_recipe_file(tmp_path):
-    with pytest.raises(RecipeError, match="nope.toml"):
+    with pytest.raises(RecipeError, match="nope.toml: recipe file not found"):
         load_recipe(tmp_path / "nope.toml")
+    (tmp_path / "dir.toml").mkdir()
+    with pytest.raises(RecipeError, match="dir.toml: not a regular file"):
+        load_recipe(tmp_path / "dir.toml")
 
 
 def test_unreadable_recipe_file(tmp_path):

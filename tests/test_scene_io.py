@@ -887,6 +887,21 @@ def test_jsonl_crlf_and_blank_lines(tmp_path):
     assert ann.frame.tolist() == [1, 2, 3] and ann.line.tolist() == [1, 2, 4]
 
 
+def test_a_utf8_byte_order_mark_is_read_past(tmp_path, scene_files):
+    # files saved by some Windows editors begin with one; JSON parsers may ignore it (RFC 8259, 8.1)
+    root = write_scene(tmp_path, scene_files)
+    for name in ("scene.json", ANN, RIG):
+        p = root / name
+        p.write_bytes(b"\xef\xbb\xbf" + p.read_bytes())
+    assert sio.load_annotations(root / ANN).line[0] == 1
+    assert sio.load_scene_spec(root / "scene.json").objects
+    assert len(sio.load_rig_detections(root / RIG).frame_numbers)
+    p = root / ANN                                   # a second one, inside the file, is not a mark
+    p.write_bytes(p.read_bytes().replace(b"\n", b"\n\xef\xbb\xbf", 1))
+    with pytest.raises(SceneFormatError, match=":2:"):
+        sio.load_annotations(p)
+
+
 def test_jsonl_bad_utf8_byte_names_its_line(tmp_path, scene_files):
     root = write_scene(tmp_path, scene_files)
     p = root / ANN

@@ -285,6 +285,8 @@ def _read_text(path: Path) -> str:
         raise _Ctx(path).error(None, "file not found") from None
     except OSError as e:
         raise _Ctx(path).error(None, f"cannot read: {e}") from None
+    if data.startswith(b"\xef\xbb\xbf"):   # a UTF-8 byte order mark (editors on Windows write one): JSON may
+        data = data[3:]                    # ignore it (RFC 8259, 8.1), and we do
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as e:    # name the 1-based line (and column) of the bad byte
