@@ -7,6 +7,7 @@ traceback.
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -479,25 +480,15 @@ def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_obj
     noise = replace(noise, outlier_click_fraction=outliers, swapped_symmetric_fraction=swaps)
     t0 = time.perf_counter()
     sim = run(preset, seed, noise, n_frames=n_frames, continuous_object=continuous_object)
-    # all or nothing: the scene is written into a staging directory beside OUT, then moved in
-    import tempfile
 
-    from .io.atomic import renamed_error, sweep_stale, temp_prefix
-    out = Path(out)
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        sweep_stale(out.parent, out.name)         # one a killed run left
-        stage = Path(tempfile.mkdtemp(prefix=temp_prefix(out.name), suffix=".tmp", dir=out.parent))
-    except OSError as e:
-        raise OSError(e.errno, e.strerror, str(out)) from None
-    try:
+    def fill(stage: Path) -> list[str]:
         write_scene(sim, stage)
         sc = sim.scene
-        click.echo(f"wrote {out}: {len(sc.rig.frame_numbers)} rig frames, {len(sc.spec.objects)} objects, "
-                   f"{len(sc.annotations)} clicks, {len(sc.spec.markers)} markers ({time.perf_counter() - t0:.1f} s)")
+        msgs = [f"wrote {out}: {len(sc.rig.frame_numbers)} rig frames, {len(sc.spec.objects)} objects, "
+                f"{len(sc.annotations)} clicks, {len(sc.spec.markers)} markers ({time.perf_counter() - t0:.1f} s)"]
         if images:
             from .render import render_scene_images
-            t0 = time.perf_counter()
+            t1 = time.perf_counter()
             frames = None
             if static_images:
                 frames = {"rig": [int(f) for f in sc.rig.frame_numbers]}
@@ -508,23 +499,65 @@ def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_obj
                     frames[cam] = sel
             r = render_scene_images(sim, stage, frames=frames, workers=workers, seed=seed,
                                     ext="jpg" if jpeg_quality else "png", jpeg_quality=jpeg_quality)
-            click.echo(f"rendered {r['images']} images into {out / 'images'} ({time.perf_counter() - t0:.1f} s)")
+            msgs.append(f"rendered {r['images']} images into {Path(out) / 'images'} ({time.perf_counter() - t1:.1f} s)")
             if no_detections:
                 shutil.rmtree(stage / "detections")
-        out.mkdir(exist_ok=True)
-        for d in stale:          # the old scene's own files go, so nothing of it mixes with the new one
-            if d.is_symlink() or d.is_file():
-                d.unlink()
-            elif d.is_dir():
-                shutil.rmtree(d)
-        for item in sorted(stage.iterdir(), key=lambda p: p.name == "scene.json"):     # scene.json last
-            os.replace(item, out / item.name)
+        return msgs
+
+    for m in _staged_scene(Path(out), [d.name for d in stale], fill):
+        click.echo(m)
+
+
+def _remove(p: Path) -> None:
+    if p.is_dir() and not p.is_symlink():
+        shutil.rmtree(p)
+    elif os.path.lexists(p):
+        p.unlink()
+
+
+def _staged_scene(out: Path, stale: list[str], fill) -> list:
+    """Write a scene into OUT all or nothing: ``fill(stage)`` writes it into a staging directory inside OUT
+    (so the moves are renames on one file system, wherever OUT or a link to it points); then the old scene's
+    files (``stale`` and those the new one replaces) are moved aside, the new ones in (scene.json last),
+    and the old ones deleted. If anything fails the old scene is put back, and an OUT made for it goes.
+    Returns what fill returned."""
+    import tempfile
+
+    from .io.atomic import renamed_error, sweep_stale, temp_prefix
+    created = not os.path.lexists(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for kind in ("stage", "old"):
+            sweep_stale(out, kind)                     # what a killed run left
+        stage = Path(tempfile.mkdtemp(prefix=temp_prefix("stage"), suffix=".tmp", dir=out))
+        old = Path(tempfile.mkdtemp(prefix=temp_prefix("old"), suffix=".tmp", dir=out))
     except OSError as e:
-        if isinstance(e, BrokenPipeError):
-            raise
-        raise renamed_error(e, stage, out) from None
+        raise OSError(e.errno, e.strerror, str(out)) from None
+    moved_old, moved_new = [], []
+    try:
+        result = fill(stage)
+        new = sorted((p.name for p in stage.iterdir()), key=lambda n: n == "scene.json")
+        for name in dict.fromkeys([*stale, *new]):
+            if os.path.lexists(out / name):
+                os.replace(out / name, old / name)
+                moved_old.append(name)
+        for name in new:
+            os.replace(stage / name, out / name)
+            moved_new.append(name)
+    except BaseException as e:
+        for name in moved_new:
+            _remove(out / name)
+        for name in moved_old:
+            os.replace(old / name, out / name)
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        if isinstance(e, OSError) and not isinstance(e, BrokenPipeError):
+            raise renamed_error(e, stage, out) from None
+        raise
     finally:
         shutil.rmtree(stage, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
+    return result
 
 
 @main.command()

@@ -10,7 +10,6 @@ RMSE. Samples run in parallel on ``workers`` processes.
 from __future__ import annotations
 
 import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 import multiprocessing as mp
 
@@ -78,7 +77,10 @@ _STATE = {}
 
 def _init_worker(scene, sol, recipe, scales, click_rows, pred, meas, parent: int | None = None):
     if parent is not None:           # a worker process: it dies with the command (procs.die_with_parent)
+        import signal
+
         from .procs import die_with_parent
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)    # forked: not the CLI's SIGTERM-as-Ctrl-C handler
         die_with_parent(parent)
     _STATE.update(scene=scene, sol=sol, recipe=recipe, scales=scales, click_rows=click_rows, pred=pred, meas=meas)
 
@@ -106,10 +108,10 @@ def monte_carlo(scene: Scene, solution: SceneEstimate, report: CovarianceReport,
         _init_worker(*args)
         runs = [_run(s) for s in seeds]
     else:
-        ctx = mp.get_context("fork")
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(*args, os.getpid())) as ex:
-            runs = list(ex.map(_run, seeds, chunksize=max(1, n // (4 * workers))))
+        # a Pool, not a ProcessPoolExecutor: leaving its block (done, Ctrl-C, SIGTERM) terminates the workers
+        # at once, where an executor would first run every queued chunk
+        with mp.get_context("fork").Pool(workers, _init_worker, (*args, os.getpid())) as pool:
+            runs = pool.map(_run, seeds, chunksize=max(1, n // (4 * workers)))
     out = {"samples": n, "objects": {}}
     for oname, oc in report.objects.items():
         xi = np.array([r[oname] for r in runs if oname in r])

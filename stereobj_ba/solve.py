@@ -529,12 +529,18 @@ def _undetermined(scene, meas, est, flagged) -> dict[str, str]:
     return out
 
 
-def _ignored(meas, left_out) -> dict:
-    """The measurements' counts of what could not be used, with the clicks in frames the solve left out."""
+def _ignored(scene, meas, left_out, unplaced) -> dict:
+    """The measurements' counts of what could not be used, with the clicks in frames the solve left out and
+    those of objects not solved (every click is used, flagged, or counted here)."""
     out = dict(meas.ignored)
+    a = scene.annotations
+    waiting = np.isin(a.object, list(unplaced))
     n = int(np.sum(np.isin(meas.clicks.frame, [d["frame"] for d in left_out])))
     if n:
         out["clicks in frames the solve left out (flags.json frames)"] = n
+    n = int(np.sum(waiting & np.isin(a.frame, scene.rig.frame_numbers)))
+    if n:
+        out["clicks of objects not solved (objects_not_solved)"] = n
     return out
 
 
@@ -621,13 +627,23 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default",
         used = np.flatnonzero(np.isin(meas.clicks.frame, est.rig_frames))
         reused, n_flag0 = [], 0
     else:
+        pre = meas
         est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used, reused, n_flag0 = \
             _joint(scene, meas, recipe, init, tm, scales0, flagged0, reuse_from=start_result)
-    lost = _undetermined(scene, meas, est, state.flagged)
-    if lost:                     # the outlier test left too few of an object's clicks to pose it
-        est = replace(est, world_T_object={n: T for n, T in est.world_T_object.items() if n not in lost},
-                      phases={n: p for n, p in est.phases.items() if n not in lost})
-        init = replace(init, unplaced={**init.unplaced, **lost})
+        lost = _undetermined(scene, meas, est, state.flagged)
+        if lost:     # the outlier test left too few of an object's clicks to pose it: solved again without
+            names = list(scene.spec.objects)               # it, its clicks waiting as an unplaced object's
+            gone = [names.index(n) for n in lost]
+            meas = replace(pre, clicks=pre.clicks.select(~np.isin(pre.clicks.obj, gone)))
+            ie = init.estimate
+            init = replace(init, estimate=replace(
+                ie, world_T_object={n: T for n, T in ie.world_T_object.items() if n not in lost},
+                phases={n: p for n, p in ie.phases.items() if n not in lost}),
+                relabels={k: v for k, v in init.relabels.items() if k[0] not in gone},
+                unplaced={**init.unplaced, **lost})
+            scales0, flagged0 = _start_state(start, recipe, scene, meas)
+            est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used, reused, n_flag0 = \
+                _joint(scene, meas, recipe, init, tm, scales0, flagged0, reuse_from=start_result)
     t0 = time.perf_counter()
     res = residual_summary(residuals(scene, meas, est, np.setdiff1d(used, state.flagged)))
     labels = pose_labels(est, scene.spec.objects)
@@ -652,7 +668,7 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default",
                                if n not in est.world_T_object},
         "frames_left_out": [{"frame": d["frame"], "reason": d["reason"]} for d in left_out],
         "unused_markers": {str(k): v for k, v in init.unused_markers.items()},
-        "ignored": _ignored(meas, left_out),
+        "ignored": _ignored(scene, meas, left_out, init.unplaced),
         "timings_s": {k: round(v, 4) for k, v in tm.items()},
         "warm_start": None if init.warm is None else {
             "from": "solve" if start_result is not None else "estimate", **init.warm,

@@ -546,13 +546,35 @@ def test_a_killed_command_leaves_no_workers_and_no_half_written_scene(tmp_path, 
     while _render_workers_of(p.pid) and time.time() - t0 < 10:
         time.sleep(0.1)
     assert _render_workers_of(p.pid) == []
-    assert not out.exists()                                   # no half-written scene
-    left = [x.name for x in tmp_path.iterdir()]
     if sig == "SIGTERM":
         assert p.returncode == 143 and "terminated" in err.decode(), (p.returncode, err)
-        assert left == [], left
+        assert not out.exists()                               # nothing half-written, not even OUT
     else:
-        assert p.returncode == -9 and any(x.startswith(".scene.") for x in left)
+        assert p.returncode == -9 and not (out / "scene.json").exists()
+        assert sorted(x.name.split(".")[1] for x in out.iterdir()) == ["old", "stage"]     # its staging only
         r = CliRunner().invoke(main, ["simulate", str(out), "--preset", "small", "--seed", "2", "--frames", "20"])
         assert r.exit_code == 0, r.output
-        assert sorted(x.name for x in tmp_path.iterdir()) == ["scene"]      # the stale staging is gone
+        assert not [x.name for x in out.iterdir() if x.name.startswith(".")]    # the stale staging is gone
+
+
+def test_an_overwrite_that_fails_midway_puts_the_old_scene_back(tmp_path, monkeypatch):
+    out = tmp_path / "scene"
+    assert CliRunner().invoke(main, ["simulate", str(out), "--preset", "small", "--seed", "1", "--frames",
+                                     "20"]).exit_code == 0
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    import stereobj_ba.cli as cli_mod
+    real, calls = os.replace, []
+
+    def flaky(src, dst):
+        calls.append(dst)
+        if ".stage." in str(src) and Path(dst).name == "models":        # a move of the new scene fails
+            raise OSError(18, "Invalid cross-device link", str(src))
+        return real(src, dst)
+
+    monkeypatch.setattr(cli_mod.os, "replace", flaky)
+    r = CliRunner().invoke(main, ["simulate", str(out), "--preset", "small", "--seed", "2", "--frames", "20",
+                                  "--overwrite"])
+    monkeypatch.undo()
+    assert r.exit_code == 2 and "Invalid cross-device link" in r.output and "wrote" not in r.output, r.output
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before                                     # the old scene, whole

@@ -359,3 +359,33 @@ def test_an_object_whose_clicks_the_test_all_flags_is_not_solved(small, tmp_path
     with pytest.raises(sb.StereoObjBAError, match="hammer.*outlier test"):
         sb.write_solution(r, tmp_path / "solution")
     assert not (tmp_path / "solution" / "solution.json").exists()
+    _not_solved_anywhere(scene, replace(a, uv=uv), r, "hammer")
+
+
+def _not_solved_anywhere(scene, ann, r, name):
+    """The graph, the residuals, the click accounting and a session all treat the object as not solved."""
+    from stereobj_ba import keys
+    oi = list(scene.spec.objects).index(name)
+    assert not r.values.exists(keys.O(oi)) and not r.bundle.values.exists(keys.O(oi))
+    res = r.residuals["clicks"]
+    assert np.isfinite(res["rms_px"]) and np.isfinite(res["max_px"])
+    ign = r.summary["ignored"]
+    assert res["count"] + len(r.flags.clicks) + sum(v for k, v in ign.items() if "clicks" in k) == len(ann)
+    s = sb.Session(replace(scene, annotations=ann), r)
+    assert s.world_T_object(name) is None and name not in s.estimate.world_T_object
+
+
+def test_an_object_left_with_too_few_good_clicks_is_not_solved(small):
+    # 4 clicks in one view, one of them 60 px off: the test drops it, 3 cannot pose the object
+    scene, _ = small
+    a = scene.annotations
+    f = int(np.unique(a.frame[a.object == "hammer"])[0])
+    rows = np.flatnonzero((a.object == "hammer") & (a.frame == f) & (a.view == 0))[:4]
+    keep = (a.object != "hammer") | np.isin(np.arange(len(a)), rows)
+    uv = a.uv.copy()
+    uv[rows[0]] += [60.0, 0.0]
+    ann = replace(a, uv=uv).select(keep)
+    ann = replace(ann, line=np.arange(1, len(ann) + 1))
+    r = sb.solve(replace(scene, annotations=ann))
+    assert "hammer" in r.summary["objects_not_solved"] and "outlier test" in r.summary["objects_not_solved"]["hammer"]
+    _not_solved_anywhere(scene, ann, r, "hammer")
