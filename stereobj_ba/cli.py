@@ -25,9 +25,9 @@ class _Group(click.Group):
     """One line on stderr and exit status 2 for every user mistake, command-line ones included."""
 
     def main(self, *args, **kwargs):
-        from .procs import Terminated, sigterm_as_interrupt
+        from .procs import Terminated, restore_sigterm, sigterm_as_interrupt
         kwargs["standalone_mode"] = False
-        sigterm_as_interrupt()                 # kill PID cleans up as Ctrl-C does (stereobj_ba/procs.py)
+        previous = sigterm_as_interrupt()      # kill PID cleans up as Ctrl-C does (stereobj_ba/procs.py)
         try:
             rv = super().main(*args, **kwargs)
         except click.UsageError as e:          # bad option values, unknown options, missing arguments
@@ -41,6 +41,8 @@ class _Group(click.Group):
                 sys.exit(143)
             click.echo("aborted", err=True)
             sys.exit(130)
+        finally:
+            restore_sigterm(previous)
         sys.exit(rv if isinstance(rv, int) else 0)
 
     def invoke(self, ctx):

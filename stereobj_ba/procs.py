@@ -32,11 +32,21 @@ def die_with_parent(parent_pid: int | None) -> None:
         os._exit(1)
 
 
-def sigterm_as_interrupt() -> None:
-    """In the main thread of a command: SIGTERM raises :class:`Terminated`."""
+def sigterm_as_interrupt():
+    """In the main thread of a command: SIGTERM raises :class:`Terminated`. Returns the handler it replaced
+    (for :func:`restore_sigterm`), or None if it could not (not the main thread)."""
     def handler(signum, frame):
         raise Terminated()
     try:
-        signal.signal(signal.SIGTERM, handler)
+        return signal.signal(signal.SIGTERM, handler)
     except ValueError:          # not the main thread (e.g. the CLI called from a test runner's thread)
-        pass
+        return None
+
+
+def restore_sigterm(previous) -> None:
+    """Put back the SIGTERM handler :func:`sigterm_as_interrupt` replaced (the CLI run in-process)."""
+    if previous is not None:
+        try:
+            signal.signal(signal.SIGTERM, previous)
+        except ValueError:
+            pass

@@ -495,6 +495,13 @@ def test_output_piped_into_a_reader_that_left_is_not_an_error(scene_dir, tmp_pat
     assert p.wait() != 2 and "error" not in err, err
 
 
+def test_the_cli_run_in_process_leaves_sigterm_as_it_was(scene_dir, tmp_path):
+    import signal
+    before = signal.getsignal(signal.SIGTERM)
+    CliRunner().invoke(main, ["solve", str(fresh(scene_dir, tmp_path))])
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
 def test_a_read_only_solution_is_refused_before_the_covariance_work(scene_dir, tmp_path, monkeypatch):
     d = fresh(scene_dir, tmp_path)
     assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
@@ -516,7 +523,7 @@ def _render_workers_of(pid: int) -> list[int]:
             cmd = (p / "cmdline").read_bytes().split(b"\0")
         except OSError:
             continue
-        if b"stereobj_ba.render" in cmd and any(f"stereobj-render.{pid}.".encode() in c for c in cmd):
+        if b"stereobj_ba.render" in cmd and any(f"stereobj-render.{pid}-".encode() in c for c in cmd):
             out.append(int(p.name))
     return out
 

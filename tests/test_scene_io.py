@@ -1152,14 +1152,17 @@ def test_a_killed_writers_temporaries_are_swept_and_a_live_ones_kept(tmp_path):
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    h = atomic._host()
     try:
-        (tmp_path / f".x.json.{dead.pid}.abc.tmp").write_text("half")
-        (tmp_path / f".x.json.{live.pid}.abc.tmp").write_text("in progress")
-        (tmp_path / f".y.json.{dead.pid}.abc.tmp").write_text("another file's")
-        (tmp_path / f".x.json.{dead.pid}.dir.tmp").mkdir()
+        (tmp_path / f".x.json.{dead.pid}-{h}.abc.tmp").write_text("half")
+        (tmp_path / f".x.json.{live.pid}-{h}.abc.tmp").write_text("in progress")
+        (tmp_path / f".x.json.{dead.pid}-otherhost.abc.tmp").write_text("another host's: its pid is not ours")
+        (tmp_path / f".y.json.{dead.pid}-{h}.abc.tmp").write_text("another file's")
+        (tmp_path / f".x.json.{dead.pid}-{h}.dir.tmp").mkdir()
         atomic.write_json_atomic(tmp_path / "x.json", {"a": 1}, sweep=True)
         assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
-            ["x.json", f".x.json.{live.pid}.abc.tmp", f".y.json.{dead.pid}.abc.tmp"])
+            ["x.json", f".x.json.{live.pid}-{h}.abc.tmp", f".x.json.{dead.pid}-otherhost.abc.tmp",
+             f".y.json.{dead.pid}-{h}.abc.tmp"])
     finally:
         live.kill()
         live.wait()

@@ -19,19 +19,26 @@ def write_text_atomic(path: str | os.PathLike, text: str, sweep: bool = False) -
     write_bytes_atomic(path, text.encode("utf-8"), sweep)
 
 
+def _host() -> str:
+    import socket
+    return "".join(c if c.isalnum() else "_" for c in socket.gethostname()) or "host"
+
+
 def temp_prefix(name: str) -> str:
-    """The prefix of a temporary beside ``name``: ".NAME.PID." (see :func:`sweep_stale`)."""
-    return f".{name}.{os.getpid()}."
+    """The prefix of a temporary beside ``name``: ".NAME.PID-HOST." (see :func:`sweep_stale`)."""
+    return f".{name}.{os.getpid()}-{_host()}."
 
 
 def sweep_stale(parent: str | os.PathLike, name: str) -> None:
-    """Remove temporaries of ``name`` in ``parent`` (files or directories ".NAME.PID.*.tmp") left by a
-    writer that was killed (kill -9, a power cut): those whose process is gone. A live writer's stay."""
+    """Remove temporaries of ``name`` in ``parent`` (files or directories ".NAME.PID-HOST.*.tmp") left by a
+    writer that was killed (kill -9, a power cut): those of this host whose process is gone. A live
+    writer's stay, and so do another host's (on a shared file system its pids are not ours to test)."""
     import glob
     import shutil
+    host = _host()
     for p in Path(parent).glob(f".{glob.escape(name)}.*.tmp"):
-        pid = p.name[len(name) + 2:].split(".", 1)[0]
-        if not pid.isdigit() or _alive(int(pid)):
+        pid, _, h = p.name[len(name) + 2:].split(".", 1)[0].partition("-")
+        if not pid.isdigit() or h != host or _alive(int(pid)):
             continue
         try:
             shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
