@@ -569,44 +569,46 @@ def _truth_uv(scene, truth, name, frame, view):
     return cam.project(pc), pc[:, 2] > 0
 
 
+def _bracket_from_nothing(small, frame_index: int, n: int, off: dict):
+    """A session without the bracket's clicks, then n clicks of it in one annotated frame's left view (truth +
+    0.7 px noise, click j moved by off[j] px): (session, results, a function of its keypoint error vs the truth)."""
+    scene, truth = small
+    a = scene.annotations
+    s = sb.Session(replace(scene, annotations=a.select(a.object != "bracket")))
+    f = int(np.unique(a.frame[a.object == "bracket"])[frame_index])
+    uv, front = _truth_uv(scene, truth, "bracket", f, "left")
+    rng = np.random.default_rng(0)
+    out = [s.add_click("bracket", f, "left", int(k), uv[k] + rng.normal(0, 0.7, 2) + off.get(j, 0.0))
+           for j, k in enumerate(np.flatnonzero(front)[:n])]
+
+    def err():
+        T = s.world_T_object("bracket")
+        return np.abs(_kp(scene, "bracket", T) - _kp(scene, "bracket", truth.world_T_object["bracket"])).max()
+    return s, out, err
+
+
 def test_an_object_placed_from_nothing_survives_a_mistake_among_its_first_clicks(small):
     # 4 clicks in one view would place it, but the second is 30 px off: the solve drops it, and 3 clicks
     # cannot pose the object, so it stays unplaced (it was placed wrong before, and the good clicks after
     # the mistake were flagged until the session doubted the pose); the 5th click places it, right, and
     # only the mistake is ever flagged
-    scene, truth = small
-    a = scene.annotations
-    s = sb.Session(replace(scene, annotations=a.select(a.object != "bracket")))
-    f = int(np.unique(a.frame[a.object == "bracket"])[2])
-    uv, front = _truth_uv(scene, truth, "bracket", f, "left")
-    rng = np.random.default_rng(0)
-    out = []
-    for j, k in enumerate(np.flatnonzero(front)[:9]):
-        out.append(s.add_click("bracket", f, "left", int(k), uv[k] + rng.normal(0, 0.7, 2) + ([30.0, 0] if j == 1 else 0)))
+    s, out, err = _bracket_from_nothing(small, 2, 9, {1: np.array([30.0, 0.0])})
     assert all(r.how == "waiting" and "not placed yet" in r.why for r in out[:3])
     assert [r.how for r in out[3:5]] == ["re-solved", "re-solved"]           # not posed by 3, then placed
     assert all(r.how == "incremental" for r in out[5:])
     assert not any(r.flagged for j, r in enumerate(out) if j != 1)           # no good click flagged
     s.resolve()
     assert [i for i in s.click_ids() if s.click_state(i)["flagged"]] == [out[1].id]
-    err = np.abs(_kp(scene, "bracket", s.world_T_object("bracket")) - _kp(scene, "bracket", truth.world_T_object["bracket"]))
-    assert err.max() < 0.02
+    assert err() < 0.02
 
 
 def test_an_object_placed_from_4_clicks_in_one_view_takes_qr_where_cholesky_loses_a_pivot(small):
     # such a graph crashed the session for good (Cholesky's indeterminate system): iSAM2 now falls back to
     # QR, and the clicks after it go in one by one
-    scene, truth = small
-    a = scene.annotations
-    s = sb.Session(replace(scene, annotations=a.select(a.object != "bracket")))
-    f = int(np.unique(a.frame[a.object == "bracket"])[0])
-    uv, front = _truth_uv(scene, truth, "bracket", f, "left")
-    rng = np.random.default_rng(0)
-    out = [s.add_click("bracket", f, "left", int(k), uv[k] + rng.normal(0, 0.7, 2)) for k in np.flatnonzero(front)[:6]]
+    s, out, err = _bracket_from_nothing(small, 0, 6, {})
     assert [r.how for r in out[:4]] == ["waiting"] * 3 + ["re-solved"] and s._factorization == "QR"
     assert all(r.how == "incremental" and not r.flagged for r in out[4:])
-    err = np.abs(_kp(scene, "bracket", s.world_T_object("bracket")) - _kp(scene, "bracket", truth.world_T_object["bracket"]))
-    assert err.max() < 0.02
+    assert err() < 0.02
 
 
 def test_a_symmetric_frame_clicked_in_its_twins_labels_is_relabelled(small):
