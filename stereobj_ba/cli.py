@@ -551,14 +551,18 @@ def _staged_scene(out: Path, stale: list[str], fill) -> list:
             _remove(out / name)
         for name in moved_old:
             os.replace(old / name, out / name)
-        if created:
-            shutil.rmtree(out, ignore_errors=True)
-        if isinstance(e, OSError) and not isinstance(e, BrokenPipeError):
-            raise renamed_error(e, stage, out) from None
-        raise
-    finally:
         shutil.rmtree(stage, ignore_errors=True)
         shutil.rmtree(old, ignore_errors=True)
+        if created:                        # only if nothing else is in it now (another run's scene stays)
+            try:
+                out.rmdir()
+            except OSError:
+                pass
+        if isinstance(e, OSError) and not isinstance(e, BrokenPipeError):
+            raise renamed_error(renamed_error(e, stage, out), old, out) from None
+        raise
+    shutil.rmtree(stage, ignore_errors=True)
+    shutil.rmtree(old, ignore_errors=True)
     return result
 
 

@@ -12,10 +12,13 @@ from __future__ import annotations
 import os
 from dataclasses import replace
 import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 
 import numpy as np
 
 from .clickgeom import click_cameras, click_world_points
+from .errors import StereoObjBAError
 from .covariance import CovarianceReport, _graph_at
 from .frames import corner_points, inv_T, se3_log
 from .initialize import project_ideal
@@ -108,10 +111,24 @@ def monte_carlo(scene: Scene, solution: SceneEstimate, report: CovarianceReport,
         _init_worker(*args)
         runs = [_run(s) for s in seeds]
     else:
-        # a Pool, not a ProcessPoolExecutor: leaving its block (done, Ctrl-C, SIGTERM) terminates the workers
-        # at once, where an executor would first run every queued chunk
-        with mp.get_context("fork").Pool(workers, _init_worker, (*args, os.getpid())) as pool:
-            runs = pool.map(_run, seeds, chunksize=max(1, n // (4 * workers)))
+        # an executor (a worker that dies, e.g. killed for memory, is an error, where a Pool would hang);
+        # interrupted (Ctrl-C, SIGTERM), its queued chunks are cancelled and its workers stopped at once
+        ex = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_init_worker,
+                                 initargs=(*args, os.getpid()))
+        try:
+            runs = list(ex.map(_run, seeds, chunksize=max(1, n // (4 * workers))))
+        except BaseException as e:
+            procs = list((getattr(ex, "_processes", None) or {}).values())     # CPython's; no public handle
+            ex.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                p.terminate()
+            for p in procs:
+                p.join(5)
+            if isinstance(e, BrokenProcessPool):
+                raise StereoObjBAError(f"a Monte Carlo worker process died (killed, e.g. for memory?): try fewer "
+                                       f"--workers or samples than {workers} / {n}") from None
+            raise
+        ex.shutdown()
     out = {"samples": n, "objects": {}}
     for oname, oc in report.objects.items():
         xi = np.array([r[oname] for r in runs if oname in r])

@@ -631,9 +631,13 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default",
         est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used, reused, n_flag0 = \
             _joint(scene, meas, recipe, init, tm, scales0, flagged0, reuse_from=start_result)
         lost = _undetermined(scene, meas, est, state.flagged)
-        if lost:     # the outlier test left too few of an object's clicks to pose it: solved again without
-            names = list(scene.spec.objects)               # it, its clicks waiting as an unplaced object's
-            gone = [names.index(n) for n in lost]
+        for _ in range(len(scene.spec.objects)):      # each pass takes at least one object out
+            if not lost:
+                break
+            # the outlier test left too few of an object's clicks to pose it: solved again without it, its
+            # clicks waiting as an unplaced object's
+            names = list(scene.spec.objects)
+            gone = [names.index(n) for n in init.unplaced.keys() | lost.keys() if n in names]
             meas = replace(pre, clicks=pre.clicks.select(~np.isin(pre.clicks.obj, gone)))
             ie = init.estimate
             init = replace(init, estimate=replace(
@@ -642,8 +646,12 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default",
                 relabels={k: v for k, v in init.relabels.items() if k[0] not in gone},
                 unplaced={**init.unplaced, **lost})
             scales0, flagged0 = _start_state(start, recipe, scene, meas)
+            tm2 = {}
             est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used, reused, n_flag0 = \
-                _joint(scene, meas, recipe, init, tm, scales0, flagged0, reuse_from=start_result)
+                _joint(scene, meas, recipe, init, tm2, scales0, flagged0, reuse_from=start_result)
+            for k, v in tm2.items():           # both passes' stage times
+                tm[k] = tm.get(k, 0.0) + v
+            lost = _undetermined(scene, meas, est, state.flagged)
     t0 = time.perf_counter()
     res = residual_summary(residuals(scene, meas, est, np.setdiff1d(used, state.flagged)))
     labels = pose_labels(est, scene.spec.objects)

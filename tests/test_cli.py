@@ -564,6 +564,22 @@ def test_a_killed_command_leaves_no_workers_and_no_half_written_scene(tmp_path, 
         assert not [x.name for x in out.iterdir() if x.name.startswith(".")]    # the stale staging is gone
 
 
+def test_a_failed_simulate_leaves_what_another_run_wrote_into_out(tmp_path, monkeypatch):
+    # OUT did not exist; while this run works, another one writes a scene into it; this run then fails:
+    # it takes only what is its own (the other scene stays)
+    out = tmp_path / "scene"
+    import stereobj_ba.simulate as sim_mod
+
+    def other_run_then_fail(sim, stage):
+        (out / "scene.json").write_text("another run's")
+        raise OSError(28, "No space left on device", str(stage / "scene.json"))
+
+    monkeypatch.setattr(sim_mod, "write_scene", other_run_then_fail)
+    r = CliRunner().invoke(main, ["simulate", str(out), "--preset", "small", "--seed", "1", "--frames", "20"])
+    assert r.exit_code == 2 and str(out / "scene.json") in r.output, r.output
+    assert sorted(p.name for p in out.iterdir()) == ["scene.json"] and (out / "scene.json").read_text() == "another run's"
+
+
 def test_an_overwrite_that_fails_midway_puts_the_old_scene_back(tmp_path, monkeypatch):
     out = tmp_path / "scene"
     assert CliRunner().invoke(main, ["simulate", str(out), "--preset", "small", "--seed", "1", "--frames",

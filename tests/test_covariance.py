@@ -12,6 +12,7 @@ from conftest import few_clicks, nees_over_scenes
 
 import stereobj_ba as sb
 from stereobj_ba.cli import main
+from stereobj_ba.errors import StereoObjBAError
 from stereobj_ba.covariance import (
     joint_marginal,
     keypoint_covariances,
@@ -130,6 +131,28 @@ def test_monte_carlo_agrees_with_the_analytic_covariance(solved):
     mc = monte_carlo(scene, sol, rep, 40, workers=2)
     ratio = mc["mean_keypoint_rmse_m"] / mc["mean_analytic_keypoint_rmse_m"]
     assert 0.8 < ratio < 1.25, mc
+
+
+def _dies_on_the_third(seed):
+    """A Monte Carlo task whose worker dies (os._exit, as if killed) on the third sample."""
+    import importlib
+    import os
+    if seed % 100003 == 2:
+        os._exit(1)
+    return importlib.import_module("stereobj_ba.montecarlo")._real_run_for_test(seed)
+
+
+def test_a_monte_carlo_worker_that_dies_is_an_error_not_a_hang(solved, monkeypatch):
+    # e.g. killed for memory: the run says so (a multiprocessing Pool would wait for it for ever)
+    import importlib
+    mc_mod = importlib.import_module("stereobj_ba.montecarlo")
+    scene, _, sol = solved
+    rep = sb.covariance(scene, sol)
+    monkeypatch.setattr(mc_mod, "_real_run_for_test", mc_mod._run, raising=False)
+    monkeypatch.setattr(mc_mod, "_run", _dies_on_the_third)          # forked workers inherit it
+    with pytest.raises(StereoObjBAError, match="worker process died"):
+        monte_carlo(scene, sol, rep, 8, workers=2)
+    assert not [p for p in __import__("multiprocessing").active_children() if p.is_alive()]
 
 
 def test_nees_and_coverage_on_a_few_scenes(tmp_path_factory):

@@ -386,6 +386,20 @@ def test_an_object_left_with_too_few_good_clicks_is_not_solved(small):
     uv[rows[0]] += [60.0, 0.0]
     ann = replace(a, uv=uv).select(keep)
     ann = replace(ann, line=np.arange(1, len(ann) + 1))
-    r = sb.solve(replace(scene, annotations=ann))
+    import importlib
+    solve_mod = importlib.import_module("stereobj_ba.solve")
+    passes, real = [], solve_mod._joint
+
+    def counted(*args, **kw):
+        out = real(*args, **kw)
+        passes.append(dict(args[4]))                 # its stage times (the tm it filled)
+        return out
+
+    from unittest import mock
+    with mock.patch.object(solve_mod, "_joint", counted):
+        r = sb.solve(replace(scene, annotations=ann))
     assert "hammer" in r.summary["objects_not_solved"] and "outlier test" in r.summary["objects_not_solved"]["hammer"]
     _not_solved_anywhere(scene, ann, r, "hammer")
+    assert len(passes) == 2                          # solved again without it; both passes' times count
+    for k in ("build", "optimize"):
+        assert r.timings[k] == pytest.approx(passes[0][k] + passes[1][k], rel=1e-9)
