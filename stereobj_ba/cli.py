@@ -465,7 +465,6 @@ def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_obj
     for opt, param in (("--static-images", None), ("--jpeg", "jpeg_quality"), ("--no-detections", None),
                        ("--workers", None)):
         _only_with(opt, "--images", images, param)
-    import shutil
     from dataclasses import replace
 
     from .simulate import SimNoise, simulate as run, write_scene
@@ -510,13 +509,6 @@ def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_obj
         click.echo(m)
 
 
-def _remove(p: Path) -> None:
-    if p.is_dir() and not p.is_symlink():
-        shutil.rmtree(p)
-    elif os.path.lexists(p):
-        p.unlink()
-
-
 def _staged_scene(out: Path, stale: list[str], fill) -> list:
     """Write a scene into OUT all or nothing: ``fill(stage)`` writes it into a staging directory inside OUT
     (so the moves are renames on one file system, wherever OUT or a link to it points); then the old scene's
@@ -525,7 +517,7 @@ def _staged_scene(out: Path, stale: list[str], fill) -> list:
     Returns what fill returned."""
     import tempfile
 
-    from .io.atomic import renamed_error, sweep_stale, temp_prefix
+    from .io.atomic import remove_path, renamed_error, sweep_stale, temp_prefix
     created = not os.path.lexists(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -548,7 +540,7 @@ def _staged_scene(out: Path, stale: list[str], fill) -> list:
             moved_new.append(name)
     except BaseException as e:
         for name in moved_new:
-            _remove(out / name)
+            remove_path(out / name)
         for name in moved_old:
             os.replace(old / name, out / name)
         shutil.rmtree(stage, ignore_errors=True)

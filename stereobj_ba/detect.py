@@ -749,9 +749,8 @@ _WORKER: dict = {}
 
 
 def _init_worker(detector: str, family: str, params: dict, single_thread: bool, parent: int | None = None) -> None:
-    if parent is not None:           # a worker process: it dies with the command (procs.die_with_parent)
-        from .procs import die_with_parent
-        die_with_parent(parent)
+    from .procs import die_with_parent
+    die_with_parent(parent)          # a worker process dies with the command (None: this process)
     if single_thread:
         cv2.setNumThreads(1)
     _WORKER.update(detector=detector, family=family, params=params)

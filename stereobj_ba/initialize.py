@@ -639,6 +639,21 @@ def fit_frame_phases(scene: Scene, ck, rows, frames, world_T_left, oi: int, worl
     return out
 
 
+def click_support(frames, views, keypoints) -> tuple[int, int, int]:
+    """How far one object's clicks (frame, view, keypoint each) can pose it: the most keypoints clicked in
+    one view of one frame (PnP needs 4), the keypoints clicked in two or more views or frames (Procrustes
+    of triangulated ones needs 3), and the most keypoints clicked in both views of one frame."""
+    per_view: dict[tuple, set] = {}
+    for f, v, k in zip(frames, views, keypoints):
+        per_view.setdefault((int(f), int(v)), set()).add(int(k))
+    seen: dict[int, int] = {}
+    for ks in per_view.values():
+        for k in ks:
+            seen[k] = seen.get(k, 0) + 1
+    both = max((len(ks & per_view.get((f, 1 - v), set())) for (f, v), ks in per_view.items()), default=0)
+    return max(map(len, per_view.values()), default=0), sum(n >= 2 for n in seen.values()), both
+
+
 def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, frames=None,
                 world_T_left=None, phases_out: dict | None = None,
                 unplaced_out: dict | None = None) -> dict[str, np.ndarray]:

@@ -79,12 +79,8 @@ _STATE = {}
 
 
 def _init_worker(scene, sol, recipe, scales, click_rows, pred, meas, parent: int | None = None):
-    if parent is not None:           # a worker process: it dies with the command (procs.die_with_parent)
-        import signal
-
-        from .procs import die_with_parent
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)    # forked: not the CLI's SIGTERM-as-Ctrl-C handler
-        die_with_parent(parent)
+    from .procs import die_with_parent
+    die_with_parent(parent)          # a worker process dies with the command (None: this process)
     _STATE.update(scene=scene, sol=sol, recipe=recipe, scales=scales, click_rows=click_rows, pred=pred, meas=meas)
 
 

@@ -22,13 +22,18 @@ class Terminated(KeyboardInterrupt):
 
 
 def die_with_parent(parent_pid: int | None) -> None:
-    """In a worker: be sent SIGTERM when the parent (pid ``parent_pid``) dies; exit now if it has."""
+    """In a worker: be sent SIGTERM when the parent (pid ``parent_pid``) dies, and let it end the worker
+    (a forked one inherits the CLI's SIGTERM-as-Ctrl-C handler, under which it would hang); exit now if
+    the parent is gone. None: not a worker (the work runs in the command's own process): nothing."""
+    if parent_pid is None:
+        return
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     if sys.platform.startswith("linux"):
         try:
             ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
         except (OSError, AttributeError):
             pass
-    if parent_pid is not None and os.getppid() != parent_pid:
+    if os.getppid() != parent_pid:
         os._exit(1)
 
 

@@ -950,10 +950,9 @@ def _worker_main(argv: list[str]) -> int:
     if len(argv) != 4 or argv[0] != "--worker":
         print("usage: python -m stereobj_ba.render --worker JOBFILE K N", file=sys.stderr)
         return 2
-    parent = os.environ.get("STEREOBJ_BA_PARENT")
-    if parent and parent.isdigit():        # it dies with the command (procs.die_with_parent)
-        from .procs import die_with_parent
-        die_with_parent(int(parent))
+    from .procs import die_with_parent
+    parent = os.environ.get("STEREOBJ_BA_PARENT", "")
+    die_with_parent(int(parent) if parent.isdigit() else None)      # it dies with the command
     with open(argv[1], "rb") as f:
         job, tasks = pickle.load(f)
     k, n = int(argv[2]), int(argv[3])

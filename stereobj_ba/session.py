@@ -53,7 +53,7 @@ from .covariance import _dims, _joint, keypoint_jacobian
 from .errors import StereoObjBAError
 from .frames import inv_T
 from .graph.build import _cal, noise_models, phase_prior, phased_frame_ties
-from .initialize import fit_phase, points_about_axis, project_ideal
+from .initialize import click_support, fit_phase, points_about_axis, project_ideal
 from .scene import Annotations, Scene, SceneEstimate
 from .solve import SolveResult, extract_estimate, pose_labels, solve
 from .robust import chi2_1_quantile, chi2_2_quantile
@@ -488,15 +488,9 @@ class Session:
     def _placeable(self, name: str) -> bool:
         """Whether a solve could place an unplaced object from its clicks: 4 keypoints in one view of one
         frame, or 3 keypoints each clicked in two views or frames (initialize's rule)."""
-        obs = {}
-        for x in self._clicks:
-            if not x.removed and x.object == name and x.frame in self._frames:
-                obs.setdefault(x.keypoint, set()).add((x.frame, x.view))
-        per_view = {}
-        for k, fv in obs.items():
-            for key in fv:
-                per_view[key] = per_view.get(key, 0) + 1
-        return max(per_view.values(), default=0) >= 4 or sum(len(fv) >= 2 for fv in obs.values()) >= 3
+        cs = [x for x in self._clicks if not x.removed and x.object == name and x.frame in self._frames]
+        one_view, multi_view, _ = click_support([x.frame for x in cs], [x.view for x in cs], [x.keypoint for x in cs])
+        return one_view >= 4 or multi_view >= 3
 
     def add_click(self, name: str, frame: int, view: str, keypoint: int, uv, sigma_px: float | None = None
                   ) -> ClickResult:

@@ -21,7 +21,7 @@ from .errors import SolveError
 from .frames import inv_T
 from .graph import build_graph
 from .graph.build import GraphBundle, elimination_ordering
-from .initialize import Initialization, sequential_pipeline
+from .initialize import Initialization, click_support, sequential_pipeline
 from .measurements import Measurements, build_measurements
 from .recipe import GraphRecipe, load_recipe, recipe_source, recipe_to_dict
 from .residuals import FAMILIES, residual_summary, residuals, whitened_chi2
@@ -511,17 +511,8 @@ def _undetermined(scene, meas, est, flagged) -> dict[str, str]:
         if name not in est.world_T_object:
             continue
         r = kept[ck.obj[kept] == oi]
-        views = {}
-        for f, v, k in zip(ck.frame[r], ck.view[r], ck.keypoint[r]):
-            views.setdefault((int(f), int(v)), set()).add(int(k))
-        one_view = any(len(ks) >= 4 for ks in views.values())
-        both = any(len(views.get((f, 0), set()) & views.get((f, 1), set())) >= 3 for f, _ in views)
-        seen = {}
-        for (f, v), ks in views.items():
-            for k in ks:
-                seen[k] = seen.get(k, 0) + 1
-        tri = obj.symmetry.type != "continuous" and sum(n >= 2 for n in seen.values()) >= 3
-        if not (one_view or both or tri):
+        one_view, multi_view, both_views = click_support(ck.frame[r], ck.view[r], ck.keypoint[r])
+        if not (one_view >= 4 or both_views >= 3 or (obj.symmetry.type != "continuous" and multi_view >= 3)):
             n_all = int(np.sum(ck.obj[used] == oi))
             out[name] = (f"{n_all - len(r)} of its {n_all} clicks in solved frames were flagged by the outlier test, "
                          f"and the {len(r)} left do not pose it (4 keypoints in one view, or 3 in two views): "

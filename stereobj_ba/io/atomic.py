@@ -34,16 +34,25 @@ def sweep_stale(parent: str | os.PathLike, name: str) -> None:
     writer that was killed (kill -9, a power cut): those of this host whose process is gone. A live
     writer's stay, and so do another host's (on a shared file system its pids are not ours to test)."""
     import glob
-    import shutil
     host = _host()
     for p in Path(parent).glob(f".{glob.escape(name)}.*.tmp"):
         pid, _, h = p.name[len(name) + 2:].split(".", 1)[0].partition("-")
         if not pid.isdigit() or h != host or _alive(int(pid)):
             continue
         try:
-            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+            remove_path(p)
         except OSError:
             pass
+
+
+def remove_path(p: str | os.PathLike) -> None:
+    """Remove a file, a link (not what it points to) or a directory tree; nothing if it is not there."""
+    import shutil
+    p = Path(p)
+    if p.is_dir() and not p.is_symlink():
+        shutil.rmtree(p)
+    elif os.path.lexists(p):
+        p.unlink()
 
 
 def renamed_error(e: OSError, stage: str | os.PathLike, final: str | os.PathLike) -> OSError:
