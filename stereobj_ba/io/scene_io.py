@@ -78,7 +78,7 @@ SIGMA_RANGE_PX = (1e-4, 1e4)         # a click's sigma_px
 TAG_SIZE_RANGE_M = (1e-3, 5.0)       # a tag's black square side (metres: 70.3 is millimetres by mistake)
 # A discrete symmetry's permutation p must be realised by a proper rigid motion:
 # RMS_i ||R kp[i] + t - kp[p[i]]|| (best fit) <= SYMMETRY_REL_TOL * RMS radius + SYMMETRY_ABS_TOL_M.
-KEYPOINT_SPREAD_M = 1e-4     # an object's keypoints must spread this far (RMS) off a line (see _load_spec)
+KEYPOINT_SPREAD_M = 1e-4     # an object's keypoints must spread this far (RMS) off a line (see load_scene_spec; a body of revolution's: off a point)
 # 1e-2 of the RMS radius plus 1 mm: CAD keypoints rounded to 1 mm in a frame not aligned
 # with the symmetry miss by up to ~1 mm RMS whatever the object's size, and picking a point
 # off-axis by a fraction of a millimetre adds 5e-3 of a 77 mm radius; a wrong permutation
