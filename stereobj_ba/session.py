@@ -326,12 +326,17 @@ class Session:
                     return True
         return False
 
+    def _ideal_click(self, c: "_Click", scale: float):
+        """A click's ideal pixel (2,) and its sqrt information (2, 2) with its sigma times ``scale`` (the
+        graph's ``_scale`` or the outlier test's ``_test_scale``)."""
+        cam = self._camera(c.view)
+        z = cam.to_ideal(c.uv[None])
+        return z[0], ideal_sqrt_information(cam, z, np.array([self._base_sigma(c.sigma_px) * scale]))[0]
+
     def _phase_information(self, oi: int, c: "_Click", pose: np.ndarray, dphi: np.ndarray | None = None) -> float:
         """1 / sigma^2 (rad^-2) of a frame's phase from click c alone, the frame at ``pose`` (or with its
         d uv / d phase given): how far the click can fix the phase (none on the axis)."""
-        cam = self._camera(c.view)
-        z = cam.to_ideal(c.uv[None])
-        S = ideal_sqrt_information(cam, z, np.array([self._base_sigma(c.sigma_px) * self._test_scale]))[0]
+        S = self._ideal_click(c, self._test_scale)[1]
         out = self.recipe.outliers
         if c.flagged and out.action == "downweighted":     # in the graph with 1 / downweight^2 of it
             S = S / out.downweight
@@ -394,10 +399,7 @@ class Session:
         clicks = [(c.view, kp, z, S)]
         for w in self._clicks:
             if w.waits_for_phase and not w.removed and not w.flagged and (w.object, w.frame) == (c.object, c.frame):
-                cam = self._camera(w.view)
-                zw = cam.to_ideal(w.uv[None])
-                Sw = ideal_sqrt_information(cam, zw, np.array([self._base_sigma(w.sigma_px) * self._test_scale]))[0]
-                clicks.append((w.view, w.keypoint, zw[0], Sw))
+                clicks.append((w.view, w.keypoint, *self._ideal_click(w, self._test_scale)))
         T = self.isam.calculateEstimatePose3(keys.O(oi)).matrix()
         cTw = np.array([self._cam_T_world(c.frame, v)[0] for v, *_ in clicks])
         K = np.array([self._camera(v).K for v, *_ in clicks])
@@ -566,10 +568,8 @@ class Session:
             return None
         rig = self.scene.spec.rig
         cam = self._camera(c.view)
-        z = cam.to_ideal(c.uv[None])[0]
-        base = self._base_sigma(c.sigma_px)
-        S = ideal_sqrt_information(cam, z[None], np.array([base * self._scale]))[0]     # the graph's noise
-        S_test = ideal_sqrt_information(cam, z[None], np.array([base * self._test_scale]))[0]
+        z, S = self._ideal_click(c, self._scale)                   # the graph's noise
+        S_test = self._ideal_click(c, self._test_scale)[1]
         phase, rival = self._fit_phase(oi, c, kp, z, S_test) if new_frame else (None, None)
         # the predictive test: the residual against the current estimate, with the prediction's covariance
         pred, P, front, _, dphi = self._predict_ideal(oi, c.frame, c.view, np.array([kp]), phase)
