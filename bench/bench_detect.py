@@ -168,6 +168,129 @@ def bench_real(out: dict) -> None:
     out["real"] = res
 
 
+def _linear(fn):
+    """Apply fn in linear light: decode sRGB, fn, encode (optics blur and pixels average photons, not grey
+    levels; the default detector's corner fit assumes that, see detect._refine_in_linear_light)."""
+    def f(im):
+        lin = D._srgb_decode(im.astype(np.float64) / 255.0).astype(np.float32)
+        return np.clip(255.0 * D._srgb_encode(np.clip(fn(lin), 0, 1)) + 0.5, 0, 255).astype(np.uint8)
+    return f
+
+
+def _scaled(s):
+    """Resize by s in linear light (area averaging down, linear up): a lower or higher resolution camera; with
+    the map of contract pixel coordinates (pixel centres at integers)."""
+    def f(im):
+        h, w = im.shape
+        interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+        return cv2.resize(im, (round(w * s), round(h * s)), interpolation=interp)
+    return _linear(f), lambda c: s * c + (s - 1) / 2
+
+
+def _same_geometry(fn):
+    return fn, lambda c: c
+
+
+def _blur(sigma):
+    return _linear(lambda im: cv2.GaussianBlur(im, (0, 0), sigma))
+
+
+def _motion(n):
+    k = np.zeros((n, n), np.float32)
+    k[n // 2] = 1.0 / n
+    return _linear(lambda im: cv2.filter2D(im, -1, k, borderType=cv2.BORDER_REPLICATE))
+
+
+def _jpeg(q):
+    return lambda im: cv2.imdecode(cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, q])[1], cv2.IMREAD_GRAYSCALE)
+
+
+def _noise(sigma):
+    def f(im):
+        rng = np.random.default_rng([7, *im.shape])
+        return np.clip(im + rng.normal(0, sigma, im.shape), 0, 255).astype(np.uint8)
+    return f
+
+
+def _tone(fn):
+    """A change of exposure or tone curve, on encoded grey levels in [0, 1]."""
+    return lambda im: np.clip(fn(im.astype(np.float64) / 255.0) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _falloff(im):
+    h, w = im.shape
+    g = np.linspace(0.3, 1.0, w)[None, :] * np.linspace(1.0, 0.6, h)[:, None]
+    return _linear(lambda lin: lin * g.astype(np.float32))(im)
+
+
+# Degradations of the real photographs: conditions the detector's parameters were not chosen on (they were
+# chosen on these photographs as taken and on renders). Each also maps the clean photograph's corners.
+DEGRADE = {
+    "as taken": _same_geometry(lambda im: im),
+    "scaled 0.75": _scaled(0.75),
+    "scaled 0.6": _scaled(0.6),
+    "scaled 1.5": _scaled(1.5),
+    "Gaussian blur 1 px": _same_geometry(_blur(1.0)),
+    "Gaussian blur 2 px": _same_geometry(_blur(2.0)),
+    "motion blur 7 px": _same_geometry(_motion(7)),
+    "noise 6 grey levels": _same_geometry(_noise(6.0)),
+    "noise 12 grey levels": _same_geometry(_noise(12.0)),
+    "JPEG quality 30": _same_geometry(_jpeg(30)),
+    "dark (x0.25)": _same_geometry(_tone(lambda x: 0.25 * x)),
+    "washed out (0.5 + 0.4x)": _same_geometry(_tone(lambda x: 0.5 + 0.4 * x)),
+    "gamma 0.5": _same_geometry(_tone(np.sqrt)),
+    "light falloff (1.0 to 0.18)": _same_geometry(_falloff),
+    "blur 1 px, noise 6, JPEG 50": _same_geometry(lambda im: _jpeg(50)(_noise(6.0)(_blur(1.0)(im)))),
+}
+
+
+def bench_real_degraded(out: dict) -> None:
+    """The real photographs degraded (DEGRADE): tags found by the default vs AprilTag 3 (quad_decimate=1),
+    their corner disagreement on the same image, and each one's corner distance from AprilTag 3 on the clean
+    photograph (mapped through the resize)."""
+    files = sorted(REALDATA.glob("*.png"))
+    if not files:
+        print(f"\n[real photographs, degraded] skipped: {REALDATA} not found")
+        return
+    imgs = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
+    clean = [D.detect_tags(im, detector="apriltag3") for im in imgs]
+    print(f"\n[real photographs, degraded] the {len(files)} photographs, each degradation applied to all "
+          f"({sum(map(len, clean))} tags found by AprilTag 3 in the clean ones)")
+    print(f"{'degradation':<30}{'AT3':>5}{'default':>8}{'missed':>7}{'extra':>6}{'px vs AT3':>10}"
+          f"{'AT3 vs clean':>13}{'default vs clean':>17}")
+    res = {}
+    for name, (fn, cmap) in DEGRADE.items():
+        at3_n = dflt_n = missed = extra = 0
+        e, e_at3, e_dflt = [], [], []
+        for im, c0 in zip(imgs, clean):
+            d_im = fn(im)
+            r = D.detect_tags(d_im, detector="apriltag3")
+            d = D.detect_tags(d_im)
+            at3_n, dflt_n = at3_n + len(r), dflt_n + len(d)
+            for t in r:
+                m = match(d, t.id, t.corners, t.longest_side_px)
+                if m is None:
+                    missed += 1
+                else:
+                    e.append(corner_err(m.corners, t.corners))
+            extra += sum(match(r, x.id, x.corners, x.longest_side_px) is None for x in d)
+            for t in c0:
+                ref = cmap(t.corners)
+                side = float(np.min(np.linalg.norm(ref - np.roll(ref, 1, axis=0), axis=1)))
+                for dets, acc in ((r, e_at3), (d, e_dflt)):
+                    m = match(dets, t.id, ref, side)
+                    if m is not None:
+                        acc.append(corner_err(m.corners, ref))
+        res[name] = {"apriltag3": at3_n, "default": dflt_n, "missed_vs_apriltag3": missed, "extra": extra,
+                     "median_px_vs_apriltag3": med(e), "apriltag3_median_px_vs_clean": med(e_at3),
+                     "default_median_px_vs_clean": med(e_dflt)}
+        print(f"{name:<30}{at3_n:>5}{dflt_n:>8}{missed:>7}{extra:>6}{med(e):>10.3f}{med(e_at3):>13.3f}"
+              f"{med(e_dflt):>17.3f}")
+    print("(missed / extra: tags AprilTag 3 found on the degraded image that the default did not, and the "
+          "reverse; 'vs clean': median corner distance from AprilTag 3's corners on the clean photograph)")
+    out["real_degraded"] = res
+
+
 # --------------------------------------------------------------------------- 2. synthetic accuracy
 BINS = ((0, 15), (15, 20), (20, 30), (30, 50), (50, 1000))
 
@@ -406,12 +529,14 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="fewer images (a smoke run)")
     ap.add_argument("--json", type=Path, help="also write the figures to this JSON file")
-    ap.add_argument("--skip", default="", help="comma list of sections to skip: real,synthetic,throughput")
+    ap.add_argument("--skip", default="", help="comma list of sections to skip: real,degraded,synthetic,throughput")
     a = ap.parse_args(argv)
     skip = set(filter(None, a.skip.split(",")))
     out: dict = {}
     if "real" not in skip:
         bench_real(out)
+    if "degraded" not in skip:
+        bench_real_degraded(out)
     if "synthetic" not in skip:
         bench_synthetic(out, "mixed", 6 if a.quick else 20)
         bench_synthetic(out, "small", 6 if a.quick else 30, seed=5)

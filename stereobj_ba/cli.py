@@ -93,27 +93,67 @@ def _check_fresh(scene: Path, sc, sol, sol_path: Path, given=None):
     if input_hash(sc, recipe) != stored:
         out = "" if Path(sol_path).parent == Path(scene) / "solution" else f" --out {Path(sol_path).parent}"
         if legacy_input_hash(sc, recipe) == stored:
-            raise StereoObjBAError(f"{sol_path}: made by an earlier stereobj-ba, whose input hash covered "
+            raise _StaleSolution(f"{sol_path}: made by an earlier stereobj-ba, whose input hash covered "
                                    f"annotations.jsonl's bytes (the inputs are unchanged): run 'stereobj-ba solve "
                                    f"{scene}{out}' again")
-        raise StereoObjBAError(f"{sol_path}: made from other inputs than {scene} has now (scene.json, detections/, "
+        raise _StaleSolution(f"{sol_path}: made from other inputs than {scene} has now (scene.json, detections/, "
                                f"annotations.jsonl or the recipe changed since): run 'stereobj-ba solve {scene}{out}' "
                                f"again")
 
 
-def _fresh_solution(scene: Path, sc, solution_dir: Path | None, graph: str | None):
+class _StaleSolution(StereoObjBAError):
+    """A solution made from other inputs than the scene has now."""
+
+
+def _missing_solution(scene: Path, path: Path, solution_dir: Path | None) -> str:
+    return (f"{path}: file not found (run 'stereobj-ba solve {scene}" + (f" --out {solution_dir}" if solution_dir else "")
+            + "' first)")
+
+
+def _fresh_solution(scene: Path, sc, solution_dir: Path | None, graph: str | None, missing_ok: bool = False):
     """SCENE's solution (from solution_dir, default SCENE/solution), read with the scene's spec and
-    refused if stale; with the --graph recipe, if given. Returns (solution, its path, that recipe or None)."""
+    refused if it is another scene's (_fits) or stale (_StaleSolution); with the --graph recipe, if given.
+    Returns (solution, its path, that recipe or None); the solution is None if the file is missing and
+    ``missing_ok``."""
     from .io.scene_io import load_solution
     from .recipe import load_recipe
     path = (solution_dir or scene / "solution") / "solution.json"
-    if not path.exists():
-        _fail(f"{path}: file not found (run 'stereobj-ba solve {scene}"
-              + (f" --out {solution_dir}" if solution_dir else "") + "' first)")
-    sol = load_solution(path, sc.spec)
     given = load_recipe(graph) if graph else None
+    if not path.exists():
+        if missing_ok:
+            return None, path, given
+        _fail(_missing_solution(scene, path, solution_dir))
+    sol = load_solution(path, sc.spec)
+    _fits(sc, sol, path)      # another scene's solution: not "solve again into its directory"
     _check_fresh(scene, sc, sol, path, given)
     return sol, path, given
+
+
+def _solution_or_solve_in_memory(scene: Path, sc, solution_dir: Path | None, graph: str | None):
+    """As _fresh_solution; but when the file is missing or stale and no solution can be written because an
+    object of scene.json has no pose yet (solve refuses to write one without it), the scene is solved in
+    memory instead, with a note: suggestions for such an object's first frames are what an annotator needs
+    then. Returns (solution, its path or None, the --graph recipe or None)."""
+    from .recipe import load_recipe
+    from .solve import solve as run
+    given = load_recipe(graph) if graph else None
+    path = (solution_dir or scene / "solution") / "solution.json"
+    try:
+        sol, path, _ = _fresh_solution(scene, sc, solution_dir, graph, missing_ok=True)
+        if sol is not None:
+            return sol, path, given
+        error, state = _missing_solution(scene, path, solution_dir), "file not found"
+    except _StaleSolution as e:
+        error, state = str(e), "made from other inputs than the scene has now"
+    res = run(sc, given or "default")
+    waiting = res.summary.get("objects_not_solved") or {}
+    if not waiting:                        # a solve would write a solution: ask for it, as before
+        raise StereoObjBAError(error)
+    n, reason = next(iter(waiting.items()))
+    more = f" (and {len(waiting) - 1} more)" if len(waiting) > 1 else ""
+    click.echo(f"note: {path}: {state}, and no solution can be written while object {n!r}{more} has no pose "
+               f"({reason}): these suggestions are from a solve in memory", err=True)
+    return res.estimate, None, given
 
 
 def _file_id(path: Path):
@@ -449,9 +489,12 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
     from .suggest import default_method, suggest_frames
 
     sc = load_scene(scene)
-    sol, sol_path, given = _fresh_solution(scene, sc, solution_dir, graph)
+    if name not in sc.spec.objects:        # before any solve in memory
+        raise StereoObjBAError(f"unknown object {name!r} (scene.json lists {sorted(sc.spec.objects)})")
+    sol, sol_path, given = _solution_or_solve_in_memory(scene, sc, solution_dir, graph)
     used = method or default_method(sc, sol, name)
-    _fits(sc, sol, sol_path, ("a frame choice by information", "use --method fps, or solve with the default recipe")
+    _fits(sc, sol, sol_path or "the solve in memory",
+          ("a frame choice by information", "use --method fps, or solve with the default recipe")
           if used == "information" else None)
     report = None
     if name in sc.spec.objects and name in sol.world_T_object and not is_sequential(sol):
@@ -468,7 +511,8 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
         rmse = "-" if s_.predicted_keypoint_rmse_m is None else f"{s_.predicted_keypoint_rmse_m * 1e3:.3f}"
         click.echo(f"{s_.frame:>7}{vis:>20}{rmse:>12}")
     if out[0].visible_keypoints is None:
-        click.echo(f"({name!r} has no pose yet: farthest point sampling of all solved frames; whether it is in view "
+        click.echo(f"({name!r} has no pose yet: farthest point sampling of the solved frames not annotated for it; "
+                   f"whether it is in view "
                    f"and the RMSE are known once it can be placed: 3 keypoints clicked in two views, or 4 in one)")
     elif out[0].predicted_keypoint_rmse_m is None:
         click.echo("(a sequential solution: no covariance to predict the RMSE with; solve with the default recipe)")
@@ -633,7 +677,9 @@ def _staged_scene(out: Path, stale: list[str], fill) -> list:
 @click.option("--thorough", is_flag=True,
               help="hybrid: run AprilTag 3 on the whole image at full resolution too (a superset of "
                    "--detector apriltag3 by construction), ~2.2x slower on cluttered frames.")
-def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear_images, thorough):
+@click.option("--graph", "graph", default="default", show_default=True,
+              help="The recipe whose valid-frame rule the rig frames are counted by (as solve's --graph).")
+def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear_images, thorough, graph):
     """Detect the AprilTags in SCENE's images/ (or videos) and write detections/*.jsonl.
 
     Example: stereobj-ba detect data_samples/rendered && stereobj-ba solve data_samples/rendered
@@ -655,7 +701,7 @@ def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear
         if thorough:
             params["full_image_quad_decimate"] = 1.0
     summary = detect_scene(scene, detector=detector, workers=workers, videos=vids or None,
-                           progress=not no_progress, resume=not no_resume, params=params or None)
+                           progress=not no_progress, resume=not no_resume, params=params or None, recipe=graph)
     click.echo(_format_detect(summary))
 
 
@@ -672,9 +718,25 @@ def _format_detect(s: dict) -> str:
                      + (f"; {len(c['earlier_frames_dropped'])} frames of the earlier file are no longer listed in "
                         f"full (no readable image now; first: {', '.join(map(str, c['earlier_frames_dropped'][:5]))})"
                         if c.get("earlier_frames_dropped") else ""))
+        for key, what in (("retargeted", "relabelled as targets.json now says"),
+                          ("dropped_outside_ranges", "dropped: outside every range of targets.json now")):
+            if c.get(key):
+                fr = c[key]
+                lines.append(f"{cam}: {len(fr)} earlier frame{'s' if len(fr) != 1 else ''} {what} (first: "
+                             f"{', '.join(map(str, fr[:5]))})")
+        dup = c.get("duplicate_ids", [])
+        if dup:
+            lines.append(f"{cam}: {len(dup)} image{'s' if len(dup) != 1 else ''} showed a tag id twice (ambiguous: "
+                         f"left out of that image): " + ", ".join(f"{d['name']} (id {', '.join(map(str, d['ids']))})"
+                                                                  for d in dup[:3]) + (" ..." if len(dup) > 3 else ""))
+        unknown = c.get("unknown_ids", {})
+        if unknown:
+            lines.append(f"{cam}: ids scene.json does not list (written, not used): "
+                         + ", ".join(f"{t} ({n}x)" for t, n in sorted(unknown.items())[:5])
+                         + (" ..." if len(unknown) > 5 else ""))
     if "rig_valid_frames" in s:
         lines.append(f"rig frames: {s.get('rig_frames', 0)} listed, {s['rig_valid_frames']} pass the valid-frame rule "
-                     f"(>= 2 markers or >= 8 marker corners)")
+                     f"({s.get('valid_rule', '>= 2 markers or >= 8 marker corners')})")
     lines += [f"note: {n}" for n in s.get("notes", [])]
     return "\n".join(lines)
 

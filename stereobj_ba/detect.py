@@ -118,6 +118,7 @@ import cv2
 import numpy as np
 
 from .errors import SceneFormatError, StereoObjBAError
+from .io.scene_io import MAX_FRAME
 
 BACKENDS = ("hybrid", "apriltag3", "opencv")
 DEFAULT = "hybrid"
@@ -178,7 +179,20 @@ HYBRID_OPENCV = {**OPENCV_TUNED, "errorCorrectionRate": 1.0, "adaptiveThreshWinS
 # hybrid-only parameters
 HYBRID_PARAMS = {
     "union_opencv": True,       # run OpenCV as a second candidate generator
-    "verify_scales": (2, 3),    # upsampling factors tried for AprilTag 3 on an OpenCV-only candidate
+    # upsampling factors tried for AprilTag 3 on an OpenCV-only candidate, in this order; 1 last: a blurred
+    # 22-35 px tag (real photograph, 7 px motion blur) that OpenCV decoded was lost at 2x and 3x. Not first:
+    # a small blurred tag confirmed at 1x kept corners 0.83 px off, at 2x 0.59 px.
+    "verify_scales": (2, 3, 1),
+    # an image whose 0.5th to 99.5th percentile grey levels span less than this is seen by the candidate
+    # passes (AprilTag 3 on the whole image, OpenCV) with those percentiles stretched to 0 and 255
+    # (_stretch_contrast): both libraries threshold on absolute grey-level differences, so a dark or
+    # washed-out image lost tags that AprilTag 3 at full resolution finds (the 26 real photographs at a
+    # quarter of their exposure, spans 30-62: 67 of 71; all 71 stretched). Not for every image: on the
+    # rendered rig frames (spans 133-190) stretching found 1 more tag of 355 for 1.4x the time (more
+    # candidates in the clutter). Crops for verification and the corner re-fit stay on the original
+    # pixels, and so does a whole-image pass at full resolution (--thorough: a superset of AprilTag 3
+    # alone). 0: never.
+    "stretch_contrast_below": 128,
     "keep_unverified": False,   # keep OpenCV-only tags AprilTag 3 could not confirm (OpenCV corners)
     # The whole-image AprilTag 3 pass: quad_decimate and quad_sigma for it only (crops always run at
     # full resolution, APRILTAG3_PARAMS). 2 / 0 (default): on cluttered, noisy 1280x720 rig frames
@@ -192,7 +206,9 @@ HYBRID_PARAMS = {
     # re-tried by AprilTag 3 at full resolution on crops (all crops in one call per scale); 0: off.
     # On rendered rig frames 32 of the 33 tags that the decimated pass and OpenCV's decoder both lost
     # were among them.
-    "rejected_min_side_px": 10.0,
+    # 8 px: OpenCV's quad of a tag sits ~10 % inside AprilTag 3's corners; at 10 a real 10.6 px tag
+    # (its quad 8.9 px) was lost once the photograph was slightly noisier.
+    "rejected_min_side_px": 8.0,
     # 32 px: a larger tag survives the decimated pass; on the real photographs the 40-60 px rejected
     # quads (texture) cost 12 ms per 640x480 image, for no tag.
     "rejected_max_side_px": 32.0,
@@ -219,6 +235,19 @@ def _srgb_to_linear_lut() -> np.ndarray:
 
 
 SRGB_TO_LINEAR = _srgb_to_linear_lut()
+
+
+def _stretch_contrast(grey: np.ndarray, below: float = 256, lo_q: float = 0.005, hi_q: float = 0.995) -> np.ndarray:
+    """The image with grey levels mapped linearly so that its lo_q / hi_q quantiles become 0 / 255
+    (clipped), if they span less than ``below``; unchanged when they span more (or already (nearly) 0 to
+    255), or when the image is flat."""
+    hist = np.bincount(grey[::2, ::2].ravel(), minlength=256)
+    cdf = np.cumsum(hist) / max(int(hist.sum()), 1)
+    lo, hi = int(np.searchsorted(cdf, lo_q)), int(np.searchsorted(cdf, hi_q))
+    if hi - lo < 8 or hi - lo >= below or (lo <= 2 and hi >= 253):
+        return grey
+    lut = np.clip((np.arange(256) - lo) * (255.0 / (hi - lo)) + 0.5, 0, 255).astype(np.uint8)
+    return lut[grey]
 
 
 @dataclass(frozen=True, eq=False)
@@ -570,7 +599,9 @@ def detect_tags(image: np.ndarray, family: str = "tag36h11", detector: str = DEF
         return _detect_opencv(grey, family, cv)
     whole = {"quad_sigma": hy["full_image_quad_sigma"], "quad_decimate": hy["full_image_quad_decimate"]}
     pa_full = tuple((k, whole.get(k, v)) for k, v in pa)
-    found = _detect_apriltag3(grey, family, pa_full)
+    seen = _stretch_contrast(grey, hy["stretch_contrast_below"])   # the candidate passes' image
+    # at full resolution the whole-image pass stays on the original pixels: a superset of AprilTag 3 alone
+    found = _detect_apriltag3(grey if hy["full_image_quad_decimate"] == 1 else seen, family, pa_full)
     def refit(dets):
         if hy["linear_refine"]:
             return _refine_in_linear_light(grey, dets, family, pa)
@@ -580,7 +611,7 @@ def detect_tags(image: np.ndarray, family: str = "tag36h11", detector: str = DEF
 
     if not hy["union_opencv"]:
         return refit(found)
-    cands, rejected = _opencv_candidates(grey, family, cv)
+    cands, rejected = _opencv_candidates(seen, family, cv)
     for cand in cands:
         if any(_same_tag(cand, d) for d in found):
             continue
@@ -690,7 +721,7 @@ def render_tags(shape, tags: Iterable, *, background=128.0, black=20.0, white=23
 
 
 # --------------------------------------------------------------------------- scene pipeline
-_IMAGE_NAME = re.compile(r"^(\d{6,})\.(png|jpe?g)$", re.IGNORECASE)
+_IMAGE_NAME = re.compile(r"^([0-9]{6,})\.(png|jpe?g)\Z", re.IGNORECASE)   # ASCII digits; no trailing newline
 _TARGETS = ("board", "markers")
 CHECKPOINT_S = 30.0          # rewrite the current camera's jsonl at least this often
 
@@ -767,7 +798,10 @@ def _detect_task(task):
                 data = np.frombuffer(fh.read(), np.uint8)
         except OSError as e:
             return key, None, f"cannot read ({e.strerror or e})"
-        img = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE) if data.size else None
+        try:   # raw pixels, as the camera model's: an EXIF orientation is not applied
+            img = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
+        except cv2.error:   # e.g. a header claiming more pixels than OpenCV will allocate
+            img = None
         if img is None:
             return key, None, "cannot decode (not a PNG/JPEG image, or truncated)"
     else:
@@ -888,6 +922,10 @@ def _list_images(folder: Path, rel: str, skipped: list) -> dict[int, Path]:
             skipped.append({"name": f"{rel}/{p.name}", "reason": "not named <frame:06d>.png or .jpg"})
             continue
         f = int(m.group(1))
+        if f > MAX_FRAME:
+            skipped.append({"name": f"{rel}/{p.name}", "reason": f"frame {f} is over the largest frame number, "
+                                                                  f"{MAX_FRAME:,}"})
+            continue
         if f in out:
             skipped.append({"name": f"{rel}/{p.name}", "reason": f"frame {f} is also {out[f].name}; used that one"})
             continue
@@ -933,6 +971,8 @@ class _Video:
         self.cap = self._quiet(cv2.VideoCapture, str(path))
         if not self.cap.isOpened():
             self.fail("cannot open the video")
+        # raw frames, as the camera model's (and the images'): a rotation in the container is not applied
+        self.cap.set(cv2.CAP_PROP_ORIENTATION_AUTO, 0)
 
     def _quiet(self, fn, *args):
         if self.log.tell() > 1 << 20:
@@ -970,9 +1010,10 @@ class _Video:
         self.log.close()
 
 
-def _check_video(path: Path, fps: float, camera: str, size: tuple[int, int]) -> int | None:
-    """Open a video and decode its first frame, before any detection: its sample count at ``fps``
-    (None: unknown). A video that cannot be opened, read, or is not the camera's size is an error."""
+def _check_video(path: Path, fps: float, camera: str, size: tuple[int, int]) -> tuple[int | None, float | None]:
+    """Open a video and decode its first frame, before any detection: its sample count at ``fps`` and its
+    own frame rate (each None: unknown). A video that cannot be opened, read, or is not the camera's size is
+    an error."""
     v = _Video(path)
     try:
         if not v.grab():
@@ -986,9 +1027,29 @@ def _check_video(path: Path, fps: float, camera: str, size: tuple[int, int]) -> 
         n, native = v.get(cv2.CAP_PROP_FRAME_COUNT), v.get(cv2.CAP_PROP_FPS)
     finally:
         v.close()
+    native = native if native and native > 0 else None
     if not n or n <= 0:
-        return None
-    return math.ceil(n * min(1.0, fps / native)) if native and native > 0 else int(n)
+        return None, native
+    return (math.ceil(n * min(1.0, fps / native)) if native else int(n)), native
+
+
+def _check_resume_stamps(stream: _Stream, out: _Output) -> None:
+    """A resumed video must be sampled as before: each done frame's stamp is the time of the video frame that
+    this run's --fps takes for it (else the file would mix two samplings under one frame numbering)."""
+    for src in stream.sources:
+        if src.video is None:
+            continue
+        path, fps = src.video
+        native = src.video_native_fps or fps
+        for f, row in sorted(out.rows.items()):
+            if (src.view or "tags") not in row or not isinstance(row.get("stamp"), (int, float)):
+                continue
+            t = max(math.ceil(f * native / fps - 1e-6), 0) / native   # _video_samples' video frame for sample f
+            if abs(row["stamp"] - t) > 0.5 / native + 1e-6:
+                raise SceneFormatError(str(out.path), f"frame {f} was sampled at {row['stamp']:.6g} s, but "
+                                       f"{Path(path).name} at --fps {fps:g} gives that frame number to {t:.6g} s: "
+                                       f"the earlier run sampled at another rate (or another video); run with its "
+                                       f"--fps, or with --no-resume", key="stamp")
 
 
 def _video_samples(path: Path, fps: float, done: set, skipped: list, rel: str):
@@ -1097,6 +1158,7 @@ class _Source:
     files: dict[int, Path] = field(default_factory=dict)
     video: tuple[Path, float] | None = None
     video_count: int | None = None    # its samples at the fps (None: unknown), from _check_video
+    video_native_fps: float | None = None   # its frame rate as the container gives it (None: unknown)
 
 
 @dataclass
@@ -1177,6 +1239,7 @@ def _tasks(stream: _Stream, src: _Source, done: set, vst: dict):
         return tasks, len(tasks)
     path, fps = src.video
     vst["already_done"] = len(done)
+    left = None if src.video_count is None else max(src.video_count - sum(f < src.video_count for f in done), 0)
 
     def gen():
         for k, t, img in _video_samples(path, fps, done, stream.skipped, src.rel):
@@ -1186,7 +1249,7 @@ def _tasks(stream: _Stream, src: _Source, done: set, vst: dict):
                 if img.ndim == 3:            # a third of the bytes to send to the workers
                     img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
                 yield ((k, src.view, tgt, name, t), img, src.size)
-    return gen(), src.video_count
+    return gen(), left
 
 
 def _row_keys(rows: dict) -> set:
@@ -1232,6 +1295,29 @@ class _Output:
         return True
 
 
+def _retarget(stream: _Stream, out: _Output, st: dict) -> None:
+    """A static camera's earlier rows follow targets.json as it is now: a frame whose range moved to the other
+    target is relabelled (its tags are the same image's), one outside every range is dropped (as its image is
+    skipped); both counted in ``st`` ("retargeted", "dropped_outside_ranges")."""
+    moved, gone = [], []
+    for f in sorted(out.rows):
+        t = _target_of(stream.ranges, f)
+        if t is None:
+            del out.rows[f]
+            gone.append(f)
+        elif out.rows[f].get("target") != t:
+            out.rows[f]["target"] = t
+            moved.append(f)
+    if moved or gone:
+        out.dirty = True
+        if out.earlier:                     # dropped on purpose: not "less than there was"
+            out.earlier = {k for k in out.earlier if k[0] not in set(gone)}
+    if moved:
+        st["retargeted"] = moved
+    if gone:
+        st["dropped_outside_ranges"] = gone
+
+
 def _run_stream(runner: _Runner, stream: _Stream, out: _Output, known_ids: dict, progress: bool) -> dict:
     """Detect every pending image of a stream into ``out.rows`` (frame -> contract row); its summary."""
     rows = out.rows
@@ -1239,6 +1325,8 @@ def _run_stream(runner: _Runner, stream: _Stream, out: _Output, known_ids: dict,
           "unknown_ids": {}}
     views = {}
     todo = []
+    if stream.name != "rig" and stream.ranges is not None:
+        _retarget(stream, out, st)
     for src in stream.sources:
         done = {f for f, r in rows.items() if (src.view or "tags") in r}
         views[src.view] = {"source": src.rel, "images_read": 0, "already_done": 0}
@@ -1330,7 +1418,7 @@ def _outputs(root: Path, streams: list[_Stream], resume: bool, load_rig, load_st
 
 def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = None,
                  videos: dict[str, tuple[str, float]] | None = None, progress: bool = True, resume: bool = True,
-                 params: dict | None = None) -> dict:
+                 params: dict | None = None, recipe="default") -> dict:
     """Detect the tags of a scene's images (and videos) and write detections/ (atomically, per camera).
 
     Args:
@@ -1367,10 +1455,13 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
         "views", ("valid_frames" for the rig), "kept_earlier" (true if none of its images could be
         read and its earlier file, which the run did not cover, was left as it was), "earlier_frames_dropped"
         (with ``resume=False``: frames the earlier file listed a view of that this run read no image
-        for, so the rewritten file no longer lists that view or frame)}}, "rig_frames", "rig_valid_frames", "written",
-        "notes"}. ``rig_valid_frames`` counts the frames of detections/rig.jsonl passing the
-        default recipe's rule (>= 2 markers or >= 8 marker corners over both views, ids of
-        scene.json's markers only).
+        for, so the rewritten file no longer lists that view or frame), "retargeted" / "dropped_outside_ranges"
+        (a static camera's earlier frames relabelled, or dropped, because targets.json changed)}}, "rig_frames",
+        "rig_valid_frames", "written",
+        "notes", "valid_rule"}. ``rig_valid_frames`` counts the frames of detections/rig.jsonl (when this
+        run covered the rig) passing ``recipe``'s rule (a name, path or GraphRecipe; the default's: >= 2
+        markers or >= 8 marker corners over both views, ids of scene.json's markers only), which
+        ``valid_rule`` states.
 
     Raises:
         SceneFormatError: a missing or broken targets.json, scene.json or existing detections file
@@ -1396,6 +1487,8 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
                                f"not {spec.tag_family!r}", key="tag_family")
     params = dict(params or {})
     _split_params(detector, params)          # an unknown detector or parameter fails before any work
+    from .recipe import load_recipe
+    recipe = load_recipe(recipe)             # a bad recipe too
     notes: list[str] = []
     # every check that can fail on the user's input runs here, before any detection or write
     streams = _plan(root, spec, _normalise_videos(videos, spec), notes)
@@ -1403,8 +1496,10 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
         for src in stream.sources:
             if src.video is not None:
                 cam = stream.name if src.view is None else getattr(spec.rig, src.view)
-                src.video_count = _check_video(*src.video, cam, src.size)
+                src.video_count, src.video_native_fps = _check_video(*src.video, cam, src.size)
     outputs = _outputs(root, streams, resume, load_rig_detections, load_static_detections)
+    for stream, out in zip(streams, outputs):
+        _check_resume_stamps(stream, out)
     if workers is None:
         workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     workers = max(1, int(workers))
@@ -1422,16 +1517,18 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
     finally:
         runner.close(ok)
 
-    # the valid-frame rule on the rig file as written, read back through the contract's loader
+    # the valid-frame rule on the rig file as written, read back through the contract's loader (only when this
+    # run covered the rig: a rig.jsonl it did not touch is not its business)
     rig_path = root / "detections" / "rig.jsonl"
-    if rig_path.exists():
+    if "rig" in summary["cameras"] and rig_path.exists():
         from .measurements import valid_rig_frames
-        from .recipe import load_recipe
         from .scene import Annotations, Scene
 
         rig = load_rig_detections(rig_path)
-        valid, _ = valid_rig_frames(Scene(root, spec, {}, rig, Annotations.empty()), load_recipe("default"),
+        valid, _ = valid_rig_frames(Scene(root, spec, {}, rig, Annotations.empty()), recipe,
                                     np.isin(rig.tag, list(spec.markers)))
+        v = recipe.valid_frames
+        summary["valid_rule"] = f">= {v.min_markers} markers or >= {v.min_corners} marker corners"
         summary["rig_frames"] = len(np.unique(np.concatenate([rig.frame_numbers, rig.frame])))
         summary["rig_valid_frames"] = len(valid)
         if "rig" in summary["cameras"]:

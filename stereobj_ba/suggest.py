@@ -167,18 +167,25 @@ def _rmse(Jkp, Sigma):
 
 
 def _fps(positions: np.ndarray, seeds: np.ndarray, k: int) -> list[int]:
-    chosen = []
+    """Farthest point sampling: up to ``k`` indices into ``positions`` (n, 3), each once, every next one the
+    farthest from the seeds (m, 3) and those chosen before it (without seeds, the first is the one nearest
+    the centroid). Positions that coincide with a seed or a chosen one come last, in index order."""
+    n = len(positions)
+    chosen: list[int] = []
+    if n == 0 or k <= 0:
+        return chosen
     if len(seeds):
-        d = np.min(np.linalg.norm(positions[:, None] - seeds[None], axis=2), 1)
+        d = np.min(np.linalg.norm(positions[:, None] - np.asarray(seeds)[None], axis=2), 1)
     else:
-        d = np.full(len(positions), np.inf)
         first = int(np.argmin(np.linalg.norm(positions - positions.mean(0), axis=1)))
         chosen.append(first)
-        d = np.minimum(d, np.linalg.norm(positions - positions[first], axis=1))
-    while len(chosen) < min(k, len(positions)):
+        d = np.linalg.norm(positions - positions[first], axis=1)
+        d[first] = -np.inf
+    while len(chosen) < min(k, n):
         i = int(np.argmax(d))
         chosen.append(i)
         d = np.minimum(d, np.linalg.norm(positions - positions[i], axis=1))
+        d[chosen] = -np.inf
     return chosen
 
 
@@ -353,9 +360,11 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
         if method == "information":
             raise StereoObjBAError(f"object {name!r} is not in the solution: the information method needs its pose "
                                    f"(click 3 keypoints in two views or 4 in one, and solve), or use --method fps")
-        # not placed yet: the paper's way, over every solved frame (where it is in view is not known)
-        return [Suggestion(int(solution.rig_frames[i]), None, None)
-                for i in _fps(solution.world_T_left[:, :3, 3], seeds, k)] if k > 0 else []
+        # not placed yet: the paper's way, over every solved frame not annotated for it (where it is in view
+        # is not known)
+        free = np.flatnonzero(~np.isin(solution.rig_frames, done))
+        return [Suggestion(int(solution.rig_frames[free[i]]), None, None)
+                for i in _fps(solution.world_T_left[free, :3, 3], seeds, k)]
     cand, left = _candidates(scene, solution, name)
     if len(cand) == 0 or k <= 0:
         return []

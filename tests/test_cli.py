@@ -344,6 +344,17 @@ def test_an_object_without_clicks_is_solved_around_but_never_written_without_a_p
     assert {s.frame for s in out} <= set(res.estimate.rig_frames.tolist())
     with pytest.raises(sb.StereoObjBAError, match="--method fps"):
         suggest_frames(sc, res.estimate, "hammer", 4, "information")
+    # the command line: the solution on disk is stale and none can be written, so it solves in memory
+    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "-n", "3"])
+    assert r.exit_code == 0 and "these suggestions are from a solve in memory" in r.output, r.output
+    assert "made from other inputs" in r.output
+    rows = [ln.split() for ln in r.output.splitlines() if ln.strip() and ln.split()[0].isdigit()]
+    assert len(rows) == 3 and {int(x[0]) for x in rows} <= set(res.estimate.rig_frames.tolist())
+    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "bracket", "-n", "2"])
+    assert r.exit_code == 0 and "method information" in r.output, r.output
+    shutil.rmtree(d / "solution")
+    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "-n", "3"])
+    assert r.exit_code == 0 and "file not found, and no solution can be written" in r.output, r.output
 
 
 def test_a_scene_without_rig_frames_says_so(scene_dir, tmp_path):
@@ -747,3 +758,16 @@ def test_a_bad_recipe_in_an_outside_solution_is_named_by_its_path(scene_dir, tmp
     (out / "solution.json").write_text(json.dumps(sol))
     r = CliRunner().invoke(main, ["covariance", str(d), "--solution", str(out)])
     assert r.exit_code == 2 and f"{out / 'solution.json'}: summary.recipe_settings" in r.output, r.output
+
+
+def test_another_scenes_solution_is_named_as_such_not_solved_again_into(scene_dir, tmp_path):
+    """--solution pointing at another scene's solution: 'does not fit', not advice to solve into that directory
+    (which would move the other scene's solution to previous/)."""
+    d = fresh(scene_dir, tmp_path)
+    other = tmp_path / "other"
+    assert CliRunner().invoke(main, ["simulate", str(other), "--preset", "small", "--seed", "5", "--frames", "40",
+                                     "--continuous-object"]).exit_code == 0
+    assert CliRunner().invoke(main, ["solve", str(other)]).exit_code == 0
+    for cmd in (["suggest-frames", str(d), "--object", "hammer"], ["covariance", str(d)], ["evaluate", str(d)]):
+        r = CliRunner().invoke(main, cmd + ["--solution", str(other / "solution")])
+        assert r.exit_code == 2 and "does not fit scene" in r.output and "--out" not in r.output, (cmd, r.output)

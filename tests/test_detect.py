@@ -234,10 +234,45 @@ def test_hybrid_recovers_blurred_oblique_tags_from_rejected_quads(seed):
     with_rej = D.detect_tags(img)
     without = D.detect_tags(img, rejected_min_side_px=0)
     ids, ids0 = {d.id for d in with_rej}, {d.id for d in without}
-    assert ids0 < ids and len(ids - ids0) >= 2
+    assert ids0 < ids
     for d in with_rej:
         assert np.linalg.norm(d.corners - truth[d.id], axis=1).max() < 0.6
     assert all(d.backend == "apriltag3-crop" for d in with_rej if d.id in ids - ids0)
+
+
+def test_contrast_stretch_maps_the_percentiles_to_the_full_range():
+    rng = np.random.default_rng(0)
+    dark = rng.integers(10, 60, (120, 160)).astype(np.uint8)
+    out = D._stretch_contrast(dark)
+    lo, hi = np.percentile(out, (0.5, 99.5))
+    assert lo <= 3 and hi >= 252 and out.dtype == np.uint8
+    assert np.all(np.diff(out.ravel()[np.argsort(dark.ravel(), kind="stable")].astype(int)) >= 0)   # monotone
+    full = rng.integers(0, 256, (120, 160)).astype(np.uint8)
+    assert D._stretch_contrast(full) is full                        # already full range: untouched
+    assert D._stretch_contrast(dark, below=40) is dark              # spans more than asked: untouched
+    flat = np.full((50, 50), 77, np.uint8)
+    assert D._stretch_contrast(flat) is flat                        # nothing to stretch
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_hybrid_finds_every_tag_apriltag3_finds_in_a_dark_image(seed):
+    """At a fifth of the exposure the decimated pass and OpenCV (absolute grey-level thresholds) lost 16-26 px
+    tags that AprilTag 3 at full resolution decodes; the candidate passes see the image contrast-stretched.
+    At most one may still go (seed 1: a 17 px tag whose only OpenCV quad is its quiet zone's outline, 37 px,
+    over rejected_max_side_px; `--thorough` finds it)."""
+    rng = np.random.default_rng(seed)
+    tags = [(i, D.square_homography((60 + 110 * (i % 6), 60 + 110 * (i // 6)), float(rng.uniform(16, 26)),
+                                    rng.uniform(0, 6.3), tilt=rng.uniform(-0.3, 0.3, 2))) for i in range(24)]
+    img = D.render_tags((480, 700), tags, blur_px=0.8, noise_std=2.0, rng=rng, black=4.0, white=47.0, background=25.6)
+    truth = {i: D.homography_corners(H) for i, H in tags}
+    at3 = {d.id for d in D.detect_tags(img, detector="apriltag3")}
+    dets = D.detect_tags(img)
+    ids = {d.id for d in dets}
+    assert len(at3) >= 12 and len(ids) >= len(at3) and len(at3 - ids) <= 1
+    assert at3 <= {d.id for d in D.detect_tags(img, full_image_quad_decimate=1.0)}      # --thorough: all
+    assert len({d.id for d in D.detect_tags(img, stretch_contrast_below=0)}) < len(at3)   # what it was
+    for d in dets:   # corners from the original pixels
+        assert np.linalg.norm(d.corners - truth[d.id], axis=1).max() < 0.8
 
 
 def test_hybrid_parameter_checks():
@@ -316,6 +351,32 @@ def test_real_photographs():
     assert np.median(disagreement) < 1.0
     # without the 0.5 px correction this median would be (+0.53, +0.52)
     assert np.all(np.abs(np.median(np.concatenate(offsets), axis=0)) < 0.15)
+
+
+@pytest.mark.skipif(not REALDATA.is_dir(), reason=f"real photographs not found at {REALDATA}")
+@pytest.mark.parametrize("degrade", ["dark", "noise", "falloff"])
+def test_real_photographs_degraded(degrade):
+    """The photographs darker, noisier or unevenly lit than taken: every tag AprilTag 3 finds the default
+    finds too (before: 67 of 71 at a quarter of the exposure; with noise or light falloff, 70 of 71)."""
+    rng = np.random.default_rng(7)
+    missed, n_at3 = [], 0
+    for f in sorted(REALDATA.glob("*.png")):
+        img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE).astype(np.float64)
+        h, w = img.shape
+        if degrade == "dark":
+            img = 0.25 * img
+        elif degrade == "noise":
+            img = img + rng.normal(0, 6.0, img.shape)
+        else:   # in linear light: 1.0 at the right edge's top to 0.18 at the left edge's bottom
+            g = np.linspace(0.3, 1.0, w)[None, :] * np.linspace(1.0, 0.6, h)[:, None]
+            img = 255.0 * D._srgb_encode(D._srgb_decode(img / 255.0) * g)
+        img = np.clip(img + 0.5, 0, 255).astype(np.uint8)
+        at3 = D.detect_tags(img, detector="apriltag3")
+        hyb = D.detect_tags(img)
+        n_at3 += len(at3)
+        missed += [(f.name, a.id) for a in at3 if not any(h.id == a.id and np.linalg.norm(h.center - a.center) < 3
+                                                         for h in hyb)]
+    assert n_at3 >= 69 and not missed
 
 
 # --------------------------------------------------------------------------- detect_scene
@@ -503,7 +564,7 @@ def test_wrong_image_size_is_skipped(tmp_path):
     assert 1 not in st.frame_numbers.tolist()
 
 
-def test_video_input_sampled_at_fps(tmp_path):
+def test_video_input_sampled_at_fps(tmp_path, monkeypatch):
     root = write_scene(tmp_path / "v", {"scene.json": _scene_json()})
     path = tmp_path / "left.avi"
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, SIZE)
@@ -528,6 +589,26 @@ def test_video_input_sampled_at_fps(tmp_path):
     assert s["cameras"]["rig"]["images_read"] == 4
     s = D.detect_scene(root, workers=1, progress=False, videos={"left": (str(path), 4.0)})
     assert s["cameras"]["rig"]["images_read"] == 0 and s["cameras"]["rig"]["already_done"] == 4
+    # resumed at another rate: refused before anything is detected or written (before: frames 0-3 of the 4 fps
+    # sampling and 4-9 of the 10 fps one were mixed under one numbering, stamps going back in time)
+    before = (root / "detections" / "rig.jsonl").read_bytes()
+    with pytest.raises(SceneFormatError, match=r"frame 1 was sampled at 0.3 s.*--fps 10 .*another rate"):
+        D.detect_scene(root, workers=1, progress=False, videos={"left": (str(path), 10.0)})
+    assert (root / "detections" / "rig.jsonl").read_bytes() == before
+    s = D.detect_scene(root, workers=1, progress=False, videos={"left": (str(path), 10.0)}, resume=False)
+    assert s["cameras"]["rig"]["images_read"] == 10
+    # a resume counts only what is left for the progress bar (before: the done samples too)
+    (root / "detections" / "rig.jsonl").write_text("".join(ln + "\n" for ln in
+                                                         (root / "detections" / "rig.jsonl").read_text().splitlines()[:6]))
+    counts = []
+    real = D._Progress.__init__
+
+    def spy(self, label, total, enabled, approx=False):
+        counts.append(total)
+        real(self, label, total, enabled, approx)
+    monkeypatch.setattr(D._Progress, "__init__", spy)
+    s = D.detect_scene(root, workers=1, progress=False, videos={"left": (str(path), 10.0)})
+    assert s["cameras"]["rig"]["images_read"] == 4 and counts == [4], counts
 
 
 def test_video_errors(tmp_path):
@@ -802,3 +883,117 @@ def test_resume_reads_rows_split_as_the_loaders_split_them(tmp_path):
     assert "\u2028" in p.read_text(encoding="utf-8")
     s = D.detect_scene(root, workers=1, progress=False)
     assert s["cameras"]["static_1"]["already_done"] == len([x for x in lines if x.strip()])
+
+
+def _with_exif_orientation(jpeg: bytes, orientation: int) -> bytes:
+    """The JPEG with an APP1 EXIF segment holding only an Orientation tag (0x0112)."""
+    import struct
+    tiff = b"MM\x00*" + struct.pack(">I", 8) + struct.pack(">H", 1) + struct.pack(">HHIHH", 0x0112, 3, 1, orientation, 0) \
+        + struct.pack(">I", 0)
+    app1 = b"Exif\x00\x00" + tiff
+    assert jpeg[:2] == b"\xff\xd8"
+    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + jpeg[2:]
+
+
+def test_pixels_are_read_as_stored_whatever_the_exif_orientation(tmp_path):
+    """A JPEG whose EXIF says 'rotated 180 degrees': its corners are the stored pixels' (the camera model's), not
+    those of the image turned upright (before: every corner 300-1,100 px off, no warning)."""
+    root, truth = make_image_scene(tmp_path / "s")
+    left = root / "images" / "rig" / "left"
+    img = cv2.imread(str(left / "000000.png"), cv2.IMREAD_GRAYSCALE)
+    (left / "000000.png").unlink()
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 97])
+    data = _with_exif_orientation(buf.tobytes(), 3)
+    plain = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    turned = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)   # OpenCV's default: turned
+    assert np.array_equal(turned, plain[::-1, ::-1])
+    (left / "000000.jpg").write_bytes(data)
+    D.detect_scene(root, workers=1, progress=False)
+    rig = load_rig_detections(root / "detections" / "rig.jsonl")
+    sel = (rig.frame == 0) & (rig.view == LEFT)
+    assert set(rig.tag[sel].tolist()) == set(truth[("rig", "left", 0)])
+    for t, c in zip(rig.tag[sel], rig.corners[sel]):
+        assert np.abs(c - truth[("rig", "left", 0)][int(t)]).max() < 1.0
+
+
+def test_a_frame_number_over_the_readers_limit_is_skipped_not_written(tmp_path):
+    """detect wrote frame 10,000,000 into rig.jsonl, which every reader (detect's resume, solve) then refused."""
+    import shutil as sh
+    root, _ = make_image_scene(tmp_path / "s")
+    for view in ("left", "right"):
+        sh.copy(root / "images" / "rig" / view / "000000.png", root / "images" / "rig" / view / "10000000.png")
+    s = D.detect_scene(root, workers=1, progress=False)
+    reasons = {x["name"]: x["reason"] for x in s["cameras"]["rig"]["skipped"]}
+    assert "over the largest frame number" in reasons["images/rig/left/10000000.png"]
+    rig = load_rig_detections(root / "detections" / "rig.jsonl")
+    assert 10_000_000 not in rig.frame_numbers.tolist()
+    D.detect_scene(root, workers=1, progress=False)            # the resume reads its own file back
+
+
+def test_an_image_whose_decoder_raises_is_skipped(tmp_path):
+    """A PNG header claiming 60000 x 60000 pixels makes cv2.imdecode raise, not return None: skipped, not a
+    traceback that stops the run."""
+    import struct
+    import zlib
+
+    def chunk(t, d):
+        return struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d) & 0xFFFFFFFF)
+    w = 60000
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, w, 8, 0, 0, 0, 0)) \
+        + chunk(b"IDAT", zlib.compress(b"".join(b"\x00" + b"\x80" * w for _ in range(4)))) + chunk(b"IEND", b"")
+    root, _ = make_image_scene(tmp_path / "s")
+    (root / "images" / "rig" / "left" / "000003.png").write_bytes(png)
+    s = D.detect_scene(root, workers=1, progress=False)
+    reasons = {x["name"]: x["reason"] for x in s["cameras"]["rig"]["skipped"]}
+    assert reasons["images/rig/left/000003.png"].startswith("cannot decode")
+    assert s["cameras"]["rig"]["images_read"] >= 5
+
+
+def test_a_rig_file_the_run_did_not_cover_is_not_read_back(tmp_path):
+    """Static images only and a broken earlier rig.jsonl: the run succeeds (before: the static files were
+    rewritten, then the valid-frame count read rig.jsonl and the run failed, exit 2)."""
+    import shutil as sh
+    root, _ = make_image_scene(tmp_path / "s")
+    sh.rmtree(root / "images" / "rig")
+    (root / "detections").mkdir(exist_ok=True)
+    (root / "detections" / "rig.jsonl").write_text('{"frame": 1, "left": {"1": [[1, 2], [3, 4]]}}\n')
+    s = D.detect_scene(root, workers=1, progress=False)
+    assert "rig_valid_frames" not in s and "static_1" in s["cameras"]
+
+
+def test_detect_counts_valid_frames_by_the_given_recipe_and_names_duplicate_ids(tmp_path):
+    from click.testing import CliRunner
+
+    from stereobj_ba.cli import main
+    root, _ = make_image_scene(tmp_path / "s")
+    left = root / "images" / "rig" / "left" / "000000.png"
+    img = cv2.imread(str(left))
+    img[150:210, 240:300] = img[40:100, 40:100]                  # tag 3 a second time
+    cv2.imwrite(str(left), img)
+    strict = tmp_path / "strict.toml"
+    strict.write_text('name = "strict"\n[valid_frames]\nmin_markers = 3\nmin_corners = 100\n')
+    r = CliRunner().invoke(main, ["detect", str(root), "--workers", "1", "--no-progress", "--graph", str(strict)])
+    assert r.exit_code == 0, r.output
+    assert "pass the valid-frame rule (>= 3 markers or >= 100 marker corners)" in r.output
+    assert "showed a tag id twice" in r.output and "images/rig/left/000000.png (id 3)" in r.output
+    r = CliRunner().invoke(main, ["detect", str(root), "--workers", "1", "--no-progress", "--graph", "nope"])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1
+
+
+def test_a_resume_follows_targets_json_as_it_is_now(tmp_path):
+    """Frames already detected keep their tags but take the target targets.json now gives them; a frame now
+    outside every range is dropped, as its image is skipped (before: both kept their old label, and solve used
+    it)."""
+    root, _ = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+    path = root / "detections" / "static_1.jsonl"
+    before = {r["frame"]: r for r in map(json.loads, path.read_text().splitlines())}
+    assert before[1]["target"] == "board" and 3 in before
+    (root / "images" / "static_1" / "targets.json").write_text(json.dumps({"board": [0, 0], "markers": [1, 2]}))
+    s = D.detect_scene(root, workers=1, progress=False)
+    st = s["cameras"]["static_1"]
+    assert st["retargeted"] == [1] and st["dropped_outside_ranges"] == [3] and st["images_read"] == 0
+    after = {r["frame"]: r for r in map(json.loads, path.read_text().splitlines())}
+    assert sorted(after) == [0, 1, 2] and after[1]["target"] == "markers" and after[1]["tags"] == before[1]["tags"]
+    static = load_static_detections(path, "static_1")
+    assert set(static.frame_numbers.tolist()) == {0, 1, 2}

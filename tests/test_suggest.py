@@ -39,6 +39,33 @@ def test_fps_suggestions_are_new_visible_and_spread(case):
     assert all(a >= b for a, b in zip(r, r[1:])) and r[0] < rep.objects[name].keypoint_rmse_m
 
 
+def test_fps_takes_each_position_once_even_where_positions_coincide():
+    from stereobj_ba.suggest import _fps
+    P = np.array([[0.0, 0, 0], [0, 0, 0], [1, 0, 0], [1, 0, 0], [0.4, 0, 0]])
+    assert _fps(P, P[[2]], 10) == [0, 4, 1, 2, 3]     # those at a seed's or a chosen one's place come last
+    assert _fps(P, P[[2]], 2) == [0, 4]
+    assert sorted(_fps(P, np.empty((0, 3)), 10)) == list(range(5))
+    assert _fps(P[:0], np.empty((0, 3)), 3) == [] and _fps(P, np.empty((0, 3)), 0) == []
+
+
+def test_an_object_not_placed_yet_gets_unannotated_frames_each_once(case):
+    """FPS over every solved frame for an object the solve could not place: never a frame annotated for
+    it, each frame once, at most as many as there are such frames."""
+    sim, scene, sol, rep = case
+    a = scene.annotations
+    keep = (a.object != "hammer") | (a.frame == a.frame[a.object == "hammer"][0])
+    first = a.select(keep & (a.object == "hammer"))
+    keep &= ~((a.object == "hammer") & np.isin(np.arange(len(a)), np.flatnonzero(keep & (a.object == "hammer"))[2:]))
+    sc = replace(scene, annotations=replace(a.select(keep), line=np.arange(1, int(keep.sum()) + 1)))
+    res = sb.solve(sc)
+    assert "hammer" not in res.estimate.world_T_object
+    done = set(first.frame.tolist())
+    out = suggest_frames(sc, res.estimate, "hammer", 10_000, "fps")
+    frames = [s.frame for s in out]
+    assert len(frames) == len(set(frames)) == len(set(res.estimate.rig_frames.tolist()) - done)
+    assert not set(frames) & done
+
+
 def test_information_prediction_matches_a_resolve(case):
     """Click the suggested frame with a simulated annotator, re-solve: the new covariance is as predicted."""
     sim, scene, sol, rep = case
