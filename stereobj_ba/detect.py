@@ -787,6 +787,27 @@ def _init_worker(detector: str, family: str, params: dict, single_thread: bool, 
     _WORKER.update(detector=detector, family=family, params=params)
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _decode_grey(data: np.ndarray) -> np.ndarray | None:
+    """A PNG/JPEG file's bytes -> grey uint8, pixels as stored. A 16-bit PNG is shifted right by what its
+    largest value needs (8 bits for 16-bit data, 2 for 10-bit data stored in the low bits), not by 8 always:
+    machine-vision cameras write 10- and 12-bit data in 16-bit PNGs, which OpenCV's 8-bit read made black."""
+    flags = cv2.IMREAD_IGNORE_ORIENTATION
+    if len(data) > 24 and bytes(data[:8]) == _PNG_SIGNATURE and data[24] == 16:
+        img = cv2.imdecode(data, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR | flags)
+        if img is None:
+            return None
+        if img.ndim == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+        if img.dtype == np.uint16:
+            shift = max(int(img.max()).bit_length() - 8, 0)
+            img = (img >> shift).astype(np.uint8)
+        return img
+    return cv2.imdecode(data, cv2.IMREAD_GRAYSCALE | flags)
+
+
 def _detect_task(task):
     """(key, path or image, (width, height)) -> (key, [(id, corners list)] or None, error or None)."""
     key, src, size = task
@@ -799,7 +820,7 @@ def _detect_task(task):
         except OSError as e:
             return key, None, f"cannot read ({e.strerror or e})"
         try:   # raw pixels, as the camera model's: an EXIF orientation is not applied
-            img = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
+            img = _decode_grey(data) if data.size else None
         except cv2.error:   # e.g. a header claiming more pixels than OpenCV will allocate
             img = None
         if img is None:
@@ -1386,8 +1407,7 @@ def _run_stream(runner: _Runner, stream: _Stream, out: _Output, known_ids: dict,
     return st
 
 
-def _outputs(root: Path, streams: list[_Stream], resume: bool, load_rig, load_static) -> list[_Output]:
-    """Each stream's detections file, its earlier rows read (and checked) before any detection."""
+def _check_detections_folder(root: Path) -> None:
     folder = root / "detections"
     if folder.exists() and not folder.is_dir():
         raise SceneFormatError(str(folder), "not a directory (detect writes detections/<camera>.jsonl)")
@@ -1396,6 +1416,12 @@ def _outputs(root: Path, streams: list[_Stream], resume: bool, load_rig, load_st
         probe = probe.parent
     if not os.access(probe, os.W_OK | os.X_OK):
         raise SceneFormatError(str(probe), "not writable (detect writes detections/ there)")
+
+
+def _outputs(root: Path, streams: list[_Stream], resume: bool, load_rig, load_static) -> list[_Output]:
+    """Each stream's detections file, its earlier rows read (and checked) before any detection."""
+    _check_detections_folder(root)
+    folder = root / "detections"
     outs = []
     for stream in streams:
         path = folder / ("rig.jsonl" if stream.name == "rig" else f"{stream.name}.jsonl")
@@ -1497,41 +1523,46 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
             if src.video is not None:
                 cam = stream.name if src.view is None else getattr(spec.rig, src.view)
                 src.video_count, src.video_native_fps = _check_video(*src.video, cam, src.size)
-    outputs = _outputs(root, streams, resume, load_rig_detections, load_static_detections)
-    for stream, out in zip(streams, outputs):
-        _check_resume_stamps(stream, out)
-    if workers is None:
-        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    workers = max(1, int(workers))
-    summary = {"detector": detector, "workers": workers, "cameras": {}, "written": [], "notes": notes}
-    known_ids = {"board": set(spec.board), "markers": set(spec.markers), "rig": set(spec.markers)}
-
-    runner = _Runner(workers, (detector, spec.tag_family, params))
-    ok = False
-    try:
+    from .io.atomic import dir_lock
+    _check_detections_folder(root)
+    # one detect per scene at a time: two would each rewrite the files from the rows they read, the last
+    # dropping the other's frames (a second run is refused at once, not queued)
+    with dir_lock(root / "detections", wait_s=0, doing="detecting into it"):
+        outputs = _outputs(root, streams, resume, load_rig_detections, load_static_detections)
         for stream, out in zip(streams, outputs):
-            summary["cameras"][stream.name] = _run_stream(runner, stream, out, known_ids, progress)
-            if out.path.exists():
-                summary["written"].append(str(out.path))
-        ok = True
-    finally:
-        runner.close(ok)
+            _check_resume_stamps(stream, out)
+        if workers is None:
+            workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        workers = max(1, int(workers))
+        summary = {"detector": detector, "workers": workers, "cameras": {}, "written": [], "notes": notes}
+        known_ids = {"board": set(spec.board), "markers": set(spec.markers), "rig": set(spec.markers)}
 
-    # the valid-frame rule on the rig file as written, read back through the contract's loader (only when this
-    # run covered the rig: a rig.jsonl it did not touch is not its business)
-    rig_path = root / "detections" / "rig.jsonl"
-    if "rig" in summary["cameras"] and rig_path.exists():
-        from .measurements import valid_rig_frames
-        from .scene import Annotations, Scene
+        runner = _Runner(workers, (detector, spec.tag_family, params))
+        ok = False
+        try:
+            for stream, out in zip(streams, outputs):
+                summary["cameras"][stream.name] = _run_stream(runner, stream, out, known_ids, progress)
+                if out.path.exists():
+                    summary["written"].append(str(out.path))
+            ok = True
+        finally:
+            runner.close(ok)
 
-        rig = load_rig_detections(rig_path)
-        valid, _ = valid_rig_frames(Scene(root, spec, {}, rig, Annotations.empty()), recipe,
-                                    np.isin(rig.tag, list(spec.markers)))
-        v = recipe.valid_frames
-        summary["valid_rule"] = f">= {v.min_markers} markers or >= {v.min_corners} marker corners"
-        summary["rig_frames"] = len(np.unique(np.concatenate([rig.frame_numbers, rig.frame])))
-        summary["rig_valid_frames"] = len(valid)
-        if "rig" in summary["cameras"]:
-            summary["cameras"]["rig"]["valid_frames"] = len(valid)
+        # the valid-frame rule on the rig file as written, read back through the contract's loader (only when this
+        # run covered the rig: a rig.jsonl it did not touch is not its business)
+        rig_path = root / "detections" / "rig.jsonl"
+        if "rig" in summary["cameras"] and rig_path.exists():
+            from .measurements import valid_rig_frames
+            from .scene import Annotations, Scene
+
+            rig = load_rig_detections(rig_path)
+            valid, _ = valid_rig_frames(Scene(root, spec, {}, rig, Annotations.empty()), recipe,
+                                        np.isin(rig.tag, list(spec.markers)))
+            v = recipe.valid_frames
+            summary["valid_rule"] = f">= {v.min_markers} markers or >= {v.min_corners} marker corners"
+            summary["rig_frames"] = len(np.unique(np.concatenate([rig.frame_numbers, rig.frame])))
+            summary["rig_valid_frames"] = len(valid)
+            if "rig" in summary["cameras"]:
+                summary["cameras"]["rig"]["valid_frames"] = len(valid)
     summary["seconds"] = round(time.perf_counter() - t_start, 3)
     return summary

@@ -997,3 +997,32 @@ def test_a_resume_follows_targets_json_as_it_is_now(tmp_path):
     assert sorted(after) == [0, 1, 2] and after[1]["target"] == "markers" and after[1]["tags"] == before[1]["tags"]
     static = load_static_detections(path, "static_1")
     assert set(static.frame_numbers.tolist()) == {0, 1, 2}
+
+
+def test_a_second_detect_of_one_scene_is_refused_while_one_runs(tmp_path):
+    """Two detects of one scene would each rewrite the files from the rows they had read, the last one dropping
+    the other's frames: the second is refused at once, naming detections/."""
+    from stereobj_ba.errors import StereoObjBAError
+    from stereobj_ba.io.atomic import dir_lock
+    root, _ = make_image_scene(tmp_path / "s")
+    with dir_lock(root / "detections", wait_s=0, doing="a test holding it"):
+        with pytest.raises(StereoObjBAError, match="detections"):
+            D.detect_scene(root, workers=1, progress=False)
+    assert not list((root / "detections").iterdir())
+    D.detect_scene(root, workers=1, progress=False)
+    assert (root / "detections" / "rig.jsonl").exists()
+
+
+@pytest.mark.parametrize("bits", [16, 12, 10])
+def test_16_bit_pngs_keep_their_contrast(tmp_path, bits):
+    """10- and 12-bit data in 16-bit PNGs (machine-vision cameras): the tags are found as in the 8-bit image
+    (before: 10-bit frames came out black, recorded as done with no tags)."""
+    root, truth = make_image_scene(tmp_path / "s")
+    left = root / "images" / "rig" / "left" / "000000.png"
+    img8 = cv2.imread(str(left), cv2.IMREAD_GRAYSCALE)
+    cv2.imwrite(str(left), (img8.astype(np.uint16) << (bits - 8)))
+    assert cv2.imread(str(left), cv2.IMREAD_ANYDEPTH).dtype == np.uint16
+    D.detect_scene(root, workers=1, progress=False)
+    rig = load_rig_detections(root / "detections" / "rig.jsonl")
+    sel = (rig.frame == 0) & (rig.view == LEFT)
+    assert set(rig.tag[sel].tolist()) == set(truth[("rig", "left", 0)])
