@@ -77,6 +77,8 @@ EXTRA = {
     "apriltag3 qd=2": backend("apriltag3", quad_decimate=2.0),
     "apriltag3+cornerSubPix": apriltag3_subpix,
     "hybrid keep_unverified": backend("hybrid", keep_unverified=True),
+    "hybrid --thorough": backend("hybrid", full_image_quad_decimate=1.0),
+    "hybrid rejected <= 48 px": backend("hybrid", rejected_max_side_px=48.0),
 }
 
 
@@ -111,8 +113,23 @@ def clutter(shape, rng) -> np.ndarray:
     return bg
 
 
-def synthetic(rng, shape=(720, 1280), n=12, sides=(11.0, 80.0), blur=(0.0, 1.0), noise=(1.0, 4.0)):
-    """(image, [(id, true corners (4, 2), side px)]): tags of log-uniform size, random pose, no overlap."""
+def motion_blur(img: np.ndarray, length: float, angle: float) -> np.ndarray:
+    """A straight motion blur of ``length`` px at ``angle`` (rad), in linear light (as the sensor integrates)."""
+    n = int(np.ceil(length)) | 1
+    k = np.zeros((n, n), np.float32)
+    c, d = (n - 1) / 2, (length - 1) / 2
+    p0 = (round((c - d * np.cos(angle)) * 16), round((c - d * np.sin(angle)) * 16))
+    p1 = (round((c + d * np.cos(angle)) * 16), round((c + d * np.sin(angle)) * 16))
+    cv2.line(k, p0, p1, 1.0, 1, cv2.LINE_AA, shift=4)
+    k /= k.sum()
+    lin = D._srgb_decode(img / 255.0).astype(np.float32)
+    return np.clip(255.0 * D._srgb_encode(cv2.filter2D(lin, -1, k, borderType=cv2.BORDER_REPLICATE)) + 0.5, 0,
+                   255).astype(np.uint8)
+
+
+def synthetic(rng, shape=(720, 1280), n=12, sides=(11.0, 80.0), blur=(0.0, 1.0), noise=(1.0, 4.0), motion=None):
+    """(image, [(id, true corners (4, 2), side px)]): tags of log-uniform size, random pose, no overlap;
+    with ``motion`` (min, max px), a motion blur of that length in a random direction."""
     h, w = shape
     tags, placed = [], []
     for tid in rng.choice(60, n, replace=False):
@@ -130,6 +147,8 @@ def synthetic(rng, shape=(720, 1280), n=12, sides=(11.0, 80.0), blur=(0.0, 1.0),
     img = D.render_tags(shape, [(t, H) for t, H, _ in tags], background=clutter(shape, rng),
                         black=float(rng.uniform(15, 70)), white=float(rng.uniform(170, 245)),
                         blur_px=float(rng.uniform(*blur)), noise_std=float(rng.uniform(*noise)), rng=rng)
+    if motion is not None:
+        img = motion_blur(img, float(rng.uniform(*motion)), float(rng.uniform(0, np.pi)))
     return img, [(t, D.homography_corners(H), s) for t, H, s in tags]
 
 
@@ -298,6 +317,8 @@ BINS = ((0, 15), (15, 20), (20, 30), (30, 50), (50, 1000))
 SETS = {
     "mixed": {"n": 12, "sides": (11.0, 80.0), "blur": (0.0, 1.0)},      # 1280x720, tags 11-80 px
     "small": {"n": 20, "sides": (9.0, 25.0), "blur": (0.0, 1.3)},       # 1280x720, tags 9-25 px, more blur
+    # a hand-held camera's motion blur, 4-7 px (at 15 fps and 1/60 s exposure, a 1 m/s sweep at 1 m)
+    "motion": {"n": 12, "sides": (20.0, 50.0), "blur": (0.3, 0.6), "motion": (4.0, 7.0)},
 }
 
 
@@ -307,7 +328,8 @@ def bench_synthetic(out: dict, name: str, n_images: int, seed: int = 42) -> None
     data = [synthetic(rng, **kw) for _ in range(n_images)]
     n_tags = sum(len(t) for _, t in data)
     print(f"\n[synthetic, {name}] {n_images} renders 1280x720, {n_tags} tags {kw['sides'][0]:.0f}-{kw['sides'][1]:.0f} px, "
-          f"clutter, blur {kw['blur'][0]}-{kw['blur'][1]} px, noise 1-4 grey levels")
+          f"clutter, blur {kw['blur'][0]}-{kw['blur'][1]} px, noise 1-4 grey levels"
+          + (f", motion blur {kw['motion'][0]:.0f}-{kw['motion'][1]:.0f} px" if "motion" in kw else ""))
     head = "".join(f"{f'{a}-{b}px' if b < 1000 else f'>={a}px':>10}" for a, b in BINS)
     print(f"{'detector':<26}{head}{'all':>9}{'fp':>5}{'med px':>8}{'p90 px':>8}{'ms/img':>8}")
     res = {}
@@ -540,6 +562,7 @@ def main(argv=None) -> int:
     if "synthetic" not in skip:
         bench_synthetic(out, "mixed", 6 if a.quick else 20)
         bench_synthetic(out, "small", 6 if a.quick else 30, seed=5)
+        bench_synthetic(out, "motion", 6 if a.quick else 20, seed=11)
         bench_clutter(out, 5 if a.quick else 30)
     if "throughput" not in skip:
         bench_throughput(out, a.workers, 16 if a.quick else 96)

@@ -45,14 +45,23 @@ set                                 opencv def   opencv tuned  apriltag3 qd=1  h
 ==================================  ===========  ============  ==============  ============
 26 real photos: tags                68           68            71              71
   median px vs apriltag3            0.81         0.48          0               0.24
-synthetic 11-80 px: found           189/240      191/240       200/240         225/240
-  median / p90 corner px            0.93/1.42    0.56/0.95     0.25/0.66       0.09/0.23
-synthetic 9-25 px: found            234/600      238/600       283/600         387/600
-rendered scene, tags >= 20 px       0.927        0.927         0.958           0.964
+synthetic 11-80 px: found           189/240      191/240       200/240         226/240
+  median / p90 corner px            0.93/1.42    0.56/0.95     0.25/0.66       0.09/0.24
+synthetic 9-25 px: found            234/600      238/600       283/600         402/600
+synthetic, 4-7 px motion blur       60/240       60/240        99/240          92/240
+  median corner px                  1.42         1.40          1.09            0.17
+rendered scene, tags >= 20 px       0.927        0.927         0.958           0.965
   median corner px vs truth         1.06         0.69          0.49            0.12
 ms per synthetic 1280x720 image     11           12            58              37
 rig scan (1,200 PNGs), images/s     -            -             19.4            34.8
 ==================================  ===========  ============  ==============  ============
+
+Under motion blur the decimated pass loses tags whose only OpenCV quad is the
+quiet zone's outline, over ``rejected_max_side_px``; ``--thorough`` finds all
+99 (2.6x the time), a 48 px cap 98 (1.9x here, 1.6x on the real photographs).
+On the 26 real photographs degraded 15 ways (darker, noisier, JPEG, blurred,
+smaller, unevenly lit: ``bench_detect.py``'s "degraded" table) the default
+finds at least as many tags as AprilTag 3 in every one.
 
 (The synthetic and rendered images are camera-like: blurred in linear light,
 then sRGB-encoded, which pulls every edge detector's corners inward; the
@@ -179,10 +188,10 @@ HYBRID_OPENCV = {**OPENCV_TUNED, "errorCorrectionRate": 1.0, "adaptiveThreshWinS
 # hybrid-only parameters
 HYBRID_PARAMS = {
     "union_opencv": True,       # run OpenCV as a second candidate generator
-    # upsampling factors tried for AprilTag 3 on an OpenCV-only candidate, in this order; 1 last: a blurred
-    # 22-35 px tag (real photograph, 7 px motion blur) that OpenCV decoded was lost at 2x and 3x. Not first:
-    # a small blurred tag confirmed at 1x kept corners 0.83 px off, at 2x 0.59 px.
-    "verify_scales": (2, 3, 1),
+    # upsampling factors tried for AprilTag 3 on an OpenCV-only candidate, in this order (adding 1 found no
+    # more tag on the degraded real photographs, and 1 first left a small blurred tag's corners 0.83 px off,
+    # where 2x gave 0.59 px)
+    "verify_scales": (2, 3),
     # an image whose 0.5th to 99.5th percentile grey levels span less than this is seen by the candidate
     # passes (AprilTag 3 on the whole image, OpenCV) with those percentiles stretched to 0 and 255
     # (_stretch_contrast): both libraries threshold on absolute grey-level differences, so a dark or
