@@ -1082,10 +1082,11 @@ def _check_resume_stamps(stream: _Stream, out: _Output) -> None:
                                        f"--fps, or with --no-resume", key="stamp")
 
 
-def _video_samples(path: Path, fps: float, done: set, skipped: list, rel: str):
+def _video_samples(path: Path, fps: float, done: set, skipped: list, rel: str, count: int | None = None):
     """Yield (sampled frame number, video time s, BGR image) at ``fps``; done frames are grabbed, not decoded.
 
-    Sample k is the first video frame at or after k / fps s (every frame when fps >= the video's).
+    Sample k is the first video frame at or after k / fps s (every frame when fps >= the video's). A video
+    that ends before the ``count`` samples its header promised (truncated) is reported in ``skipped``.
     """
     cap = _Video(path)
     native = cap.get(cv2.CAP_PROP_FPS)
@@ -1104,6 +1105,9 @@ def _video_samples(path: Path, fps: float, done: set, skipped: list, rel: str):
                 else:
                     skipped.append({"name": f"{rel}#{k}", "reason": "cannot decode this video frame"})
             k += 1
+        if count is not None and k < count:
+            skipped.append({"name": rel, "reason": f"the video ended after {k} of the {count} samples its header "
+                                                   f"promises at this --fps (truncated?)"})
     finally:
         cap.close()
 
@@ -1272,7 +1276,7 @@ def _tasks(stream: _Stream, src: _Source, done: set, vst: dict):
     left = None if src.video_count is None else max(src.video_count - sum(f < src.video_count for f in done), 0)
 
     def gen():
-        for k, t, img in _video_samples(path, fps, done, stream.skipped, src.rel):
+        for k, t, img in _video_samples(path, fps, done, stream.skipped, src.rel, src.video_count):
             name = f"{src.rel}#{k}"
             tgt = target(k, name)
             if tgt is not None:

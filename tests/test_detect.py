@@ -611,6 +611,33 @@ def test_video_input_sampled_at_fps(tmp_path, monkeypatch):
     assert s["cameras"]["rig"]["images_read"] == 4 and counts == [4], counts
 
 
+def test_a_truncated_video_says_how_many_samples_it_gave(tmp_path):
+    """A video cut short (a copy that did not finish): the samples it gives are detected, and the shortfall
+    against the frame count of its header is reported (before: '2 images read' and nothing else)."""
+    root = write_scene(tmp_path / "v", {"scene.json": _scene_json()})
+    path = tmp_path / "left.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, SIZE)
+    if not vw.isOpened():
+        pytest.skip("this OpenCV build cannot write MJPG video")
+    for i in range(20):
+        vw.write(cv2.cvtColor(_img([(3, (60 + 5 * i, 100), 44)], i)[0], cv2.COLOR_GRAY2BGR))
+    vw.release()
+    data = path.read_bytes()
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(data[:len(data) // 3])
+    cap = cv2.VideoCapture(str(cut))
+    promised = cap.get(cv2.CAP_PROP_FRAME_COUNT)
+    cap.release()
+    if not promised or promised <= 0:
+        pytest.skip("this OpenCV build gives no frame count for a truncated AVI")
+    s = D.detect_scene(root, workers=1, progress=False, videos={"left": (str(cut), 10.0)})
+    got = s["cameras"]["rig"]["images_read"]
+    short = [x for x in s["cameras"]["rig"]["skipped"] if "the video ended after" in x["reason"]]
+    if got >= promised:
+        pytest.skip(f"the truncated AVI still gave all {got} frames")
+    assert len(short) == 1 and f"of the {int(promised)} samples" in short[0]["reason"], s["cameras"]["rig"]["skipped"]
+
+
 def test_video_errors(tmp_path):
     from stereobj_ba.errors import StereoObjBAError
     root = write_scene(tmp_path / "v", {"scene.json": _scene_json()})
