@@ -1,15 +1,18 @@
 """Benchmark of the tag detectors (stereobj_ba.detect): recall, corner accuracy, throughput.
 
-Prints five tables:
+Prints these tables:
 1. the 26 real photographs of ../shared/realdata/dt-apriltags (skipped when absent): tags found
    by OpenCV with its default parameters, OpenCV tuned (our "opencv"), AprilTag 3 at
    quad_decimate=1 and the hybrid default, and each one's median corner disagreement with
    AprilTag 3 (in the contract's pixel convention, and against the library's raw output, whose
-   pixel origin is half a pixel off);
-2. synthetic 1280x720 renders with clutter, a "mixed" set (tags 11-80 px, blur 0-1 px) and a
-   "small" one (9-25 px, blur 0-1.3 px): recall by tag size, false positives, median and
-   90th-percentile corner error against the exact corners, time per image; and false positives
-   on tag-free clutter;
+   pixel origin is half a pixel off); then ("degraded") the same photographs degraded 15 ways
+   (DEGRADE: smaller, larger, blurred and motion-blurred in linear light, noisier, JPEG, darker,
+   washed out, re-toned, unevenly lit): tags found by the default and by AprilTag 3 on each, and
+   corner distances from AprilTag 3 on the clean photograph;
+2. synthetic 1280x720 renders with clutter, a "mixed" set (tags 11-80 px, blur 0-1 px), a
+   "small" one (9-25 px, blur 0-1.3 px) and a "motion" one (20-50 px, 4-7 px motion blur):
+   recall by tag size, false positives, median and 90th-percentile corner error against the
+   exact corners, time per image; and false positives on tag-free clutter;
 3. throughput (images/s) at 1280x720 with --workers processes: the detector alone (images in
    memory) and the whole `detect_scene` (PNG decoding and jsonl writing included);
 5. with --scan DIR (a rendered scene): `detect_scene` on DIR's rig images repeated --repeat times
