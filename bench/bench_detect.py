@@ -167,7 +167,8 @@ def bench_real(out: dict) -> None:
     print(f"{'detector':<26}{'tags':>6}{'missed vs AT3':>15}{'extra':>7}{'median px vs AT3':>18}{'vs AT3 raw':>12}"
           f"{'ms/img':>8}")
     res = {}
-    for name, fn in {**MAIN, "apriltag3+cornerSubPix": apriltag3_subpix}.items():
+    for name, fn in {**MAIN, "apriltag3+cornerSubPix": apriltag3_subpix,
+                     "hybrid rejected <= 48 px": EXTRA["hybrid rejected <= 48 px"]}.items():
         t0 = time.perf_counter()
         dets = [fn(im) for im in imgs]
         ms = 1e3 * (time.perf_counter() - t0) / len(imgs)

@@ -102,7 +102,9 @@ def _check_fresh(scene: Path, sc, sol, sol_path: Path, given=None):
 
 
 class _StaleSolution(StereoObjBAError):
-    """A solution made from other inputs than the scene has now."""
+    """A solution made from other inputs than the scene has now, or not fitting it (``solution`` keeps it)."""
+
+    solution = None
 
 
 def _missing_solution(scene: Path, path: Path, solution_dir: Path | None) -> str:
@@ -124,9 +126,34 @@ def _fresh_solution(scene: Path, sc, solution_dir: Path | None, graph: str | Non
             return None, path, given
         _fail(_missing_solution(scene, path, solution_dir))
     sol = load_solution(path, sc.spec)
-    _fits(sc, sol, path)      # another scene's solution: not "solve again into its directory"
-    _check_fresh(scene, sc, sol, path, given)
+    try:
+        _fits(sc, sol, path)      # another scene's solution: not "solve again into its directory"
+        _check_fresh(scene, sc, sol, path, given)
+    except StereoObjBAError as e:
+        stale = e if isinstance(e, _StaleSolution) else _StaleSolution(str(e))
+        stale.solution = sol
+        raise stale from None
     return sol, path, given
+
+
+def _unplaceable_objects(sc) -> list[str]:
+    """Objects of scene.json whose clicks cannot place them, whatever the solve: no view with 4 of its keypoints
+    and fewer than 3 keypoints clicked in two views or more (placing one needs either). An object that passes
+    may still be unplaced (clicks only in frames the solve leaves out)."""
+    ann = sc.annotations
+    out = []
+    for name in sc.spec.objects:
+        m = ann.object == name
+        views = {}
+        for f, v, k in zip(ann.frame[m].tolist(), ann.view[m].tolist(), ann.keypoint[m].tolist()):
+            views.setdefault(k, set()).add((f, v))
+        per_view = {}
+        for k, fvs in views.items():
+            for fv in fvs:
+                per_view.setdefault(fv, set()).add(k)
+        if not any(len(ks) >= 4 for ks in per_view.values()) and sum(len(fvs) >= 2 for fvs in views.values()) < 3:
+            out.append(name)
+    return out
 
 
 def _solution_or_solve_in_memory(scene: Path, sc, solution_dir: Path | None, graph: str | None):
@@ -138,14 +165,24 @@ def _solution_or_solve_in_memory(scene: Path, sc, solution_dir: Path | None, gra
     from .solve import solve as run
     given = load_recipe(graph) if graph else None
     path = (solution_dir or scene / "solution") / "solution.json"
+    recipe = given
     try:
         sol, path, _ = _fresh_solution(scene, sc, solution_dir, graph, missing_ok=True)
         if sol is not None:
             return sol, path, given
         error, state = _missing_solution(scene, path, solution_dir), "file not found"
     except _StaleSolution as e:
-        error, state = str(e), "made from other inputs than the scene has now"
-    res = run(sc, given or "default")
+        error, state = str(e), "made from other inputs than the scene has now, or not for it"
+        if recipe is None and e.solution is not None:       # the stale solution's own recipe, if it is known
+            from .errors import RecipeError
+            from .recipe import solved_recipe
+            try:
+                recipe = solved_recipe(e.solution, joint=False)
+            except RecipeError:
+                pass
+    if not _unplaceable_objects(sc):       # a solve would (most likely) write a solution: ask for it, at once
+        raise StereoObjBAError(error)
+    res = run(sc, recipe or "default")
     waiting = res.summary.get("objects_not_solved") or {}
     if not waiting:                        # a solve would write a solution: ask for it, as before
         raise StereoObjBAError(error)
@@ -502,7 +539,8 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
         report = run_covariance(sc, sol, recipe)
     out = suggest_frames(sc, sol, name, k, used, report=report, right_p=right_view_p)
     if not out:
-        click.echo(f"no unannotated solved frame shows {name!r} well (60% of its keypoints visible)")
+        click.echo(f"no unannotated solved frame shows {name!r} well (60% of its keypoints visible)"
+                   if name in sol.world_T_object else f"every solved frame is annotated for {name!r} already")
         return
     click.echo(f"next frames for {name!r} (method {used}; predicted keypoint RMSE after clicking each and those above):")
     click.echo(f"{'frame':>7}{'visible kps (left)':>20}{'kp RMSE mm':>12}")

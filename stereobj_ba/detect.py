@@ -58,7 +58,8 @@ rig scan (1,200 PNGs), images/s     -            -             19.4            3
 
 Under motion blur the decimated pass loses tags whose only OpenCV quad is the
 quiet zone's outline, over ``rejected_max_side_px``; ``--thorough`` finds all
-99 (2.6x the time), a 48 px cap 98 (1.9x here, 1.6x on the real photographs).
+99 (1.8-2.6x the time), a 48 px cap 98 (1.4-1.9x here, 1.4-1.6x on the real
+photographs).
 On the 26 real photographs degraded 15 ways (darker, noisier, JPEG, blurred,
 smaller, unevenly lit: ``bench_detect.py``'s "degraded" table) the default
 finds at least as many tags as AprilTag 3 in every one.
@@ -1063,18 +1064,27 @@ def _check_video(path: Path, fps: float, camera: str, size: tuple[int, int]) -> 
     return (math.ceil(n * min(1.0, fps / native)) if native else int(n)), native
 
 
+def _video_frame_of_sample(k: int, fps: float, native: float) -> int:
+    """The video frame _video_samples takes for sample k: the first at or after k / fps s, and each frame at most
+    once (so frame k when fps >= the video's rate)."""
+    return max(k, math.ceil((k / fps - 1e-9) * native))
+
+
 def _check_resume_stamps(stream: _Stream, out: _Output) -> None:
     """A resumed video must be sampled as before: each done frame's stamp is the time of the video frame that
-    this run's --fps takes for it (else the file would mix two samplings under one frame numbering)."""
-    for src in stream.sources:
-        if src.video is None:
-            continue
+    this run's --fps takes for it (else the file would mix two samplings under one frame numbering). A rig
+    row's one stamp is its left view's when that is a video (else its right view's), so only that one is
+    checked."""
+    videos = [src for src in stream.sources if src.video is not None]
+    if stream.name == "rig":
+        videos = [src for src in videos if src.view == "left"] or videos[:1]
+    for src in videos:
         path, fps = src.video
         native = src.video_native_fps or fps
         for f, row in sorted(out.rows.items()):
             if (src.view or "tags") not in row or not isinstance(row.get("stamp"), (int, float)):
                 continue
-            t = max(math.ceil(f * native / fps - 1e-6), 0) / native   # _video_samples' video frame for sample f
+            t = _video_frame_of_sample(f, fps, native) / native
             if abs(row["stamp"] - t) > 0.5 / native + 1e-6:
                 raise SceneFormatError(str(out.path), f"frame {f} was sampled at {row['stamp']:.6g} s, but "
                                        f"{Path(path).name} at --fps {fps:g} gives that frame number to {t:.6g} s: "
@@ -1512,11 +1522,7 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
         >>> s["cameras"]["rig"]["images_per_s"], s["rig_valid_frames"]   # doctest: +SKIP
         (29.9, 20)
     """
-    from .io.scene_io import (
-        load_rig_detections,
-        load_scene_spec,
-        load_static_detections,
-    )
+    from .io.scene_io import load_scene_spec
 
     t_start = time.perf_counter()
     root = Path(scene_dir)
@@ -1536,10 +1542,21 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
             if src.video is not None:
                 cam = stream.name if src.view is None else getattr(spec.rig, src.view)
                 src.video_count, src.video_native_fps = _check_video(*src.video, cam, src.size)
-    from .io.atomic import dir_lock
     _check_detections_folder(root)
-    # one detect per scene at a time: two would each rewrite the files from the rows they read, the last
-    # dropping the other's frames (a second run is refused at once, not queued)
+    made = not os.path.lexists(root / "detections")
+    try:
+        return _detect_locked(root, spec, streams, detector, workers, progress, resume, params, recipe, notes, t_start)
+    finally:
+        if made:         # the lock made detections/ and the run wrote nothing there: leave no trace
+            with suppress(OSError):
+                (root / "detections").rmdir()     # only if empty
+
+
+def _detect_locked(root, spec, streams, detector, workers, progress, resume, params, recipe, notes, t_start):
+    """detect_scene's work under the detections/ lock (one detect per scene at a time: two would each rewrite
+    the files from the rows they read, the last dropping the other's frames; a second run is refused at once)."""
+    from .io.atomic import dir_lock
+    from .io.scene_io import load_rig_detections, load_static_detections
     with dir_lock(root / "detections", wait_s=0, doing="detecting into it"):
         outputs = _outputs(root, streams, resume, load_rig_detections, load_static_detections)
         for stream, out in zip(streams, outputs):

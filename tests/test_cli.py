@@ -771,3 +771,27 @@ def test_another_scenes_solution_is_named_as_such_not_solved_again_into(scene_di
     for cmd in (["suggest-frames", str(d), "--object", "hammer"], ["covariance", str(d)], ["evaluate", str(d)]):
         r = CliRunner().invoke(main, cmd + ["--solution", str(other / "solution")])
         assert r.exit_code == 2 and "does not fit scene" in r.output and "--out" not in r.output, (cmd, r.output)
+
+
+def test_suggest_frames_for_an_object_with_too_few_clicks_to_place(scene_dir, tmp_path):
+    """An object that has 2 clicks, too few to place it: no solution can be written, so suggest-frames solves in
+    memory (before: the written solution was 'no pose for hammer' -> 'does not fit, solve again', which fails)."""
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    lines = (d / "annotations.jsonl").read_text().splitlines()
+    ham = [x for x in lines if '"hammer"' in x]
+    (d / "annotations.jsonl").write_text("\n".join([x for x in lines if '"hammer"' not in x] + ham[:2]) + "\n")
+    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "-n", "2"])
+    assert r.exit_code == 0 and "these suggestions are from a solve in memory" in r.output, r.output
+
+
+def test_a_missing_solution_is_asked_for_without_solving_when_a_solve_could_write_one(scene_dir, tmp_path,
+                                                                                        monkeypatch):
+    """Every object can be placed: 'run solve first' at once, not after a solve in memory thrown away."""
+    import importlib
+    solve_module = importlib.import_module("stereobj_ba.solve")
+    d = fresh(scene_dir, tmp_path)
+    calls = []
+    monkeypatch.setattr(solve_module, "solve", lambda *a, **k: calls.append(1))
+    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer"])
+    assert r.exit_code == 2 and "file not found (run 'stereobj-ba solve" in r.output and not calls, r.output

@@ -1026,7 +1026,7 @@ def test_a_resume_follows_targets_json_as_it_is_now(tmp_path):
     assert set(static.frame_numbers.tolist()) == {0, 1, 2}
 
 
-def test_a_second_detect_of_one_scene_is_refused_while_one_runs(tmp_path):
+def test_a_second_detect_of_one_scene_is_refused_while_one_runs(tmp_path, monkeypatch):
     """Two detects of one scene would each rewrite the files from the rows they had read, the last one dropping
     the other's frames: the second is refused at once, naming detections/."""
     from stereobj_ba.errors import StereoObjBAError
@@ -1036,6 +1036,15 @@ def test_a_second_detect_of_one_scene_is_refused_while_one_runs(tmp_path):
         with pytest.raises(StereoObjBAError, match="detections"):
             D.detect_scene(root, workers=1, progress=False)
     assert not list((root / "detections").iterdir())
+    (root / "detections").rmdir()
+
+    def interrupted(*a, **k):       # Ctrl-C before anything was written: the lock's detections/ goes too
+        raise KeyboardInterrupt
+    monkeypatch.setattr(D, "_run_stream", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        D.detect_scene(root, workers=1, progress=False)
+    assert not (root / "detections").exists()
+    monkeypatch.undo()
     D.detect_scene(root, workers=1, progress=False)
     assert (root / "detections" / "rig.jsonl").exists()
 
@@ -1053,3 +1062,40 @@ def test_16_bit_pngs_keep_their_contrast(tmp_path, bits):
     rig = load_rig_detections(root / "detections" / "rig.jsonl")
     sel = (rig.frame == 0) & (rig.view == LEFT)
     assert set(rig.tag[sel].tolist()) == set(truth[("rig", "left", 0)])
+
+
+@pytest.mark.parametrize("fps,native", [(4.0, 10.0), (10.0, 10.0), (20.0, 10.0), (30.0, 29.97), (15.0, 29.97),
+                                        (3.0, 60.0), (7.0, 25.0)])
+def test_the_resume_check_predicts_the_sampling_exactly(fps, native):
+    """_video_frame_of_sample is the frame _video_samples' loop takes for each sample (before: the check assumed
+    fps <= the video's rate, so a 29.97 fps video at --fps 30 was refused on every resume past ~33 s)."""
+    taken, k = [], 0
+    for i in range(5000):                       # _video_samples' loop over the video's frames
+        if i / native + 1e-9 < k / fps:
+            continue
+        taken.append(i)
+        k += 1
+    assert [D._video_frame_of_sample(j, fps, native) for j in range(len(taken))] == taken
+
+
+def test_rig_videos_of_two_rates_resume(tmp_path):
+    """A rig row's one stamp is its left view's: a right video of another frame rate must not fail the resume."""
+    root = write_scene(tmp_path / "v", {"scene.json": _scene_json()})
+    paths = {}
+    for view, rate in (("left", 10.0), ("right", 30.0)):
+        paths[view] = tmp_path / f"{view}.avi"
+        vw = cv2.VideoWriter(str(paths[view]), cv2.VideoWriter_fourcc(*"MJPG"), rate, SIZE)
+        if not vw.isOpened():
+            pytest.skip("this OpenCV build cannot write MJPG video")
+        for i in range(int(rate)):
+            vw.write(cv2.cvtColor(_img([(3, (60 + 100 * i / rate, 100), 44)], i)[0], cv2.COLOR_GRAY2BGR))
+        vw.release()
+    vids = {v: (str(p), 3.0) for v, p in paths.items()}
+    s = D.detect_scene(root, workers=1, progress=False, videos=vids)
+    assert s["cameras"]["rig"]["images_read"] == 6
+    s = D.detect_scene(root, workers=1, progress=False, videos=vids)
+    assert s["cameras"]["rig"]["images_read"] == 0 and s["cameras"]["rig"]["already_done"] == 6
+    vids20 = {"left": (str(paths["left"]), 20.0)}                # above the left video's 10 fps: every frame
+    D.detect_scene(root, workers=1, progress=False, videos=vids20, resume=False)
+    s = D.detect_scene(root, workers=1, progress=False, videos=vids20)
+    assert s["cameras"]["rig"]["images_read"] == 0 and s["cameras"]["rig"]["already_done"] == 10
