@@ -193,7 +193,8 @@ HYBRID_PARAMS = {
     # more tag on the degraded real photographs, and 1 first left a small blurred tag's corners 0.83 px off,
     # where 2x gave 0.59 px)
     "verify_scales": (2, 3),
-    # an image whose 0.5th to 99.5th percentile grey levels span less than this is seen by the candidate
+    # an image whose 0.5th to 99.5th percentile grey levels (of its unclipped pixels: a saturated lamp or
+    # window does not count; with it, the dark photographs lost 1 of 71) span less than this is seen by the candidate
     # passes (AprilTag 3 on the whole image, OpenCV) with those percentiles stretched to 0 and 255
     # (_stretch_contrast): both libraries threshold on absolute grey-level differences, so a dark or
     # washed-out image lost tags that AprilTag 3 at full resolution finds (the 26 real photographs at a
@@ -250,11 +251,15 @@ SRGB_TO_LINEAR = _srgb_to_linear_lut()
 def _stretch_contrast(grey: np.ndarray, below: float = 256, lo_q: float = 0.005, hi_q: float = 0.995) -> np.ndarray:
     """The image with grey levels mapped linearly so that its lo_q / hi_q quantiles become 0 / 255
     (clipped), if they span less than ``below``; unchanged when they span more (or already (nearly) 0 to
-    255), or when the image is flat."""
+    255), or when the image is flat. The quantiles leave out clipped pixels (0 and 255): a saturated lamp in
+    a dark image does not stop the stretch."""
     hist = np.bincount(grey[::2, ::2].ravel(), minlength=256)
-    cdf = np.cumsum(hist) / max(int(hist.sum()), 1)
+    hist[0] = hist[255] = 0      # clipped pixels (a lamp, a window, a shadow) say nothing about the tags' contrast
+    if hist.sum() == 0:
+        return grey
+    cdf = np.cumsum(hist) / int(hist.sum())
     lo, hi = int(np.searchsorted(cdf, lo_q)), int(np.searchsorted(cdf, hi_q))
-    if hi - lo < 8 or hi - lo >= below or (lo <= 2 and hi >= 253):
+    if hi - lo < 8 or hi - lo >= min(below, 248):     # flat, or (nearly) the full range already
         return grey
     lut = np.clip((np.arange(256) - lo) * (255.0 / (hi - lo)) + 0.5, 0, 255).astype(np.uint8)
     return lut[grey]

@@ -252,10 +252,15 @@ def test_contrast_stretch_maps_the_percentiles_to_the_full_range():
     assert D._stretch_contrast(dark, below=40) is dark              # spans more than asked: untouched
     flat = np.full((50, 50), 77, np.uint8)
     assert D._stretch_contrast(flat) is flat                        # nothing to stretch
+    lamp = dark.copy()
+    lamp[:30, :30] = 255                                            # 4.7 % saturated: a lamp, a window
+    lo, hi = np.percentile(D._stretch_contrast(lamp)[30:], (0.5, 99.5))
+    assert lo <= 3 and hi >= 252                                    # stretched as without it
 
 
+@pytest.mark.parametrize("lamp", [False, True])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_hybrid_finds_every_tag_apriltag3_finds_in_a_dark_image(seed):
+def test_hybrid_finds_every_tag_apriltag3_finds_in_a_dark_image(seed, lamp):
     """At a fifth of the exposure the decimated pass and OpenCV (absolute grey-level thresholds) lost 16-26 px
     tags that AprilTag 3 at full resolution decodes; the candidate passes see the image contrast-stretched.
     At most one may still go (seed 1: a 17 px tag whose only OpenCV quad is its quiet zone's outline, 37 px,
@@ -264,6 +269,8 @@ def test_hybrid_finds_every_tag_apriltag3_finds_in_a_dark_image(seed):
     tags = [(i, D.square_homography((60 + 110 * (i % 6), 60 + 110 * (i // 6)), float(rng.uniform(16, 26)),
                                     rng.uniform(0, 6.3), tilt=rng.uniform(-0.3, 0.3, 2))) for i in range(24)]
     img = D.render_tags((480, 700), tags, blur_px=0.8, noise_std=2.0, rng=rng, black=4.0, white=47.0, background=25.6)
+    if lamp:     # 3 % of the image saturated, away from the tags (before, it disabled the stretch)
+        img[:, 680:] = 255
     truth = {i: D.homography_corners(H) for i, H in tags}
     at3 = {d.id for d in D.detect_tags(img, detector="apriltag3")}
     dets = D.detect_tags(img)
