@@ -619,7 +619,7 @@ def _simulate_into(out: Path, preset, seed, noise_scale, noiseless, n_frames, co
     from dataclasses import replace
 
     from .simulate import SimNoise, simulate as run, write_scene
-    held = [n for n in ("scene.json", "images", "detections", "models", "annotations.jsonl")
+    held = [n for n in ("scene.json", "images", "detections", "models", "annotations.jsonl", "ground_truth.json")
             if os.path.lexists(Path(out) / n)]
     if held and not overwrite:
         raise StereoObjBAError(f"{out}: already holds a scene's files ({', '.join(held)}); pass --overwrite to "

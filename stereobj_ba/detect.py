@@ -1558,11 +1558,12 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
 
 
 def _detect_locked(root, spec, streams, detector, workers, progress, resume, params, recipe, notes, t_start):
-    """detect_scene's work under the detections/ lock (one detect per scene at a time: two would each rewrite
-    the files from the rows they read, the last dropping the other's frames; a second run is refused at once)."""
+    """detect_scene's work under the scene directory's lock: one detect per scene at a time (two would each
+    rewrite the files from the rows they read, the last dropping the other's frames), and no `simulate
+    --overwrite` of the scene meanwhile (it holds the same lock); a second one is refused at once."""
     from .io.atomic import dir_lock
     from .io.scene_io import load_rig_detections, load_static_detections
-    with dir_lock(root / "detections", wait_s=0, doing="detecting into it"):
+    with dir_lock(root, wait_s=0, doing="detecting tags in it"):
         outputs = _outputs(root, streams, resume, load_rig_detections, load_static_detections)
         for stream, out in zip(streams, outputs):
             _check_resume_stamps(stream, out)

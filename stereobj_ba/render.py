@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
 import subprocess
 import sys
 import tempfile
@@ -68,6 +69,7 @@ import cv2
 import numpy as np
 
 from .camera import CameraModel
+from .errors import StereoObjBAError
 from .frames import inv_T, kabsch, make_T, rodrigues, tag_corners_local, transform_points
 from .io.atomic import write_bytes_atomic, write_json_atomic
 
@@ -301,14 +303,18 @@ def _cam_ctx(cam: CameraModel) -> _Cam:
 
 def project_tag_corners(camera: CameraModel, cam_T_world: np.ndarray,
                         tags: list[tuple[int, float, np.ndarray]]) -> dict[int, np.ndarray]:
-    """Raw-pixel corners (4, 2), contract order, of every tag whose 4 corners are in front and inside the image.
+    """Raw-pixel corners (4, 2), contract order, of every tag whose printed face is towards the camera and whose
+    4 corners are in front and inside the image (the tags the renderer draws; occlusion is not tested).
 
-    Inside: 0 <= u <= width - 1 and 0 <= v <= height - 1. No occlusion or facing test.
+    Inside: 0 <= u <= width - 1 and 0 <= v <= height - 1.
     """
     ctx = _cam_ctx(camera)
     out = {}
     for tag_id, size, world_T_tag in tags:
-        cp = transform_points(np.asarray(cam_T_world) @ np.asarray(world_T_tag), tag_corners_local(size))
+        cam_T_tag = np.asarray(cam_T_world) @ np.asarray(world_T_tag)
+        if float(cam_T_tag[:3, 2] @ (-cam_T_tag[:3, 3])) <= 1e-9:    # seen from behind: not drawn (_draw_layer)
+            continue
+        cp = transform_points(cam_T_tag, tag_corners_local(size))
         uv, ok = ctx.project(cp)
         if ok.all() and np.all(uv >= 0) and np.all(uv[:, 0] <= ctx.W - 1) and np.all(uv[:, 1] <= ctx.H - 1):
             out[int(tag_id)] = uv
@@ -940,9 +946,19 @@ def _run_workers(job: _Job, tasks: list, workers: int) -> int:
             for p in procs:
                 p.wait()
             raise
-        if errors:
-            raise RuntimeError("rendering failed:\n" + "\n".join(errors))
+        if errors:       # one line: the first worker's last message, with the staging paths as the user knows them
+            raise StereoObjBAError("rendering failed: " + _worker_error(errors[0]))
     return total
+
+
+def _worker_error(entry: str) -> str:
+    """'worker K (exit N): <stderr>' -> its last line (the exception), staging directories taken out of paths,
+    an OSError as 'path: reason'."""
+    head, _, err = entry.partition(": ")
+    lines = [x.strip() for x in err.splitlines() if x.strip()]
+    line = re.sub(r"/\.[^/\s]*\.tmp(?=/)", "", lines[-1] if lines else "no message")   # OUT/.stage.*.tmp/x -> OUT/x
+    m = re.match(r"^\w*Error: \[Errno \d+\] (.*?): '(.*)'$", line)
+    return f"{m.group(2)}: {m.group(1)} ({head})" if m else f"{line} ({head})"
 
 
 def _worker_main(argv: list[str]) -> int:

@@ -795,3 +795,12 @@ def test_a_missing_solution_is_asked_for_without_solving_when_a_solve_could_writ
     monkeypatch.setattr(solve_module, "solve", lambda *a, **k: calls.append(1))
     r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer"])
     assert r.exit_code == 2 and "file not found (run 'stereobj-ba solve" in r.output and not calls, r.output
+
+
+def test_simulate_keeps_an_existing_ground_truth_without_overwrite(tmp_path):
+    d = tmp_path / "gt"
+    d.mkdir()
+    (d / "ground_truth.json").write_text('{"mine": 1}')
+    r = CliRunner().invoke(main, ["simulate", str(d), "--frames", "3"])
+    assert r.exit_code == 2 and "ground_truth.json" in r.output and "--overwrite" in r.output, r.output
+    assert (d / "ground_truth.json").read_text() == '{"mine": 1}'

@@ -1035,15 +1035,15 @@ def test_a_resume_follows_targets_json_as_it_is_now(tmp_path):
 
 def test_a_second_detect_of_one_scene_is_refused_while_one_runs(tmp_path, monkeypatch):
     """Two detects of one scene would each rewrite the files from the rows they had read, the last one dropping
-    the other's frames: the second is refused at once, naming detections/."""
+    the other's frames, and a `simulate --overwrite` of the scene meanwhile would mix two scenes: all hold the
+    scene directory's lock, and the second is refused at once, naming the scene."""
     from stereobj_ba.errors import StereoObjBAError
     from stereobj_ba.io.atomic import dir_lock
     root, _ = make_image_scene(tmp_path / "s")
-    with dir_lock(root / "detections", wait_s=0, doing="a test holding it"):
-        with pytest.raises(StereoObjBAError, match="detections"):
+    with dir_lock(root, wait_s=0, doing="writing a scene there"):     # what simulate holds
+        with pytest.raises(StereoObjBAError, match=str(root)):
             D.detect_scene(root, workers=1, progress=False)
-    assert not list((root / "detections").iterdir())
-    (root / "detections").rmdir()
+    assert not (root / "detections").exists()
 
     def interrupted(*a, **k):       # Ctrl-C before anything was written: the lock's detections/ goes too
         raise KeyboardInterrupt

@@ -264,3 +264,31 @@ def test_bad_requests_are_refused(sim, tmp_path):
         render_scene_images(sim, tmp_path, frames={"static_1": [999]}, workers=1)
     with pytest.raises(ValueError, match="no true pose"):
         render_scene_images(sim, tmp_path, frames={"rig": [20]}, workers=1)
+
+
+def test_a_tag_seen_from_behind_is_neither_drawn_nor_listed_in_the_truth():
+    """The truth lists the tags the renderer draws: one turned face-down under the camera is not drawn (the
+    printed face is away), so it is not listed either (before: listed, and counted as missed by every detector)."""
+    K = np.array([[900.0, 0, 319.5], [0, 900.0, 239.5], [0, 0, 1]])
+    cam = CameraModel("c", 640, 480, K, np.zeros(5))
+    world_T_cam = make_T(np.diag([1.0, -1.0, -1.0]), [0.0, 0.0, 0.5])
+    cam_T_world = inv_T(world_T_cam)
+    up = (3, 0.06, make_T(np.eye(3), [-0.06, 0.0, 0.0]))
+    down = (5, 0.06, make_T(rodrigues(np.array([np.pi, 0.0, 0.0])), [0.06, 0.0, 0.0]))
+    truth = project_tag_corners(cam, cam_T_world, [up, down])
+    assert sorted(truth) == [3]
+    img = render_tag_image(cam, cam_T_world, [up, down], np.random.default_rng(0),
+                           background=np.full((480, 640), 120, np.uint8))
+    _, ids, _ = _aruco().detectMarkers(img)
+    assert ids is not None and ids.ravel().tolist() == [3]
+
+
+def test_a_failing_render_worker_is_one_line_naming_the_file(sim, tmp_path):
+    """A worker that cannot write an image (here: a directory where the PNG goes) fails the render with one line
+    naming the file, as the in-process render does (before: a RuntimeError with every worker's traceback)."""
+    from stereobj_ba.errors import StereoObjBAError
+    (tmp_path / "images" / "rig" / "left" / "000007.png").mkdir(parents=True)
+    with pytest.raises(StereoObjBAError) as e:
+        render_scene_images(sim, tmp_path, frames={"rig": [0, 7, 14, 19]}, seed=11, workers=2)
+    msg = str(e.value)
+    assert "\n" not in msg and "images/rig/left/000007.png" in msg and msg.startswith("rendering failed: "), msg
