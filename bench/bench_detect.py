@@ -156,12 +156,20 @@ def synthetic(rng, shape=(720, 1280), n=12, sides=(11.0, 80.0), blur=(0.0, 1.0),
 
 
 # --------------------------------------------------------------------------- 1. real photographs
-def bench_real(out: dict) -> None:
+def real_photographs(section: str) -> tuple[list, list] | None:
+    """(files, grey images) of the real photographs, or None (and a 'skipped' line) when they are absent."""
     files = sorted(REALDATA.glob("*.png"))
     if not files:
-        print(f"\n[real photographs] skipped: {REALDATA} not found")
+        print(f"\n[{section}] skipped: {REALDATA} not found")
+        return None
+    return files, [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
+
+
+def bench_real(out: dict) -> None:
+    got = real_photographs("real photographs")
+    if got is None:
         return
-    imgs = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
+    files, imgs = got
     ref = [D.detect_tags(im, detector="apriltag3") for im in imgs]
     print(f"\n[real photographs] {len(files)} images of {REALDATA} (tag36h11, 11-100 px)")
     print(f"{'detector':<26}{'tags':>6}{'missed vs AT3':>15}{'extra':>7}{'median px vs AT3':>18}{'vs AT3 raw':>12}"
@@ -271,11 +279,10 @@ def bench_real_degraded(out: dict) -> None:
     """The real photographs degraded (DEGRADE): tags found by the default vs AprilTag 3 (quad_decimate=1),
     their corner disagreement on the same image, and each one's corner distance from AprilTag 3 on the clean
     photograph (mapped through the resize)."""
-    files = sorted(REALDATA.glob("*.png"))
-    if not files:
-        print(f"\n[real photographs, degraded] skipped: {REALDATA} not found")
+    got = real_photographs("real photographs, degraded")
+    if got is None:
         return
-    imgs = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
+    files, imgs = got
     clean = [D.detect_tags(im, detector="apriltag3") for im in imgs]
     print(f"\n[real photographs, degraded] the {len(files)} photographs, each degradation applied to all "
           f"({sum(map(len, clean))} tags found by AprilTag 3 in the clean ones)")
