@@ -22,13 +22,15 @@ contract's pixel convention (the centre of the top-left pixel is (0, 0)):
   2. OpenCV's decoded tags (:data:`HYBRID_OPENCV`) that pass 1 did not find:
      re-detected by AprilTag 3 on a 2x (then 3x) upsampled crop, kept if its
      decoder confirms the id;
-  3. OpenCV's *rejected* candidate quads (found, not decoded; 10-32 px): tried
+  3. OpenCV's *rejected* candidate quads (found, not decoded; 8-32 px): tried
      by AprilTag 3 on crops at 1x, then 2x. A blurred, foreshortened tag that a
      cheaper whole-image pass loses is nearly always one of them (32 of 33 on
      the rendered rig frames). All crops of one scale go on one canvas: one
      library call.
 
-  Then every tag's corners are re-fitted by AprilTag 3 at full resolution on a
+  Passes 1 to 3 see a low-contrast image (its unclipped grey levels span under
+  ``stretch_contrast_below``) contrast-stretched: both libraries threshold on
+  absolute grey-level differences. Then every tag's corners are re-fitted by AprilTag 3 at full resolution on a
   crop, in linear light for sRGB images (:func:`_refine_in_linear_light`).
   ``full_image_quad_decimate=1`` (``detect --thorough``) runs pass 1 at full
   resolution: a superset of AprilTag 3 alone by construction (the very same
