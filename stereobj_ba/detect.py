@@ -28,9 +28,10 @@ contract's pixel convention (the centre of the top-left pixel is (0, 0)):
      the rendered rig frames). All crops of one scale go on one canvas: one
      library call.
 
-  Passes 1 to 3 see a low-contrast image (its unclipped grey levels span under
-  ``stretch_contrast_below``) contrast-stretched: both libraries threshold on
-  absolute grey-level differences. Then every tag's corners are re-fitted by AprilTag 3 at full resolution on a
+  Pass 1 and OpenCV's candidate search (2, 3) see a low-contrast image (its
+  unclipped grey levels span under ``stretch_contrast_below``) contrast-stretched,
+  since both libraries threshold on absolute grey-level differences; the crops
+  and the re-fit below use the original pixels. Then every tag's corners are re-fitted by AprilTag 3 at full resolution on a
   crop, in linear light for sRGB images (:func:`_refine_in_linear_light`).
   ``full_image_quad_decimate=1`` (``detect --thorough``) runs pass 1 at full
   resolution: a superset of AprilTag 3 alone by construction (the very same
