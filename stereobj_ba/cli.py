@@ -754,7 +754,8 @@ def _format_detect(s: dict) -> str:
                      + ("; no image could be read, so its earlier detections file was kept" if c.get("kept_earlier")
                         else "")
                      + (f"; {len(c['earlier_frames_dropped'])} frames of the earlier file are no longer listed in "
-                        f"full (no readable image now; first: {', '.join(map(str, c['earlier_frames_dropped'][:5]))})"
+                        f"full (no image of theirs read now: missing, unreadable or outside targets.json; first: "
+                        f"{', '.join(map(str, c['earlier_frames_dropped'][:5]))})"
                         if c.get("earlier_frames_dropped") else ""))
         for key, what in (("retargeted", "relabelled as targets.json now says"),
                           ("dropped_outside_ranges", "dropped: outside every range of targets.json now")):

@@ -884,7 +884,7 @@ def test_a_no_resume_run_reports_the_earlier_frames_it_no_longer_lists(tmp_path)
     r = CliRunner().invoke(main, ["detect", str(root), "--workers", "1", "--no-progress", "--no-resume"])
     assert r.exit_code == 0, r.output
     line = next(x for x in r.output.splitlines() if x.startswith("static_1:"))
-    assert f"2 frames of the earlier file are no longer listed in full (no readable image now; first: {gone[0]}, " \
+    assert f"2 frames of the earlier file are no longer listed in full (no image of theirs read now: missing, unreadable or outside targets.json; first: {gone[0]}, " \
            f"{gone[1]})" in line
     left = sorted(json.loads(x)["frame"] for x in _files(root)["static_1.jsonl"].splitlines())
     assert left == frames[2:]
