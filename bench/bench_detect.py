@@ -125,9 +125,7 @@ def motion_blur(img: np.ndarray, length: float, angle: float) -> np.ndarray:
     p1 = (round((c + d * np.cos(angle)) * 16), round((c + d * np.sin(angle)) * 16))
     cv2.line(k, p0, p1, 1.0, 1, cv2.LINE_AA, shift=4)
     k /= k.sum()
-    lin = D._srgb_decode(img / 255.0).astype(np.float32)
-    return np.clip(255.0 * D._srgb_encode(cv2.filter2D(lin, -1, k, borderType=cv2.BORDER_REPLICATE)) + 0.5, 0,
-                   255).astype(np.uint8)
+    return _linear(lambda lin: cv2.filter2D(lin, -1, k, borderType=cv2.BORDER_REPLICATE))(img)
 
 
 def synthetic(rng, shape=(720, 1280), n=12, sides=(11.0, 80.0), blur=(0.0, 1.0), noise=(1.0, 4.0), motion=None):

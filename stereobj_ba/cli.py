@@ -140,18 +140,13 @@ def _unplaceable_objects(sc) -> list[str]:
     """Objects of scene.json whose clicks cannot place them, whatever the solve: no view with 4 of its keypoints
     and fewer than 3 keypoints clicked in two views or more (placing one needs either). An object that passes
     may still be unplaced (clicks only in frames the solve leaves out)."""
+    from .initialize import click_support
     ann = sc.annotations
     out = []
     for name in sc.spec.objects:
         m = ann.object == name
-        views = {}
-        for f, v, k in zip(ann.frame[m].tolist(), ann.view[m].tolist(), ann.keypoint[m].tolist()):
-            views.setdefault(k, set()).add((f, v))
-        per_view = {}
-        for k, fvs in views.items():
-            for fv in fvs:
-                per_view.setdefault(fv, set()).add(k)
-        if not any(len(ks) >= 4 for ks in per_view.values()) and sum(len(fvs) >= 2 for fvs in views.values()) < 3:
+        one_view, multi_view, _ = click_support(ann.frame[m], ann.view[m], ann.keypoint[m])
+        if one_view < 4 and multi_view < 3:
             out.append(name)
     return out
 
@@ -163,16 +158,15 @@ def _solution_or_solve_in_memory(scene: Path, sc, solution_dir: Path | None, gra
     then. Returns (solution, its path or None, the --graph recipe or None)."""
     from .recipe import load_recipe
     from .solve import solve as run
-    given = load_recipe(graph) if graph else None
     path = (solution_dir or scene / "solution") / "solution.json"
-    recipe = given
     try:
-        sol, path, _ = _fresh_solution(scene, sc, solution_dir, graph, missing_ok=True)
+        sol, path, given = _fresh_solution(scene, sc, solution_dir, graph, missing_ok=True)
         if sol is not None:
             return sol, path, given
-        error, state = _missing_solution(scene, path, solution_dir), "file not found"
+        error, state, recipe = _missing_solution(scene, path, solution_dir), "file not found", given
     except _StaleSolution as e:
         error, state = str(e), "made from other inputs than the scene has now, or not for it"
+        given = recipe = load_recipe(graph) if graph else None
         if recipe is None and e.solution is not None:       # the stale solution's own recipe, if it is known
             from .errors import RecipeError
             from .recipe import solved_recipe
@@ -202,14 +196,20 @@ def _file_id(path: Path):
     return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
 
 
-def _fits(sc, sol, path: Path, joint_for: tuple[str, str] | None = None) -> None:
-    """The solution belongs to the scene and, with ``joint_for`` = (use, instead) of covariance.require_joint,
-    is not a sequential one: else one line naming the solution's file."""
-    from .covariance import check_solution_fits, require_joint
+def _fits(sc, sol, path: Path) -> None:
+    """The solution belongs to the scene: else one line naming the solution's file (_fresh_solution checks it)."""
+    from .covariance import check_solution_fits
     try:
         check_solution_fits(sc, sol)
-        if joint_for is not None:
-            require_joint(sol, *joint_for)
+    except StereoObjBAError as e:
+        raise StereoObjBAError(f"{path}: {e}") from None
+
+
+def _require_joint(sol, path, use: str, instead: str) -> None:
+    """covariance.require_joint(sol, use, instead), its one line naming the solution's file."""
+    from .covariance import require_joint
+    try:
+        require_joint(sol, use, instead)
     except StereoObjBAError as e:
         raise StereoObjBAError(f"{path}: {e}") from None
 
@@ -409,7 +409,6 @@ def evaluate(scene, solution_dir, as_json, graph):
 
     sc = load_scene(scene)
     sol, sol_path, _ = _fresh_solution(scene, sc, solution_dir, graph)
-    _fits(sc, sol, sol_path)
     gt = load_ground_truth(scene / "ground_truth.json")
     ev = run(sc, sol, gt)
     click.echo(json.dumps(ev, indent=1) if as_json else format_evaluation(ev))
@@ -460,7 +459,7 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
     sc = load_scene(scene)
     read = _file_id((solution_dir or scene / "solution") / "solution.json")    # before it is read
     sol, sol_path, given = _fresh_solution(scene, sc, solution_dir, graph)
-    _fits(sc, sol, sol_path, ("its labeling error", "solve with the default recipe for an error you can trust"))
+    _require_joint(sol, sol_path, "its labeling error", "solve with the default recipe for an error you can trust")
     sol_dir = sol_path.parent
     if isinstance(frames, list):
         missing = sorted(set(frames) - set(int(f) for f in sol.rig_frames))
@@ -530,9 +529,9 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
         raise StereoObjBAError(f"unknown object {name!r} (scene.json lists {sorted(sc.spec.objects)})")
     sol, sol_path, given = _solution_or_solve_in_memory(scene, sc, solution_dir, graph)
     used = method or default_method(sc, sol, name)
-    _fits(sc, sol, sol_path or "the solve in memory",
-          ("a frame choice by information", "use --method fps, or solve with the default recipe")
-          if used == "information" else None)
+    if used == "information":
+        _require_joint(sol, sol_path or "the solve in memory", "a frame choice by information",
+                       "use --method fps, or solve with the default recipe")
     report = None
     if name in sc.spec.objects and name in sol.world_T_object and not is_sequential(sol):
         recipe = _graph_recipe(sol, given)

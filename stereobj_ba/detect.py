@@ -31,8 +31,9 @@ contract's pixel convention (the centre of the top-left pixel is (0, 0)):
   Pass 1 and OpenCV's candidate search (2, 3) see a low-contrast image (its
   unclipped grey levels span under ``stretch_contrast_below``) contrast-stretched,
   since both libraries threshold on absolute grey-level differences; the crops
-  and the re-fit below use the original pixels. Then every tag's corners are re-fitted by AprilTag 3 at full resolution on a
-  crop, in linear light for sRGB images (:func:`_refine_in_linear_light`).
+  and the re-fit below use the original pixels. Then every tag's corners are
+  re-fitted by AprilTag 3 at full resolution on a crop, in linear light for
+  sRGB images (:func:`_refine_in_linear_light`).
   ``full_image_quad_decimate=1`` (``detect --thorough``) runs pass 1 at full
   resolution: a superset of AprilTag 3 alone by construction (the very same
   corners for linear images), 2.2x slower on the rendered scan. Keeping the
@@ -197,8 +198,8 @@ HYBRID_PARAMS = {
     # where 2x gave 0.59 px)
     "verify_scales": (2, 3),
     # an image whose 0.5th to 99.5th percentile grey levels (of its unclipped pixels: a saturated lamp or
-    # window does not count; with it, the dark photographs lost 1 of 71) span less than this is seen by the candidate
-    # passes (AprilTag 3 on the whole image, OpenCV) with those percentiles stretched to 0 and 255
+    # window does not count; with it, the dark photographs lost 1 of 71) span less than this is seen by the
+    # candidate passes (AprilTag 3 on the whole image, OpenCV) with those percentiles stretched to 0 and 255
     # (_stretch_contrast): both libraries threshold on absolute grey-level differences, so a dark or
     # washed-out image lost tags that AprilTag 3 at full resolution finds (the 26 real photographs at a
     # quarter of their exposure, spans 30-62: 67 of 71; all 71 stretched). Not for every image: on the
@@ -1112,9 +1113,9 @@ def _video_samples(path: Path, fps: float, done: set, skipped: list, rel: str, c
     i = k = 0
     try:
         while cap.grab():
-            t = i / native
-            i += 1
-            if t + 1e-9 < k / fps:
+            frame, i = i, i + 1
+            t = frame / native
+            if frame < _video_frame_of_sample(k, fps, native):   # the rule the resume check predicts with
                 continue
             if k not in done:
                 ok, img = cap.retrieve()
@@ -1363,7 +1364,8 @@ def _retarget(stream: _Stream, out: _Output, st: dict) -> None:
     if moved or gone:
         out.dirty = True
         if out.earlier:                     # dropped on purpose: not "less than there was"
-            out.earlier = {k for k in out.earlier if k[0] not in set(gone)}
+            dropped = set(gone)
+            out.earlier = {k for k in out.earlier if k[0] not in dropped}
     if moved:
         st["retargeted"] = moved
     if gone:
@@ -1555,7 +1557,7 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
     try:
         return _detect_locked(root, spec, streams, detector, workers, progress, resume, params, recipe, notes, t_start)
     finally:
-        if made:         # the lock made detections/ and the run wrote nothing there: leave no trace
+        if made:         # a run that made detections/ and wrote nothing there (refused, interrupted): no trace
             with suppress(OSError):
                 (root / "detections").rmdir()     # only if empty
 
@@ -1601,7 +1603,6 @@ def _detect_locked(root, spec, streams, detector, workers, progress, resume, par
             summary["valid_rule"] = f">= {v.min_markers} markers or >= {v.min_corners} marker corners"
             summary["rig_frames"] = len(np.unique(np.concatenate([rig.frame_numbers, rig.frame])))
             summary["rig_valid_frames"] = len(valid)
-            if "rig" in summary["cameras"]:
-                summary["cameras"]["rig"]["valid_frames"] = len(valid)
+            summary["cameras"]["rig"]["valid_frames"] = len(valid)
     summary["seconds"] = round(time.perf_counter() - t_start, 3)
     return summary
