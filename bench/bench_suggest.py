@@ -159,7 +159,7 @@ def main():
         goal_act = curve_fps[args.target][1]
         reached_act = min((n for n, (_, a) in curve_info.items() if a <= goal_act), default=None)
         ratio = [pred_of[n] / curve_info[n][0] for n in pred_of]
-        results.append(dict(seed=seed, fps=curve_fps, info=curve_info, goal=goal, reached=reached,
+        results.append(dict(seed=seed, fps=curve_fps, info=curve_info, fps_frames=fps_order, info_frames=chosen, goal=goal, reached=reached,
                             reached_actual=reached_act, predicted=pred_of, oracle=orc, suggest_s=t_sug))
         print(f"seed {seed}: {args.target} FPS frames -> predicted {goal * 1e3:.3f} mm (actual "
               f"{curve_fps[args.target][1] * 1e3:.3f}); information reaches it with "

@@ -511,8 +511,9 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
                    "and is solved).")
 @click.option("--solution", "solution_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Directory holding solution.json (default: SCENE/solution).")
-@click.option("--right-view-p", type=click.FloatRange(0, 1), default=0.6, show_default=True, callback=_finite,
-              help="Expected share of suggested frames whose right view you will click too.")
+@click.option("--right-view-p", type=click.FloatRange(0, 1), default=None, callback=_finite,
+              help="Expected share of suggested frames whose right view you will click too (default: the share of "
+                   "the scene's annotated frames clicked in both views so far, shrunk toward 0.6 over the first few).")
 @click.option("--graph", "graph", default=None,
               help="The recipe the solution was made with, if its file moved (default: the one its summary names).")
 def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph):
@@ -522,7 +523,7 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
     """
     from .covariance import covariance as run_covariance, is_sequential
     from .io.scene_io import load_scene
-    from .suggest import default_method, suggest_frames
+    from .suggest import default_method, right_view_share, suggest_frames
 
     sc = load_scene(scene)
     if name not in sc.spec.objects:        # before any solve in memory
@@ -536,12 +537,16 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
     if name in sc.spec.objects and name in sol.world_T_object and not is_sequential(sol):
         recipe = _graph_recipe(sol, given)
         report = run_covariance(sc, sol, recipe)
-    out = suggest_frames(sc, sol, name, k, used, report=report, right_p=right_view_p)
+    right_p = right_view_share(sc.annotations) if right_view_p is None else right_view_p
+    out = suggest_frames(sc, sol, name, k, used, report=report, right_p=right_p)
     if not out:
         click.echo(f"no unannotated solved frame shows {name!r} well (60% of its keypoints visible)"
                    if name in sol.world_T_object else f"every solved frame is annotated for {name!r} already")
         return
-    click.echo(f"next frames for {name!r} (method {used}; predicted keypoint RMSE after clicking each and those above):")
+    pred = out[0].predicted_keypoint_rmse_m is not None
+    how = (f"; predicted keypoint RMSE after clicking each and those above, the right view too in "
+           f"{100 * right_p:.0f}% of them{' (the share so far)' if right_view_p is None else ''}" if pred else "")
+    click.echo(f"next frames for {name!r} (method {used}{how}):")
     click.echo(f"{'frame':>7}{'visible kps (left)':>20}{'kp RMSE mm':>12}")
     for s_ in out:
         vis = "?" if s_.visible_keypoints is None else s_.visible_keypoints

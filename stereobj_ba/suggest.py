@@ -10,7 +10,8 @@ its keypoints visible in the left image: inside it, in front, not hidden by any 
 
 The information model (both methods' predicted RMSEs use it). A candidate frame's clicks are
 expected projection factors on [world_T_object O, that frame's rig pose X_f] (left view always, the
-right view with probability ``right_p``: its information is weighted by it). They are combined
+right view with probability ``right_p``: its information is weighted by it; by default the share of
+frames the annotator has clicked in both views so far, :func:`right_view_share`). They are combined
 with the current solve's joint Gaussian over
 z = (O, the other objects' poses, every marker corner), taken from the report's Bayes tree, and each
 candidate's rig pose as an exact linear regression on z plus an error of its own:
@@ -36,11 +37,12 @@ from .initialize import project_ideal
 from .io.mesh import load_mesh
 from .measurements import build_measurements
 from .recipe import solved_recipe
-from .scene import Scene, SceneEstimate
+from .scene import LEFT, RIGHT, Scene, SceneEstimate
 from .visibility import KEYPOINT_HIT_TOL, ImageView, Occluder
 
 WELL_IN_VIEW = 0.6
-RIGHT_VIEW_P = 0.6      # expected share of annotated frames whose right view is clicked too
+RIGHT_VIEW_P = 0.6      # prior share of annotated frames whose right view is clicked too
+RIGHT_VIEW_PRIOR_FRAMES = 4.0   # the prior's weight, in annotated frames (right_view_share)
 
 
 @dataclass(frozen=True)
@@ -333,6 +335,17 @@ def _candidates(scene: Scene, solution: SceneEstimate, name: str):
     return frames[m], (vis[m], uv[m])
 
 
+def right_view_share(annotations) -> float:
+    """The expected share of a suggested frame's right view clicked too, from the annotator's habit so
+    far: of the (object, frame) pairs clicked in the left view, the share clicked in the right view as
+    well, shrunk toward ``RIGHT_VIEW_P`` by ``RIGHT_VIEW_PRIOR_FRAMES`` pseudo-frames (so a first few
+    frames do not make it 0 or 1)."""
+    a = annotations
+    pairs = {(str(o), int(f)) for o, f, v in zip(a.object, a.frame, a.view) if v == LEFT}
+    right = {(str(o), int(f)) for o, f, v in zip(a.object, a.frame, a.view) if v == RIGHT} & pairs
+    return (len(right) + RIGHT_VIEW_P * RIGHT_VIEW_PRIOR_FRAMES) / (len(pairs) + RIGHT_VIEW_PRIOR_FRAMES)
+
+
 def default_method(scene: Scene, solution: SceneEstimate, name: str) -> str:
     """"information" once the object is solved and clicked in two frames, else "fps" (always for a
     sequential solution: it has no covariance to predict with)."""
@@ -343,8 +356,10 @@ def default_method(scene: Scene, solution: SceneEstimate, name: str) -> str:
 
 
 def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, method: str | None = None,
-                   report: CovarianceReport | None = None, right_p: float = RIGHT_VIEW_P) -> list[Suggestion]:
-    """The next ``k`` frames to annotate for object ``name`` (see module docstring)."""
+                   report: CovarianceReport | None = None, right_p: float | None = None) -> list[Suggestion]:
+    """The next ``k`` frames to annotate for object ``name`` (see module docstring). ``right_p``: the
+    expected share of their right views clicked too (default :func:`right_view_share` of the scene's
+    clicks)."""
     if name not in scene.spec.objects:
         raise StereoObjBAError(f"unknown object {name!r} (scene.json lists {sorted(scene.spec.objects)})")
     ann = scene.annotations
@@ -379,6 +394,7 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
     if name not in report.objects:
         raise StereoObjBAError(f"object {name!r} has no clicks in the solved frames: annotate it in two frames and "
                                f"solve first")
+    right_p = right_view_share(ann) if right_p is None else right_p
     model = InformationModel(scene, solution, name, cand, report, right_p, left)
     if method == "fps":
         st, r = model.start(), []

@@ -128,3 +128,31 @@ def test_cli_suggest_frames(case):
     assert "method information" in r.output and len(r.output.strip().splitlines()) == 5
     r = CliRunner().invoke(main, ["suggest-frames", str(scene.root), "--object", "nope"])
     assert r.exit_code == 2 and "unknown object 'nope'" in r.output
+
+
+def test_the_right_view_share_is_the_annotators_so_far(case):
+    """An annotator who clicks left views only: by default the prediction expects that (the share of
+    frames clicked in both views so far, shrunk toward 0.6 over the first few), and three suggested
+    frames clicked so predict the re-solve within 3 %; a fixed 0.6 would promise too much."""
+    from stereobj_ba.suggest import RIGHT_VIEW_P, right_view_share
+    sim, scene, _, _ = case
+    a = scene.annotations
+    left = a.select(a.view == 0)
+    left = replace(left, line=np.arange(1, len(left) + 1))
+    sc = replace(scene, annotations=left)
+    n_pairs = len({(o, f) for o, f in zip(left.object, left.frame)})
+    assert right_view_share(left) == pytest.approx(RIGHT_VIEW_P * 4 / (n_pairs + 4))
+    assert 0.5 < right_view_share(a) < 0.7 and right_view_share(Annotations.empty()) == RIGHT_VIEW_P
+    sol = sb.solve(sc).estimate
+    rep = sb.covariance(sc, sol)
+    name = "bracket"
+    out = suggest_frames(sc, sol, name, 3, "information", report=rep)
+    fixed = suggest_frames(sc, sol, name, 3, "information", report=rep, right_p=RIGHT_VIEW_P)
+    clicked = _with_clicks(sc, annotate(sim, name, [s.frame for s in out], np.random.default_rng(0), right_p=0.0))
+    after = sb.covariance(clicked, sb.solve(clicked).estimate).objects[name].keypoint_rmse_m
+    assert out[-1].predicted_keypoint_rmse_m == pytest.approx(after, rel=0.03)
+    assert fixed[-1].predicted_keypoint_rmse_m < 0.96 * after
+    assert CliRunner().invoke(main, ["solve", str(scene.root)]).exit_code == 0
+    r = CliRunner().invoke(main, ["suggest-frames", str(scene.root), "--object", name, "-n", "1",
+                                  "--right-view-p", "0.25"])
+    assert r.exit_code == 0 and "right view too in 25% of them" in r.output, r.output
