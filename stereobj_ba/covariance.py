@@ -164,26 +164,45 @@ def _wrap(e: RuntimeError, scene: Scene, candidates) -> UnderconstrainedError:
                                         "it needs more observations")
 
 
-def observable_covariance(cov_with_prior: np.ndarray, prior_sigma: float, radius: float):
+def observable_covariance(cov_with_prior: np.ndarray, prior_sigma: float, radius: float,
+                          gauge: np.ndarray | None = None):
     """Split a 6x6 pose marginal (weak prior included) into the observable covariance and the
     unobservable directions.
 
-    The data's marginal information is the inverse marginal minus the weak prior. Its eigenvectors
-    are taken in metric units (rotation times the object's radius vs translation), so "small" means
-    the same for both; directions with eigenvalue below UNOBSERVABLE_REL of the largest are
-    unobservable. Returns (covariance, zero along them; (k, 6) unit tangent directions).
+    The data's marginal information is the inverse marginal minus the weak prior. ``gauge``: a unit
+    tangent direction a prior of its own holds fixed (a continuous object's rotation about its axis,
+    at ``rigid_m``): the information is then taken across it only (the inverse of the marginal's block
+    across it, exact whatever that prior's weight), so the prior's 1e12 does not set the scale below.
+    The information's eigenvectors are taken in metric units (rotation times the object's radius vs
+    translation), so "small" means the same for both; directions with eigenvalue below
+    UNOBSERVABLE_REL of the largest are unobservable (the gauge always is). Returns (covariance: the
+    inverse of the information across those directions, zero along them; (k, 6) unit tangent
+    directions).
     """
-    info = np.linalg.inv(cov_with_prior) - np.eye(6) / prior_sigma**2
+    cov_with_prior = (cov_with_prior + cov_with_prior.T) / 2
+    if gauge is None:
+        info = np.linalg.inv(cov_with_prior) - np.eye(6) / prior_sigma**2
+    else:
+        B = _complement(np.asarray(gauge, float)[None])
+        info = B @ (np.linalg.inv(B.T @ cov_with_prior @ B) - np.eye(5) / prior_sigma**2) @ B.T
+    info = (info + info.T) / 2
     M = np.diag([radius] * 3 + [1.0] * 3)                 # xi_metric = M xi
     Mi = np.linalg.inv(M)
-    info_m = Mi.T @ ((info + info.T) / 2) @ Mi
-    w, V = np.linalg.eigh(info_m)
+    w, V = np.linalg.eigh(Mi.T @ info @ Mi)
     bad = w < UNOBSERVABLE_REL * max(w[-1], 1e-300)
-    Vg = V[:, ~bad]
-    cov = Mi @ ((Vg / w[~bad]) @ Vg.T) @ Mi.T
+    if not bad.any():
+        return np.linalg.inv(info), np.zeros((0, 6))
     dirs = (Mi @ V[:, bad]).T
-    dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True) if len(dirs) else np.zeros((0, 6))
+    dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    B = _complement(dirs)
+    cov = B @ np.linalg.inv(B.T @ info @ B) @ B.T if B.shape[1] else np.zeros((6, 6))
     return (cov + cov.T) / 2, dirs
+
+
+def _complement(dirs: np.ndarray) -> np.ndarray:
+    """(6, 6 - k) orthonormal basis of the tangent directions orthogonal to the k rows of ``dirs``."""
+    U, _, _ = np.linalg.svd(np.asarray(dirs, float).T, full_matrices=True)
+    return U[:, len(dirs):]
 
 
 # --------------------------------------------------------------------------- the graph at a solution
@@ -343,8 +362,11 @@ def _leverages(scene: Scene, bundle: GraphBundle, gfg, bt, root: list[int], root
 
 # --------------------------------------------------------------------------- click share
 def _clicks_only_covariance(scene: Scene, meas: Measurements, sol: SceneEstimate, oi: int, scale: float,
-                            rows: np.ndarray) -> np.ndarray:
-    """Information of one object's pose from its clicks alone, with cameras taken as exact."""
+                            rows: np.ndarray, kernel: Kernel | None = None) -> np.ndarray:
+    """Information of one object's pose from its clicks alone, with cameras taken as exact: each click
+    weighted as the graph's linearisation weights it (its robust kernel at the solution's residual), and
+    a continuous object's per-frame phase integrated out frame by frame (the graph leaves it free)."""
+    from .graph.build import PHASE_PRIOR_SIGMA, _kernel
     ck = meas.clicks
     name, obj = list(scene.spec.objects.items())[oi]
     r = rows[(ck.obj[rows] == oi) & np.isin(ck.frame[rows], sol.rig_frames)]
@@ -355,9 +377,23 @@ def _clicks_only_covariance(scene: Scene, meas: Measurements, sol: SceneEstimate
     pw = click_world_points(scene, sol, ck, r)            # carries a continuous object's per-frame phase
     q = transform_points(inv_T(T), pw[:, None, :])[:, 0]  # = T^-1 * world point, the click in T's frame
     pc = np.einsum("nij,nj->ni", cTw[:, :3, :3], pw) + cTw[:, :3, 3]
-    _, Juv = project_ideal(pc, K)
-    J = (ck.sqrt_info[r] / scale) @ Juv @ cTw[:, :3, :3] @ keypoint_jacobian(T, q)       # (n, 2, 6)
-    return np.einsum("nki,nkj->ij", J, J)
+    uv, Juv = project_ideal(pc, K)
+    S = ck.sqrt_info[r] / scale
+    J = S @ Juv @ cTw[:, :3, :3] @ keypoint_jacobian(T, q)                              # (n, 2, 6)
+    robust = _kernel(kernel) if kernel is not None else None
+    if robust is not None:
+        e = np.linalg.norm(np.einsum("nij,nj->ni", S, uv - ck.uv[r]), axis=1)
+        J = J * np.sqrt([robust.weight(float(x)) for x in e])[:, None, None]
+    if obj.symmetry.type != "continuous":
+        return np.einsum("nki,nkj->ij", J, J)
+    tw = obj.symmetry_twist                 # a frame's phase moves its pose along it (they commute)
+    H = np.zeros((6, 6))
+    for f in np.unique(ck.frame[r]):
+        Jf = J[ck.frame[r] == f]
+        Hf = np.einsum("nki,nkj->ij", Jf, Jf)
+        h = Hf @ tw
+        H += Hf - np.outer(h, h) / (tw @ h + 1.0 / PHASE_PRIOR_SIGMA**2)
+    return (H + H.T) / 2
 
 
 # --------------------------------------------------------------------------- the report
@@ -451,9 +487,13 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
         root = _root_keys(scene, bundle.values)
         gfg, bt = _eliminate(bundle, scene, root)
         dims = [_dims(k) for k in root]
-        root_cov = _joint(bt, root, dims)
+        try:
+            root_cov = _joint(bt, root, dims)
+        except RuntimeError as e:
+            raise _wrap(e, scene, root) from None
         tm["marginals"] = tm.get("marginals", 0) + time.perf_counter() - t0
-        objects, n_unobs = _objects(scene, meas, solution, bundle, root, dims, root_cov, scales, click_rows)
+        objects, n_unobs = _objects(scene, meas, solution, bundle, root, dims, root_cov, scales, click_rows,
+                                    recipe.robust["clicks"])
         return bundle, root, gfg, bt, dims, root_cov, objects, n_unobs
 
     for attempt in range(3):
@@ -507,7 +547,7 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
     return CovarianceReport(objects, statics, noise, scales, fixed_sigmas, frame_covs, tm, None, rig_sig, bt, recipe)
 
 
-def _objects(scene, meas, sol, bundle, root, dims, root_cov, scales, click_rows):
+def _objects(scene, meas, sol, bundle, root, dims, root_cov, scales, click_rows, click_kernel):
     off = np.cumsum([0] + dims)
     objects = {}
     n_unobs = 0
@@ -518,8 +558,8 @@ def _objects(scene, meas, sol, bundle, root, dims, root_cov, scales, click_rows)
         j = root.index(k)
         P_prior = root_cov[off[j]:off[j + 1], off[j]:off[j + 1]]
         radius = max(float(np.max(np.linalg.norm(obj.keypoints - obj.keypoints.mean(0), axis=1))), 1e-3)
-        P, unobs = observable_covariance(P_prior, WEAK_PRIOR_SIGMA, radius)
         sym = symmetry_direction(obj)
+        P, unobs = observable_covariance(P_prior, WEAK_PRIOR_SIGMA, radius, gauge=sym)
         if sym is not None and not any(abs(u @ sym) > 0.99 for u in unobs):
             # the gauge about the axis is arbitrary by definition: report it even if clicks pinned it
             Q = np.eye(6) - np.outer(sym, sym)
@@ -529,8 +569,9 @@ def _objects(scene, meas, sol, bundle, root, dims, root_cov, scales, click_rows)
         T = sol.world_T_object[name]
         kp = keypoint_covariances(T, obj.keypoints, P)
         # the clicks' own share: the keypoint variance left if every camera were exact
-        H = _clicks_only_covariance(scene, meas, sol, oi, scales["clicks"], click_rows)
-        Pc, _ = observable_covariance(np.linalg.inv(H + np.eye(6) / WEAK_PRIOR_SIGMA**2), WEAK_PRIOR_SIGMA, radius)
+        H = _clicks_only_covariance(scene, meas, sol, oi, scales["clicks"], click_rows, click_kernel)
+        Pc, _ = observable_covariance(np.linalg.inv(H + np.eye(6) / WEAK_PRIOR_SIGMA**2), WEAK_PRIOR_SIGMA, radius,
+                                      gauge=sym)
         if sym is not None:
             Q = np.eye(6) - np.outer(sym, sym)
             Pc = Q @ Pc @ Q
@@ -565,7 +606,11 @@ def _frame_covariances(scene, sol, bt, objects, frames) -> list[FrameCovariance]
         Tl = sol.rig_pose(f)
         if Tl is None:
             continue
-        J = _joint(bt, [keys.X(f)] + okeys, [6] * (1 + len(okeys)))
+        ks = [keys.X(f)] + okeys
+        try:
+            J = _joint(bt, ks, [6] * len(ks))
+        except RuntimeError as e:       # as in _leverages: say which, in one line
+            raise _wrap(e, scene, ks) from None
         covs, rmse = {}, {}
         for i, n in enumerate(names):
             L = inv_T(Tl) @ sol.world_T_object[n]
@@ -627,5 +672,5 @@ def covariance_at(scene: Scene, recipe: GraphRecipe, estimate: SceneEstimate, *,
     _, bt = _eliminate(bundle, scene, root)
     dims = [_dims(k) for k in root]
     objects, _ = _objects(scene, meas, estimate, bundle, root, dims, _joint(bt, root, dims), scales,
-                          np.flatnonzero(np.isin(meas.clicks.frame, estimate.rig_frames)))
+                          np.flatnonzero(np.isin(meas.clicks.frame, estimate.rig_frames)), recipe.robust["clicks"])
     return objects

@@ -2,6 +2,7 @@
 directions), the Monte Carlo check, NEES over a few scenes, the CLI."""
 from __future__ import annotations
 
+import importlib
 import json
 from dataclasses import replace
 
@@ -334,3 +335,97 @@ def test_every_rig_frame_has_a_marginal_where_gtsams_shortcut_calls_it_indetermi
         alone = joint_marginal(rep, [keys.X(f)])
         assert np.allclose(alone, joint_marginal(rep, [keys.X(f), root])[:6, :6], rtol=1e-9, atol=0)
         assert rep.rig_translation_sigma_m[f] == pytest.approx(np.sqrt(np.trace(alone[3:, 3:])), rel=1e-9)
+
+
+def test_observable_covariance_conditions_on_the_gauge_and_is_zero_along_what_it_reports():
+    """Unobservable directions come from the data's information only (a continuous object's gauge prior
+    at 1e-12 m^2 does not set the scale), and the covariance is the inverse of the information across
+    them: zero along each reported direction, even one mixing rotation and translation."""
+    from stereobj_ba.covariance import _complement, observable_covariance
+    rng = np.random.default_rng(4)
+    # a rotation about an axis through (0.05, 0, 0): [a, p x a]
+    u = np.array([0.0, 0, 1, 0, -0.05, 0])
+    u /= np.linalg.norm(u)
+    B = _complement(u[None])
+    G = rng.standard_normal((5, 5))
+    info = B @ (G @ G.T + np.eye(5)) @ B.T * 1e6
+    P, dirs = observable_covariance(np.linalg.inv(info + np.eye(6)), 1.0, 0.05)
+    assert len(dirs) == 1 and abs(dirs[0] @ u) > 1 - 1e-9
+    assert np.linalg.norm(P @ u) < 1e-9 * np.linalg.norm(P)
+    np.testing.assert_allclose(P, B @ np.linalg.inv(B.T @ info @ B) @ B.T, rtol=1e-6, atol=1e-15)
+    # a continuous object's axis s held by a 1e-6 gauge prior; one other direction known 1e5 times
+    # less than the best, still observable
+    s = np.array([0.0, 0, 1, 0, 0, 0])
+    B = _complement(s[None])
+    w = np.array([1e8, 5e7, 2e7, 1e7, 1e3])
+    V, _ = np.linalg.qr(rng.standard_normal((5, 5)))
+    info = B @ (V * w) @ V.T @ B.T
+    cov = np.linalg.inv(info + np.eye(6) + 1e12 * np.outer(s, s))
+    P, dirs = observable_covariance(cov, 1.0, 0.06, gauge=s)
+    assert len(dirs) == 1 and abs(dirs[0] @ s) > 1 - 1e-9
+    np.testing.assert_allclose(P, B @ np.linalg.inv(B.T @ info @ B) @ B.T, rtol=1e-4, atol=1e-12)
+
+
+def _clicks_only_reference(scene, sol, name):
+    """The object's information from its clicks in the graph itself, every camera, rig pose and marker
+    held exact by 1e-9 priors (the kernel's weights and a continuous object's free phases included)."""
+    import gtsam
+
+    from stereobj_ba import keys
+    from stereobj_ba.measurements import build_measurements
+    from stereobj_ba.robust import solved_clicks
+    cv = importlib.import_module("stereobj_ba.covariance")
+    rep = sb.covariance(scene, sol)
+    rec = rep.recipe
+    meas, rows, _ = solved_clicks(scene, build_measurements(scene, rec), sol, rec.outliers.downweight)
+    b = cv._graph_at(scene, meas, rec, sol, rep.sigma_scales, rows)
+    g = gtsam.NonlinearFactorGraph(b.graph)
+    for k in b.values.keys():
+        ch = chr(gtsam.Symbol(k).chr())
+        if ch in (keys.STATIC, keys.RIG, keys.MARKER):
+            g.add(gtsam.PriorFactorPose3(k, b.values.atPose3(k), gtsam.noiseModel.Isotropic.Sigma(6, 1e-9)))
+        elif ch == keys.MARKER_PT:
+            g.add(gtsam.PriorFactorPoint3(k, b.values.atPoint3(k), gtsam.noiseModel.Isotropic.Sigma(3, 1e-9)))
+    oi = list(scene.spec.objects).index(name)
+    C = gtsam.Marginals(g, b.values).marginalCovariance(keys.O(oi))
+    H = cv._clicks_only_covariance(scene, meas, sol, oi, rep.sigma_scales["clicks"], rows, rec.robust["clicks"])
+    s = cv.symmetry_direction(scene.spec.objects[name])
+    B = np.eye(6) if s is None else cv._complement(s[None])
+    return B.T @ H @ B, np.linalg.inv(B.T @ C @ B) - np.eye(B.shape[1]) / cv.WEAK_PRIOR_SIGMA**2
+
+
+@pytest.fixture(scope="module")
+def cup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cup")
+    write_scene(simulate("small", 3, continuous_object=True, n_frames=80), d)
+    scene = sb.load_scene(d)
+    return scene, sb.solve(scene).estimate
+
+
+def test_the_click_share_is_the_graphs_own_click_information(solved, cup):
+    """'camera : clicks' compares like with like: the clicks' information with the cameras exact is what
+    the graph's linearised click factors give (Huber-weighted as there; a continuous object's phase
+    free in each frame), within the 1e-6 m rigid ties."""
+    scene, _, sol = solved
+    for sc, so in ((scene, sol), cup):
+        for n in so.world_T_object:
+            got, ref = _clicks_only_reference(sc, so, n)
+            assert np.abs(got - ref).max() < 1e-3 * np.abs(ref).max(), n
+
+
+def test_a_continuous_object_clicked_in_one_view_has_only_its_axis_unobservable(cup):
+    """A cup clicked in one frame and one view: its clicks fix everything but the rotation about its axis
+    (the gauge prior on that rotation must not make weakly known directions look unobservable)."""
+    scene, _ = cup
+    a = scene.annotations
+    first = a.frame[a.object == "cup"].min()
+    keep = (a.object != "cup") | ((a.frame == first) & (a.view == 0))
+    sc = replace(scene, annotations=replace(a.select(keep), line=np.arange(1, int(keep.sum()) + 1)))
+    sol = sb.solve(sc).estimate
+    rep = sb.covariance(sc, sol)
+    o = rep.objects["cup"]
+    s = importlib.import_module("stereobj_ba.covariance").symmetry_direction(scene.spec.objects["cup"])
+    assert len(o.unobservable) == 1 and abs(o.unobservable[0] @ s) > 1 - 1e-9
+    assert np.linalg.norm(o.pose @ s) < 1e-9 * np.linalg.norm(o.pose)
+    # the five other directions are all in the covariance, none dropped
+    assert np.linalg.matrix_rank(o.pose, tol=1e-12 * np.abs(o.pose).max()) == 5
