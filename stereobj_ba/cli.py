@@ -137,18 +137,13 @@ def _fresh_solution(scene: Path, sc, solution_dir: Path | None, graph: str | Non
 
 
 def _unplaceable_objects(sc) -> list[str]:
-    """Objects of scene.json whose clicks cannot place them, whatever the solve: no view with 4 of its keypoints
-    and fewer than 3 keypoints clicked in two views or more (placing one needs either). An object that passes
-    may still be unplaced (clicks only in frames the solve leaves out)."""
-    from .initialize import click_support
+    """Objects of scene.json whose clicks cannot place them, whatever the solve (initialize.can_place's rule
+    over all their clicks). An object that passes may still be unplaced (clicks only in frames the solve
+    leaves out)."""
+    from .initialize import can_place
     ann = sc.annotations
-    out = []
-    for name in sc.spec.objects:
-        m = ann.object == name
-        one_view, multi_view, _ = click_support(ann.frame[m], ann.view[m], ann.keypoint[m])
-        if one_view < 4 and multi_view < 3:
-            out.append(name)
-    return out
+    return [name for name, obj in sc.spec.objects.items()
+            if not can_place(obj, *(getattr(ann, f)[ann.object == name] for f in ("frame", "view", "keypoint")))]
 
 
 def _solution_or_solve_in_memory(scene: Path, sc, solution_dir: Path | None, graph: str | None):

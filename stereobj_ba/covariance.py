@@ -281,7 +281,7 @@ def _joint(bt, ks: list[int], dims: list[int]) -> np.ndarray:
     except RuntimeError:
         # GTSAM's shortcut for a clique far from the root can call a well-determined variable
         # indeterminate (the 1e-6 m rigid ties); with a root variable beside it, it takes the other path
-        extra = [k for k in _root_of(bt) if k not in ks][:1]
+        extra = [k for k in _root_of(bt) if k not in ks][:1] if hasattr(bt, "roots") else []   # not iSAM2's
         if not extra:
             raise
         return _joint(bt, list(ks) + extra, list(dims) + [_dims(extra[0])])[:sum(dims), :sum(dims)]

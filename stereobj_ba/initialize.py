@@ -734,6 +734,14 @@ def click_support(frames, views, keypoints) -> tuple[int, int, int]:
     return max(map(len, per_view.values()), default=0), sum(n >= 2 for n in seen.values()), both
 
 
+def can_place(obj, frames, views, keypoints) -> bool:
+    """Whether one object's clicks (frame, view, keypoint each) meet the placement rule: 4 keypoints in
+    one view of a frame, or 3 in both views of one; or, but for a continuous-symmetry object (whose
+    frames each have a phase of their own), 3 keypoints each clicked in two views or frames."""
+    one_view, multi_view, both_views = click_support(frames, views, keypoints)
+    return one_view >= 4 or both_views >= 3 or (obj.symmetry.type != "continuous" and multi_view >= 3)
+
+
 def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, frames=None,
                 world_T_left=None, phases_out: dict | None = None,
                 unplaced_out: dict | None = None, aside_out: list | None = None) -> dict[str, np.ndarray]:

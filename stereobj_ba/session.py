@@ -34,7 +34,10 @@ frame's unflagged waiting clicks. A click the session cannot add as one factor (
 fixes the phase of a frame whose pose no such click fixed, e.g. one a solve posed from its axis alone or
 whose clicks were all removed; iSAM2 refusing the update) triggers ``resolve()`` itself, and its result
 says so (``how == "re-solved"``); one that no solve could use yet (a frame no solve posed, or an
-unplaced object's first two clicks) is kept for later (``how == "waiting"``, with ``why``).
+unplaced object's clicks short of the placement rule, initialize.can_place) is kept for later
+(``how == "waiting"``, with ``why``). Removing a click that leaves an object's clicks in the graph short
+of that rule re-solves too (the batch solve would not place it from them: e.g. 3 clicks in one view
+fit several poses). An edit whose solve fails leaves the session as it was.
 
 Click ids: the scene's annotation rows are 0..n-1, new clicks get n, n+1, ... and keep their ids
 through ``resolve()``. ``annotations`` is the current click set (lines 1..n in that order), to save.
@@ -53,7 +56,7 @@ from .covariance import _dims, _joint, keypoint_jacobian
 from .errors import StereoObjBAError
 from .frames import inv_T
 from .graph.build import _cal, noise_models, phase_prior, phased_frame_ties
-from .initialize import click_support, fit_phase, points_about_axis, project_ideal
+from .initialize import can_place, fit_phase, points_about_axis, project_ideal
 from .scene import Annotations, Scene, SceneEstimate
 from .solve import SolveResult, extract_estimate, pose_labels, solve
 from .robust import chi2_1_quantile, chi2_2_quantile
@@ -178,7 +181,7 @@ class Session:
         off = bundle.offsets["clicks"]
         for j, row in enumerate(frag.rows):
             factor[live[int(ck.row[row])]] = idx[off + j]
-        test_scale = self._robust_scale(result, scene, names, relabels)
+        test_scale = self._robust_scale(result, scene)
         # commit
         self.scene, self.result, self.recipe, self.isam = scene, result, result.recipe, isam
         self._factorization, self._names, self._relabels, self._test_scale = factorization, names, relabels, test_scale
@@ -213,16 +216,15 @@ class Session:
         p.setOptimizationParams(gn)
         return gtsam.ISAM2(p)
 
-    def _robust_scale(self, result: SolveResult, scene: Scene, names, relabels) -> float:
+    def _robust_scale(self, result: SolveResult, scene: Scene) -> float:
         """The click scale the batch outlier test judges with (robust.click_outliers: the median of the
         studentized residuals of the solve's final fit), so the predictive test agrees with it."""
         out = result.recipe.outliers
-        ck = result.measurements.clicks
+        ck = result.measurements.clicks                 # in the solve's labels (its relabels applied)
         fallback = float(result.summary.get("sigma_scales", {}).get("clicks", 1.0))
         if not out.enabled or len(ck) == 0:
             return fallback
-        from .robust import apply_permutations, click_outliers
-        ck = apply_permutations(ck, {(names.index(o), f): p for (o, f), p in relabels.items()})
+        from .robust import click_outliers
         rows = np.flatnonzero(np.isin(ck.frame, result.estimate.rig_frames))
         if len(rows) == 0:
             return fallback
@@ -272,6 +274,8 @@ class Session:
     def left_T_object(self, name: str, frame: int) -> np.ndarray | None:
         """The label of one object in one frame (None: not placed, or the frame not solved)."""
         T = self.world_T_object(name)
+        if not _is_int(frame):
+            raise StereoObjBAError(f"frame must be an integer, got {frame!r}")
         if T is None or int(frame) not in self._frames:
             return None
         return inv_T(self.isam.calculateEstimatePose3(keys.X(int(frame))).matrix()) @ T
@@ -434,7 +438,11 @@ class Session:
             raise StereoObjBAError(f"frame {frame} is not a solved rig frame")
         obj = self.scene.spec.objects[name]
         kps = np.arange(len(obj.keypoints))
-        uv_i, cov_i, front, cam, _ = self._predict_ideal(oi, frame, v, kps)
+        try:
+            uv_i, cov_i, front, cam, _ = self._predict_ideal(oi, frame, v, kps)
+        except RuntimeError as e:          # iSAM2 gives no joint marginal of the pose and the frame
+            from .covariance import _wrap
+            raise _wrap(e, self.scene, [self._pose_key(oi, frame)[0], keys.X(frame)]) from None
         D = cam.raw_from_ideal_jacobian(uv_i)
         uv = cam.project_normalized((uv_i - cam.K[:2, 2]) / cam.K[[0, 1], [0, 1]])
         cov = D @ cov_i @ np.swapaxes(D, 1, 2)
@@ -487,12 +495,13 @@ class Session:
                                    f"got {sigma_px!r}")
         return oi, v, frame, keypoint, uv
 
-    def _placeable(self, name: str) -> bool:
-        """Whether a solve could place an unplaced object from its clicks: 4 keypoints in one view of one
-        frame, or 3 keypoints each clicked in two views or frames (initialize's rule)."""
-        cs = [x for x in self._clicks if not x.removed and x.object == name and x.frame in self._frames]
-        one_view, multi_view, _ = click_support([x.frame for x in cs], [x.view for x in cs], [x.keypoint for x in cs])
-        return one_view >= 4 or multi_view >= 3
+    def _placeable(self, name: str, in_graph: bool = False) -> bool:
+        """Whether the object's clicks in posed frames (in_graph: only its unflagged ones in the graph) meet
+        the placement rule (initialize.can_place: what a solve needs to place it)."""
+        cs = [x for x in self._clicks if not x.removed and x.object == name and x.frame in self._frames
+              and (not in_graph or (x.factor is not None and not x.flagged))]
+        return can_place(self.scene.spec.objects[name], [x.frame for x in cs], [x.view for x in cs],
+                         [x.keypoint for x in cs])
 
     def add_click(self, name: str, frame: int, view: str, keypoint: int, uv, sigma_px: float | None = None
                   ) -> ClickResult:
@@ -512,9 +521,14 @@ class Session:
             return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0,
                                f"frame {frame} is not a rig frame the solve posed")
         if not self.isam.valueExists(keys.O(oi)) and not self._placeable(name):    # no solve could place it yet
+            need = ("4 keypoints in one view of a frame or 3 in both views of one"
+                    if self.scene.spec.objects[name].symmetry.type == "continuous" else
+                    "4 keypoints in one view or 3 in two views")
             return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0,
-                               f"{name!r} is not placed yet: it needs 4 keypoints in one view or 3 in two views")
+                               f"{name!r} is not placed yet: it needs {need}")
         before = {i: x.flagged for i, x in enumerate(self._clicks) if not x.removed and i != cid}
+        snap = {i: (x.flagged, x.factor, x.waits_for_phase, x.fixes_phase)
+                for i, x in enumerate(self._clicks) if not x.removed}
         try:
             done = self._add_factor(c, oi)
         except RuntimeError:               # iSAM2 refused the update: its state is not to be trusted
@@ -532,12 +546,38 @@ class Session:
                 c.removed = True           # the click that broke the solve is not kept
                 if self._broken:
                     self.resolve()         # and the session is rebuilt without it
+                else:                      # the factors this call put in go out again
+                    self._undo(snap)
                 raise
             c = self._clicks[cid]
             changed = tuple(i for i, f in before.items() if self._clicks[i].flagged != f)
             return ClickResult(cid, "re-solved", c.flagged, None, None, time.perf_counter() - t0, None, changed)
         r_px, r_sig = done
         return ClickResult(cid, "incremental", c.flagged, r_px, r_sig, time.perf_counter() - t0, None, flushed)
+
+    def _undo(self, snap: dict) -> None:
+        """Take out the projection factors put in since ``snap`` (click index -> its flagged, factor,
+        waits_for_phase, fixes_phase then) and restore those states. A new keypoint's or frame's ties stay:
+        they hold their variables exactly and change no other estimate."""
+        new = [x.factor for i, x in enumerate(self._clicks)
+               if i in snap and x.factor is not None and x.factor != snap[i][1]]
+        try:
+            if new:
+                self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), new)
+        except RuntimeError:
+            self._broken = True
+        for i, (flagged, factor, waits, fixes) in snap.items():
+            x = self._clicks[i]
+            x.flagged, x.factor, x.waits_for_phase, x.fixes_phase = flagged, factor, waits, fixes
+        self._estimate = None
+        if self._broken:
+            self.resolve()
+
+    def _insert_factor(self, factor) -> int:
+        """Put a factor (as iSAM2 held it before) back; its new index."""
+        g = gtsam.NonlinearFactorGraph()
+        g.push_back(factor)
+        return int(list(self.isam.update(g, gtsam.Values()).getNewFactorsIndices())[-1])
 
     def _doubted(self, name: str, frame: int) -> bool:
         """More likely a wrong pose or a wrong reading of the labels than so many bad clicks: three or more
@@ -649,11 +689,15 @@ class Session:
         return any(not x.removed and x.object == name and x.frame == frame for x in self._clicks)
 
     def remove_click(self, click_id: int) -> str:
-        """Take a click out; "incremental" or "re-solved" (iSAM2 refused: e.g. the object lost its pose)."""
+        """Take a click out; "incremental" or "re-solved" (iSAM2 refused, e.g. the object lost its pose; or
+        the object's clicks left in the graph no longer meet the placement rule, so a solve takes it out as
+        the batch solve of the same clicks would). All or nothing."""
         c = self._click(click_id)
+        oi = self._names.index(c.object)
+        relabel = self._relabels.get((c.object, c.frame))
+        old = None if c.factor is None else self.isam.getFactorsUnsafe().at(c.factor)
         c.removed = True
         self._estimate = None
-        relabel = self._relabels.get((c.object, c.frame))
         if not self._frame_clicked(c.object, c.frame):
             # the frame's click set is gone: the solve's relabel of it no longer applies to new clicks
             self._relabels.pop((c.object, c.frame), None)
@@ -662,26 +706,45 @@ class Session:
         try:
             self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [c.factor])
             c.factor = None
-            return "incremental"
         except RuntimeError:
             self._broken = True
+        if not self._broken and (not self.isam.valueExists(keys.O(oi)) or self._placeable(c.object, in_graph=True)):
+            return "incremental"
         try:
             self.resolve()
         except StereoObjBAError:
             c.removed = False              # not removed after all: the session as it was
             if relabel is not None:
                 self._relabels[(c.object, c.frame)] = relabel
-            self.resolve()
+            if self._broken:
+                self.resolve()
+            else:
+                c.factor = self._insert_factor(old)
+                self._estimate = None
             raise
         return "re-solved"
 
     def move_click(self, click_id: int, uv) -> ClickResult:
-        """Move a click to other pixels (remove and add: it gets a new id). All or nothing."""
+        """Move a click to other pixels (remove and add: it gets a new id). All or nothing: if the add
+        fails, the click is back as it was."""
         c = self._click(click_id)
         sigma = None if not np.isfinite(c.sigma_px) else c.sigma_px
         self._check_click(c.object, c.frame, VIEWS[c.view], c.keypoint, uv, sigma)
+        old = None if c.factor is None else self.isam.getFactorsUnsafe().at(c.factor)
+        relabel = self._relabels.get((c.object, c.frame))
         how = self.remove_click(click_id)
-        r = self.add_click(c.object, c.frame, VIEWS[c.view], c.keypoint, uv, sigma)
+        try:
+            r = self.add_click(c.object, c.frame, VIEWS[c.view], c.keypoint, uv, sigma)
+        except StereoObjBAError:
+            c.removed = False
+            if relabel is not None:
+                self._relabels[(c.object, c.frame)] = relabel
+            if how == "re-solved":         # the graph was rebuilt without it: again with it
+                self.resolve()
+            elif old is not None:
+                c.factor = self._insert_factor(old)
+            self._estimate = None
+            raise
         return replace(r, how="re-solved" if how == "re-solved" else r.how)
 
     def click_ids(self) -> list[int]:

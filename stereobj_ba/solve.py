@@ -21,7 +21,7 @@ from .errors import SolveError, StereoObjBAError
 from .frames import inv_T
 from .graph import build_graph
 from .graph.build import GraphBundle, elimination_ordering
-from .initialize import Initialization, click_support, sequential_pipeline
+from .initialize import Initialization, can_place, sequential_pipeline
 from .measurements import Measurements, build_measurements
 from .recipe import GraphRecipe, load_recipe, recipe_source, recipe_to_dict
 from .residuals import FAMILIES, residual_summary, residuals, whitened_chi2
@@ -507,16 +507,14 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
 
 
 def _unposed(scene, ck, kept, placed) -> list[int]:
-    """The placed objects (names) whose click rows ``kept`` do not pose them by the placement rule (4
-    keypoints in one view of a frame, or 3 in both views; or, but for a continuous-symmetry object, 3
-    keypoints each clicked in two views): their indices."""
+    """The placed objects (names) whose click rows ``kept`` do not pose them by the placement rule
+    (initialize.can_place): their indices."""
     out = []
     for oi, (name, obj) in enumerate(scene.spec.objects.items()):
         if name not in placed:
             continue
         r = kept[ck.obj[kept] == oi]
-        one_view, multi_view, both_views = click_support(ck.frame[r], ck.view[r], ck.keypoint[r])
-        if not (one_view >= 4 or both_views >= 3 or (obj.symmetry.type != "continuous" and multi_view >= 3)):
+        if not can_place(obj, ck.frame[r], ck.view[r], ck.keypoint[r]):
             out.append(oi)
     return out
 

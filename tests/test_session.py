@@ -677,3 +677,145 @@ def test_every_bad_argument_is_a_stereobj_ba_error_and_changes_nothing(small):
             call()
         assert s.annotations == before, i
     sb.save_annotations(s.annotations, scene.root.parent / "annotations_after_bad_calls.jsonl")
+
+
+def _twin_labelled(scene, n_frames=3):
+    """The scene with the symmetric object's first n annotated frames clicked in its twin's labels."""
+    from stereobj_ba.robust import permutations
+    a = scene.annotations
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "discrete")
+    kp = a.keypoint.copy()
+    perm = permutations(scene.spec.objects[name])[1]
+    for F in np.unique(a.frame[a.object == name])[:n_frames]:
+        m = (a.object == name) & (a.frame == F)
+        kp[m] = np.argsort(perm)[kp[m]]
+    return replace(scene, annotations=replace(a, keypoint=kp)), name
+
+
+def test_the_test_scale_reads_relabelled_frames_as_the_solve_did(small):
+    """The solve's measurements hold its relabels already: the session's test scale is the batch test's,
+    not one with relabelled frames read back in their twin's labels (as gross errors)."""
+    from stereobj_ba.robust import click_outliers
+    scene, _ = small
+    sc, name = _twin_labelled(scene)
+    s = sb.Session(sc)
+    r = s.result
+    assert len({d["frame"] for d in r.flags.relabels if d["object"] == name}) == 3
+    ck = r.measurements.clicks
+    rows = np.flatnonzero(np.isin(ck.frame, r.estimate.rig_frames))
+    w = np.where(np.isin(ck.line[rows], [int(d["line"]) for d in r.flags.clicks]), 0.0, 1.0)
+    _, _, batch = click_outliers(sc, r.estimate, ck, rows, r.recipe.outliers.confidence, weight=w,
+                                 objects_free=r.recipe.free.objects)
+    assert s._test_scale == pytest.approx(batch, rel=1e-9) and s._test_scale < 1.1
+
+
+def _failing_solve(monkeypatch):
+    import importlib
+    session_mod = importlib.import_module("stereobj_ba.session")
+
+    def failing(*args, **kw):
+        raise sb.SolveError("a solve that fails")
+    monkeypatch.setattr(session_mod, "solve", failing)
+
+
+def test_a_click_whose_solve_fails_takes_its_factors_out_again(small, monkeypatch):
+    """Gross clicks that went in as factors (downweighted) until the session doubts the pose and
+    re-solves: if that solve fails, the click is not kept and neither is its factor."""
+    from stereobj_ba.recipe import load_recipe
+    scene, _ = small
+    rec = load_recipe("default")
+    rec = replace(rec, outliers=replace(rec.outliers, action="downweighted"))
+    base, new = _split(scene, "hammer")
+    s = sb.Session(base, recipe=rec)
+    F = int(new.frame[0])
+    p = s.predict("hammer", F, "left")
+    ks = [int(k) for k in new.keypoint[new.view == 0]][:3]
+    for k in ks[:2]:
+        r = s.add_click("hammer", F, "left", k, p.uv[k] + [40.0, 25.0])
+        assert r.how == "incremental" and r.flagged and s.click_state(r.id)["in_graph"]
+    n_factors = sum(1 for i in range(s.isam.getFactorsUnsafe().size()) if s.isam.getFactorsUnsafe().exists(i))
+    ids = s.click_ids()
+    _failing_solve(monkeypatch)
+    with pytest.raises(sb.SolveError):
+        s.add_click("hammer", F, "left", ks[2], p.uv[ks[2]] + [40.0, 25.0])
+    g = s.isam.getFactorsUnsafe()
+    assert sum(1 for i in range(g.size()) if g.exists(i)) == n_factors
+    assert s.click_ids() == ids and all(s.click_state(i)["in_graph"] for i in ids[-2:])
+
+
+def test_a_move_whose_add_fails_leaves_the_click_as_it_was(cup, monkeypatch):
+    """move_click is all or nothing: a continuous object's frame whose only phase-fixing click is moved
+    needs a solve; if it fails, the click is back in the graph, same id, same pose."""
+    scene, name, axis_kp = cup
+    a = scene.annotations
+    F = int(np.unique(a.frame[a.object == name])[0])
+    m = (a.object == name) & (a.frame == F)
+    keep = ~m | (a.keypoint == axis_kp) | (np.arange(len(a)) == np.flatnonzero(m & (a.keypoint != axis_kp))[0])
+    sc = replace(scene, annotations=replace(a.select(keep), line=np.arange(1, int(keep.sum()) + 1)))
+    s = sb.Session(sc)
+    b = sc.annotations
+    cid = int(np.flatnonzero((b.object == name) & (b.frame == F) & (b.keypoint != axis_kp))[0])
+    assert s.click_state(cid)["in_graph"]
+    T = s.world_T_object(name).copy()
+    ids = s.click_ids()
+    _failing_solve(monkeypatch)
+    with pytest.raises(sb.SolveError):
+        s.move_click(cid, np.asarray(b.uv[cid]) + [0.3, -0.2])
+    assert s.click_ids() == ids and s.click_state(cid)["in_graph"]
+    assert s.click_state(cid)["uv"] == b.uv[cid].tolist()
+    s.settle(3)                            # the same graph as before: the same optimum
+    np.testing.assert_allclose(s.world_T_object(name), T, atol=1e-6)
+
+
+def test_a_body_of_revolution_waits_until_one_frame_can_pose_it(cup):
+    """Its frames each have a phase of their own, so clicks spread over frames (2 a frame) cannot place
+    it: they wait, with no solve, as the batch solve's rule says."""
+    scene, name, axis_kp = cup
+    a = scene.annotations
+    s = sb.Session(replace(scene, annotations=replace(a.select(a.object != name),
+                                                      line=np.arange(1, int(np.sum(a.object != name)) + 1))))
+    c = a.select(a.object == name)
+    out = []
+    for F in np.unique(c.frame)[:6]:
+        for i in np.flatnonzero((c.frame == F) & (c.view == 0))[:2]:
+            out.append(s.add_click(name, int(F), "left", int(c.keypoint[i]), c.uv[i]))
+    assert len(out) >= 10 and all(r.how == "waiting" for r in out), [r.how for r in out]
+    assert "3 in both views of one" in out[-1].why and s.world_T_object(name) is None
+
+
+def test_removing_clicks_below_the_placement_rule_takes_the_object_out_as_a_solve_would(small):
+    """Down to 3 clicks in one view an object's pose is ambiguous (P3P): the batch solve does not place
+    it, and neither does the session (it re-solves), though iSAM2 alone would keep the stale pose."""
+    scene, _ = small
+    a = scene.annotations
+    F = int(np.unique(a.frame[a.object == "hammer"])[0])
+    keep = (a.object != "hammer") | ((a.frame == F) & (a.view == 0))
+    sc = replace(scene, annotations=replace(a.select(keep), line=np.arange(1, int(keep.sum()) + 1)))
+    s = sb.Session(sc)
+    ids = [i for i in s.click_ids() if s.click_state(i)["object"] == "hammer"]
+    assert len(ids) >= 5 and s.world_T_object("hammer") is not None
+    hows = [s.remove_click(i) for i in ids[:len(ids) - 3]]
+    assert hows[:-1] == ["incremental"] * (len(hows) - 1) and hows[-1] == "re-solved"
+    assert s.world_T_object("hammer") is None
+    assert "hammer" not in sb.solve(replace(sc, annotations=s.annotations)).estimate.world_T_object
+    with pytest.raises(StereoObjBAError, match="not placed"):
+        s.predict("hammer", F, "left")
+
+
+def test_left_t_object_and_predict_refuse_what_is_not_a_frame(small, monkeypatch):
+    import importlib
+    scene, _ = small
+    s = sb.Session(scene)
+    for bad in (None, "40", 40.7, [40], True):
+        with pytest.raises(StereoObjBAError, match="integer"):
+            s.left_T_object("hammer", bad)
+    F = int(s.result.estimate.rig_frames[3])
+    # iSAM2 refusing a joint marginal: one line naming the variable, not a RuntimeError
+    session_mod = importlib.import_module("stereobj_ba.session")
+
+    def refuses(bt, ks, dims):
+        raise RuntimeError(f"Indeterminant linear system detected while working near variable {keys.X(F)} "
+                           f"(Symbol: x{F}).")
+    monkeypatch.setattr(session_mod, "_joint", refuses)
+    with pytest.raises(StereoObjBAError, match=f"rig frame {F}"):
+        s.predict("hammer", F, "left")
