@@ -111,6 +111,11 @@ def main():
     ap.add_argument("--target", type=int, default=20)
     ap.add_argument("--out", type=Path, default=Path("bench/out/suggest"))
     ap.add_argument("--oracle", action="store_true", help="also run the upper-bound experiment (see docstring)")
+    ap.add_argument("--right-view-p", type=float, default=None,
+                    help="the information method's expected right-view share (default: suggest_frames', the "
+                         "share in the scene's clicks so far)")
+    ap.add_argument("--min-angle", type=float, default=None,
+                    help="the information method's min_angle_deg (default: suggest_frames')")
     args = ap.parse_args()
     results = []
     for seed in args.seeds:
@@ -147,7 +152,8 @@ def main():
         pred_of, t_sug = {}, []
         while len(chosen) < args.target and pred > goal:
             t0 = time.perf_counter()
-            nxt = suggest_frames(sc, r.estimate, name, 1, "information", report=rep)
+            nxt = suggest_frames(sc, r.estimate, name, 1, "information", report=rep, right_p=args.right_view_p,
+                                 **({} if args.min_angle is None else {"min_angle_deg": args.min_angle}))
             t_sug.append(time.perf_counter() - t0)
             if not nxt:
                 break
@@ -166,6 +172,7 @@ def main():
               f"{reached if reached else '>' + str(args.target)} frames", flush=True)
         print("   FPS  n: " + "  ".join(f"{n}:{p * 1e3:.3f}" for n, (p, _) in curve_fps.items()))
         print("   info n: " + "  ".join(f"{n}:{p * 1e3:.3f}" for n, (p, _) in curve_info.items()))
+        print(f"   frames chosen: FPS {fps_order}; information {chosen}")
         print("   actual RMSE vs ground truth (mm), FPS: " + "  ".join(f"{n}:{a * 1e3:.3f}" for n, (_, a) in curve_fps.items()))
         print("   actual RMSE vs ground truth (mm), info: " + "  ".join(f"{n}:{a * 1e3:.3f}" for n, (_, a) in curve_info.items()))
         print(f"   actual: information reaches FPS-{args.target}'s actual {goal_act * 1e3:.3f} mm with "

@@ -509,9 +509,13 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
 @click.option("--right-view-p", type=click.FloatRange(0, 1), default=None, callback=_finite,
               help="Expected share of suggested frames whose right view you will click too (default: the share of "
                    "the scene's annotated frames clicked in both views so far, shrunk toward 0.6 over the first few).")
+@click.option("--min-angle", "min_angle", type=click.FloatRange(0, 180), default=5.0, show_default=True,
+              callback=_finite,
+              help="information: no two frames (suggested or annotated) seeing the object from directions closer "
+                   "than this, in degrees (their click errors are not independent; 0 allows them).")
 @click.option("--graph", "graph", default=None,
               help="The recipe the solution was made with, if its file moved (default: the one its summary names).")
-def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph):
+def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_angle, graph):
     """The frames of SCENE to annotate next for one object, with the predicted keypoint RMSE after each.
 
     Example: stereobj-ba suggest-frames data_samples/small --object hammer -n 5
@@ -533,7 +537,7 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, graph
         recipe = _graph_recipe(sol, given)
         report = run_covariance(sc, sol, recipe)
     right_p = right_view_share(sc.annotations) if right_view_p is None else right_view_p
-    out = suggest_frames(sc, sol, name, k, used, report=report, right_p=right_p)
+    out = suggest_frames(sc, sol, name, k, used, report=report, right_p=right_p, min_angle_deg=min_angle)
     if not out:
         click.echo(f"no unannotated solved frame shows {name!r} well (60% of its keypoints visible)"
                    if name in sol.world_T_object else f"every solved frame is annotated for {name!r} already")

@@ -6,7 +6,12 @@ its keypoints visible in the left image: inside it, in front, not hidden by any 
 - ``fps``: the paper's, farthest point sampling of the left camera's positions, seeded by the
   frames already annotated for that object;
 - ``information`` (the default once the object has clicks in two frames): greedily, the frame whose
-  clicks would shrink the object's keypoint covariance the most, given the current solve.
+  clicks would shrink the object's keypoint covariance the most, given the current solve; never one
+  that sees the object from within ``MIN_VIEW_ANGLE_DEG`` (5 degrees) of a frame annotated or suggested
+  before it. The model takes each frame's click errors as independent, which they are not between
+  near-identical views (the annotator reads the same image the same way): unchecked, it proposes runs
+  of consecutive frames (2094-2098 of a 2,100-frame scan) and predicts for them a gain they would
+  not give.
 
 The information model (both methods' predicted RMSEs use it). A candidate frame's clicks are
 expected projection factors on [world_T_object O, that frame's rig pose X_f] (left view always, the
@@ -41,6 +46,7 @@ from .scene import LEFT, RIGHT, Scene, SceneEstimate
 from .visibility import KEYPOINT_HIT_TOL, ImageView, Occluder
 
 WELL_IN_VIEW = 0.6
+MIN_VIEW_ANGLE_DEG = 5.0   # information: no two frames seeing the object from directions closer than this
 RIGHT_VIEW_P = 0.6      # prior share of annotated frames whose right view is clicked too
 RIGHT_VIEW_PRIOR_FRAMES = 4.0   # the prior's weight, in annotated frames (right_view_share)
 
@@ -306,14 +312,18 @@ class InformationModel:
             st = self.add(st, int(i))
         return st
 
-    def greedy(self, k: int, state=None, avail=None) -> tuple[list[int], list[float]]:
+    def greedy(self, k: int, state=None, avail=None, near=None) -> tuple[list[int], list[float]]:
+        """Up to k candidates, each the best on top of those before it. near: (F, F) bool, candidates
+        too near each other to take both (a pick takes its near ones out)."""
         st = self.start() if state is None else state
         avail = np.ones(len(self.cand), bool) if avail is None else avail.copy()
         out, r = [], []
-        for _ in range(min(k, int(avail.sum()))):
+        while len(out) < k and avail.any():
             s = np.where(avail, self.scores(st), np.inf)
             i = int(np.argmin(s))
             avail[i] = False
+            if near is not None:
+                avail &= ~near[i]
             out.append(i)
             r.append(float(s[i]))
             st = self.add(st, i)
@@ -346,6 +356,13 @@ def right_view_share(annotations) -> float:
     return (len(right) + RIGHT_VIEW_P * RIGHT_VIEW_PRIOR_FRAMES) / (len(pairs) + RIGHT_VIEW_PRIOR_FRAMES)
 
 
+def view_directions(solution: SceneEstimate, name: str, frames) -> np.ndarray:
+    """(F, 3) unit directions from each frame's left camera to the object's origin (world)."""
+    c = solution.world_T_left[np.searchsorted(solution.rig_frames, frames), :3, 3]
+    d = solution.world_T_object[name][:3, 3] - c
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+
+
 def default_method(scene: Scene, solution: SceneEstimate, name: str) -> str:
     """"information" once the object is solved and clicked in two frames, else "fps" (always for a
     sequential solution: it has no covariance to predict with)."""
@@ -356,10 +373,12 @@ def default_method(scene: Scene, solution: SceneEstimate, name: str) -> str:
 
 
 def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, method: str | None = None,
-                   report: CovarianceReport | None = None, right_p: float | None = None) -> list[Suggestion]:
+                   report: CovarianceReport | None = None, right_p: float | None = None,
+                   min_angle_deg: float = MIN_VIEW_ANGLE_DEG) -> list[Suggestion]:
     """The next ``k`` frames to annotate for object ``name`` (see module docstring). ``right_p``: the
     expected share of their right views clicked too (default :func:`right_view_share` of the scene's
-    clicks)."""
+    clicks). ``min_angle_deg`` (information only): no two frames, suggested or annotated, that see the
+    object from directions closer than this (module docstring)."""
     if name not in scene.spec.objects:
         raise StereoObjBAError(f"unknown object {name!r} (scene.json lists {sorted(scene.spec.objects)})")
     ann = scene.annotations
@@ -402,5 +421,12 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
             st = model.add(st, i)
             r.append(model.rmse(st))
     else:
-        order, r = model.greedy(k)
+        avail = near = None
+        if min_angle_deg > 0:
+            cos = np.cos(np.radians(min_angle_deg))
+            d = view_directions(solution, name, cand)
+            near = d @ d.T > cos
+            ann_f = done[np.isin(done, solution.rig_frames)]
+            avail = ~np.any(d @ view_directions(solution, name, ann_f).T > cos, 1) if len(ann_f) else None
+        order, r = model.greedy(k, avail=avail, near=near)
     return [Suggestion(int(cand[i]), int(model.n_left[i]), float(x)) for i, x in zip(order, r)]

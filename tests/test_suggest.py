@@ -156,3 +156,24 @@ def test_the_right_view_share_is_the_annotators_so_far(case):
     r = CliRunner().invoke(main, ["suggest-frames", str(scene.root), "--object", name, "-n", "1",
                                   "--right-view-p", "0.25"])
     assert r.exit_code == 0 and "right view too in 25% of them" in r.output, r.output
+
+
+def test_information_never_offers_two_views_of_the_object_from_nearly_the_same_direction(case):
+    """Independent click errors make a near-identical view look as good as a new one; the model would
+    offer runs of neighbouring frames. No suggestion is within 5 degrees of another or of an annotated
+    frame (0 allows it, and then some are)."""
+    from stereobj_ba.suggest import view_directions
+    _, scene, sol, rep = case
+    name = "bracket"
+    done = np.unique(scene.annotations.frame[scene.annotations.object == name])
+
+    def closest_deg(frames):
+        d = view_directions(sol, name, np.r_[done, frames])
+        c = np.clip(d @ d.T, -1, 1)
+        np.fill_diagonal(c, -1)
+        return np.degrees(np.arccos(c[len(done):].max(1)))
+
+    out = [s.frame for s in suggest_frames(scene, sol, name, 12, "information", report=rep)]
+    free = [s.frame for s in suggest_frames(scene, sol, name, 12, "information", report=rep, min_angle_deg=0)]
+    assert len(out) == 12 and closest_deg(out).min() >= 5.0
+    assert closest_deg(free).min() < 5.0
