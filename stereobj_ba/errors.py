@@ -24,7 +24,12 @@ class SceneFormatError(StereoObjBAError, ValueError):
 
 
 class RecipeError(StereoObjBAError, ValueError):
-    """A graph recipe (graphs/*.toml) is malformed."""
+    """A graph recipe (graphs/*.toml) is malformed. key: the dotted key it is about, if one (e.g.
+    "noise.click_px"), so the loader can name its line."""
+
+    def __init__(self, message: str, key: str | None = None):
+        self.key = key
+        super().__init__(message)
 
 
 class InitializationError(StereoObjBAError):

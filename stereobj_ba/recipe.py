@@ -41,6 +41,9 @@ class Kernel:
     k: float = 1.345
 
 
+DEFAULT_KERNELS = {"static_corners": Kernel(), "rig_corners": Kernel(), "clicks": Kernel("huber", 1.345)}
+
+
 @dataclass(frozen=True)
 class Free:
     """Which variable families are optimised (False: held at the initial value)."""
@@ -96,7 +99,7 @@ class GraphRecipe:
     description: str = ""
     mode: str = "joint"
     noise: Noise = field(default_factory=Noise)
-    robust: dict[str, Kernel] = field(default_factory=lambda: {f: Kernel() for f in FAMILIES})
+    robust: dict[str, Kernel] = field(default_factory=lambda: dict(DEFAULT_KERNELS))
     free: Free = field(default_factory=Free)
     valid_frames: ValidFrames = field(default_factory=ValidFrames)
     outliers: Outliers = field(default_factory=Outliers)
@@ -113,28 +116,32 @@ class GraphRecipe:
         return replace(self, source="", name="", description="")
 
 
-def _section(cls, data, where: str):
+def _section(cls, data, source: str, section: str, base=None):
+    """The table ``section`` of a recipe as a ``cls``, each key checked; keys it leaves out are ``base``'s
+    (default: cls's defaults)."""
+    where = f"{source}: {section}"
     if not isinstance(data, dict):
-        raise RecipeError(f"{where}: expected a table")
+        raise RecipeError(f"{where}: expected a table", section)
     names = {f.name: f for f in fields(cls)}
     out = {}
     for k, v in data.items():
+        key = f"{section}.{k}"
         if k not in names:
-            raise RecipeError(f"{where}: unknown key '{k}' (known: {', '.join(names)})")
+            raise RecipeError(f"{where}: unknown key '{k}' (known: {', '.join(names)})", key)
         default = names[k].default
         want = type(default)
         if want is float and isinstance(v, int) and not isinstance(v, bool):
             v = float(v)
         if not isinstance(v, want) or (want is not bool and isinstance(v, bool)):
-            raise RecipeError(f"{where}.{k}: expected {want.__name__}, got {type(v).__name__}")
+            raise RecipeError(f"{where}.{k}: expected {want.__name__}, got {type(v).__name__}", key)
         if want is float and not math.isfinite(v):
-            raise RecipeError(f"{where}.{k}: must be finite, got {v}")
+            raise RecipeError(f"{where}.{k}: must be finite, got {v}", key)
         if want in (int, float) and v <= 0:
-            raise RecipeError(f"{where}.{k}: must be positive, got {v}")
+            raise RecipeError(f"{where}.{k}: must be positive, got {v}", key)
         if want is int and v > MAX_INT:
-            raise RecipeError(f"{where}.{k}: must be at most {MAX_INT}, got {v}")
+            raise RecipeError(f"{where}.{k}: must be at most {MAX_INT}, got {v}", key)
         out[k] = v
-    return cls(**out)
+    return replace(base, **out) if base is not None else cls(**out)
 
 
 def parse_recipe(data: dict, source: str = "<recipe>") -> GraphRecipe:
@@ -142,24 +149,25 @@ def parse_recipe(data: dict, source: str = "<recipe>") -> GraphRecipe:
              "optimizer"}
     for k in data:
         if k not in known:
-            raise RecipeError(f"{source}: unknown key '{k}' (known: {', '.join(sorted(known))})")
+            raise RecipeError(f"{source}: unknown key '{k}' (known: {', '.join(sorted(known))})", k)
     for k in ("name", "description", "mode"):
         if k in data and not isinstance(data[k], str):
-            raise RecipeError(f"{source}: {k}: expected a string, got {type(data[k]).__name__}")
+            raise RecipeError(f"{source}: {k}: expected a string, got {type(data[k]).__name__}", k)
     if "name" in data and not (data["name"].strip() and data["name"].isprintable()):
-        raise RecipeError(f"{source}: name: must be printable text on one line, got {data['name']!r}")
+        raise RecipeError(f"{source}: name: must be printable text on one line, got {data['name']!r}", "name")
     if "robust" in data and not isinstance(data["robust"], dict):
-        raise RecipeError(f"{source}: robust: expected a table of families")
+        raise RecipeError(f"{source}: robust: expected a table of families", "robust")
     mode = data.get("mode", "joint")
     if mode not in MODES:
-        raise RecipeError(f"{source}: mode: must be one of {MODES}, got {mode!r}")
-    robust = {f: Kernel() for f in FAMILIES}
+        raise RecipeError(f"{source}: mode: must be one of {MODES}, got {mode!r}", "mode")
+    robust = dict(DEFAULT_KERNELS)
     for fam, kd in data.get("robust", {}).items():
         if fam not in FAMILIES:
-            raise RecipeError(f"{source}: robust.{fam}: unknown family (known: {', '.join(FAMILIES)})")
-        kern = _section(Kernel, kd, f"{source}: robust.{fam}")
+            raise RecipeError(f"{source}: robust.{fam}: unknown family (known: {', '.join(FAMILIES)})", f"robust.{fam}")
+        kern = _section(Kernel, kd, source, f"robust.{fam}", DEFAULT_KERNELS[fam])     # e.g. { k = 2 } keeps Huber
         if kern.name not in KERNELS:
-            raise RecipeError(f"{source}: robust.{fam}.name: unknown kernel {kern.name!r} (known: {', '.join(KERNELS)})")
+            raise RecipeError(f"{source}: robust.{fam}.name: unknown kernel {kern.name!r} (known: {', '.join(KERNELS)})",
+                              f"robust.{fam}.name")
         robust[fam] = kern
     return GraphRecipe(
         name=str(data.get("name", Path(source).stem)),
@@ -167,20 +175,20 @@ def parse_recipe(data: dict, source: str = "<recipe>") -> GraphRecipe:
         mode=mode,
         noise=_noise(data.get("noise", {}), source),
         robust=robust,
-        free=_section(Free, data.get("free", {}), f"{source}: free"),
-        valid_frames=_section(ValidFrames, data.get("valid_frames", {}), f"{source}: valid_frames"),
+        free=_section(Free, data.get("free", {}), source, "free"),
+        valid_frames=_section(ValidFrames, data.get("valid_frames", {}), source, "valid_frames"),
         outliers=_outliers(data.get("outliers", {}), source),
-        symmetry=_section(Symmetry, data.get("symmetry", {}), f"{source}: symmetry"),
+        symmetry=_section(Symmetry, data.get("symmetry", {}), source, "symmetry"),
         optimizer=_optimizer(data.get("optimizer", {}), source),
         source=source,
     )
 
 
 def _optimizer(data, source) -> "Optimizer":
-    o = _section(Optimizer, data, f"{source}: optimizer")
+    o = _section(Optimizer, data, source, "optimizer")
     if not 0 < o.lambda_initial <= o.lambda_upper_bound:
         raise RecipeError(f"{source}: optimizer: lambda_initial ({o.lambda_initial:g}) must be positive and at most "
-                          f"lambda_upper_bound ({o.lambda_upper_bound:g})")
+                          f"lambda_upper_bound ({o.lambda_upper_bound:g})", "optimizer.lambda_initial")
     return o
 
 
@@ -190,25 +198,28 @@ M_RANGE = (1e-12, 1.0)
 
 
 def _noise(data, source) -> Noise:
-    n = _section(Noise, data, f"{source}: noise")
+    n = _section(Noise, data, source, "noise")
     for k in n.__dataclass_fields__:
         if not k.endswith(("_px", "_m")):         # e.g. the flag `estimate`
             continue
         lo, hi = PX_RANGE if k.endswith("_px") else M_RANGE
         v = getattr(n, k)
         if not lo <= v <= hi:
-            raise RecipeError(f"{source}: noise.{k}: must be between {lo:g} and {hi:g}, got {v:g}")
+            raise RecipeError(f"{source}: noise.{k}: must be between {lo:g} and {hi:g}, got {v:g}", f"noise.{k}")
     return n
 
 
 def _outliers(data, source) -> Outliers:
-    o = _section(Outliers, data, f"{source}: outliers")
+    o = _section(Outliers, data, source, "outliers")
     if not 0.5 < o.confidence < 1.0:
-        raise RecipeError(f"{source}: outliers.confidence: must be between 0.5 and 1, got {o.confidence}")
+        raise RecipeError(f"{source}: outliers.confidence: must be between 0.5 and 1, got {o.confidence}",
+                          "outliers.confidence")
     if o.action not in ("dropped", "downweighted"):
-        raise RecipeError(f"{source}: outliers.action: must be 'dropped' or 'downweighted', got {o.action!r}")
+        raise RecipeError(f"{source}: outliers.action: must be 'dropped' or 'downweighted', got {o.action!r}",
+                          "outliers.action")
     if not 1.0 <= o.downweight <= 1e6:
-        raise RecipeError(f"{source}: outliers.downweight: a factor on the sigma, between 1 and 1e6, got {o.downweight:g}")
+        raise RecipeError(f"{source}: outliers.downweight: a factor on the sigma, between 1 and 1e6, got {o.downweight:g}",
+                          "outliers.downweight")
     return o
 
 
@@ -249,7 +260,42 @@ def load_recipe(name_or_path: str | Path = "default") -> GraphRecipe:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise RecipeError(f"{source}: invalid TOML: {e}") from None
-    return parse_recipe(data, source)
+    except (RecursionError, ValueError) as e:     # e.g. arrays nested hundreds deep
+        raise RecipeError(f"{source}: invalid TOML: {type(e).__name__}: {str(e)[:200]}") from None
+    try:
+        return parse_recipe(data, source)
+    except RecipeError as e:
+        line = _toml_line(text, e.key) if e.key else None
+        msg = str(e)
+        if line is None or not msg.startswith(f"{source}: "):
+            raise
+        raise RecipeError(f"{source}:{line}: {msg[len(source) + 2:]}", e.key) from None
+
+
+def _toml_line(text: str, key: str) -> int | None:
+    """The 1-based line of a TOML text that sets the dotted ``key`` (e.g. "noise.click_px"), or that sets
+    the longest part of it (an inline table ``clicks = {...}`` for "robust.clicks.k", a ``[noise]`` header
+    for "noise"); None if none does."""
+    want = key.split(".")
+    table: list[str] = []
+    best, best_len = None, 0
+    for n, raw in enumerate(text.splitlines(), 1):
+        line = raw.strip()
+        if line.startswith("[") and not line.startswith("[["):
+            table = [p.strip().strip('"') for p in line.strip("[] \t").split("]")[0].split(".")]
+            path = table
+        elif "=" in line and not line.startswith("#"):
+            path = table + [p.strip().strip('"') for p in line.split("=", 1)[0].split(".")]
+        else:
+            continue
+        m = 0
+        while m < min(len(path), len(want)) and path[m] == want[m]:
+            m += 1
+        if m == len(path) and m > best_len:        # the line sets the key or a table holding it
+            best, best_len = n, m
+            if m == len(want):
+                break
+    return best
 
 
 def recipe_to_dict(recipe: GraphRecipe) -> dict:

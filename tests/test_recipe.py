@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import tomllib
+from dataclasses import replace
 
 import pytest
 
@@ -61,7 +62,7 @@ def test_toml_path(tmp_path):
     assert r.noise.click_px == 2.0 and isinstance(r.noise.click_px, float)
     assert r.noise.rig_corner_px == 0.3                 # unspecified keys keep their defaults
     assert r.robust["rig_corners"].name == "cauchy" and r.robust["rig_corners"].k == 2.5
-    assert r.robust["clicks"].name == "none"
+    assert r.robust["clicks"] == load_recipe("default").robust["clicks"]    # a family left out: default.toml's
     assert r.free.static_cameras is False and r.free.rig is True
     assert r.valid_frames.min_markers == 3
     assert load_recipe(str(p)) == r
@@ -196,3 +197,37 @@ def test_recipe_settings_round_trip_through_json(name):
 def test_downweight_is_a_factor_of_at_least_one(factor):
     with pytest.raises(RecipeError, match="outliers.downweight"):
         parse_recipe({"outliers": {"downweight": factor}}, "mine.toml")
+
+
+def test_every_key_left_out_is_default_tomls():
+    """graphs/README.md: every key is optional and its default is default.toml's, the robust kernels too
+    (a family's table giving only k keeps that family's kernel)."""
+    d = load_recipe("default")
+    assert parse_recipe({}, "x.toml").settings_only() == replace(d, mode="joint").settings_only()
+    r = parse_recipe({"robust": {"clicks": {"k": 2.0}}})
+    assert r.robust["clicks"].name == "huber" and r.robust["clicks"].k == 2.0
+    assert r.robust["rig_corners"] == d.robust["rig_corners"]
+
+
+def test_a_recipe_error_names_the_line_of_its_key(tmp_path):
+    p = tmp_path / "mine.toml"
+    p.write_text('name = "x"\n\n[noise]\nclick_px = 2.0\n\n[robust]\nclicks = { name = "hubr" }\n\n'
+                 '[optimizer]\nmax_iteration = 5\n')
+    with pytest.raises(RecipeError, match=r"mine.toml:7: robust.clicks.name: unknown kernel 'hubr'"):
+        load_recipe(p)
+    p.write_text('name = "x"\n\n[noise]\nclick_px = 2.0\n\n[optimizer]\nmax_iteration = 5\n')
+    with pytest.raises(RecipeError, match=r"mine.toml:7: optimizer: unknown key 'max_iteration'"):
+        load_recipe(p)
+    p.write_text('nam = "x"\n')
+    with pytest.raises(RecipeError, match=r"mine.toml:1: unknown key 'nam'"):
+        load_recipe(p)
+    p.write_text('[noise]\n# sigma\nclick_px = -1\n')
+    with pytest.raises(RecipeError, match=r"mine.toml:3: noise.click_px: must be positive"):
+        load_recipe(p)
+
+
+def test_a_recipe_nested_too_deep_is_one_error_not_a_traceback(tmp_path):
+    p = tmp_path / "deep.toml"
+    p.write_text("click_px = " + "[" * 600 + "]" * 600 + "\n")
+    with pytest.raises(RecipeError, match="deep.toml: invalid TOML"):
+        load_recipe(p)
