@@ -34,26 +34,29 @@ def symmetry_transforms(obj: ObjectModel) -> list[np.ndarray]:
 
 
 def _axis_rotation(obj: ObjectModel, theta: float) -> np.ndarray:
-    a, p = obj.symmetry.axis, obj.symmetry.point
+    a, p = obj.symmetry.axis / np.linalg.norm(obj.symmetry.axis), obj.symmetry.point
     R = rodrigues(a * theta)
     return make_T(R, p - R @ p)
 
 
 def closest_twin(obj: ObjectModel, world_T_est: np.ndarray, world_T_true: np.ndarray) -> np.ndarray:
-    """The symmetric twin of the true pose closest to the estimate (keypoint distance)."""
+    """The symmetric twin of the true pose closest to the estimate: of a discrete symmetry's, the one
+    nearest in keypoint distance; about a continuous symmetry's axis, the one nearest in rotation (in
+    closed form; its rotation error is then the angle between the two poses' axes, whatever the
+    keypoints: on the axis they would leave the phase arbitrary)."""
+    if obj.symmetry.type == "continuous":
+        a = obj.symmetry.axis / np.linalg.norm(obj.symmetry.axis)
+        M = world_T_true[:3, :3].T @ world_T_est[:3, :3]
+        # trace(R(t)^T M) = alpha cos t + beta sin t + a^T M a, R(t) the rotation by t about a
+        ax = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+        alpha, beta = np.trace(M) - a @ M @ a, float(np.sum(ax * M))
+        return world_T_true @ _axis_rotation(obj, float(np.arctan2(beta, alpha)))
     kp = obj.keypoints
     est = transform_points(world_T_est, kp[None])[0]
 
     def err(T):
         return np.sum((transform_points(T, kp[None])[0] - est) ** 2)
 
-    if obj.symmetry.type == "continuous":
-        th = np.linspace(-np.pi, np.pi, 721)
-        best = min(th, key=lambda t: err(world_T_true @ _axis_rotation(obj, t)))
-        for step in (1e-2, 1e-3, 1e-4, 1e-5):
-            cand = best + np.linspace(-step, step, 21)
-            best = min(cand, key=lambda t: err(world_T_true @ _axis_rotation(obj, t)))
-        return world_T_true @ _axis_rotation(obj, best)
     return min((world_T_true @ S for S in symmetry_transforms(obj)), key=err)
 
 

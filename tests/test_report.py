@@ -187,3 +187,25 @@ def test_add_is_the_mean_over_every_stored_vertex(solved, tmp_path):
     Te, Tt = sol.world_T_object[name], truth.world_T_object[name]
     d = np.linalg.norm((v @ Te[:3, :3].T + Te[:3, 3]) - (v @ Tt[:3, :3].T + Tt[:3, 3]), axis=1)
     assert ev["add_mm"] == pytest.approx(np.mean(d) * 1e3, rel=1e-9)
+
+
+def test_a_body_of_revolution_is_scored_by_its_axis_whatever_its_keypoints():
+    """About a continuous symmetry's axis the phase is arbitrary: the twin of the truth is the one nearest
+    in rotation, so the rotation error is the angle between the axes, also where every keypoint is on the
+    axis (nearest in keypoint distance, any phase would do, and the truth itself scored 179 deg)."""
+    from types import SimpleNamespace as NS
+
+    from stereobj_ba.evaluate import _axis_rotation, closest_twin
+    from stereobj_ba.frames import inv_T, make_T, rodrigues, rotation_angle
+    rng = np.random.default_rng(0)
+    for kps in (np.array([[0.0, 0, 0], [0, 0, 0.1]]), np.array([[0.0, 0, 0], [0.002, 0, 0.05]])):
+        a = np.array([0.0, 0.0, 1.0])
+        obj = NS(symmetry=NS(type="continuous", axis=a, point=np.array([0.01, 0.0, 0.0])), keypoints=kps)
+        for _ in range(4):
+            Tt = make_T(rodrigues(rng.standard_normal(3)), rng.standard_normal(3))
+            tilt = rodrigues(np.cross(a, rng.standard_normal(3)) * 0.002)
+            Te = Tt @ _axis_rotation(obj, rng.uniform(-3, 3)) @ make_T(tilt, np.zeros(3))
+            err = np.degrees(rotation_angle((inv_T(closest_twin(obj, Te, Tt)) @ Te)[:3, :3]))
+            axes = np.degrees(np.arccos(np.clip((Te[:3, :3] @ a) @ (Tt[:3, :3] @ a), -1, 1)))
+            assert err == pytest.approx(axes, abs=1e-6)
+            assert np.degrees(rotation_angle((inv_T(closest_twin(obj, Tt, Tt)) @ Tt)[:3, :3])) < 1e-5
