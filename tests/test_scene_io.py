@@ -524,14 +524,20 @@ def test_symmetry_permutation_tolerance(tmp_path, scene_files):
     assert "0.00293" in e.reason and "tolerance 0.00142682 m" in e.reason, e.reason
 
 
-def test_symmetry_exact_on_huge_and_scaled_keypoints(tmp_path, scene_files):
-    # the check is scale-relative and does not overflow for any finite keypoints
-    for i, scale in enumerate((1e-2, 1e3, 1e150, 1e300)):
+def test_symmetry_exact_on_scaled_keypoints_and_huge_ones_refused(tmp_path, scene_files):
+    # the check is scale-relative; keypoints beyond 5 m are millimetres by mistake (or worse), refused as such
+    # before any arithmetic could overflow
+    for i, scale in enumerate((1e-2, 1.0, 40.0)):
         kps = (np.array(_PLATE) * scale).tolist()
         obj = _load_object(tmp_path / str(i), copy.deepcopy(scene_files), kps, [[1, 0, 3, 2]])
         assert obj.symmetry.type == "discrete"
-    e = _symmetry_error(tmp_path / "x", scene_files, (np.array(_PLATE) * 1e300).tolist(), [[1, 0, 2, 3]])
-    assert "matches no rigid symmetry" in e.reason and "nan" not in e.reason and "inf" not in e.reason
+    e = _symmetry_error(tmp_path / "y", copy.deepcopy(scene_files), (np.array(_PLATE) * 40).tolist(), [[1, 0, 2, 3]])
+    assert "matches no rigid symmetry" in e.reason
+    for i, scale in enumerate((1e3, 1e150, 1e300)):
+        e = _symmetry_error(tmp_path / f"h{i}", copy.deepcopy(scene_files), (np.array(_PLATE) * scale).tolist(),
+                            [[1, 0, 3, 2]])
+        assert e.key.endswith("keypoints") and "implausible" in e.reason and "in metres" in e.reason
+        assert "nan" not in e.reason and "inf" not in e.reason
 
 
 def test_symmetry_degenerate_keypoint_sets(tmp_path, scene_files):
@@ -553,9 +559,9 @@ def test_symmetry_degenerate_keypoint_sets(tmp_path, scene_files):
     e = _symmetry_error(tmp_path / "row", copy.deepcopy(scene_files), [[-0.1, 0.0, 0.0], [0.0, 0.0, 0.0],
                                                                        [0.1, 0.0, 0.0]], [[2, 1, 0]])
     assert e.key.endswith(".keypoints") and "one line" in e.reason
-    # all coincident: a listed identity is refused by the symmetry check, any other set as no pose
+    # all coincident: refused as no pose, before their symmetry is looked at
     e = _symmetry_error(tmp_path / "point-id", scene_files, [[0.0, 0.0, 0.0]] * 3, [[0, 1, 2]])
-    assert "other than the identity" in e.reason
+    assert e.key.endswith(".keypoints") and "coincide" in e.reason
     e = _symmetry_error(tmp_path / "point", copy.deepcopy(scene_files), [[0.2, -0.1, 0.3]] * 3, [[2, 0, 1]])
     assert e.key.endswith(".keypoints") and "coincide" in e.reason
 
@@ -1283,3 +1289,47 @@ def test_a_file_system_that_refuses_a_directory_flock_writes_unlocked(tmp_path, 
         with atomic.dir_lock(d):
             pass
     assert e.value.filename == str(d)
+
+
+def test_a_discrete_symmetry_must_list_every_symmetry(tmp_path, scene_files):
+    """A square plate's 90 deg turn alone: its 180 and 270 deg turns are symmetries too, and a scorer or
+    a relabel that did not know them would call the 180 deg twin 90 deg wrong."""
+    sq = [[0.04, 0.0, 0.0], [0.0, 0.04, 0.0], [-0.04, 0.0, 0.0], [0.0, -0.04, 0.0], [0.0, 0.0, 0.02]]
+    e = _symmetry_error(tmp_path / "a", copy.deepcopy(scene_files), sq, [[1, 2, 3, 0, 4]])
+    assert e.key.endswith("keypoint_permutations") and "[2, 3, 0, 1, 4]" in e.reason
+    obj = _load_object(tmp_path / "b", copy.deepcopy(scene_files), sq,
+                       [[1, 2, 3, 0, 4], [2, 3, 0, 1, 4], [3, 0, 1, 2, 4]])
+    assert len(obj.symmetry.keypoint_permutations) == 3
+
+
+@pytest.mark.parametrize("where, key", [
+    ("object", "symetry"), ("object", "Symmetry"), ("object", "symmetries"), ("continuous", "piont"),
+    ("continuous", "Point")])
+def test_a_misspelt_symmetry_key_is_refused(tmp_path, scene_files, where, key):
+    """A typo would make a symmetric object asymmetric, or put its axis through the origin, silently (a
+    required key misspelt is refused as missing already)."""
+    o = {"model": "models/thing.ply", "keypoints": _PLATE}
+    sym = ({"type": "continuous", "axis": [0, 0, 1], "point": [0.01, 0, 0]} if where == "continuous" else
+           {"type": "discrete", "keypoint_permutations": [[1, 0, 3, 2]]})
+    if where == "object":
+        o[key] = sym
+    else:
+        real = "point"
+        sym[key] = sym.pop(real)
+        o["symmetry"] = sym
+    scene_files["scene.json"]["objects"]["thing"] = o
+    with pytest.raises(SceneFormatError) as ei:
+        sio.load_scene_spec(write_scene(tmp_path, scene_files) / "scene.json")
+    assert ei.value.key.endswith(key) and "unknown key" in ei.value.reason, str(ei.value)
+
+
+def test_positions_that_are_not_metres_are_refused(tmp_path, scene_files):
+    sf = copy.deepcopy(scene_files)
+    sf["scene.json"]["rig"]["left_T_right"][0][3] = 120.0            # a 12 cm baseline in millimetres
+    with pytest.raises(SceneFormatError, match="rig.left_T_right.*baseline of 120 m is implausible"):
+        sio.load_scene_spec(write_scene(tmp_path / "a", sf) / "scene.json")
+    sf = copy.deepcopy(scene_files)
+    tag = next(iter(sf["scene.json"]["board"]["tags"]))
+    sf["scene.json"]["board"]["tags"][tag]["world_T_tag"][1][3] = 1e200
+    with pytest.raises(SceneFormatError, match="world_T_tag.*translation of 1e200 m is implausible"):
+        sio.load_scene_spec(write_scene(tmp_path / "b", sf) / "scene.json")

@@ -76,6 +76,8 @@ MAX_FRAME = 9_999_999       # frame numbers index graph keys (keys.FRAME_STRIDE)
 FOCAL_RANGE_PX = (1.0, 1e7)          # fx, fy
 SIGMA_RANGE_PX = (1e-4, 1e4)         # a click's sigma_px
 TAG_SIZE_RANGE_M = (1e-3, 5.0)       # a tag's black square side (metres: 70.3 is millimetres by mistake)
+SCENE_EXTENT_M = 1e3                 # a pose's translation (world, camera, rig): more is a typo or not metres
+OBJECT_EXTENT_M = 5.0                # an object's keypoints, and the stereo baseline: more is millimetres by mistake
 # A discrete symmetry's permutation p must be realised by a proper rigid motion:
 # RMS_i ||R kp[i] + t - kp[p[i]]|| (best fit) <= SYMMETRY_REL_TOL * RMS radius + SYMMETRY_ABS_TOL_M.
 KEYPOINT_SPREAD_M = 1e-4     # an object's keypoints must spread this far (RMS) off a line (see load_scene_spec; a body of revolution's: off a point)
@@ -161,6 +163,9 @@ class _Ctx:
         T = self.array(value, (4, 4), name)
         if not is_rigid(T, tol=1e-5):
             raise self.error(name, "not a rigid transform (rotation must be orthonormal with det +1, last row 0 0 0 1)")
+        if np.abs(T[:3, 3]).max() > SCENE_EXTENT_M:
+            raise self.error(name, f"a translation of {_g(float(np.abs(T[:3, 3]).max()))} m is implausible "
+                                   f"(within {_g(SCENE_EXTENT_M)} m: positions are in metres)")
         return T
 
     def positive(self, value, name: str) -> float:
@@ -384,6 +389,10 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
     r = ctx.get(d, "rig", dict)
     rig = Rig(ctx.get(r, "left", str, "rig"), ctx.get(r, "right", str, "rig"),
               ctx.rigid(ctx.get(r, "left_T_right", path="rig"), "rig.left_T_right"))
+    baseline = float(np.linalg.norm(rig.left_T_right[:3, 3]))
+    if baseline > OBJECT_EXTENT_M:
+        raise ctx.error("rig.left_T_right", f"a stereo baseline of {_g(baseline)} m is implausible (within "
+                                            f"{_g(OBJECT_EXTENT_M)} m: positions are in metres)")
     if rig.left == rig.right:
         raise ctx.error("rig.right", "the rig's left and right cameras must differ")
     for side in ("left", "right"):
@@ -418,12 +427,17 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
         kps = ctx.array(ctx.get(o, "keypoints", path=p), (-1, 3), f"{p}.keypoints")
         if len(kps) < 3:
             raise ctx.error(f"{p}.keypoints", f"needs at least 3 keypoints, got {len(kps)}")
-        sym = _load_symmetry(ctx, o.get("symmetry", {"type": "none"}), kps, f"{p}.symmetry")
+        if np.abs(kps).max() > OBJECT_EXTENT_M:
+            raise ctx.error(f"{p}.keypoints", f"a coordinate of {_g(float(np.abs(kps).max()))} m is implausible "
+                                              f"for an object (within {_g(OBJECT_EXTENT_M)} m: keypoints are in metres)")
         # the keypoints must fix a pose: spread off a line (a body of revolution's: off a point, its
         # rotation about the axis being free anyway)
         spread = np.linalg.svd(kps - kps.mean(0), compute_uv=False) / np.sqrt(len(kps))
         if spread[0] < KEYPOINT_SPREAD_M:
             raise ctx.error(f"{p}.keypoints", f"all coincide (within {_g(KEYPOINT_SPREAD_M)} m): they cannot fix a pose")
+        if "symmetry" not in o:
+            _misspelt(ctx, o, ("symmetry",), p, "an object's symmetry is 'symmetry'")
+        sym = _load_symmetry(ctx, o.get("symmetry", {"type": "none"}), kps, f"{p}.symmetry")
         if sym.type != "continuous" and spread[1] < KEYPOINT_SPREAD_M:
             raise ctx.error(f"{p}.keypoints", f"lie on one line (within {_g(KEYPOINT_SPREAD_M)} m RMS off it): they "
                                               f"cannot fix the object's rotation about it")
@@ -440,6 +454,9 @@ def _load_symmetry(ctx: _Ctx, s, kps: np.ndarray, p: str) -> Symmetry:
     kind = ctx.get(s, "type", str, p)
     if kind == "none":
         return Symmetry()
+    keys = {"none": ("type",), "discrete": ("type", "keypoint_permutations"),
+            "continuous": ("type", "axis", "point")}.get(kind, ())
+    _misspelt(ctx, s, keys, p, f"a {kind} symmetry's keys are {', '.join(keys)}")
     if kind == "discrete":
         perms = ctx.get(s, "keypoint_permutations", list, p)
         rows = []
@@ -457,6 +474,14 @@ def _load_symmetry(ctx: _Ctx, s, kps: np.ndarray, p: str) -> Symmetry:
         if not rows:
             raise ctx.error(f"{p}.keypoint_permutations", "a discrete symmetry needs at least one permutation "
                                                            "other than the identity")
+        have = {tuple(r) for r in rows} | {tuple(range(n_kp))}
+        for i, a in enumerate(rows):
+            for j, b in enumerate(rows):
+                ab = tuple(int(b[k]) for k in a)          # S_a then S_b: keypoint i -> a[i] -> b[a[i]]
+                if ab not in have:
+                    raise ctx.error(f"{p}.keypoint_permutations",
+                                    f"not every symmetry is listed: applying [{i}] then [{j}] gives {list(ab)}, "
+                                    f"a symmetry too (the contract lists one permutation for each)")
         return Symmetry("discrete", np.array(rows, np.int64))
     if kind == "continuous":
         axis = ctx.array(ctx.get(s, "axis", path=p), (3,), f"{p}.axis")
@@ -468,6 +493,19 @@ def _load_symmetry(ctx: _Ctx, s, kps: np.ndarray, p: str) -> Symmetry:
         point = ctx.array(s.get("point", [0, 0, 0]), (3,), f"{p}.point")
         return Symmetry("continuous", np.zeros((0, n_kp), np.int64), axis, point)
     raise ctx.error(f"{p}.type", f"unknown symmetry type {kind!r} (none, discrete, continuous)")
+
+
+def _misspelt(ctx: _Ctx, o: dict, known, p: str, hint: str) -> None:
+    """Refuse a key of ``o`` that is none of ``known`` but looks like one of them that is missing (difflib's
+    ratio >= 0.75, or one of them as a prefix): a typo would silently drop what it meant to say."""
+    import difflib
+    missing = [k for k in known if k not in o]
+    for k in o:
+        if k in known:
+            continue
+        low = str(k).lower()
+        if any(low.startswith(m[:4]) or difflib.SequenceMatcher(None, low, m).ratio() >= 0.75 for m in missing):
+            raise ctx.error(f"{p}.{k}", f"unknown key; {hint}")
 
 
 def _check_rigid_permutation(ctx: _Ctx, kps: np.ndarray, perm: list, key: str) -> None:
