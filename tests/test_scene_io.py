@@ -1333,3 +1333,11 @@ def test_positions_that_are_not_metres_are_refused(tmp_path, scene_files):
     sf["scene.json"]["board"]["tags"][tag]["world_T_tag"][1][3] = 1e200
     with pytest.raises(SceneFormatError, match="world_T_tag.*translation of 1e200 m is implausible"):
         sio.load_scene_spec(write_scene(tmp_path / "b", sf) / "scene.json")
+
+
+def test_a_rotation_rounded_too_coarsely_says_how_far_off_it_is(tmp_path, scene_files):
+    from stereobj_ba.frames import make_T, rodrigues
+    T = make_T(rodrigues(np.array([0.3, -0.2, 0.5])), np.array([0.12, 0.0, 0.0]))
+    scene_files["scene.json"]["rig"]["left_T_right"] = np.round(T, 4).tolist()
+    with pytest.raises(SceneFormatError, match=r"rig.left_T_right.*within 1e-5: off by [0-9.e-]+; write rotations"):
+        sio.load_scene_spec(write_scene(tmp_path, scene_files) / "scene.json")

@@ -162,7 +162,12 @@ class _Ctx:
     def rigid(self, value, name: str) -> np.ndarray:
         T = self.array(value, (4, 4), name)
         if not is_rigid(T, tol=1e-5):
-            raise self.error(name, "not a rigid transform (rotation must be orthonormal with det +1, last row 0 0 0 1)")
+            R = T[:3, :3]
+            off = max(float(np.abs(R.T @ R - np.eye(3)).max()), abs(float(np.linalg.det(R)) - 1.0),
+                      float(np.abs(T[3] - [0, 0, 0, 1]).max()))
+            raise self.error(name, f"not a rigid transform (rotation must be orthonormal with det +1, last row "
+                                   f"0 0 0 1, each within 1e-5: off by {_g(off)}; write rotations with 7 or more "
+                                   f"digits)")
         if np.abs(T[:3, 3]).max() > SCENE_EXTENT_M:
             raise self.error(name, f"a translation of {_g(float(np.abs(T[:3, 3]).max()))} m is implausible "
                                    f"(within {_g(SCENE_EXTENT_M)} m: positions are in metres)")
