@@ -328,6 +328,8 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
                      f"{len(w['objects'])} object{'s' if len(w['objects']) != 1 else ''} kept, the rest seeded anew")
     if io.get("previous_kept"):
         lines.append(f"the earlier solution (other inputs) was kept in {out / 'previous'}")
+    if io.get("covariance_kept"):
+        lines.append(f"the same solution as before: its {out / 'covariance.json'} still holds")
     return "\n".join(lines)
 
 
@@ -624,6 +626,9 @@ def _simulate_into(out: Path, preset, seed, noise_scale, noiseless, n_frames, co
     from .simulate import SimNoise, simulate as run, write_scene
     held = [n for n in ("scene.json", "images", "detections", "models", "annotations.jsonl", "ground_truth.json")
             if os.path.lexists(Path(out) / n)]
+    if held and "scene.json" not in held:      # not a scene: --overwrite would delete someone's images/ or models/
+        raise StereoObjBAError(f"{out}: holds {', '.join(held)} but no scene.json: not a scene to replace (write the "
+                               f"scene into a new or empty directory)")
     if held and not overwrite:
         raise StereoObjBAError(f"{out}: already holds a scene's files ({', '.join(held)}); pass --overwrite to "
                                f"replace them")

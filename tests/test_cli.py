@@ -386,9 +386,18 @@ def test_html_report_when_a_rig_frame_cannot_be_marginalised_alone(tmp_path):
 def test_simulate_refuses_a_folder_with_another_scenes_files(tmp_path):
     out = tmp_path / "o"
     (out / "images").mkdir(parents=True)
+    (out / "images" / "holiday.png").write_bytes(b"mine")
+    (out / "models").mkdir()
+    (out / "models" / "mine.stl").write_bytes(b"mine too")
+    # no scene.json: not a scene, so not replaced even with --overwrite (that deleted the user's files)
+    for extra in ([], ["--overwrite"]):
+        r = CliRunner().invoke(main, ["simulate", str(out), "--frames", "20"] + extra)
+        assert r.exit_code == 2 and "no scene.json" in r.output, r.output
+        assert (out / "images" / "holiday.png").read_bytes() == b"mine" and (out / "models" / "mine.stl").is_file()
+    shutil.rmtree(out)
+    assert CliRunner().invoke(main, ["simulate", str(out), "--frames", "20"]).exit_code == 0
     r = CliRunner().invoke(main, ["simulate", str(out), "--frames", "20"])
-    assert r.exit_code == 2 and "images" in r.output and "--overwrite" in r.output, r.output
-    (out / "images").rmdir()
+    assert r.exit_code == 2 and "--overwrite" in r.output, r.output
     (out / "images").symlink_to(tmp_path)                   # a link is removed, never what it points at
     r = CliRunner().invoke(main, ["simulate", str(out), "--frames", "20", "--overwrite"])
     assert r.exit_code == 0 and not os.path.lexists(out / "images") and tmp_path.is_dir(), r.output
@@ -804,3 +813,21 @@ def test_simulate_keeps_an_existing_ground_truth_without_overwrite(tmp_path):
     r = CliRunner().invoke(main, ["simulate", str(d), "--frames", "3"])
     assert r.exit_code == 2 and "ground_truth.json" in r.output and "--overwrite" in r.output, r.output
     assert (d / "ground_truth.json").read_text() == '{"mine": 1}'
+
+
+def test_solving_the_same_inputs_again_keeps_their_covariance(scene_dir, tmp_path):
+    """covariance.json goes when the solution it describes does, not when the same solution is written
+    again (it can take minutes: --monte-carlo, --frames all)."""
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    assert CliRunner().invoke(main, ["covariance", str(d)]).exit_code == 0
+    cov = (d / "solution" / "covariance.json").read_bytes()
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 0 and "covariance.json still holds" in r.output, r.output
+    assert (d / "solution" / "covariance.json").read_bytes() == cov
+    lines = (d / "annotations.jsonl").read_text().splitlines()
+    (d / "annotations.jsonl").write_text("\n".join(lines[:-1]) + "\n")          # other inputs: another solution
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 0 and "still holds" not in r.output, r.output
+    assert not (d / "solution" / "covariance.json").exists()
+    assert (d / "solution" / "previous" / "covariance.json").read_bytes() == cov

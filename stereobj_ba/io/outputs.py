@@ -61,7 +61,8 @@ def keep_previous(out: Path, new_hash: str) -> bool:
 
 
 def write_solution(result, out: str | Path) -> dict:
-    """Write a SolveResult's files into ``out``; returns {"dir", "previous_kept"}.
+    """Write a SolveResult's files into ``out``; returns {"dir", "previous_kept", "covariance_kept"}
+    (covariance.json is removed unless the solution is the one it describes, solved again).
 
     Every file's text is made before anything on disk changes (a result that cannot be written
     leaves the earlier solution whole); the files are written to a staging directory inside
@@ -96,7 +97,8 @@ def write_solution(result, out: str | Path) -> dict:
                 write_text_atomic(staging / name, text)
             moved = keep_previous(out, result.summary["input_hash"])
             stale_cov = out / "covariance.json"
-            if stale_cov.exists():   # a covariance of another solution would lie
+            cov_kept = stale_cov.exists() and not moved and _same_solution(out, texts)
+            if stale_cov.exists() and not cov_kept:   # a covariance of another solution would lie
                 stale_cov.unlink()
             for name in texts:       # solution.json last: a reader that sees it sees its poses and flags
                 os.replace(staging / name, out / name)
@@ -117,4 +119,19 @@ def write_solution(result, out: str | Path) -> dict:
                 raise renamed_error(e, staging, out) from None
             raise
         shutil.rmtree(staging, ignore_errors=True)
-    return {"dir": str(out), "previous_kept": moved}
+    return {"dir": str(out), "previous_kept": moved, "covariance_kept": cov_kept}
+
+
+def _same_solution(out: Path, texts: dict) -> bool:
+    """Whether the solution in ``out`` is the one about to be written (the same inputs solved again: every
+    pose, flag and summary entry equal but the timings), so its covariance.json still describes it."""
+    try:
+        if any((out / n).read_text() != texts[n] for n in ("poses.jsonl", "flags.json")):
+            return False
+        old, new = json.loads((out / "solution.json").read_text()), json.loads(texts["solution.json"])
+    except (OSError, ValueError):
+        return False
+    for d in (old, new):
+        if isinstance(d.get("summary"), dict):
+            d["summary"].pop("timings_s", None)
+    return old == new
