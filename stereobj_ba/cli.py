@@ -21,6 +21,9 @@ EXIT_USER_ERROR = 2
 MAX_SIM_FRAMES = 100_000    # a 2,100-frame scan is the paper's; this bounds memory, not use
 
 
+_NO_ARGS_IS_HELP = getattr(click.exceptions, "NoArgsIsHelpError", ())    # click >= 8.2
+
+
 class _Group(click.Group):
     """One line on stderr and exit status 2 for every user mistake, command-line ones included."""
 
@@ -30,6 +33,9 @@ class _Group(click.Group):
         previous = sigterm_as_interrupt()      # kill PID cleans up as Ctrl-C does (stereobj_ba/procs.py)
         try:
             rv = super().main(*args, **kwargs)
+        except _NO_ARGS_IS_HELP as e:          # a bare `stereobj-ba`: its help, not an error
+            click.echo(e.ctx.get_help())
+            sys.exit(0)
         except click.UsageError as e:          # bad option values, unknown options, missing arguments
             where = e.ctx.command_path if e.ctx is not None else "stereobj-ba"
             _fail(f"{where}: {' '.join(e.format_message().split())} (see {where} --help)")
@@ -357,6 +363,9 @@ def solve(scene, graph, out, warm):
     if warm and recipe.mode == "sequential":
         raise click.UsageError("--warm does nothing with a sequential recipe (it runs no joint optimisation)")
     sc = load_scene(scene)
+    from .io.mesh import load_mesh
+    for o in sc.spec.objects.values():     # a broken model file fails here, not in every later command
+        load_mesh(sc.root, o.model)
     out = out or scene / "solution"
     _writable_dir(out)
     check_previous(out)                    # found now, not after the solve
@@ -366,6 +375,8 @@ def solve(scene, graph, out, warm):
             start = load_solution(out / "solution.json", sc.spec)
         except StereoObjBAError as e:     # an unreadable earlier solution: solve cold (it is kept in previous/)
             warm_note = f"--warm: the earlier solution could not be read ({e}); solved without it"
+    elif warm:
+        warm_note = f"--warm: no earlier solution in {out}: solved cold"
     t_load = time.perf_counter() - t0
     result = run(sc, recipe, start=start)
     t1 = time.perf_counter()

@@ -831,3 +831,19 @@ def test_solving_the_same_inputs_again_keeps_their_covariance(scene_dir, tmp_pat
     assert r.exit_code == 0 and "still holds" not in r.output, r.output
     assert not (d / "solution" / "covariance.json").exists()
     assert (d / "solution" / "previous" / "covariance.json").read_bytes() == cov
+
+
+def test_a_bare_command_prints_its_help(scene_dir, tmp_path):
+    r = CliRunner().invoke(main, [])
+    assert r.exit_code == 0 and r.output.startswith("Usage: ") and "\n  solve " in r.output, r.output
+
+
+def test_a_broken_model_file_is_refused_by_solve_not_by_every_later_command(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    spec = json.loads((d / "scene.json").read_text())
+    (d / spec["objects"]["hammer"]["model"]).write_text("garbage\n")
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 2 and "hammer.ply: cannot read the mesh" in r.output, r.output
+    assert not (d / "solution").exists()
+    r = CliRunner().invoke(main, ["solve", str(fresh(scene_dir, tmp_path / "w")), "--warm"])
+    assert r.exit_code == 0 and "--warm: no earlier solution" in r.output, r.output
