@@ -416,7 +416,9 @@ def evaluate(scene, solution_dir, as_json, graph):
     from .io.scene_io import load_ground_truth, load_scene
 
     sc = load_scene(scene)
-    sol, sol_path, _ = _fresh_solution(scene, sc, solution_dir, graph)
+    sol, sol_path, given = _fresh_solution(scene, sc, solution_dir, graph)
+    if given is not None:
+        _graph_recipe(sol, given)          # another recipe than the solve's is refused, as covariance does
     gt = load_ground_truth(scene / "ground_truth.json")
     ev = run(sc, sol, gt)
     click.echo(json.dumps(ev, indent=1) if as_json else format_evaluation(ev))
@@ -610,6 +612,9 @@ def simulate(out, preset, seed, noise_scale, noiseless, n_frames, continuous_obj
     for opt, param in (("--static-images", None), ("--jpeg", "jpeg_quality"), ("--no-detections", None),
                        ("--workers", None)):
         _only_with(opt, "--images", images, param)
+    if noiseless and click.get_current_context().get_parameter_source("noise_scale") == \
+            click.core.ParameterSource.COMMANDLINE:
+        raise click.UsageError("--noise-scale does nothing with --noiseless")
 
     from .io.atomic import dir_lock
 
@@ -743,6 +748,7 @@ def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear
     """
     for opt in ("--thorough", "--linear-images"):
         _only_with(opt, "--detector hybrid", detector == "hybrid")
+    _only_with("--fps", "--video", bool(videos))
     from .detect import detect_scene
 
     vids = []          # (camera, (path, fps)) pairs: the library names a camera given twice, aliases included

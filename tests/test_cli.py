@@ -847,3 +847,14 @@ def test_a_broken_model_file_is_refused_by_solve_not_by_every_later_command(scen
     assert not (d / "solution").exists()
     r = CliRunner().invoke(main, ["solve", str(fresh(scene_dir, tmp_path / "w")), "--warm"])
     assert r.exit_code == 0 and "--warm: no earlier solution" in r.output, r.output
+
+
+def test_options_that_would_do_nothing_are_refused(scene_dir, tmp_path):
+    for args, msg in ((["simulate", str(tmp_path / "n"), "--noiseless", "--noise-scale", "2"], "--noiseless"),
+                      (["detect", str(scene_dir), "--fps", "5"], "--fps does nothing without --video")):
+        r = CliRunner().invoke(main, args)
+        assert r.exit_code == 2 and msg in r.output, r.output
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    r = CliRunner().invoke(main, ["evaluate", str(d), "--graph", "sequential"])
+    assert r.exit_code == 2 and "not the recipe the solution was solved with" in r.output, r.output
