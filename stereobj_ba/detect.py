@@ -1262,7 +1262,8 @@ def _plan(root: Path, spec, vids: dict, notes: list) -> list[_Stream]:
                                     "reason": f"missing (the {other.view} image exists)"})
     elif len(rig) == 1:
         missing = "right" if rig[0].view == "left" else "left"
-        notes.append(f"images/rig/{missing}/: no images (rig frames list the {rig[0].view} view only)")
+        notes.append(f"images/rig/{missing}/: no images and no --video for it: no {missing} views are detected "
+                     f"now (any in rig.jsonl from before are kept)")
     if rig or skipped:
         streams.append(_Stream("rig", rig, None, skipped))
     return streams
