@@ -433,7 +433,7 @@ def _parse_frames(value):
         return "all"
     parts = [x.strip() for x in value.split(",") if x.strip()]
     if not parts or not all(x.isascii() and x.isdigit() for x in parts):    # not "1_0", not full-width digits
-        raise click.BadParameter("give 'all' or comma-separated frame numbers, e.g. 120,300")
+        raise click.BadParameter("give 'all' or comma-separated frame numbers, e.g. 120,300", param_hint="'--frames'")
     return list(dict.fromkeys(int(x) for x in parts))                          # each once, in the order given
 
 
@@ -754,7 +754,7 @@ def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear
     vids = []          # (camera, (path, fps)) pairs: the library names a camera given twice, aliases included
     for v in videos:
         if "=" not in v:
-            raise click.BadParameter(f"--video takes CAMERA=PATH, got {v!r}")
+            raise click.BadParameter(f"takes CAMERA=PATH, got {v!r}", param_hint="'--video'")
         cam, path = v.split("=", 1)
         vids.append((cam, (path, fps)))
     params = {}
