@@ -810,9 +810,10 @@ def test_simulate_keeps_an_existing_ground_truth_without_overwrite(tmp_path):
     d = tmp_path / "gt"
     d.mkdir()
     (d / "ground_truth.json").write_text('{"mine": 1}')
-    r = CliRunner().invoke(main, ["simulate", str(d), "--frames", "3"])
-    assert r.exit_code == 2 and "ground_truth.json" in r.output and "--overwrite" in r.output, r.output
-    assert (d / "ground_truth.json").read_text() == '{"mine": 1}'
+    for extra in ([], ["--overwrite"]):            # not a scene (no scene.json): not replaced even so
+        r = CliRunner().invoke(main, ["simulate", str(d), "--frames", "3"] + extra)
+        assert r.exit_code == 2 and "ground_truth.json" in r.output and "no scene.json" in r.output, r.output
+        assert (d / "ground_truth.json").read_text() == '{"mine": 1}'
 
 
 def test_solving_the_same_inputs_again_keeps_their_covariance(scene_dir, tmp_path):
