@@ -450,7 +450,8 @@ def _parse_frames(value):
               help="Re-solve N re-sampled scenes and print the Monte Carlo keypoint RMSE beside the analytic one.")
 @click.option("--workers", type=click.IntRange(min=1), default=2, show_default=True, help="Processes for --monte-carlo.")
 @click.option("--graph", "graph", default=None,
-              help="The recipe the solution was made with, if its file moved (default: the one its summary names).")
+              help="The recipe the solution was made with, for an older solution whose summary keeps no recipe "
+                   "settings and whose recipe file moved (default: the summary's).")
 def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers, graph):
     """Labeling error of SCENE's solution from the joint graph's marginal covariances.
 
@@ -529,7 +530,8 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
               help="information: no two frames (suggested or annotated) seeing the object from directions closer "
                    "than this, in degrees (their click errors are not independent; 0 allows them).")
 @click.option("--graph", "graph", default=None,
-              help="The recipe the solution was made with, if its file moved (default: the one its summary names).")
+              help="The recipe the solution was made with, for an older solution whose summary keeps no recipe "
+                   "settings and whose recipe file moved (default: the summary's).")
 def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_angle, graph):
     """The frames of SCENE to annotate next for one object, with the predicted keypoint RMSE after each.
 
