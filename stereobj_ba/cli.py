@@ -546,6 +546,7 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_a
         raise StereoObjBAError(f"unknown object {name!r} (scene.json lists {sorted(sc.spec.objects)})")
     sol, sol_path, given = _solution_or_solve_in_memory(scene, sc, solution_dir, graph)
     used = method or default_method(sc, sol, name)
+    _only_with("--min-angle", "--method information", used == "information", "min_angle")
     if used == "information":
         _require_joint(sol, sol_path or "the solve in memory", "a frame choice by information",
                        "use --method fps, or solve with the default recipe")
@@ -555,8 +556,10 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_a
         report = run_covariance(sc, sol, recipe)
     right_p = right_view_share(sc.annotations) if right_view_p is None else right_view_p
     out = suggest_frames(sc, sol, name, k, used, report=report, right_p=right_p, min_angle_deg=min_angle)
+    spaced = (f", at least {min_angle:g} degrees from the annotated frames and each other (--min-angle)"
+              if used == "information" and min_angle > 0 else "")
     if not out:
-        click.echo(f"no unannotated solved frame shows {name!r} well (60% of its keypoints visible)"
+        click.echo(f"no unannotated solved frame shows {name!r} well (60% of its keypoints visible){spaced}"
                    if name in sol.world_T_object else f"every solved frame is annotated for {name!r} already")
         return
     pred = out[0].predicted_keypoint_rmse_m is not None
@@ -577,7 +580,7 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_a
     if len(out) < k:
         click.echo(f"(only {len(out)} frame{'s' if len(out) != 1 else ''} left to suggest: " +
                    ("solved frames)" if out[0].visible_keypoints is None else
-                    "unannotated solved frames with 60% of the keypoints in view)"))
+                    f"unannotated solved frames with 60% of the keypoints in view{spaced})"))
     _note_missing_models(sc, "the visible-keypoint counts take it as hiding nothing, itself included")
 
 

@@ -500,8 +500,12 @@ class Session:
         the placement rule (initialize.can_place: what a solve needs to place it)."""
         cs = [x for x in self._clicks if not x.removed and x.object == name and x.frame in self._frames
               and (not in_graph or (x.factor is not None and not x.flagged))]
+
+        def label(x):                      # in the solve's labels, as _add_factor reads it
+            perm = self._relabels.get((x.object, x.frame))
+            return x.keypoint if perm is None else int(perm[x.keypoint])
         return can_place(self.scene.spec.objects[name], [x.frame for x in cs], [x.view for x in cs],
-                         [x.keypoint for x in cs])
+                         [label(x) for x in cs])
 
     def add_click(self, name: str, frame: int, view: str, keypoint: int, uv, sigma_px: float | None = None
                   ) -> ClickResult:

@@ -313,8 +313,8 @@ class InformationModel:
         return st
 
     def greedy(self, k: int, state=None, avail=None, near=None) -> tuple[list[int], list[float]]:
-        """Up to k candidates, each the best on top of those before it. near: (F, F) bool, candidates
-        too near each other to take both (a pick takes its near ones out)."""
+        """Up to k candidates, each the best on top of those before it. near(i): (F,) bool, the candidates
+        too near candidate i to take both (a pick takes its near ones out)."""
         st = self.start() if state is None else state
         avail = np.ones(len(self.cand), bool) if avail is None else avail.copy()
         out, r = [], []
@@ -323,7 +323,7 @@ class InformationModel:
             i = int(np.argmin(s))
             avail[i] = False
             if near is not None:
-                avail &= ~near[i]
+                avail &= ~near(i)
             out.append(i)
             r.append(float(s[i]))
             st = self.add(st, i)
@@ -425,8 +425,12 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
         if min_angle_deg > 0:
             cos = np.cos(np.radians(min_angle_deg))
             d = view_directions(solution, name, cand)
-            near = d @ d.T > cos
+
+            def near(i):
+                return d @ d[i] > cos
             ann_f = done[np.isin(done, solution.rig_frames)]
-            avail = ~np.any(d @ view_directions(solution, name, ann_f).T > cos, 1) if len(ann_f) else None
+            avail = np.ones(len(cand), bool)
+            for a in view_directions(solution, name, ann_f):
+                avail &= d @ a <= cos
         order, r = model.greedy(k, avail=avail, near=near)
     return [Suggestion(int(cand[i]), int(model.n_left[i]), float(x)) for i, x in zip(order, r)]

@@ -819,3 +819,30 @@ def test_left_t_object_and_predict_refuse_what_is_not_a_frame(small, monkeypatch
     monkeypatch.setattr(session_mod, "_joint", refuses)
     with pytest.raises(StereoObjBAError, match=f"rig frame {F}"):
         s.predict("hammer", F, "left")
+
+
+def test_the_removal_rule_reads_relabelled_frames_in_the_solves_labels():
+    """A symmetric object's two frames, one clicked in its twin's labels (keypoints 4-7 read as 0-3):
+    the rule after a removal counts each click as the solve reads it, so it re-solves where the batch
+    solve of the same clicks would not place the object."""
+    from pathlib import Path
+    scene = sb.load_scene(Path(__file__).resolve().parent.parent / "data_samples" / "small")
+    a = scene.annotations
+    name = "twinpost"
+    A, B = 35, 102
+    m = a.object == name
+    keep = ~m | ((a.frame == A) & (a.view == 0) & np.isin(a.keypoint, [0, 1, 2, 3])) \
+        | ((a.frame == B) & (a.view == 0) & np.isin(a.keypoint, [4, 5, 6, 7]))
+    b = a.select(keep)
+    assert np.sum((b.object == name) & (b.frame == A)) == 4 and np.sum((b.object == name) & (b.frame == B)) == 4
+    kp = b.keypoint.copy()
+    mb = (b.object == name) & (b.frame == B)
+    kp[mb] = np.array([4, 5, 6, 7, 0, 1, 2, 3])[kp[mb]]
+    sc = replace(scene, annotations=replace(b, keypoint=kp, line=np.arange(1, len(b) + 1)))
+    s = sb.Session(sc)
+    assert (name, B) in s._relabels and s.world_T_object(name) is not None
+    ids = {(s.click_state(i)["frame"], s.click_state(i)["keypoint"]): i for i in s.click_ids()
+           if s.click_state(i)["object"] == name}
+    hows = [s.remove_click(ids[(A, 3)]), s.remove_click(ids[(B, 3)])]
+    placed = name in sb.solve(replace(sc, annotations=s.annotations)).estimate.world_T_object
+    assert (s.world_T_object(name) is not None) == placed and "re-solved" in hows, (hows, placed)

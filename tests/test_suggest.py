@@ -177,3 +177,13 @@ def test_information_never_offers_two_views_of_the_object_from_nearly_the_same_d
     free = [s.frame for s in suggest_frames(scene, sol, name, 12, "information", report=rep, min_angle_deg=0)]
     assert len(out) == 12 and closest_deg(out).min() >= 5.0
     assert closest_deg(free).min() < 5.0
+
+
+def test_cli_says_when_the_angle_rule_leaves_fewer_frames(case):
+    _, scene, _, _ = case
+    assert CliRunner().invoke(main, ["solve", str(scene.root)]).exit_code == 0
+    r = CliRunner().invoke(main, ["suggest-frames", str(scene.root), "--object", "hammer", "-n", "500"])
+    assert r.exit_code == 0 and "at least 5 degrees from the annotated frames and each other" in r.output, r.output
+    r = CliRunner().invoke(main, ["suggest-frames", str(scene.root), "--object", "hammer", "--method", "fps",
+                                  "--min-angle", "9"])
+    assert r.exit_code == 2 and "--min-angle does nothing without --method information" in r.output, r.output
