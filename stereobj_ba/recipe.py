@@ -279,13 +279,25 @@ def _toml_line(text: str, key: str) -> int | None:
     want = key.split(".")
     table: list[str] = []
     best, best_len = None, 0
+    in_string = None                              # the delimiter of a multi-line string being read
+
+    def names(s):
+        return [p.strip().strip('"').strip("'") for p in s.split(".")]
     for n, raw in enumerate(text.splitlines(), 1):
         line = raw.strip()
+        if in_string:                             # a line inside a multi-line string is no key
+            if line.count(in_string) % 2:
+                in_string = None
+            continue
         if line.startswith("[") and not line.startswith("[["):
-            table = [p.strip().strip('"') for p in line.strip("[] \t").split("]")[0].split(".")]
+            table = names(line.strip("[] \t").split("]")[0])
             path = table
         elif "=" in line and not line.startswith("#"):
-            path = table + [p.strip().strip('"') for p in line.split("=", 1)[0].split(".")]
+            lhs, rhs = line.split("=", 1)
+            path = table + names(lhs)
+            for q in ('"""', "'''"):
+                if rhs.count(q) % 2:              # opens a multi-line string it does not close
+                    in_string = q
         else:
             continue
         m = 0

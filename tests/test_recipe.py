@@ -231,3 +231,13 @@ def test_a_recipe_nested_too_deep_is_one_error_not_a_traceback(tmp_path):
     p.write_text("click_px = " + "[" * 600 + "]" * 600 + "\n")
     with pytest.raises(RecipeError, match="deep.toml: invalid TOML"):
         load_recipe(p)
+
+
+def test_a_recipe_error_line_skips_multi_line_strings_and_reads_quoted_keys(tmp_path):
+    p = tmp_path / "doc.toml"
+    p.write_text('description = """\nmode = joint\n[noise]\n"""\nmode = "both"\n')
+    with pytest.raises(RecipeError, match=r"doc.toml:5: mode: must be one of"):
+        load_recipe(p)
+    p.write_text("[noise]\n'click_px' = -1\n")
+    with pytest.raises(RecipeError, match=r"doc.toml:2: noise.click_px"):
+        load_recipe(p)

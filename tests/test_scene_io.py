@@ -1295,8 +1295,9 @@ def test_a_discrete_symmetry_must_list_every_symmetry(tmp_path, scene_files):
     """A square plate's 90 deg turn alone: its 180 and 270 deg turns are symmetries too, and a scorer or
     a relabel that did not know them would call the 180 deg twin 90 deg wrong."""
     sq = [[0.04, 0.0, 0.0], [0.0, 0.04, 0.0], [-0.04, 0.0, 0.0], [0.0, -0.04, 0.0], [0.0, 0.0, 0.02]]
-    e = _symmetry_error(tmp_path / "a", copy.deepcopy(scene_files), sq, [[1, 2, 3, 0, 4]])
+    e = _symmetry_error(tmp_path / "a", copy.deepcopy(scene_files), sq, [[0, 1, 2, 3, 4], [1, 2, 3, 0, 4]])
     assert e.key.endswith("keypoint_permutations") and "[2, 3, 0, 1, 4]" in e.reason
+    assert "applying [1] then [1]" in e.reason               # the file's indices (the listed identity counts)
     obj = _load_object(tmp_path / "b", copy.deepcopy(scene_files), sq,
                        [[1, 2, 3, 0, 4], [2, 3, 0, 1, 4], [3, 0, 1, 2, 4]])
     assert len(obj.symmetry.keypoint_permutations) == 3

@@ -464,7 +464,7 @@ def _load_symmetry(ctx: _Ctx, s, kps: np.ndarray, p: str) -> Symmetry:
     _misspelt(ctx, s, keys, p, f"a {kind} symmetry's keys are {', '.join(keys)}")
     if kind == "discrete":
         perms = ctx.get(s, "keypoint_permutations", list, p)
-        rows = []
+        rows, at = [], []                    # the permutations and their indices in the file
         for j, perm in enumerate(perms):
             key = f"{p}.keypoint_permutations[{j}]"
             ctx.check_type(perm, list, key)
@@ -476,17 +476,19 @@ def _load_symmetry(ctx: _Ctx, s, kps: np.ndarray, p: str) -> Symmetry:
                 continue                     # the identity is every object's: not a symmetry to list
             _check_rigid_permutation(ctx, kps, perm, key)
             rows.append(perm)
+            at.append(j)
         if not rows:
             raise ctx.error(f"{p}.keypoint_permutations", "a discrete symmetry needs at least one permutation "
                                                            "other than the identity")
-        have = {tuple(r) for r in rows} | {tuple(range(n_kp))}
-        for i, a in enumerate(rows):
-            for j, b in enumerate(rows):
-                ab = tuple(int(b[k]) for k in a)          # S_a then S_b: keypoint i -> a[i] -> b[a[i]]
-                if ab not in have:
+        P = np.array(rows, np.int64)
+        have = {r.tobytes() for r in P} | {np.arange(n_kp, dtype=np.int64).tobytes()}
+        for i in range(len(P)):
+            ab = P[:, P[i]]                   # S_i then S_j: keypoint k -> P[i][k] -> P[j][P[i][k]], every j
+            for j in range(len(P)):
+                if ab[j].tobytes() not in have:
                     raise ctx.error(f"{p}.keypoint_permutations",
-                                    f"not every symmetry is listed: applying [{i}] then [{j}] gives {list(ab)}, "
-                                    f"a symmetry too (the contract lists one permutation for each)")
+                                    f"not every symmetry is listed: applying [{at[i]}] then [{at[j]}] gives "
+                                    f"{ab[j].tolist()}, a symmetry too (the contract lists one permutation for each)")
         return Symmetry("discrete", np.array(rows, np.int64))
     if kind == "continuous":
         axis = ctx.array(ctx.get(s, "axis", path=p), (3,), f"{p}.axis")
