@@ -40,24 +40,38 @@ def _axis_rotation(obj: ObjectModel, theta: float) -> np.ndarray:
 
 
 def closest_twin(obj: ObjectModel, world_T_est: np.ndarray, world_T_true: np.ndarray) -> np.ndarray:
-    """The symmetric twin of the true pose closest to the estimate: of a discrete symmetry's, the one
-    nearest in keypoint distance; about a continuous symmetry's axis, the one nearest in rotation (in
-    closed form; its rotation error is then the angle between the two poses' axes, whatever the
-    keypoints: on the axis they would leave the phase arbitrary)."""
+    """The symmetric twin of the true pose closest to the estimate in keypoint distance (a discrete
+    symmetry's twins, or in closed form the phase about a continuous symmetry's axis); for keypoints all
+    on the axis, which leave the phase free, the twin nearest in rotation."""
+    kp = obj.keypoints
     if obj.symmetry.type == "continuous":
         a = obj.symmetry.axis / np.linalg.norm(obj.symmetry.axis)
-        M = world_T_true[:3, :3].T @ world_T_est[:3, :3]
-        # trace(R(t)^T M) = alpha cos t + beta sin t + a^T M a, R(t) the rotation by t about a
+        p = obj.symmetry.point
+        q = kp - p                                               # about the axis point, object frame
+        e = transform_points(world_T_est, kp[None])[0]
+        g = (e - world_T_true[:3, 3]) @ world_T_true[:3, :3] - p  # the estimate's keypoints, same frame
+        # sum |R(t) q - g|^2 = const - 2 (A cos t + B sin t): R(t) the rotation by t about a
+        A = float(np.sum(g * q) - np.sum((q @ a) * (g @ a)))
+        B = float(np.sum(g * np.cross(a, q)))
+        if np.hypot(A, B) > 1e-9 * np.sum(np.linalg.norm(g, axis=1) * np.linalg.norm(np.cross(a, q), axis=1)) + 1e-300:
+            return world_T_true @ _axis_rotation(obj, float(np.arctan2(B, A)))
+        M = world_T_true[:3, :3].T @ world_T_est[:3, :3]         # no keypoint off the axis: by rotation
         ax = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-        alpha, beta = np.trace(M) - a @ M @ a, float(np.sum(ax * M))
-        return world_T_true @ _axis_rotation(obj, float(np.arctan2(beta, alpha)))
-    kp = obj.keypoints
+        return world_T_true @ _axis_rotation(obj, float(np.arctan2(np.sum(ax * M), np.trace(M) - a @ M @ a)))
     est = transform_points(world_T_est, kp[None])[0]
 
     def err(T):
         return np.sum((transform_points(T, kp[None])[0] - est) ** 2)
 
     return min((world_T_true @ S for S in symmetry_transforms(obj)), key=err)
+
+
+def axis_angle_deg(obj: ObjectModel, world_T_est: np.ndarray, world_T_true: np.ndarray) -> float:
+    """A continuous-symmetry object's rotation error: the angle between the two poses' axes (deg), the
+    rotation about the axis being no error."""
+    a = obj.symmetry.axis / np.linalg.norm(obj.symmetry.axis)
+    c = float((world_T_est[:3, :3] @ a) @ (world_T_true[:3, :3] @ a))
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(world_T_est[:3, :3] @ a, world_T_true[:3, :3] @ a)), c)))
 
 
 def _mesh_points(scene: Scene, obj: ObjectModel, n: int | None = None) -> np.ndarray | None:
@@ -98,7 +112,8 @@ def evaluate(scene: Scene, est: SceneEstimate, truth: SceneEstimate) -> dict:
         kp_e = transform_points(T, obj.keypoints[None])[0]
         kp_t = transform_points(Tt, obj.keypoints[None])[0]
         row = {
-            "rotation_deg": float(np.degrees(rotation_angle(d[:3, :3]))),
+            "rotation_deg": (axis_angle_deg(obj, T, Tt) if obj.symmetry.type == "continuous"
+                             else float(np.degrees(rotation_angle(d[:3, :3])))),
             "translation_mm": float(np.linalg.norm(T[:3, 3] - Tt[:3, 3]) * 1e3),
             "keypoint_rmse_mm": float(np.sqrt(np.mean(np.sum((kp_e - kp_t) ** 2, 1))) * 1e3),
         }

@@ -190,22 +190,31 @@ def test_add_is_the_mean_over_every_stored_vertex(solved, tmp_path):
 
 
 def test_a_body_of_revolution_is_scored_by_its_axis_whatever_its_keypoints():
-    """About a continuous symmetry's axis the phase is arbitrary: the twin of the truth is the one nearest
-    in rotation, so the rotation error is the angle between the axes, also where every keypoint is on the
-    axis (nearest in keypoint distance, any phase would do, and the truth itself scored 179 deg)."""
+    """About a continuous symmetry's axis the phase is no error: the rotation error is the angle between
+    the axes, and the twin of the truth the one nearest in keypoint distance (closed form, checked on a
+    fine grid), or for keypoints all on the axis (any phase fits them; the truth itself scored 179 deg)
+    the one nearest in rotation."""
     from types import SimpleNamespace as NS
 
-    from stereobj_ba.evaluate import _axis_rotation, closest_twin
+    from stereobj_ba.evaluate import _axis_rotation, axis_angle_deg, closest_twin
     from stereobj_ba.frames import inv_T, make_T, rodrigues, rotation_angle
     rng = np.random.default_rng(0)
-    for kps in (np.array([[0.0, 0, 0], [0, 0, 0.1]]), np.array([[0.0, 0, 0], [0.002, 0, 0.05]])):
-        a = np.array([0.0, 0.0, 1.0])
+    a = np.array([0.0, 0.0, 1.0])
+    for kps in (np.array([[0.01, 0, 0], [0.01, 0, 0.1]]), np.array([[0.0, 0, 0], [0.002, 0, 0.05], [0.03, 0.01, 0.0]])):
         obj = NS(symmetry=NS(type="continuous", axis=a, point=np.array([0.01, 0.0, 0.0])), keypoints=kps)
         for _ in range(4):
             Tt = make_T(rodrigues(rng.standard_normal(3)), rng.standard_normal(3))
             tilt = rodrigues(np.cross(a, rng.standard_normal(3)) * 0.002)
-            Te = Tt @ _axis_rotation(obj, rng.uniform(-3, 3)) @ make_T(tilt, np.zeros(3))
-            err = np.degrees(rotation_angle((inv_T(closest_twin(obj, Te, Tt)) @ Te)[:3, :3]))
+            Te = Tt @ _axis_rotation(obj, rng.uniform(-3, 3)) @ make_T(tilt, rng.standard_normal(3) * 1e-3)
             axes = np.degrees(np.arccos(np.clip((Te[:3, :3] @ a) @ (Tt[:3, :3] @ a), -1, 1)))
-            assert err == pytest.approx(axes, abs=1e-6)
-            assert np.degrees(rotation_angle((inv_T(closest_twin(obj, Tt, Tt)) @ Tt)[:3, :3])) < 1e-5
+            assert axis_angle_deg(obj, Te, Tt) == pytest.approx(axes, abs=1e-6)
+            tw = closest_twin(obj, Te, Tt)
+            if kps.shape[0] == 2:          # on the axis: nearest in rotation, its error the axes' angle
+                assert np.degrees(rotation_angle((inv_T(tw) @ Te)[:3, :3])) == pytest.approx(axes, abs=1e-6)
+            else:                          # nearest in keypoint distance
+                e = Te[:3, :3] @ kps.T
+                d = [np.sum(((Tt @ _axis_rotation(obj, t))[:3, :3] @ kps.T + (Tt @ _axis_rotation(obj, t))[:3, 3:]
+                             - e - Te[:3, 3:]) ** 2) for t in np.linspace(-np.pi, np.pi, 20001)]
+                got = np.sum((tw[:3, :3] @ kps.T + tw[:3, 3:] - e - Te[:3, 3:]) ** 2)
+                assert got <= min(d) * (1 + 1e-9)
+            assert axis_angle_deg(obj, Tt, Tt) < 1e-9
