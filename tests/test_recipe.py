@@ -209,20 +209,21 @@ def test_every_key_left_out_is_default_tomls():
     assert r.robust["rig_corners"] == d.robust["rig_corners"]
 
 
-def test_a_recipe_error_names_the_line_of_its_key(tmp_path):
+@pytest.mark.parametrize("text, match", [
+    ('name = "x"\n\n[noise]\nclick_px = 2.0\n\n[robust]\nclicks = { name = "hubr" }\n\n[optimizer]\nmax_iteration = 5\n',
+     r"mine.toml:7: robust.clicks.name: unknown kernel 'hubr'"),
+    ('name = "x"\n\n[noise]\nclick_px = 2.0\n\n[optimizer]\nmax_iteration = 5\n',
+     r"mine.toml:7: optimizer: unknown key 'max_iteration'"),
+    ('nam = "x"\n', r"mine.toml:1: unknown key 'nam'"),
+    ('[noise]\n# sigma\nclick_px = -1\n', r"mine.toml:3: noise.click_px: must be positive"),
+    ('description = """\nmode = joint\n[noise]\n"""\nmode = "both"\n', r"mine.toml:5: mode: must be one of"),
+    ("[noise]\n'click_px' = -1\n", r"mine.toml:2: noise.click_px"),
+])
+def test_a_recipe_error_names_the_line_of_its_key(tmp_path, text, match):
+    """The file's line of the key (multi-line strings are no keys; quoted keys are read unquoted)."""
     p = tmp_path / "mine.toml"
-    p.write_text('name = "x"\n\n[noise]\nclick_px = 2.0\n\n[robust]\nclicks = { name = "hubr" }\n\n'
-                 '[optimizer]\nmax_iteration = 5\n')
-    with pytest.raises(RecipeError, match=r"mine.toml:7: robust.clicks.name: unknown kernel 'hubr'"):
-        load_recipe(p)
-    p.write_text('name = "x"\n\n[noise]\nclick_px = 2.0\n\n[optimizer]\nmax_iteration = 5\n')
-    with pytest.raises(RecipeError, match=r"mine.toml:7: optimizer: unknown key 'max_iteration'"):
-        load_recipe(p)
-    p.write_text('nam = "x"\n')
-    with pytest.raises(RecipeError, match=r"mine.toml:1: unknown key 'nam'"):
-        load_recipe(p)
-    p.write_text('[noise]\n# sigma\nclick_px = -1\n')
-    with pytest.raises(RecipeError, match=r"mine.toml:3: noise.click_px: must be positive"):
+    p.write_text(text)
+    with pytest.raises(RecipeError, match=match):
         load_recipe(p)
 
 
@@ -230,14 +231,4 @@ def test_a_recipe_nested_too_deep_is_one_error_not_a_traceback(tmp_path):
     p = tmp_path / "deep.toml"
     p.write_text("click_px = " + "[" * 600 + "]" * 600 + "\n")
     with pytest.raises(RecipeError, match="deep.toml: invalid TOML"):
-        load_recipe(p)
-
-
-def test_a_recipe_error_line_skips_multi_line_strings_and_reads_quoted_keys(tmp_path):
-    p = tmp_path / "doc.toml"
-    p.write_text('description = """\nmode = joint\n[noise]\n"""\nmode = "both"\n')
-    with pytest.raises(RecipeError, match=r"doc.toml:5: mode: must be one of"):
-        load_recipe(p)
-    p.write_text("[noise]\n'click_px' = -1\n")
-    with pytest.raises(RecipeError, match=r"doc.toml:2: noise.click_px"):
         load_recipe(p)
