@@ -420,6 +420,11 @@ def evaluate(scene, solution_dir, as_json, graph):
     if given is not None:
         _graph_recipe(sol, given)          # another recipe than the solve's is refused, as covariance does
     gt = load_ground_truth(scene / "ground_truth.json")
+    lost = [n for n in sol.world_T_object if n not in gt.world_T_object]
+    if lost:
+        from .errors import SceneFormatError
+        raise SceneFormatError(str(scene / "ground_truth.json"), f"no pose for object {lost[0]!r}, which the "
+                               f"solution has", key="objects")
     ev = run(sc, sol, gt)
     click.echo(json.dumps(ev, indent=1) if as_json else format_evaluation(ev))
     if not as_json:

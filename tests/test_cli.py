@@ -859,3 +859,13 @@ def test_options_that_would_do_nothing_are_refused(scene_dir, tmp_path):
     assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
     r = CliRunner().invoke(main, ["evaluate", str(d), "--graph", "sequential"])
     assert r.exit_code == 2 and "not the recipe the solution was solved with" in r.output, r.output
+
+
+def test_evaluate_names_the_ground_truth_file_and_key_an_object_is_missing_from(scene_dir, tmp_path):
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    gt = json.loads((d / "ground_truth.json").read_text())
+    del gt["objects"]["hammer"]
+    (d / "ground_truth.json").write_text(json.dumps(gt))
+    r = CliRunner().invoke(main, ["evaluate", str(d)])
+    assert r.exit_code == 2 and "ground_truth.json: key 'objects': no pose for object 'hammer'" in r.output, r.output
