@@ -27,6 +27,7 @@ from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
+import scipy.linalg
 
 from . import keys
 from .clickgeom import click_cameras, click_world_points
@@ -171,31 +172,28 @@ def observable_covariance(cov_with_prior: np.ndarray, prior_sigma: float, radius
 
     The data's marginal information is the inverse marginal minus the weak prior. ``gauge``: a unit
     tangent direction a prior of its own holds fixed (a continuous object's rotation about its axis,
-    at ``rigid_m``): the information is then taken across it only (the inverse of the marginal's block
-    across it, exact whatever that prior's weight), so the prior's 1e12 does not set the scale below.
-    The information's eigenvectors are taken in metric units (rotation times the object's radius vs
-    translation), so "small" means the same for both; directions with eigenvalue below
-    UNOBSERVABLE_REL of the largest are unobservable (the gauge always is). Returns (covariance: the
-    inverse of the information across those directions, zero along them; (k, 6) unit tangent
-    directions).
+    at ``rigid_m``): it is unobservable by definition, listed first, and the information is taken across
+    it only (the inverse of the marginal's block across it: conditioning on it), so the prior's 1e12
+    does not set the scale below. Across the gauge, the information's eigenvectors are taken in metric
+    units (rotation times the object's radius vs translation), so "small" means the same for both;
+    directions with eigenvalue below UNOBSERVABLE_REL of the largest are unobservable too. Returns
+    (covariance: the inverse of the information across every unobservable direction, zero along them;
+    (k, 6) unit tangent directions).
     """
     cov_with_prior = (cov_with_prior + cov_with_prior.T) / 2
-    if gauge is None:
-        info = np.linalg.inv(cov_with_prior) - np.eye(6) / prior_sigma**2
-    else:
-        B = _complement(np.asarray(gauge, float)[None])
-        info = B @ (np.linalg.inv(B.T @ cov_with_prior @ B) - np.eye(5) / prior_sigma**2) @ B.T
+    G = np.zeros((0, 6)) if gauge is None else np.asarray(gauge, float)[None] / np.linalg.norm(gauge)
+    B = _complement(G) if len(G) else np.eye(6)                   # (6, 6 - len(G)): across the gauge
+    info = np.linalg.inv(B.T @ cov_with_prior @ B) - np.eye(B.shape[1]) / prior_sigma**2
     info = (info + info.T) / 2
-    M = np.diag([radius] * 3 + [1.0] * 3)                 # xi_metric = M xi
-    Mi = np.linalg.inv(M)
-    w, V = np.linalg.eigh(Mi.T @ info @ Mi)
+    M2 = np.diag([radius**2] * 3 + [1.0] * 3)                     # |xi|^2 in metric units: xi^T M2 xi
+    w, Y = scipy.linalg.eigh(info, B.T @ M2 @ B)                  # eigenvectors in metric units
     bad = w < UNOBSERVABLE_REL * max(w[-1], 1e-300)
-    if not bad.any():
-        return np.linalg.inv(info), np.zeros((0, 6))
-    dirs = (Mi @ V[:, bad]).T
-    dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-    B = _complement(dirs)
-    cov = B @ np.linalg.inv(B.T @ info @ B) @ B.T if B.shape[1] else np.zeros((6, 6))
+    dirs = (B @ Y[:, bad]).T
+    dirs = np.vstack([G, dirs / np.linalg.norm(dirs, axis=1, keepdims=True)]) if bad.any() else G
+    if not len(dirs):                                             # (then B is the identity)
+        return np.linalg.inv(info), dirs
+    C = B.T @ _complement(dirs)                                   # across them, in B's coordinates
+    cov = B @ C @ np.linalg.inv(C.T @ info @ C) @ C.T @ B.T if C.shape[1] else np.zeros((6, 6))
     return (cov + cov.T) / 2, dirs
 
 
@@ -558,13 +556,8 @@ def _objects(scene, meas, sol, bundle, root, dims, root_cov, scales, click_rows,
         j = root.index(k)
         P_prior = root_cov[off[j]:off[j + 1], off[j]:off[j + 1]]
         radius = max(float(np.max(np.linalg.norm(obj.keypoints - obj.keypoints.mean(0), axis=1))), 1e-3)
-        sym = symmetry_direction(obj)
+        sym = symmetry_direction(obj)           # the gauge about the axis: unobservable by definition
         P, unobs = observable_covariance(P_prior, WEAK_PRIOR_SIGMA, radius, gauge=sym)
-        if sym is not None and not any(abs(u @ sym) > 0.99 for u in unobs):
-            # the gauge about the axis is arbitrary by definition: report it even if clicks pinned it
-            Q = np.eye(6) - np.outer(sym, sym)
-            P = Q @ P @ Q
-            unobs = np.vstack([unobs, sym[None]]) if len(unobs) else sym[None]
         n_unobs += len(unobs)
         T = sol.world_T_object[name]
         kp = keypoint_covariances(T, obj.keypoints, P)
@@ -572,9 +565,6 @@ def _objects(scene, meas, sol, bundle, root, dims, root_cov, scales, click_rows,
         H = _clicks_only_covariance(scene, meas, sol, oi, scales["clicks"], click_rows, click_kernel)
         Pc, _ = observable_covariance(np.linalg.inv(H + np.eye(6) / WEAK_PRIOR_SIGMA**2), WEAK_PRIOR_SIGMA, radius,
                                       gauge=sym)
-        if sym is not None:
-            Q = np.eye(6) - np.outer(sym, sym)
-            Pc = Q @ Pc @ Q
         kpc = keypoint_covariances(T, obj.keypoints, Pc)
         total = np.trace(kp, axis1=1, axis2=2).sum()
         share = float(np.clip(np.trace(kpc, axis1=1, axis2=2).sum() / total, 0, 1)) if total > 0 else 0.0
