@@ -19,7 +19,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import StereoObjBAError
-from .frames import inv_T, kabsch, make_T, rodrigues, rotation_angle, transform_points
+from .frames import inv_T, kabsch, make_T, rodrigues, rotation_angle, skew, transform_points
 from .io.mesh import load_mesh
 from .scene import ObjectModel, Scene, SceneEstimate
 
@@ -56,8 +56,7 @@ def closest_twin(obj: ObjectModel, world_T_est: np.ndarray, world_T_true: np.nda
         if np.hypot(A, B) > 1e-9 * np.sum(np.linalg.norm(g, axis=1) * np.linalg.norm(np.cross(a, q), axis=1)) + 1e-300:
             return world_T_true @ _axis_rotation(obj, float(np.arctan2(B, A)))
         M = world_T_true[:3, :3].T @ world_T_est[:3, :3]         # no keypoint off the axis: by rotation
-        ax = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-        return world_T_true @ _axis_rotation(obj, float(np.arctan2(np.sum(ax * M), np.trace(M) - a @ M @ a)))
+        return world_T_true @ _axis_rotation(obj, float(np.arctan2(np.sum(skew(a) * M), np.trace(M) - a @ M @ a)))
     est = transform_points(world_T_est, kp[None])[0]
 
     def err(T):

@@ -742,6 +742,12 @@ def can_place(obj, frames, views, keypoints) -> bool:
     return one_view >= 4 or both_views >= 3 or (obj.symmetry.type != "continuous" and multi_view >= 3)
 
 
+def placement_rule(obj) -> str:
+    """:func:`can_place`'s rule for ``obj``, in words for a message."""
+    return ("4 keypoints in one view of a frame, or 3 in both views of one" if obj.symmetry.type == "continuous"
+            else "4 keypoints in one view, or 3 in two views")
+
+
 def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, frames=None,
                 world_T_left=None, phases_out: dict | None = None,
                 unplaced_out: dict | None = None, aside_out: list | None = None) -> dict[str, np.ndarray]:

@@ -56,7 +56,7 @@ from .covariance import _dims, _joint, keypoint_jacobian
 from .errors import StereoObjBAError
 from .frames import inv_T
 from .graph.build import _cal, noise_models, phase_prior, phased_frame_ties
-from .initialize import can_place, fit_phase, points_about_axis, project_ideal
+from .initialize import can_place, fit_phase, placement_rule, points_about_axis, project_ideal
 from .scene import Annotations, Scene, SceneEstimate
 from .solve import SolveResult, extract_estimate, pose_labels, solve
 from .robust import chi2_1_quantile, chi2_2_quantile
@@ -525,11 +525,9 @@ class Session:
             return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0,
                                f"frame {frame} is not a rig frame the solve posed")
         if not self.isam.valueExists(keys.O(oi)) and not self._placeable(name):    # no solve could place it yet
-            need = ("4 keypoints in one view of a frame or 3 in both views of one"
-                    if self.scene.spec.objects[name].symmetry.type == "continuous" else
-                    "4 keypoints in one view or 3 in two views")
             return ClickResult(cid, "waiting", False, None, None, time.perf_counter() - t0,
-                               f"{name!r} is not placed yet: it needs {need}")
+                               f"{name!r} is not placed yet: it needs "
+                               f"{placement_rule(self.scene.spec.objects[name])}")
         before = {i: x.flagged for i, x in enumerate(self._clicks) if not x.removed and i != cid}
         snap = {i: (x.flagged, x.factor, x.waits_for_phase, x.fixes_phase)
                 for i, x in enumerate(self._clicks) if not x.removed}
@@ -717,16 +715,21 @@ class Session:
         try:
             self.resolve()
         except StereoObjBAError:
-            c.removed = False              # not removed after all: the session as it was
-            if relabel is not None:
-                self._relabels[(c.object, c.frame)] = relabel
-            if self._broken:
-                self.resolve()
-            else:
-                c.factor = self._insert_factor(old)
-                self._estimate = None
+            self._put_back(c, relabel, old, rebuild=self._broken)
             raise
         return "re-solved"
+
+    def _put_back(self, c: _Click, relabel, factor, rebuild: bool) -> None:
+        """A removed click back as it was (a failed edit): its frame's relabel, and its factor (``factor``,
+        as iSAM2 held it) back into the graph, or the graph rebuilt with it (``rebuild``)."""
+        c.removed = False
+        if relabel is not None:
+            self._relabels[(c.object, c.frame)] = relabel
+        if rebuild:
+            self.resolve()
+        elif factor is not None:
+            c.factor = self._insert_factor(factor)
+        self._estimate = None
 
     def move_click(self, click_id: int, uv) -> ClickResult:
         """Move a click to other pixels (remove and add: it gets a new id). All or nothing: if the add
@@ -739,15 +742,8 @@ class Session:
         how = self.remove_click(click_id)
         try:
             r = self.add_click(c.object, c.frame, VIEWS[c.view], c.keypoint, uv, sigma)
-        except StereoObjBAError:
-            c.removed = False
-            if relabel is not None:
-                self._relabels[(c.object, c.frame)] = relabel
-            if how == "re-solved":         # the graph was rebuilt without it: again with it
-                self.resolve()
-            elif old is not None:
-                c.factor = self._insert_factor(old)
-            self._estimate = None
+        except StereoObjBAError:           # a re-solved removal rebuilt the graph without it: again with it
+            self._put_back(c, relabel, old, rebuild=how == "re-solved")
             raise
         return replace(r, how="re-solved" if how == "re-solved" else r.how)
 

@@ -21,7 +21,7 @@ from .errors import SolveError, StereoObjBAError
 from .frames import inv_T
 from .graph import build_graph
 from .graph.build import GraphBundle, elimination_ordering
-from .initialize import Initialization, can_place, sequential_pipeline
+from .initialize import Initialization, can_place, placement_rule, sequential_pipeline
 from .measurements import Measurements, build_measurements
 from .recipe import GraphRecipe, load_recipe, recipe_source, recipe_to_dict
 from .residuals import FAMILIES, residual_summary, residuals, whitened_chi2
@@ -530,8 +530,8 @@ def _undetermined(scene, meas, est, flagged) -> dict[str, str]:
     for oi in _unposed(scene, ck, kept, est.world_T_object):
         n_kept, n_all = int(np.sum(ck.obj[kept] == oi)), int(np.sum(ck.obj[used] == oi))
         out[names[oi]] = (f"{n_all - n_kept} of its {n_all} clicks in solved frames were flagged by the outlier "
-                          f"test, and the {n_kept} left do not pose it (4 keypoints in one view, or 3 in two "
-                          f"views): check its clicks")
+                          f"test, and the {n_kept} left do not pose it ({placement_rule(scene.spec.objects[names[oi]])}): "
+                          f"check its clicks")
     return out
 
 

@@ -459,8 +459,7 @@ def _load_symmetry(ctx: _Ctx, s, kps: np.ndarray, p: str) -> Symmetry:
     kind = ctx.get(s, "type", str, p)
     if kind == "none":
         return Symmetry()
-    keys = {"none": ("type",), "discrete": ("type", "keypoint_permutations"),
-            "continuous": ("type", "axis", "point")}.get(kind, ())
+    keys = {"discrete": ("type", "keypoint_permutations"), "continuous": ("type", "axis", "point")}.get(kind, ())
     _misspelt(ctx, s, keys, p, f"a {kind} symmetry's keys are {', '.join(keys)}")
     if kind == "discrete":
         perms = ctx.get(s, "keypoint_permutations", list, p)
@@ -489,7 +488,7 @@ def _load_symmetry(ctx: _Ctx, s, kps: np.ndarray, p: str) -> Symmetry:
                     raise ctx.error(f"{p}.keypoint_permutations",
                                     f"not every symmetry is listed: applying [{at[i]}] then [{at[j]}] gives "
                                     f"{ab[j].tolist()}, a symmetry too (the contract lists one permutation for each)")
-        return Symmetry("discrete", np.array(rows, np.int64))
+        return Symmetry("discrete", P)
     if kind == "continuous":
         axis = ctx.array(ctx.get(s, "axis", path=p), (3,), f"{p}.axis")
         norm = np.linalg.norm(axis)
@@ -502,16 +501,19 @@ def _load_symmetry(ctx: _Ctx, s, kps: np.ndarray, p: str) -> Symmetry:
     raise ctx.error(f"{p}.type", f"unknown symmetry type {kind!r} (none, discrete, continuous)")
 
 
+def _looks_like(key, name: str, ratio: float, prefix: int) -> bool:
+    """Whether ``key`` looks like a misspelt ``name``: its first ``prefix`` letters, or difflib's ratio."""
+    import difflib
+    low = str(key).lower()
+    return low.startswith(name[:prefix]) or difflib.SequenceMatcher(None, low, name).ratio() >= ratio
+
+
 def _misspelt(ctx: _Ctx, o: dict, known, p: str, hint: str) -> None:
     """Refuse a key of ``o`` that is none of ``known`` but looks like one of them that is missing (difflib's
-    ratio >= 0.75, or one of them as a prefix): a typo would silently drop what it meant to say."""
-    import difflib
+    ratio >= 0.75, or its first four letters): a typo would silently drop what it meant to say."""
     missing = [k for k in known if k not in o]
     for k in o:
-        if k in known:
-            continue
-        low = str(k).lower()
-        if any(low.startswith(m[:4]) or difflib.SequenceMatcher(None, low, m).ratio() >= 0.75 for m in missing):
+        if k not in known and any(_looks_like(k, m, 0.75, 4) for m in missing):
             raise ctx.error(f"{p}.{k}", f"unknown key; {hint}")
 
 
@@ -785,12 +787,10 @@ _ANNOTATION_KEYS = ("object", "frame", "view", "keypoint", "uv", "sigma_px")
 
 def _misspelt_sigma(ctx, o: dict) -> None:
     """Refuse a number under a key that looks like a misspelt "sigma_px" (module docstring)."""
-    import difflib
     for k, v in o.items():
         if k in _ANNOTATION_KEYS or isinstance(v, bool) or not isinstance(v, (int, float)):
             continue
-        low = k.lower()
-        if low.startswith("sigma") or difflib.SequenceMatcher(None, low, "sigma_px").ratio() >= 0.8:
+        if _looks_like(k, "sigma_px", 0.8, 5):
             raise ctx.error(k, "unknown key; a click's own standard deviation is 'sigma_px' (pixels)")
 
 
