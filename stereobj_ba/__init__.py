@@ -7,33 +7,51 @@ Example:
     >>> sb.write_solution(result, "data_samples/small/solution")    # doctest: +SKIP
     >>> report = sb.covariance(scene, result.estimate)              # doctest: +SKIP
 
-The detector and frame suggestion load on first use. solve, covariance and evaluate load at once:
-their functions share their modules' names, and a lazy attribute would be shadowed by the
-submodule as soon as anything imported it.
+Every name below but the exceptions loads on first use, so `import stereobj_ba` (and the
+command line's start, its --help, a Ctrl-C in its first second) costs no gtsam, OpenCV or
+scipy import. Three functions share their modules' names (solve, covariance, evaluate): the
+package keeps the function when the import system binds the submodule of that name
+(_Package.__setattr__), so `stereobj_ba.solve` is always the function; the modules are
+`importlib.import_module("stereobj_ba.solve")` and so on.
 """
+import sys
+import types
 from importlib import import_module
 
 from .errors import (InitializationError, RecipeError, SceneFormatError, SolveError, StereoObjBAError,
                      UnderconstrainedError)
-from .io.outputs import write_solution
-from .io.scene_io import (load_annotations, load_flags, load_ground_truth, load_poses, load_rig_detections,
-                          load_scene, load_scene_spec, load_solution, load_static_detections, save_annotations,
-                          save_flags, save_ground_truth, save_poses, save_rig_detections, save_scene, save_scene_spec,
-                          save_solution, save_static_detections)
-from .recipe import GraphRecipe, load_recipe
-from .scene import Annotations, Flags, PoseLabels, RigDetections, Scene, SceneEstimate, SceneSpec, StaticDetections
-from .solve import SolveResult, solve                      # noqa: E402  (after the light imports)
-from .covariance import CovarianceReport, covariance       # noqa: E402
-from .evaluate import evaluate                             # noqa: E402
 
 __version__ = "0.1.0"
 
+_SCENE_IO = ("load_annotations", "load_flags", "load_ground_truth", "load_poses", "load_rig_detections",
+             "load_scene", "load_scene_spec", "load_solution", "load_static_detections", "save_annotations",
+             "save_flags", "save_ground_truth", "save_poses", "save_rig_detections", "save_scene",
+             "save_scene_spec", "save_solution", "save_static_detections")
 _LAZY = {
+    **dict.fromkeys(_SCENE_IO, "io.scene_io"),
+    "write_solution": "io.outputs",
+    "GraphRecipe": "recipe", "load_recipe": "recipe",
+    **dict.fromkeys(("Annotations", "Flags", "PoseLabels", "RigDetections", "Scene", "SceneEstimate", "SceneSpec",
+                     "StaticDetections"), "scene"),
+    "SolveResult": "solve", "solve": "solve",
+    "CovarianceReport": "covariance", "covariance": "covariance",
+    "evaluate": "evaluate",
     "detect_tags": "detect", "detect_scene": "detect", "TagDetection": "detect",
     "suggest_frames": "suggest", "Suggestion": "suggest",
     "monte_carlo": "montecarlo",
     "Session": "session", "ClickPrediction": "session", "ClickResult": "session",
 }
+_SHADOWED = frozenset(name for name, module in _LAZY.items() if name == module)
+
+
+class _Package(types.ModuleType):
+    def __setattr__(self, name, value):
+        if name in _SHADOWED and isinstance(value, types.ModuleType):
+            return          # the import system binding submodule `solve`: the name stays the function
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
 
 
 def __getattr__(name):
@@ -44,13 +62,10 @@ def __getattr__(name):
     raise AttributeError(f"module 'stereobj_ba' has no attribute {name!r}")
 
 
-__all__ = [
-    "Annotations", "ClickPrediction", "ClickResult", "CovarianceReport", "Flags", "GraphRecipe", "InitializationError", "PoseLabels", "RecipeError",
-    "RigDetections", "Scene", "SceneEstimate", "SceneFormatError", "SceneSpec", "Session", "SolveError", "SolveResult",
-    "StaticDetections", "StereoObjBAError", "Suggestion", "TagDetection", "UnderconstrainedError", "covariance",
-    "detect_scene", "detect_tags", "evaluate", "load_annotations", "load_flags", "load_ground_truth", "load_poses",
-    "load_recipe", "load_rig_detections", "load_scene", "load_scene_spec", "load_solution", "load_static_detections",
-    "monte_carlo", "save_annotations", "save_flags", "save_ground_truth", "save_poses", "save_rig_detections",
-    "save_scene", "save_scene_spec", "save_solution", "save_static_detections", "solve", "suggest_frames",
-    "write_solution",
-]
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
+
+
+__all__ = ["InitializationError", "RecipeError", "SceneFormatError", "SolveError", "StereoObjBAError",
+           "UnderconstrainedError"]
+__all__ += sorted(_LAZY)

@@ -63,6 +63,17 @@ class _Group(click.Group):
             _fail(f"{where}: {e.strerror or e}" if where else f"{e.strerror or e}")
 
 
+class _Command(click.Command):
+    def invoke(self, ctx):
+        from .procs import interrupts_held
+        with interrupts_held():     # a Ctrl-C in the first second stops the command (procs.interrupts_held)
+            import cv2, gtsam, trimesh  # noqa: F401,E401
+        return super().invoke(ctx)
+
+
+_Group.command_class = _Command
+
+
 def _fail(message: str):
     # one line whatever a name or value in the message holds (a newline, U+2028, ...)
     message = "".join(ch if ch.isprintable() or ch == " " else ch.encode("unicode_escape").decode() for ch in message)
@@ -353,17 +364,17 @@ def solve(scene, graph, out, warm):
 
     Example: stereobj-ba solve data_samples/small --graph sequential
     """
-    t0 = time.perf_counter()
+    from .io.mesh import load_mesh
     from .io.outputs import check_previous, write_solution
     from .io.scene_io import load_scene, load_solution
     from .recipe import load_recipe
     from .solve import solve as run
 
+    t0 = time.perf_counter()               # the stage times leave out the imports (~1 s: gtsam, scipy, trimesh)
     recipe = load_recipe(graph)
     if warm and recipe.mode == "sequential":
         raise click.UsageError("--warm does nothing with a sequential recipe (it runs no joint optimisation)")
     sc = load_scene(scene)
-    from .io.mesh import load_mesh
     for o in sc.spec.objects.values():     # a broken model file fails here, not in every later command
         load_mesh(sc.root, o.model)
     out = out or scene / "solution"

@@ -438,7 +438,7 @@ def check_solution_fits(scene: Scene, solution: SceneEstimate) -> None:
         bad("rig: no frame")
     extra = np.setdiff1d(solution.rig_frames, scene.rig.frame_numbers)
     if len(extra):
-        bad(f"rig: frame {int(extra[0])} has no rig detections")
+        bad(f"rig.world_T_left: frame {int(extra[0])} has no rig detections")
     for n in solution.world_T_object:
         if n not in scene.spec.objects:
             bad(f"objects: {n!r} is not an object of scene.json")

@@ -259,6 +259,7 @@ def best_pnp(obj_p: np.ndarray, uv: np.ndarray, K: np.ndarray, solvers=PNP_SOLVE
     return best, best_err
 
 
+MIN_SPREAD_M = 1e-3    # one frame's stereo keypoints seed its pose only if they spread this far off one line (2nd singular value)
 TRIM_SIGMAS = 4.0      # a click farther than this many robust sigmas from its triangulated point is not used to seed it
 CONSENSUS_MAX_CLICKS = 10    # up to this many clicks in a view, the seed's PnP also tries every subset lacking 1 or 2
 CONSENSUS_MARGIN = -2.0 * float(np.log(1e-3))   # 13.8: chi-square 2 dof at 0.999, the default click outlier test's threshold (fixed: the seed does not read the recipe)
@@ -403,7 +404,11 @@ def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarra
     K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
     cam_T_left2 = np.array([np.eye(4), inv_T(rig.left_T_right)])
     frames, groups = _groups(frame)
-    left_out = []
+    # a valid frame whose markers the static cameras all left unplaced (summary.unused_markers) has no
+    # corner to pose it by: it is left out, and says why (it went unlisted, its clicks uncounted)
+    todo = rc.frame if skip is None or not len(skip) else rc.frame[~np.isin(rc.frame, skip)]
+    left_out = [{"frame": int(f), "reason": "sees only markers the static cameras did not place (unused_markers)"}
+                for f in np.setdiff1d(todo, frames)]
     poses, kept = [], []
     prev = None
     for f, idx in zip(frames, groups):
@@ -521,6 +526,10 @@ def object_frame_poses(scene: Scene, ck, frames: np.ndarray, world_T_left: np.nd
         counts = [int(np.sum(mf & (ck.view[rows] == v))) for v in (LEFT, RIGHT)]
         v = int(np.argmax(counts))
         if counts[v] < 4:
+            w_T_o = _stereo_pose(obj, ck, rows, mf, cam_T_world, Kv)
+            if w_T_o is not None:
+                init_T.append(w_T_o)
+                fr.append(f)
             continue
         sel = np.flatnonzero(mf & (ck.view[rows] == v))
         kp_sel = obj.keypoints[ck.keypoint[rows][sel]]
@@ -563,6 +572,28 @@ def object_frame_poses(scene: Scene, ck, frames: np.ndarray, world_T_left: np.nd
     for f, Tf in zip(fr, T):
         out[int(f)] = Tf
     return out
+
+
+def _stereo_pose(obj, ck, rows, mf, cam_T_world, Kv):
+    """world_T_object from one frame's keypoints clicked in both views (at least 3, not on one line):
+    each triangulated from its two clicks, the CAD keypoints fitted to them (Kabsch); None if too few.
+    The placement rule's "3 in both views of one frame" (can_place) for a frame with under 4 clicks in
+    either view: a body of revolution is placed from one frame's clicks only."""
+    kp = ck.keypoint[rows]
+    left = {int(k): i for i, k in zip(np.flatnonzero(mf & (ck.view[rows] == LEFT)), kp[mf & (ck.view[rows] == LEFT)])}
+    pairs = [(k, left[int(k)], i) for i, k in zip(np.flatnonzero(mf & (ck.view[rows] == RIGHT)),
+                                                  kp[mf & (ck.view[rows] == RIGHT)]) if int(k) in left]
+    if len(pairs) < 3:
+        return None
+    ks = np.array([p[0] for p in pairs])
+    src = obj.keypoints[ks]
+    if np.linalg.svd(src - src.mean(0), compute_uv=False)[1] < MIN_SPREAD_M:
+        return None                     # on one line: the fit would turn freely about it
+    idx = np.array([p[1] for p in pairs] + [p[2] for p in pairs])
+    X = triangulate_dlt(np.tile(np.arange(len(pairs)), 2), len(pairs), cam_T_world[idx], Kv[idx], ck.uv[rows][idx])
+    if not np.all(np.isfinite(X)):
+        return None
+    return kabsch(src, X)
 
 
 def resolve_symmetric_labels(scene: Scene, ck, frames: np.ndarray, world_T_left: np.ndarray) -> dict:

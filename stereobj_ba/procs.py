@@ -13,6 +13,8 @@ import ctypes
 import os
 import signal
 import sys
+import threading
+from contextlib import contextmanager
 
 _PR_SET_PDEATHSIG = 1
 
@@ -55,3 +57,23 @@ def restore_sigterm(previous) -> None:
             signal.signal(signal.SIGTERM, previous)
         except ValueError:
             pass
+
+
+@contextmanager
+def interrupts_held():
+    """Hold Ctrl-C (SIGINT) and SIGTERM while the body runs and deliver them after it: for imports that a
+    KeyboardInterrupt breaks. trimesh's optional imports catch BaseException, so a Ctrl-C during them was
+    lost (the command ran on); gtsam's module initialisation turns one into ImportError "initialization
+    failed" (a traceback). Outside the main thread (where no handler can be set): nothing is held."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got = []
+    previous = {s: signal.signal(s, lambda signum, frame: got.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)    # None: set outside Python
+        for s in dict.fromkeys(got):
+            signal.raise_signal(s)

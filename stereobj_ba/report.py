@@ -23,7 +23,7 @@ def _num(x, fmt: str = ".3f", scale: float = 1.0) -> str:
 def format_report(rep: CovarianceReport, scene: Scene) -> str:
     src = "the recipe's sigmas (--fixed-sigmas)" if rep.fixed_sigmas else "sigmas estimated from the residuals"
     lines = [f"labeling error of scene '{scene.spec.name}' ({src})", ""]
-    lines.append(f"{'noise family':<16}{'recipe px':>10}{'estimated px':>14}{'used px':>9}{'measurements':>14}"
+    lines.append(f"{'noise family':<16}{'recipe px':>10}{'estimated px':>14}{'used px':>9}{'coordinates':>14}"
                  f"{'redundancy':>12}")
     for f, n in rep.noise.items():
         if n.measurements == 0:

@@ -180,7 +180,9 @@ class Annotations(_ArrayEq):
     """annotations.jsonl, one row per click.
 
     object: (n,) str; frame, keypoint: (n,) int64; view: (n,) LEFT/RIGHT;
-    uv: (n, 2) raw px; sigma_px: (n,) (nan = recipe's); line: (n,) 1-based.
+    uv: (n, 2) raw px; sigma_px: (n,) (nan = recipe's); line: (n,) 1-based;
+    extra: (n,) object, each row's keys outside the contract's (a dict, e.g. an annotation tool's
+    "annotator"), or None: save_annotations writes them back (None for the whole: no row has any).
     """
 
     object: np.ndarray
@@ -190,6 +192,11 @@ class Annotations(_ArrayEq):
     uv: np.ndarray
     sigma_px: np.ndarray
     line: np.ndarray
+    extra: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.extra is None:
+            object.__setattr__(self, "extra", np.full(len(self.frame), None, object))
 
     def __len__(self) -> int:
         return len(self.frame)

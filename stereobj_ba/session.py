@@ -122,6 +122,7 @@ class _Click:
     solved: bool = False                 # the last full solve had it
     waits_for_phase: bool = False        # a continuous object's click in a frame not posed yet (see _WAIT)
     fixes_phase: bool | None = None      # it fixes its frame's phase about the axis (None: not judged yet)
+    extra: dict | None = None            # its annotations.jsonl line's keys outside the contract's (kept)
 
 
 _WAIT = ("a body of revolution's frame is posed from a click that fixes its phase about the axis (a keypoint "
@@ -141,7 +142,8 @@ class Session:
         self.relinearize_threshold = relinearize_threshold
         a = scene.annotations
         self._clicks = [_Click(str(a.object[i]), int(a.frame[i]), int(a.view[i]), int(a.keypoint[i]),
-                               np.array(a.uv[i], float), float(a.sigma_px[i])) for i in range(len(a))]
+                               np.array(a.uv[i], float), float(a.sigma_px[i]), extra=a.extra[i])
+                        for i in range(len(a))]
         if result is None:
             result = solve(scene, recipe)
         elif result.bundle is None and result.values is not None:     # e.g. unpickled: its graph did not travel
@@ -252,11 +254,13 @@ class Session:
         """The current clicks, in id order without the removed ones, lines 1..n."""
         cs = [c for c in self._clicks if not c.removed]
         n = len(cs)
+        extra = np.empty(n, object)
+        extra[:] = [c.extra for c in cs]
         return Annotations(np.array([c.object for c in cs], dtype=str) if cs else np.zeros(0, "U1"),
                            np.array([c.frame for c in cs], np.int64), np.array([c.view for c in cs], np.int8),
                            np.array([c.keypoint for c in cs], np.int64),
                            np.array([c.uv for c in cs], float).reshape(-1, 2),
-                           np.array([c.sigma_px for c in cs], float), np.arange(1, n + 1, dtype=np.int64))
+                           np.array([c.sigma_px for c in cs], float), np.arange(1, n + 1, dtype=np.int64), extra)
 
     @property
     def estimate(self) -> SceneEstimate:
@@ -745,6 +749,7 @@ class Session:
         except StereoObjBAError:           # a re-solved removal rebuilt the graph without it: again with it
             self._put_back(c, relabel, old, rebuild=how == "re-solved")
             raise
+        self._clicks[r.id].extra = c.extra         # the same click moved: its line's other keys go with it
         return replace(r, how="re-solved" if how == "re-solved" else r.how)
 
     def click_ids(self) -> list[int]:

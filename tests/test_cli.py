@@ -869,3 +869,73 @@ def test_evaluate_names_the_ground_truth_file_and_key_an_object_is_missing_from(
     (d / "ground_truth.json").write_text(json.dumps(gt))
     r = CliRunner().invoke(main, ["evaluate", str(d)])
     assert r.exit_code == 2 and "ground_truth.json: key 'objects': no pose for object 'hammer'" in r.output, r.output
+
+
+def test_a_ctrl_c_inside_code_that_catches_baseexception_is_delivered_after_it():
+    # trimesh's optional imports catch BaseException: a Ctrl-C during them was lost (procs.interrupts_held)
+    import signal
+
+    from stereobj_ba.procs import interrupts_held
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    reached = []
+    with pytest.raises(KeyboardInterrupt):
+        with interrupts_held():
+            try:
+                signal.raise_signal(signal.SIGINT)
+                reached.append("after the signal")
+            except BaseException:       # as trimesh does
+                reached.append("swallowed")
+    assert reached == ["after the signal"]
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
+def test_a_ctrl_c_during_the_commands_imports_stops_it(scene_dir, tmp_path):
+    # the Ctrl-C arrives while a library that swallows it (as trimesh's optional imports do) is imported:
+    # before, the command ran on and wrote its solution; now it stops as a later Ctrl-C does (exit 130)
+    import subprocess
+    import sys
+    d = fresh(scene_dir, tmp_path)
+    script = (
+        "import builtins, os, signal, sys\n"
+        "real = builtins.__import__\n"
+        "def imp(name, *a, **k):\n"
+        "    if name == 'trimesh' and 'trimesh' not in sys.modules:\n"
+        "        try:\n"
+        "            os.kill(os.getpid(), signal.SIGINT)\n"
+        "            sum(range(1000))\n"
+        "        except BaseException:\n"
+        "            pass\n"
+        "    return real(name, *a, **k)\n"
+        "builtins.__import__ = imp\n"
+        "from stereobj_ba.__main__ import run\n"
+        f"sys.argv = ['stereobj-ba', 'solve', {str(d)!r}]\n"
+        "run()\n")
+    p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 130 and p.stderr.strip() == "aborted", (p.returncode, p.stderr[-500:])
+    assert not (d / "solution").exists()
+
+
+def test_importing_the_package_loads_no_heavy_dependency_and_solve_stays_the_function():
+    # `stereobj-ba --help` and a Ctrl-C in the first second need a light package import; the three
+    # functions named as their modules stay functions once the modules are imported
+    import subprocess
+    import sys
+    script = ("import sys, importlib, types\n"
+              "import stereobj_ba as sb\n"
+              "heavy = [m for m in ('gtsam', 'cv2', 'scipy', 'trimesh') if m in sys.modules]\n"
+              "import stereobj_ba.cli\n"
+              "heavy += [m for m in ('gtsam', 'cv2', 'scipy', 'trimesh') if m in sys.modules]\n"
+              "for n in ('solve', 'covariance', 'evaluate'):\n"
+              "    mod = importlib.import_module('stereobj_ba.' + n)\n"
+              "    assert isinstance(mod, types.ModuleType) and getattr(sb, n) is getattr(mod, n), n\n"
+              "assert all(hasattr(sb, n) for n in sb.__all__) and set(sb.__all__) <= set(dir(sb))\n"
+              "print(heavy)\n")
+    p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout.strip() == "[]", (p.stdout, p.stderr[-500:])
+
+
+def test_python_dash_m_runs_the_command_line():
+    import subprocess
+    import sys
+    p = subprocess.run([sys.executable, "-m", "stereobj_ba", "--help"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and p.stdout.startswith("Usage: stereobj-ba "), p.stdout + p.stderr

@@ -732,6 +732,21 @@ def test_annotations_extension_keys_stay_allowed(tmp_path, scene_files):
     assert np.isnan(ann.sigma_px[0]) and ann.sigma_px[1] == 2.0
 
 
+def test_an_outside_tools_keys_on_a_click_line_survive_a_save(tmp_path, scene_files):
+    # an annotation tool's own keys ("annotator", a time) were dropped by save_annotations: a GUI that
+    # loads, edits and saves the clicks lost them
+    scene_files[ANN][0].update({"annotator": "kim", "t": 3.25, "tool": {"name": "labeler", "v": [1, 2]}})
+    root = write_scene(tmp_path, scene_files)
+    ann = sio.load_scene(root).annotations
+    sio.save_annotations(ann, tmp_path / "again.jsonl")
+    rows = [json.loads(x) for x in (tmp_path / "again.jsonl").read_text().splitlines()]
+    assert {k: rows[0][k] for k in ("annotator", "t", "tool")} == {"annotator": "kim", "t": 3.25,
+                                                                     "tool": {"name": "labeler", "v": [1, 2]}}
+    assert all(set(r) <= {"object", "frame", "view", "keypoint", "uv", "sigma_px"} for r in rows[1:])
+    assert sio.load_annotations(tmp_path / "again.jsonl") == ann
+    assert ann.select(np.arange(len(ann)) > 0).extra.tolist() == [None] * (len(ann) - 1)
+
+
 def test_annotations_without_spec_skip_object_check(tmp_path, scene_files):
     scene_files[ANN][0]["object"] = "teapot"
     root = write_scene(tmp_path, scene_files)

@@ -1,6 +1,7 @@
 """The live session (iSAM2): clicks one at a time, predicted click positions and their ellipses."""
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import gtsam
@@ -158,6 +159,23 @@ def test_removing_a_click_undoes_it(small):
         s.remove_click(out[0].id)
     moved = s.move_click(0, scene.annotations.uv[0] + [0.5, 0.0])
     assert moved.how == "incremental" and moved.id == len(s._clicks) - 1 and len(s.annotations) == len(base.annotations)
+
+
+def test_a_session_keeps_an_outside_tools_keys_on_its_clicks(small, tmp_path):
+    # the annotation tool's keys of a click line ("annotator") go back into the file the session saves,
+    # a moved click's with it; a new click has none
+    scene, _ = small
+    base, new = _split(scene, "twinpost")
+    extra = np.empty(len(base.annotations), object)
+    extra[:] = [{"annotator": f"a{i}"} for i in range(len(extra))]
+    s = sb.Session(replace(base, annotations=replace(base.annotations, extra=extra)))
+    r = s.add_click(str(new.object[0]), int(new.frame[0]), VIEWS[new.view[0]], int(new.keypoint[0]), new.uv[0])
+    m = s.move_click(3, base.annotations.uv[3] + [0.4, 0.0])
+    sb.save_annotations(s.annotations, tmp_path / "a.jsonl")
+    got = [json.loads(x).get("annotator") for x in (tmp_path / "a.jsonl").read_text().splitlines()]
+    ids = s.click_ids()
+    assert got[ids.index(m.id)] == "a3" and got[ids.index(r.id)] is None
+    assert sorted(g for g in got if g) == sorted(f"a{i}" for i in range(len(extra)))
 
 
 def test_an_object_is_placed_by_a_solve_once_it_has_enough_clicks(small):

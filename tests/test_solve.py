@@ -287,3 +287,57 @@ def test_results_come_back_from_a_worker_process(small):
     s = sb.Session(scene, r)                              # a live session from it (warm-solved once)
     assert np.allclose(s.world_T_object("hammer"), here.estimate.world_T_object["hammer"], atol=1e-7)
     assert sb.suggest_frames(scene, r.estimate, "hammer", 1, "information", report=rep)
+
+
+def test_a_body_of_revolution_clicked_3_times_in_both_views_of_each_frame_is_placed():
+    # the placement rule (initialize.can_place) says 3 keypoints in both views of one frame place it; its
+    # seed took only a frame's single-view PnP (4 in a view), so the solve left it unposed ("cannot be
+    # placed yet") and a live session re-solved at every later click of it, never placing it
+    from stereobj_ba.initialize import can_place
+    sim = simulate("small", 1, n_frames=60, continuous_object=True)
+    a = sim.scene.annotations
+    keep = a.object != "cup"
+    for f in np.unique(a.frame[a.object == "cup"]):
+        m = (a.object == "cup") & (a.frame == f)
+        both = sorted(set(a.keypoint[m & (a.view == 0)]) & set(a.keypoint[m & (a.view == 1)]))[:3]
+        if len(both) == 3:              # (a frame clicked in one view is left out)
+            keep |= m & np.isin(a.keypoint, both)
+    ann = a.select(keep)
+    cup = ann.object == "cup"
+    assert max(np.bincount(ann.frame[cup] * 2 + ann.view[cup])) == 3
+    assert can_place(sim.scene.spec.objects["cup"], ann.frame[cup], ann.view[cup], ann.keypoint[cup])
+    scene = replace(sim.scene, annotations=ann)
+    r = sb.solve(scene)
+    assert "cup" not in r.summary["objects_not_solved"]
+    ev = sb.evaluate(scene, r.estimate, sim.truth)
+    assert ev["objects"]["cup"]["keypoint_rmse_mm"] < 2.0, ev["objects"]["cup"]     # measured 0.41
+
+
+def test_a_valid_frame_seeing_only_unplaced_markers_is_listed_as_left_out(tmp_path):
+    # frame 10 sees markers 1 and 4 only (8 corners: valid), and no static camera sees either: the frame
+    # was in neither the solved frames nor frames_left_out / flags.json, and its clicks went uncounted
+    import json
+    d = tmp_path / "scene"
+    write_scene(simulate("small", 1, n_frames=60), d)
+
+    def edit(path, fn):
+        rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+        path.write_text("".join(json.dumps(fn(r)) + "\n" for r in rows))
+
+    def frame10(r):
+        if r["frame"] == 10:
+            r.update({v: {k: c for k, c in r[v].items() if k in ("1", "4")} for v in ("left", "right")})
+        return r
+
+    edit(d / "detections" / "rig.jsonl", frame10)
+    for cam in ("static_1", "static_2"):
+        edit(d / "detections" / f"{cam}.jsonl", lambda r: {**r, "tags": {k: c for k, c in r["tags"].items()
+                                                                         if r["target"] == "board" or k not in ("1", "4")}})
+    scene = sb.load_scene(d)
+    r = sb.solve(scene)
+    assert 10 not in r.estimate.rig_frames and set(r.summary["unused_markers"]) == {"1", "4"}
+    left_out = {x["frame"]: x["reason"] for x in r.summary["frames_left_out"]}
+    assert "unused_markers" in left_out[10] and {x["frame"] for x in r.flags.frames} == {10}
+    assert set(scene.rig.frame_numbers.tolist()) == set(r.estimate.rig_frames.tolist()) | set(left_out)
+    n10 = int(np.sum(scene.annotations.frame == 10))
+    assert n10 > 0 and r.summary["ignored"]["clicks in frames the solve left out (flags.json frames)"] == n10

@@ -736,7 +736,7 @@ def load_annotations(path: str | Path, spec: SceneSpec | None = None) -> Annotat
     """Read annotations.jsonl; with ``spec``, objects and keypoint indices are checked."""
     path = Path(path)
     ctx = _Ctx(path)
-    obj_, frame, view, kp, uv, sig, lines = [], [], [], [], [], [], []
+    obj_, frame, view, kp, uv, sig, lines, extra = [], [], [], [], [], [], [], []
     seen: dict[tuple, int] = {}
     for ln, o in _iter_jsonl(path):
         ctx.line = ln
@@ -777,9 +777,12 @@ def load_annotations(path: str | Path, spec: SceneSpec | None = None) -> Annotat
         uv.append(p)
         sig.append(np.nan if s is None else s)
         lines.append(ln)
+        extra.append({k: v for k, v in o.items() if k not in _ANNOTATION_KEYS} or None)
+    extras = np.empty(len(extra), object)
+    extras[:] = extra
     return Annotations(np.array(obj_, dtype=str) if obj_ else np.zeros(0, "U1"), np.array(frame, np.int64),
                        np.array(view, np.int8), np.array(kp, np.int64), np.array(uv, float).reshape(-1, 2),
-                       np.array(sig, float), np.array(lines, np.int64))
+                       np.array(sig, float), np.array(lines, np.int64), extras)
 
 
 _ANNOTATION_KEYS = ("object", "frame", "view", "keypoint", "uv", "sigma_px")
@@ -801,6 +804,8 @@ def annotation_rows(ann: Annotations) -> list[dict]:
              "keypoint": int(ann.keypoint[i]), "uv": ann.uv[i].tolist()}
         if not np.isnan(ann.sigma_px[i]):
             r["sigma_px"] = float(ann.sigma_px[i])
+        if ann.extra[i]:                 # an outside tool's keys on the line, as read
+            r.update({k: v for k, v in ann.extra[i].items() if k not in _ANNOTATION_KEYS})
         rows.append(r)
     return rows
 
