@@ -66,8 +66,9 @@ class CameraModel:
         cam_p = np.asarray(cam_p, float).reshape(-1, 3)
         return self.project_normalized(cam_p[:, :2] / cam_p[:, 2:3])
 
-    def normalize(self, uv: np.ndarray, newton_steps: int = 4) -> np.ndarray:
-        """Raw pixels (n, 2) -> normalised image coords (n, 2), exact inverse of project."""
+    def normalize(self, uv: np.ndarray, newton_steps: int = 12) -> np.ndarray:
+        """Raw pixels (n, 2) -> normalised image coords (n, 2), exact inverse of project (Newton on the
+        points not yet within 1e-11 px: near a strong barrel lens's fold 4 steps left 0.0017 px)."""
         uv = np.asarray(uv, float).reshape(-1, 2)
         if len(uv) == 0:
             return np.zeros((0, 2))
@@ -75,12 +76,15 @@ class CameraModel:
             return (uv - self.K[:2, 2]) / self.K[[0, 1], [0, 1]]
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-12)   # Newton polishes the rest
         xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist, None, None, None, crit).reshape(-1, 2)
+        todo = np.arange(len(uv))
         for _ in range(newton_steps):
-            f, J = self._forward_and_jacobian(xy)
-            r = f - uv
-            if np.max(np.abs(r)) < 1e-11:
+            f, J = self._forward_and_jacobian(xy[todo])
+            r = f - uv[todo]
+            going = np.max(np.abs(r), axis=1) >= 1e-11
+            if not going.any():
                 break
-            xy = xy - np.linalg.solve(J, r[..., None])[..., 0]
+            todo, r, J = todo[going], r[going], J[going]
+            xy[todo] -= np.linalg.solve(J, r[..., None])[..., 0]
         return xy
 
     def _forward_and_jacobian(self, xy: np.ndarray, h: float = 1e-7):

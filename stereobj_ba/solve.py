@@ -346,8 +346,10 @@ def pose_labels(est: SceneEstimate, object_names) -> PoseLabels:
 # --------------------------------------------------------------------------- the whole solve
 def _noise_of(scene, meas, est, click_rows):
     chi2 = whitened_chi2(scene, meas, est, click_rows)
+    cont = [n for n in est.world_T_object if scene.spec.objects[n].symmetry.type == "continuous"]
     red = counted_redundancy({f: chi2[f][1] for f in FAMILIES}, len(est.world_T_static), len(est.rig_frames),
-                             len(est.marker_corners_world), len(est.world_T_object))
+                             len(est.marker_corners_world), len(est.world_T_object), len(cont),
+                             sum(len(est.phases.get(n, {})) for n in cont))
     return family_noise(chi2, red, recipe_sigmas(meas))
 
 
@@ -435,7 +437,7 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
     tm["optimize"] = time.perf_counter() - t0
     markers = sorted(init.world_T_marker)
     est = extract_estimate(scene, values, init.estimate, markers)
-    rounds = 1
+    rounds, unsettled = 1, False
     seen, frozen = [tuple(state.flagged)], False          # the flagged sets the fits have had
     for _ in range(MAX_ROUNDS - 1):
         changed_clicks = False
@@ -498,11 +500,16 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
         it += it2
         rounds += 1
         est = extract_estimate(scene, values, init.estimate, markers)
+    else:
+        unsettled = rounds > 1      # the last fit's clicks and noise were not read again
     used = state.used_rows(meas, frames, out.action if out.enabled else "none")
     noise = _noise_of(scene, meas, est, np.setdiff1d(used, state.flagged))
     reason = (f"Levenberg-Marquardt, {it} iterations, error {e0:.6g} -> {e1:.6g}" if rounds == 1 else
               f"Levenberg-Marquardt, {it} iterations in {rounds} rounds, first error {e0:.6g}, final error "
               f"{e1:.6g} (not comparable: the final graph has the estimated sigmas and the flagged clicks out)")
+    if unsettled:
+        reason += (f"; the click tests and noise estimates had not settled after {MAX_ROUNDS} rounds (the last "
+                   f"fit's clicks were not tested again)")
     return est, values, bundle, status, reason, it, e0, e1, noise, scales, state, meas, used, sorted(reuse), n_flag0
 
 

@@ -70,9 +70,13 @@ class FamilyNoise:
                 "sigma_scale": self.sigma_scale}
 
 
-def counted_redundancy(counts: dict, n_static: int, n_frames: int, n_markers: int, n_objects: int) -> dict:
-    """family -> redundancy from parameter ownership (see module docstring)."""
-    own = {"static_corners": 6 * n_static, "rig_corners": 6 * (n_frames + n_markers), "clicks": 6 * n_objects}
+def counted_redundancy(counts: dict, n_static: int, n_frames: int, n_markers: int, n_objects: int,
+                       n_continuous: int = 0, n_phases: int = 0) -> dict:
+    """family -> redundancy from parameter ownership (see module docstring). A continuous-symmetry object
+    (``n_continuous`` of the ``n_objects``) owns 5 pose parameters (not its rotation about the axis) and
+    one phase per annotated frame (``n_phases`` in all)."""
+    own = {"static_corners": 6 * n_static, "rig_corners": 6 * (n_frames + n_markers),
+           "clicks": 6 * n_objects - n_continuous + n_phases}
     return {f: max(counts[f] - own[f], 0) for f in FAMILIES}
 
 

@@ -89,6 +89,19 @@ def test_normalize_is_exact_inverse(n, seed):
     assert np.abs((back - xy) * [K[0, 0], K[1, 1]]).max() < 1e-9
 
 
+def test_normalize_is_exact_near_a_strong_barrel_lenss_fold():
+    # 4 Newton steps left points near the fold (where the radial map flattens) 0.6 ideal px off
+    K = np.array([[600.0, 0, 640], [0, 600, 360], [0, 0, 1]])
+    cam = CameraModel("c", 1280, 720, K, np.array([-0.38, 0.16, 0, 0, -0.035]))
+    rng = np.random.default_rng(0)
+    xy = np.c_[rng.uniform(-1.6, 1.6, 20000), rng.uniform(-1.0, 1.0, 20000)]
+    uv = cam.project_normalized(xy)
+    grows = np.linalg.norm(cam.project_normalized(xy * 1.001) - K[:2, 2], axis=1) > np.linalg.norm(uv - K[:2, 2], axis=1)
+    sel = grows & np.all((uv >= 0) & (uv < [1280, 720]), axis=1)           # in the image, before the fold
+    back = cam.normalize(uv[sel])
+    assert np.abs(back - xy[sel]).max() * 600 < 1e-6 and np.abs(cam.project_normalized(back) - uv[sel]).max() < 1e-9
+
+
 @pytest.mark.parametrize("n,seed", CASES)
 def test_to_ideal_is_pinhole_of_same_K(n, seed):
     cam, rng = camera(n, seed)

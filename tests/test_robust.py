@@ -295,6 +295,29 @@ def test_click_leverages_count_a_continuous_objects_phases_and_gauge():
     assert np.all(_residual_covariance(scene, est, ck, other, np.ones(len(other)), objects_free=False) == np.eye(2))
 
 
+def test_a_solve_whose_click_tests_did_not_settle_says_so(monkeypatch):
+    # the rounds ran out with the flagged set still changing: the last fit's clicks went untested, unsaid
+    import importlib
+    solve_mod = importlib.import_module("stereobj_ba.solve")
+    scene = simulate("small", 41, replace(SimNoise(), outlier_click_fraction=0.1), n_frames=60).scene
+    assert "not settled" not in sb.solve(scene).reason
+    monkeypatch.setattr(solve_mod, "MAX_ROUNDS", 2)
+    assert "had not settled after 2 rounds" in sb.solve(scene).reason
+
+
+def test_the_solves_click_redundancy_counts_a_continuous_objects_phases():
+    # the solve's fast count (variance.counted_redundancy) took 6 parameters per object; a body of
+    # revolution has 5 and one phase per annotated frame (as the exact leverages count them, above)
+    sim = simulate("small", 43, continuous_object=True)
+    r = sb.solve(sim.scene)
+    n_phases = len(r.estimate.phases["cup"])
+    nz = r.summary["noise"]["clicks"]
+    assert n_phases >= 5
+    assert nz["redundancy"] == nz["measurements"] - 6 * len(r.estimate.world_T_object) + 1 - n_phases
+    exact = sb.covariance(sim.scene, r.estimate).noise["clicks"].redundancy
+    assert abs(nz["redundancy"] / exact - 1) < 0.008, (nz["redundancy"], exact)    # measured 0.56 % (was 1.4 %)
+
+
 def test_a_lone_click_of_a_continuous_object_in_its_frame_is_still_tested():
     # its frame's phase takes the residual along the rim (variance ~1e-3 left), the other direction is
     # tested with 1 degree of freedom: a 50 px error is flagged, the clean click is not
