@@ -509,10 +509,12 @@ def triangulate_keypoints(scene: Scene, meas: Measurements, frames: np.ndarray, 
 
 
 def object_frame_poses(scene: Scene, ck, frames: np.ndarray, world_T_left: np.ndarray, oi: int,
-                       aside: list | None = None) -> dict:
+                       aside: list | None = None, stereo: bool = False) -> dict:
     """frame -> world_T_object from that frame's clicks alone (PnP in the view with most clicks,
-    refined on both views); frames with fewer than 4 clicks in every view are skipped. ``aside`` gets the
-    annotation rows (ck.row) of the clicks the PnP's consensus left out."""
+    refined on both views); frames with fewer than 4 clicks in every view are skipped, or with ``stereo``
+    (a body of revolution, placed from one frame's clicks only) posed from 3 or more keypoints clicked in
+    both views (:func:`_stereo_pose`). ``aside`` gets the annotation rows (ck.row) of the clicks the PnP's
+    consensus left out."""
     obj = list(scene.spec.objects.values())[oi]
     rows = np.flatnonzero((ck.obj == oi) & np.isin(ck.frame, frames))
     out = {}
@@ -526,7 +528,7 @@ def object_frame_poses(scene: Scene, ck, frames: np.ndarray, world_T_left: np.nd
         counts = [int(np.sum(mf & (ck.view[rows] == v))) for v in (LEFT, RIGHT)]
         v = int(np.argmax(counts))
         if counts[v] < 4:
-            w_T_o = _stereo_pose(obj, ck, rows, mf, cam_T_world, Kv)
+            w_T_o = _stereo_pose(obj, ck, rows, mf, cam_T_world, Kv) if stereo else None
             if w_T_o is not None:
                 init_T.append(w_T_o)
                 fr.append(f)
@@ -639,7 +641,7 @@ def init_continuous(scene: Scene, ck, frames: np.ndarray, world_T_left: np.ndarr
     """
     obj = list(scene.spec.objects.values())[oi]
     tw = obj.symmetry_twist
-    poses = object_frame_poses(scene, ck, frames, world_T_left, oi)
+    poses = object_frame_poses(scene, ck, frames, world_T_left, oi, stereo=True)
     rows = np.flatnonzero((ck.obj == oi) & np.isin(ck.frame, frames))
     if not poses:
         return None, {}
