@@ -167,14 +167,15 @@ def _solution_or_solve_in_memory(scene: Path, sc, solution_dir: Path | None, gra
     """As _fresh_solution; but when the file is missing or stale and no solution can be written because an
     object of scene.json has no pose yet (solve refuses to write one without it), the scene is solved in
     memory instead, with a note: suggestions for such an object's first frames are what an annotator needs
-    then. Returns (solution, its path or None, the --graph recipe or None)."""
+    then. Returns (solution, its path or None, the --graph recipe or None, the note to print once the
+    suggestions are made, or None)."""
     from .recipe import load_recipe
     from .solve import solve as run
     path = (solution_dir or scene / "solution") / "solution.json"
     try:
         sol, path, given = _fresh_solution(scene, sc, solution_dir, graph, missing_ok=True)
         if sol is not None:
-            return sol, path, given
+            return sol, path, given, None
         error, state, recipe = _missing_solution(scene, path, solution_dir), "file not found", given
     except _StaleSolution as e:
         error, state = str(e), "made from other inputs than the scene has now, or not for it"
@@ -194,9 +195,9 @@ def _solution_or_solve_in_memory(scene: Path, sc, solution_dir: Path | None, gra
         raise StereoObjBAError(error)
     n, reason = next(iter(waiting.items()))
     more = f" (and {len(waiting) - 1} more)" if len(waiting) > 1 else ""
-    click.echo(f"note: {path}: {state}, and no solution can be written while object {n!r}{more} has no pose "
-               f"({reason}): these suggestions are from a solve in memory", err=True)
-    return res.estimate, None, given
+    note = (f"note: {path}: {state}, and no solution can be written while object {n!r}{more} has no pose "
+            f"({reason}): these suggestions are from a solve in memory")
+    return res.estimate, None, given, note
 
 
 def _file_id(path: Path):
@@ -317,7 +318,7 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
             for f, n in s["noise"].items() if n["measurements"] and n["estimated_sigma_px"] is not None)
             + f"  ({why})")
     t = s["timings_s"]
-    stages = [k for k in t if "." not in k]
+    stages = sorted((k for k in t if "." not in k), key=lambda k: (k != "load", k == "write"))   # in run order
     lines.append("time: " + ", ".join(f"{k} {t[k]:.2f} s" for k in stages) + f"; wall {wall:.2f} s")
     lo = s["frames_left_out"]
     rp = s.get("frames_reposed", [])
@@ -415,7 +416,8 @@ def solve(scene, graph, out, warm):
               help="Directory holding solution.json (default: SCENE/solution).")
 @click.option("--json", "as_json", is_flag=True, help="Print the evaluation as JSON.")
 @click.option("--graph", "graph", default=None,
-              help="The recipe the solution was made with, for an older solution whose recipe file moved.")
+              help="The recipe the solution was made with, for an older solution whose summary keeps no recipe "
+                   "settings and whose recipe file moved (default: the summary's).")
 def evaluate(scene, solution_dir, as_json, graph):
     """Compare SCENE's solution with its ground_truth.json.
 
@@ -460,7 +462,7 @@ def _parse_frames(value):
 @click.option("--fixed-sigmas", is_flag=True, help="Use the recipe's sigmas, not the ones estimated from the residuals.")
 @click.option("--frames", "frames", default=None, metavar="all|F1,F2,...",
               help="Also report each listed frame's camera-relative label uncertainty.")
-@click.option("--html", "html_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+@click.option("--html", "html_path", type=click.Path(dir_okay=False, path_type=Path), default=None, metavar="PATH",
               help="Write a self-contained HTML report with plots.")
 @click.option("--monte-carlo", "mc", type=click.IntRange(min=1), default=None, metavar="N",
               help="Re-solve N re-sampled scenes and print the Monte Carlo keypoint RMSE beside the analytic one.")
@@ -472,7 +474,7 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
     """Labeling error of SCENE's solution from the joint graph's marginal covariances.
 
     Writes covariance.json beside solution.json and prints, per object, the expected keypoint RMSE
-    and ADD, the 1-sigma rotation and translation, the worst direction and the camera/clicks shares.
+    and ADD, the 1-sigma rotation and translation, the worst direction and the camera/markers : clicks shares.
 
     Example: stereobj-ba covariance data_samples/small --html /tmp/report.html --monte-carlo 50
     """
@@ -540,7 +542,7 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
               help="Directory holding solution.json (default: SCENE/solution).")
 @click.option("--right-view-p", type=click.FloatRange(0, 1), default=None, callback=_finite,
               help="Expected share of suggested frames whose right view you will click too (default: the share of "
-                   "the scene's annotated frames clicked in both views so far, shrunk toward 0.6 over the first few).")
+                   "the scene's annotated frames clicked in both views so far, shrunk toward 0.6 over the first four).")
 @click.option("--min-angle", "min_angle", type=click.FloatRange(0, 180), default=5.0, show_default=True,
               callback=_finite,
               help="information: no two frames (suggested or annotated) seeing the object from directions closer "
@@ -555,16 +557,17 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_a
     """
     from .covariance import covariance as run_covariance, is_sequential
     from .io.scene_io import load_scene
+    from .initialize import placement_rule
     from .suggest import default_method, right_view_share, suggest_frames
 
     sc = load_scene(scene)
     if name not in sc.spec.objects:        # before any solve in memory
         raise StereoObjBAError(f"unknown object {name!r} (scene.json lists {sorted(sc.spec.objects)})")
-    sol, sol_path, given = _solution_or_solve_in_memory(scene, sc, solution_dir, graph)
+    sol, sol_path, given, note = _solution_or_solve_in_memory(scene, sc, solution_dir, graph)
     used = method or default_method(sc, sol, name)
     _only_with("--min-angle", "--method information", used == "information", "min_angle")
     if used == "information":
-        _require_joint(sol, sol_path or "the solve in memory", "a frame choice by information",
+        _require_joint(sol, sol_path or "the solve in memory", "a measure of which frames would inform it most",
                        "use --method fps, or solve with the default recipe")
     report = None
     if name in sc.spec.objects and name in sol.world_T_object and not is_sequential(sol):
@@ -572,6 +575,8 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_a
         report = run_covariance(sc, sol, recipe)
     right_p = right_view_share(sc.annotations) if right_view_p is None else right_view_p
     out = suggest_frames(sc, sol, name, k, used, report=report, right_p=right_p, min_angle_deg=min_angle)
+    if note:                                # (not before: the suggestions may still be refused)
+        click.echo(note, err=True)
     spaced = (f", at least {min_angle:g} degrees from the annotated frames and each other (--min-angle)"
               if used == "information" and min_angle > 0 else "")
     if not out:
@@ -590,7 +595,7 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_a
     if out[0].visible_keypoints is None:
         click.echo(f"({name!r} has no pose yet: farthest point sampling of the solved frames not annotated for it; "
                    f"whether it is in view "
-                   f"and the RMSE are known once it can be placed: 3 keypoints clicked in two views, or 4 in one)")
+                   f"and the RMSE are known once it can be placed: {placement_rule(sc.spec.objects[name])})")
     elif out[0].predicted_keypoint_rmse_m is None:
         click.echo("(a sequential solution: no covariance to predict the RMSE with; solve with the default recipe)")
     if len(out) < k:
@@ -794,7 +799,7 @@ def _format_detect(s: dict) -> str:
     for cam, c in s.get("cameras", {}).items():
         sk = c.get("skipped", [])
         lines.append(f"{cam}: {c.get('images_read', 0)} images read, {c.get('already_done', 0)} already done, "
-                     f"{c.get('tags_found', 0)} tags, {c.get('images_per_s', 0):.1f} images/s"
+                     f"{c.get('tags_found', 0)} tags in the images read, {c.get('images_per_s', 0):.1f} images/s"
                      + (f"; skipped {len(sk)}: " + ", ".join(f"{x['name']} ({x['reason']})" for x in sk[:3])
                         + (" ..." if len(sk) > 3 else "") if sk else "")
                      + ("; no image could be read, so its earlier detections file was kept" if c.get("kept_earlier")

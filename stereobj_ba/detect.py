@@ -397,6 +397,9 @@ def _split_params(detector: str, params: dict) -> tuple[tuple, tuple, dict]:
 
 
 def _as_grey(image) -> np.ndarray:
+    if image is None:         # cv2.imread's answer for a missing or unreadable file
+        raise TypeError("detect_tags needs a uint8 image, got None (cv2.imread returns None for a file it cannot "
+                        "read: a wrong path?)")
     a = np.asarray(image)
     if a.dtype != np.uint8:
         raise TypeError(f"detect_tags needs a uint8 image, got dtype {a.dtype}")
@@ -1537,6 +1540,8 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
 
     t_start = time.perf_counter()
     root = Path(scene_dir)
+    if not root.is_dir():                  # as load_scene says it
+        raise SceneFormatError(str(root), "not a scene directory")
     spec = load_scene_spec(root / "scene.json")
     if spec.tag_family not in FAMILIES:
         raise SceneFormatError(str(root / "scene.json"), f"detect knows the families {', '.join(FAMILIES)}, "

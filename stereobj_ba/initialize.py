@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -332,9 +333,13 @@ def init_static_cameras(scene: Scene, meas: Measurements) -> dict[str, np.ndarra
     for ci, cname in enumerate(scene.spec.static_cameras):
         m = (st.cam == ci) & (st.target == BOARD)
         if m.sum() < 4:
+            path = Path(scene.root) / "detections" / f"{cname}.jsonl"
+            if not path.exists():
+                raise InitializationError(f"{path}: file not found: static camera {cname!r} of scene.json must see "
+                                          f"the board (frames with target 'board') to be placed in the world")
             raise InitializationError(
                 f"static camera {cname!r}: {int(m.sum())} board corners detected; it must see the board "
-                f"(detections/{cname}.jsonl frames with target 'board') to be placed in the world")
+                f"({path} frames with target 'board') to be placed in the world")
         wp = corner_points(board, st.tag[m], st.corner[m])
         K = scene.camera(cname).K
         cam_T_world, err = best_pnp(wp, st.uv[m], K)

@@ -219,7 +219,9 @@ def build_measurements(scene: Scene, recipe: GraphRecipe, previous: "Measurement
     st = static_corners(scene, recipe, ignored)
     rc, valid, left_out = rig_corners(scene, recipe, ignored, previous.rig if previous is not None else None)
     ck = clicks(scene, recipe)
-    orphan = int(np.sum(~np.isin(ck.frame, scene.rig.frame_numbers)))
-    if orphan:   # a click on a frame that rig.jsonl does not list can never be used: say so
-        ignored["clicks in frames rig.jsonl does not list"] = orphan
+    orphan = np.flatnonzero(~np.isin(ck.frame, scene.rig.frame_numbers))
+    if len(orphan):   # a click on a frame that rig.jsonl does not list can never be used: say where (a typo?)
+        where = ", ".join(f"line {int(ck.line[i])}: frame {int(ck.frame[i])}" for i in orphan[:3])
+        ignored[f"clicks in frames rig.jsonl does not list (annotations.jsonl {where}"
+                f"{', ...' if len(orphan) > 3 else ''})"] = len(orphan)
     return Measurements(st, rc, ck, valid, left_out, ignored)

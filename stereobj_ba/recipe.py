@@ -133,7 +133,7 @@ def _section(cls, data, source: str, section: str, base=None):
         if want is float and isinstance(v, int) and not isinstance(v, bool):
             v = float(v)
         if not isinstance(v, want) or (want is not bool and isinstance(v, bool)):
-            raise RecipeError(f"{where}.{k}: expected {want.__name__}, got {type(v).__name__}", key)
+            raise RecipeError(f"{where}.{k}: expected {_TOML_TYPES[want]}, got {_toml_type(v)}", key)
         if want is float and not math.isfinite(v):
             raise RecipeError(f"{where}.{k}: must be finite, got {v}", key)
         if want in (int, float) and v <= 0:
@@ -144,6 +144,15 @@ def _section(cls, data, source: str, section: str, base=None):
     return replace(base, **out) if base is not None else cls(**out)
 
 
+_TOML_TYPES = {bool: "true or false", int: "an integer", float: "a number", str: "a string", dict: "a table",
+               list: "an array"}
+
+
+def _toml_type(v) -> str:
+    """A TOML value's kind in words, as the scene reader names JSON's (an integer, a table, ...)."""
+    return next((w for t, w in _TOML_TYPES.items() if isinstance(v, t)), "a date or time")
+
+
 def parse_recipe(data: dict, source: str = "<recipe>") -> GraphRecipe:
     known = {"name", "description", "mode", "noise", "robust", "free", "valid_frames", "outliers", "symmetry",
              "optimizer"}
@@ -152,14 +161,14 @@ def parse_recipe(data: dict, source: str = "<recipe>") -> GraphRecipe:
             raise RecipeError(f"{source}: unknown key '{k}' (known: {', '.join(sorted(known))})", k)
     for k in ("name", "description", "mode"):
         if k in data and not isinstance(data[k], str):
-            raise RecipeError(f"{source}: {k}: expected a string, got {type(data[k]).__name__}", k)
+            raise RecipeError(f"{source}: {k}: expected a string, got {_toml_type(data[k])}", k)
     if "name" in data and not (data["name"].strip() and data["name"].isprintable()):
         raise RecipeError(f"{source}: name: must be printable text on one line, got {data['name']!r}", "name")
     if "robust" in data and not isinstance(data["robust"], dict):
         raise RecipeError(f"{source}: robust: expected a table of families", "robust")
     mode = data.get("mode", "joint")
     if mode not in MODES:
-        raise RecipeError(f"{source}: mode: must be one of {MODES}, got {mode!r}", "mode")
+        raise RecipeError(f"{source}: mode: must be {' or '.join(repr(m) for m in MODES)}, got {mode!r}", "mode")
     robust = dict(DEFAULT_KERNELS)
     for fam, kd in data.get("robust", {}).items():
         if fam not in FAMILIES:

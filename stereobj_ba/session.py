@@ -437,7 +437,8 @@ class Session:
             raise StereoObjBAError(f"frame must be an integer, got {frame!r}")
         frame = int(frame)
         if not self.isam.valueExists(keys.O(oi)):
-            raise StereoObjBAError(f"object {name!r} is not placed yet: click 3 keypoints in two views or 4 in one")
+            raise StereoObjBAError(f"object {name!r} is not placed yet: click "
+                                   f"{placement_rule(self.scene.spec.objects[name])}")
         if frame not in self._frames:
             raise StereoObjBAError(f"frame {frame} is not a solved rig frame")
         obj = self.scene.spec.objects[name]

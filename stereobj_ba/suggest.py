@@ -38,7 +38,7 @@ from .camera import ideal_sqrt_information
 from .covariance import CovarianceReport, is_sequential, keypoint_jacobian, require_joint
 from .errors import StereoObjBAError
 from .frames import corner_points, inv_T, skew, transform_points
-from .initialize import project_ideal
+from .initialize import placement_rule, project_ideal
 from .io.mesh import load_mesh
 from .measurements import build_measurements
 from .recipe import solved_recipe
@@ -393,7 +393,7 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
     if name not in solution.world_T_object:
         if method == "information":
             raise StereoObjBAError(f"object {name!r} is not in the solution: the information method needs its pose "
-                                   f"(click 3 keypoints in two views or 4 in one, and solve), or use --method fps")
+                                   f"(click {placement_rule(scene.spec.objects[name])}, and solve), or use --method fps")
         # not placed yet: the paper's way, over every solved frame not annotated for it (where it is in view
         # is not known)
         free = np.flatnonzero(~np.isin(solution.rig_frames, done))
@@ -404,7 +404,7 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
         return []
     order = _fps(positions(cand), seeds, k) if method == "fps" else None
     if method == "information":
-        require_joint(solution, "a frame choice by information", "use --method fps, or solve with the default recipe")
+        require_joint(solution, "a measure of which frames would inform it most", "use --method fps, or solve with the default recipe")
     elif is_sequential(solution):          # no covariance to predict the RMSEs with (require_joint says why)
         return [Suggestion(int(cand[i]), int(left[0][i].sum()), None) for i in order]
     if report is None or report.bayes_tree is None:

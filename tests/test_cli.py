@@ -88,6 +88,7 @@ def test_changed_inputs_keep_the_previous_solution(scene_dir, tmp_path):
 
 @pytest.mark.parametrize("args,needle", [
     (["solve", "/nonexistent/scene"], "not a scene directory"),
+    (["detect", "/nonexistent/scene"], "/nonexistent/scene: not a scene directory"),      # as the others say it
     (["solve", "{scene}", "--graph", "nosuch"], "no recipe named 'nosuch'"),
     (["evaluate", "{scene}", "--solution", "/nonexistent"], "solution.json"),
     # command-line mistakes are one line too (click's usage block is not)
@@ -350,6 +351,10 @@ def test_an_object_without_clicks_is_solved_around_but_never_written_without_a_p
     assert "made from other inputs" in r.output
     rows = [ln.split() for ln in r.output.splitlines() if ln.strip() and ln.split()[0].isdigit()]
     assert len(rows) == 3 and {int(x[0]) for x in rows} <= set(res.estimate.rig_frames.tolist())
+    # the information method cannot rank frames for it: one error line, not a note promising suggestions too
+    r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "hammer", "-n", "3", "--method", "information"])
+    assert r.exit_code == 2 and "--method fps" in r.output and "note" not in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1
     r = CliRunner().invoke(main, ["suggest-frames", str(d), "--object", "bracket", "-n", "2"])
     assert r.exit_code == 0 and "method information" in r.output, r.output
     shutil.rmtree(d / "solution")
@@ -939,3 +944,12 @@ def test_python_dash_m_runs_the_command_line():
     import sys
     p = subprocess.run([sys.executable, "-m", "stereobj_ba", "--help"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0 and p.stdout.startswith("Usage: stereobj-ba "), p.stdout + p.stderr
+
+
+def test_a_static_cameras_missing_detections_file_is_named(scene_dir, tmp_path):
+    # it read as "0 board corners detected" (as an empty file does), without saying the file is not there
+    d = fresh(scene_dir, tmp_path)
+    (d / "detections" / "static_1.jsonl").rename(d / "detections" / "static1.jsonl")
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 2 and f"{d / 'detections' / 'static_1.jsonl'}: file not found" in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1 and not (d / "solution").exists()

@@ -133,6 +133,8 @@ def test_grey_bgr_and_bgra_inputs_agree(backend):
 def test_bad_inputs_are_refused():
     with pytest.raises(TypeError, match="uint8"):
         D.detect_tags(np.zeros((50, 50), np.float32))
+    with pytest.raises(TypeError, match="got None .*cv2.imread"):       # cv2.imread of a wrong path
+        D.detect_tags(None)
     with pytest.raises(ValueError, match="shape"):
         D.detect_tags(np.zeros((50, 50, 2), np.uint8))
     with pytest.raises(ValueError, match="unknown detector"):

@@ -216,8 +216,11 @@ def test_every_key_left_out_is_default_tomls():
      r"mine.toml:7: optimizer: unknown key 'max_iteration'"),
     ('nam = "x"\n', r"mine.toml:1: unknown key 'nam'"),
     ('[noise]\n# sigma\nclick_px = -1\n', r"mine.toml:3: noise.click_px: must be positive"),
-    ('description = """\nmode = joint\n[noise]\n"""\nmode = "both"\n', r"mine.toml:5: mode: must be one of"),
+    ('description = """\nmode = joint\n[noise]\n"""\nmode = "both"\n', r"mine.toml:5: mode: must be 'joint' or 'sequential'"),
     ("[noise]\n'click_px' = -1\n", r"mine.toml:2: noise.click_px"),
+    ('[noise]\nclick_px = "1"\n', r"mine.toml:2: noise.click_px: expected a number, got a string$"),
+    ('[optimizer]\nmax_iterations = 2.5\n', r"mine.toml:2: optimizer.max_iterations: expected an integer, got a number$"),
+    ('name = ["x"]\n', r"mine.toml:1: name: expected a string, got an array$"),
 ])
 def test_a_recipe_error_names_the_line_of_its_key(tmp_path, text, match):
     """The file's line of the key (multi-line strings are no keys; quoted keys are read unquoted)."""

@@ -184,8 +184,10 @@ def test_clicks_on_frames_without_rig_detections_are_counted(small):
     ann = scene.annotations
     moved = np.arange(len(ann)) < 3
     r = sb.solve(replace(scene, annotations=replace(ann, frame=np.where(moved, 999_999, ann.frame))))
-    assert r.summary["ignored"]["clicks in frames rig.jsonl does not list"] == 3
-    assert "clicks in frames rig.jsonl does not list" not in sb.solve(scene).summary["ignored"]
+    # the lines and frames are named (a frame number's typo is found at once)
+    lines = ", ".join(f"line {int(x)}: frame 999999" for x in ann.line[:3])
+    assert r.summary["ignored"] == {f"clicks in frames rig.jsonl does not list (annotations.jsonl {lines})": 3}
+    assert not any(k.startswith("clicks in frames rig.jsonl") for k in sb.solve(scene).summary["ignored"])
 
 
 def test_gtsam_messages_name_the_right_variable():
