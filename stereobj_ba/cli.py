@@ -474,7 +474,7 @@ def covariance(scene, solution_dir, fixed_sigmas, frames, html_path, mc, workers
     """Labeling error of SCENE's solution from the joint graph's marginal covariances.
 
     Writes covariance.json beside solution.json and prints, per object, the expected keypoint RMSE
-    and ADD, the 1-sigma rotation and translation, the worst direction and the camera/markers : clicks shares.
+    and ADD (ADD-S if symmetric), the 1-sigma rotation and translation, the worst direction and the camera/markers : clicks shares.
 
     Example: stereobj-ba covariance data_samples/small --html /tmp/report.html --monte-carlo 50
     """

@@ -61,6 +61,9 @@ class ObjectCovariance:
     click_share: fraction of the keypoint variance that remains if the cameras and markers
         were perfectly known (the clicks' own share); 1 - click_share comes from the camera side.
     expected_add_m: expected ADD (mean over mesh vertices of the expected displacement).
+    expected_adds_m: expected ADD-S (each moved vertex's distance to the nearest vertex: evaluate's
+        ADD-S, the BOP toolkit's), with a mesh only; ``add_metric`` names the one BOP reports.
+    symmetric: the object has a symmetry (discrete or continuous).
     """
 
     name: str
@@ -69,6 +72,18 @@ class ObjectCovariance:
     unobservable: np.ndarray
     click_share: float
     expected_add_m: float | None = None
+    expected_adds_m: float | None = None
+    symmetric: bool = False
+
+    @property
+    def add_metric(self) -> str:
+        """"adds" for a symmetric object, "add" otherwise: the one the BOP convention (and evaluate) reports."""
+        return "adds" if self.symmetric else "add"
+
+    @property
+    def expected_add_bop_m(self) -> float | None:
+        """The expected ADD, or ADD-S for a symmetric object (evaluate's ``add_metric``)."""
+        return self.expected_adds_m if self.symmetric else self.expected_add_m
 
     @property
     def keypoint_rmse_m(self) -> float:
@@ -568,21 +583,30 @@ def _objects(scene, meas, sol, bundle, root, dims, root_cov, scales, click_rows,
         kpc = keypoint_covariances(T, obj.keypoints, Pc)
         total = np.trace(kp, axis1=1, axis2=2).sum()
         share = float(np.clip(np.trace(kpc, axis1=1, axis2=2).sum() / total, 0, 1)) if total > 0 else 0.0
-        objects[name] = ObjectCovariance(name, P, kp, unobs, share, _expected_add(scene, obj, T, P))
+        objects[name] = ObjectCovariance(name, P, kp, unobs, share, *_expected_add(scene, obj, T, P),
+                                         symmetric=obj.symmetry.type != "none")
     return objects, n_unobs
 
 
-def _expected_add(scene, obj, T, P, n_samples: int = 256) -> float | None:
-    from .evaluate import _mesh_points
-    pts = _mesh_points(scene, obj, 500)
-    if pts is None:
-        pts = obj.keypoints
+def _expected_add(scene, obj, T, P, n_samples: int = 256) -> tuple[float | None, float | None]:
+    """(expected ADD, expected ADD-S or None without a mesh), over samples of the pose error (first order).
+    ADD-S takes each moved vertex (500 of them) to the nearest of every vertex, as evaluate does."""
+    from scipy.spatial import cKDTree
+
+    from .evaluate import _mesh_points, _subsample
+    everyone = _mesh_points(scene, obj)
+    pts = obj.keypoints if everyone is None else _subsample(everyone, 500)
     J = keypoint_jacobian(T, pts)                                           # (v, 3, 6)
     w, V = np.linalg.eigh((P + P.T) / 2)
     L = V * np.sqrt(np.clip(w, 0, None))
     xi = np.random.default_rng(0).standard_normal((n_samples, 6)) @ L.T     # samples of the pose error
     d = np.einsum("vij,sj->svi", J, xi)
-    return float(np.mean(np.linalg.norm(d, axis=2)))
+    add = float(np.mean(np.linalg.norm(d, axis=2)))
+    if everyone is None:
+        return add, None
+    moved = transform_points(T, pts[None])[0][None] + d                     # (s, v, 3)
+    near = cKDTree(transform_points(T, everyone[None])[0]).query(moved.reshape(-1, 3))[0]
+    return add, float(np.mean(near))
 
 
 def _frame_covariances(scene, sol, bt, objects, frames) -> list[FrameCovariance]:
@@ -631,6 +655,8 @@ def report_to_json(rep: CovarianceReport) -> dict:
             "unobservable_directions": o.unobservable.tolist(),
             # optional extras (docs/covariance.md)
             "expected_add_m": o.expected_add_m,
+            "expected_adds_m": o.expected_adds_m,
+            "add_metric": o.add_metric,
             "click_share": o.click_share,
         }
     d["static_cameras"] = {n: {"pose_covariance": c.tolist()} for n, c in rep.static_cameras.items()}

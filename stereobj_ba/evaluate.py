@@ -80,9 +80,12 @@ def _mesh_points(scene: Scene, obj: ObjectModel, n: int | None = None) -> np.nda
     if mesh is None:
         return None
     v = np.asarray(mesh.vertices, float)
-    if n is not None and len(v) > n:
-        v = v[np.random.default_rng(0).choice(len(v), n, replace=False)]
-    return v
+    return v if n is None else _subsample(v, n)
+
+
+def _subsample(v: np.ndarray, n: int) -> np.ndarray:
+    """A fixed random n of the points (all of them if there are no more)."""
+    return v[np.random.default_rng(0).choice(len(v), n, replace=False)] if len(v) > n else v
 
 
 def _percentiles(x: np.ndarray) -> dict:

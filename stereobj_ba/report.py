@@ -35,15 +35,15 @@ def format_report(rep: CovarianceReport, scene: Scene) -> str:
     if not rep.objects:
         lines.append(NO_OBJECT)
     else:
-        lines.append(f"{'object':<14}{'kp RMSE mm':>11}{'ADD mm':>8}{'rot 1-sigma deg (x y z)':>25}"
+        lines.append(f"{'object':<14}{'kp RMSE mm':>11}{'ADD(-S) mm':>11}{'rot 1-sigma deg (x y z)':>25}"
                      f"{'trans 1-sigma mm (x y z)':>26}{'worst dir (world) 1-sigma mm':>31}{'camera : clicks':>17}")
     for name, o in rep.objects.items():
         v, s = o.worst_direction()
         rot = " ".join(f"{x:.3f}" for x in o.sigma_rotation_deg)
         tr = " ".join(f"{x:.3f}" for x in o.sigma_translation_mm)
-        add = _num(o.expected_add_m, scale=1e3)
+        add = _num(o.expected_add_bop_m, scale=1e3)
         share = f"{100 * (1 - o.click_share):.0f}% : {100 * o.click_share:.0f}%"
-        lines.append(f"{name:<14}{_num(o.keypoint_rmse_m, scale=1e3):>11}{add:>8}{rot:>25}{tr:>26}"
+        lines.append(f"{name:<14}{_num(o.keypoint_rmse_m, scale=1e3):>11}{add:>11}{rot:>25}{tr:>26}"
                      f"{'[' + ' '.join(f'{x:+.2f}' for x in v) + '] ' + f'{s * 1e3:.3f}':>31}{share:>17}")
         for u in o.unobservable:
             lines.append(f"{'':<14}unobservable: tangent [{' '.join(f'{x:+.3f}' for x in u)}] "
@@ -132,8 +132,8 @@ def html_report(rep: CovarianceReport, scene: Scene, solution: SceneEstimate, re
         fig, ax = plt.subplots(1, 2, figsize=(10, 3.2))
         x = np.arange(len(names))
         ax[0].bar(x - 0.2, [rep.objects[n].keypoint_rmse_m * 1e3 for n in names], 0.4, label="expected keypoint RMSE")
-        ax[0].bar(x + 0.2, [(rep.objects[n].expected_add_m or 0) * 1e3 for n in names], 0.4,
-                  label="expected ADD")
+        ax[0].bar(x + 0.2, [(rep.objects[n].expected_add_bop_m or 0) * 1e3 for n in names], 0.4,
+                  label="expected ADD (ADD-S if symmetric)")
         ax[0].set_xticks(x, names, rotation=20)
         ax[0].set_ylabel("mm")
         ax[0].legend(fontsize=8)
@@ -219,10 +219,10 @@ def html_report(rep: CovarianceReport, scene: Scene, solution: SceneEstimate, re
 
     rows = "".join(
         f"<tr><td>{html.escape(nm)}</td><td>{_num(o.keypoint_rmse_m, scale=1e3)}</td>"
-        f"<td>{_num(o.expected_add_m, scale=1e3)}</td>"
+        f"<td>{_num(o.expected_add_bop_m, scale=1e3)}</td>"
         f"<td>{100 * (1 - o.click_share):.0f}% : {100 * o.click_share:.0f}%</td>"
         f"<td>{len(o.unobservable)}</td></tr>" for nm, o in rep.objects.items())
-    table = (f"<table><tr><th>object</th><th>expected keypoint RMSE (mm)</th><th>expected ADD (mm)</th>"
+    table = (f"<table><tr><th>object</th><th>expected keypoint RMSE (mm)</th><th>expected ADD(-S) (mm)</th>"
              f"<th>camera/markers : clicks</th><th>unobservable directions</th></tr>{rows}</table>"
              if rows else f"<p><b>{NO_OBJECT}</b>: no object table and no object plots.</p>")
     body = "".join(f"<h2>{html.escape(t)}</h2><img src='{src}'/>" for t, src in imgs)

@@ -429,3 +429,36 @@ def test_a_continuous_object_clicked_in_one_view_has_only_its_axis_unobservable(
     assert np.linalg.norm(o.pose @ s) < 1e-9 * np.linalg.norm(o.pose)
     # the five other directions are all in the covariance, none dropped
     assert np.linalg.matrix_rank(o.pose, tol=1e-12 * np.abs(o.pose).max()) == 5
+
+
+def test_a_symmetric_objects_expected_add_s_is_evaluates_add_s_over_its_error(tmp_path):
+    # covariance printed an expected ADD where evaluate scores a symmetric object by ADD-S (the BOP
+    # convention): on a dense mesh (vertices ~1 mm apart, so the nearest vertex is not the same one)
+    # the expected ADD-S is the mean of evaluate's own ADD-S over poses drawn from the covariance
+    import trimesh
+    from scipy.spatial import cKDTree
+    d = tmp_path / "scene"
+    write_scene(simulate("small", 5, SimNoise().scaled(10), n_frames=60), d)      # errors of ~2 mm
+    scene = sb.load_scene(d)
+    name = "twinpost"
+    assert scene.spec.objects[name].symmetry.type == "discrete"
+    kp = scene.spec.objects[name].keypoints
+    dense = trimesh.creation.icosphere(subdivisions=6, radius=0.03)         # 40,962 vertices, ~0.6 mm apart
+    dense.apply_translation(kp.mean(0))
+    dense.export(d / scene.spec.objects[name].model)
+    r = sb.solve(scene)
+    rep = sb.covariance(scene, r.estimate)
+    o = rep.objects[name]
+    assert o.add_metric == "adds" and o.expected_add_bop_m == o.expected_adds_m
+    assert o.expected_adds_m < 0.8 * o.expected_add_m                      # a sphere's turns cost it nothing
+    T = r.estimate.world_T_object[name]
+    v = np.asarray(dense.vertices)
+    tree = cKDTree(transform_points(T, v[None])[0])
+    w, V = np.linalg.eigh(o.pose)
+    xi = np.random.default_rng(1).standard_normal((150, 6)) @ (V * np.sqrt(np.clip(w, 0, None))).T
+    adds = [np.mean(tree.query(transform_points(T @ se3_exp(x), v[None])[0])[0]) for x in xi]
+    # measured: 0.93 mm against 0.90 mm sampled (ADD 1.93 mm)
+    assert abs(o.expected_adds_m / np.mean(adds) - 1) < 0.1, (o.expected_adds_m, np.mean(adds))
+    from stereobj_ba.report import format_report
+    row = next(ln for ln in format_report(rep, scene).splitlines() if ln.startswith(name))
+    assert f"{o.expected_adds_m * 1e3:.3f}" in row.split()

@@ -104,7 +104,7 @@ def test_reports_with_missing_numbers(no_objects, solved):
     scene2, _, sol2 = solved
     name = next(iter(scene2.spec.objects))
     rep2 = sb.covariance(scene2, sol2)
-    rep2 = replace(rep2, objects={**rep2.objects, name: replace(rep2.objects[name], expected_add_m=None)})
+    rep2 = replace(rep2, objects={**rep2.objects, name: replace(rep2.objects[name], expected_add_m=None, expected_adds_m=None)})
     page = html_report(rep2, scene2, sol2, {})
     _valid_page(page)
     assert f"<td>{name}</td>" in page and "<td>-</td>" in page
