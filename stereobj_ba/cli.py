@@ -359,7 +359,8 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
               help="Output directory (default: SCENE/solution).")
 @click.option("--warm", is_flag=True,
               help="Start from the earlier solution in the output directory, if there is one (a re-solve after "
-                   "new clicks: only new rig frames and objects are seeded, LM starts near the optimum).")
+                   "new clicks: only new rig frames and objects, and ones the earlier solution no longer fits, are seeded; "
+                   "LM starts near the optimum).")
 def solve(scene, graph, out, warm):
     """Solve SCENE: write solution/solution.json, poses.jsonl and flags.json.
 

@@ -6,7 +6,8 @@ contract's pixel convention (the centre of the top-left pixel is (0, 0)):
 
 - ``"apriltag3"``: the AprilTag 3 reference library (``pupil_apriltags``) at
   full resolution (``quad_decimate=1``, ``refine_edges=1``). Best recall on
-  small tags and sub-0.1 px corners (its own edge refit).
+  small tags and sub-0.1 px corners on linear-light images (its own edge refit; ~0.5 px inward on
+  sRGB camera images, which the default's linear-light re-fit undoes).
 - ``"opencv"``: ``cv2.aruco.ArucoDetector`` with ``DICT_APRILTAG_*`` and the
   parameters in :data:`OPENCV_TUNED` (documented there, tuned for small,
   distant, blurred tags). Fast, less recall on tags under ~15 px, corners

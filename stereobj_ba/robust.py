@@ -1,6 +1,6 @@
 """Keeping the solve's head: symmetric relabelling of click sets and the click outlier test.
 
-numpy only. Both work on the ideal-pixel click table (measurements.Clicks) and
+No gtsam of their own (the studentized test takes covariance.keypoint_jacobian). Both work on the ideal-pixel click table (measurements.Clicks) and
 a current estimate:
 
 - :func:`best_permutations`: for every (object, frame) click set of a

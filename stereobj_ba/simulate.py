@@ -44,7 +44,7 @@ and ground truth whatever the noise levels, and the same seed and noise give
 byte-identical files.
 
 Example:
-    >>> sim = simulate("small", seed=3)                       # doctest: +SKIP
+    >>> sim = simulate("small", seed=0)                       # doctest: +SKIP
     >>> write_scene(sim, "data_samples/small")                # doctest: +SKIP
 """
 from __future__ import annotations

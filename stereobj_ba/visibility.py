@@ -1,5 +1,5 @@
 """What a camera can see: image bounds (with a guard against OpenCV's distortion folding far-off
-points back into the image) and occlusion by object meshes (ray casting). numpy only.
+points back into the image) and occlusion by object meshes (ray casting). numpy, and trimesh's meshes and ray casts.
 
 Shared by the simulator (which clicks only visible keypoints) and suggest-frames (which predicts
 which keypoints an annotator could click in a frame).

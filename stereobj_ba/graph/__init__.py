@@ -1,7 +1,7 @@
 """Pure builders: measurement tables + an estimate -> GTSAM graph fragments and Values.
 
-One small function per factor family (static.py, markers.py, rig.py,
-objects.py). Each returns a :class:`Fragment`: a NonlinearFactorGraph plus the
+One small function per factor family, in build.py (static_fragment, markers_fragment,
+rig_fragment, clicks_fragment, objects_fragment, gauge_fragment, fixed_fragment). Each returns a :class:`Fragment`: a NonlinearFactorGraph plus the
 measurement rows its factors came from, so residuals, robust flags and an
 incremental session can map factors back to file lines. :func:`build_graph`
 composes the fragments a recipe asks for.
