@@ -150,6 +150,20 @@ def keypoint_covariances(world_T_object: np.ndarray, object_p: np.ndarray, pose_
     return J @ pose_cov @ np.swapaxes(J, 1, 2)
 
 
+def best_move_projector(object_p: np.ndarray, unobservable: np.ndarray) -> np.ndarray:
+    """(6, 6) Q: a pose error xi less its best move along the unobservable tangent directions (rows), best
+    in keypoint distance: Q = I - U^T (U M U^T)^+ U M with M = mean_k J_k^T J_k over the object points
+    (independent of the pose). A body of revolution's error modulo its phase, as evaluate scores it (the
+    twin nearest in keypoints); an orthogonal projection (I - U^T U) is that only when M U^T lies along
+    U^T (keypoints balanced about the axis), and mixes radians with metres otherwise."""
+    if len(unobservable) == 0:
+        return np.eye(6)
+    J = keypoint_jacobian(np.eye(4), object_p)
+    M = np.einsum("kia,kib->ab", J, J) / len(J)
+    U = np.asarray(unobservable, float)
+    return np.eye(6) - U.T @ np.linalg.pinv(U @ M @ U.T) @ U @ M
+
+
 def adjoint(T: np.ndarray) -> np.ndarray:
     """(6, 6) adjoint of a pose in GTSAM's [rotation, translation] tangent order."""
     R, t = T[:3, :3], T[:3, 3]
@@ -575,15 +589,16 @@ def _objects(scene, meas, sol, bundle, root, dims, root_cov, scales, click_rows,
         P, unobs = observable_covariance(P_prior, WEAK_PRIOR_SIGMA, radius, gauge=sym)
         n_unobs += len(unobs)
         T = sol.world_T_object[name]
-        kp = keypoint_covariances(T, obj.keypoints, P)
+        Q = best_move_projector(obj.keypoints, unobs)          # the keypoint error after the best phase
+        kp = keypoint_covariances(T, obj.keypoints, Q @ P @ Q.T)
         # the clicks' own share: the keypoint variance left if every camera were exact
         H = _clicks_only_covariance(scene, meas, sol, oi, scales["clicks"], click_rows, click_kernel)
         Pc, _ = observable_covariance(np.linalg.inv(H + np.eye(6) / WEAK_PRIOR_SIGMA**2), WEAK_PRIOR_SIGMA, radius,
                                       gauge=sym)
-        kpc = keypoint_covariances(T, obj.keypoints, Pc)
+        kpc = keypoint_covariances(T, obj.keypoints, Q @ Pc @ Q.T)
         total = np.trace(kp, axis1=1, axis2=2).sum()
         share = float(np.clip(np.trace(kpc, axis1=1, axis2=2).sum() / total, 0, 1)) if total > 0 else 0.0
-        objects[name] = ObjectCovariance(name, P, kp, unobs, share, *_expected_add(scene, obj, T, P),
+        objects[name] = ObjectCovariance(name, P, kp, unobs, share, *_expected_add(scene, obj, T, Q @ P @ Q.T),
                                          symmetric=obj.symmetry.type != "none")
     return objects, n_unobs
 
@@ -638,7 +653,9 @@ def _frame_covariances(scene, sol, bt, objects, frames) -> list[FrameCovariance]
                 Q = np.eye(6) - u.T @ np.linalg.pinv(u @ u.T) @ u
                 S = Q @ S @ Q.T
             covs[n] = (S + S.T) / 2
-            kp = keypoint_covariances(L, scene.spec.objects[n].keypoints, covs[n])
+            kps = scene.spec.objects[n].keypoints
+            Q = best_move_projector(kps, u)                    # its keypoint error: after the best phase
+            kp = keypoint_covariances(L, kps, Q @ covs[n] @ Q.T)
             rmse[n] = float(np.sqrt(np.mean(np.trace(kp, axis1=1, axis2=2))))
         out.append(FrameCovariance(f, covs, rmse))
     return out

@@ -128,10 +128,10 @@ def monte_carlo(scene: Scene, solution: SceneEstimate, report: CovarianceReport,
     out = {"samples": n, "objects": {}}
     for oname, oc in report.objects.items():
         xi = np.array([r[oname] for r in runs if oname in r])
-        if len(oc.unobservable):                       # compare the observable part only
-            U = oc.unobservable
-            xi = xi - (xi @ U.T) @ np.linalg.pinv(U @ U.T) @ U
-        from .covariance import keypoint_jacobian
+        from .covariance import best_move_projector, keypoint_jacobian
+        # the observable part only: each error less its best move along the unobservable directions, as
+        # the analytic keypoint RMSE takes it
+        xi = xi @ best_move_projector(scene.spec.objects[oname].keypoints, oc.unobservable).T
         J = keypoint_jacobian(solution.world_T_object[oname], scene.spec.objects[oname].keypoints)
         d = np.einsum("kij,sj->ski", J, xi)
         mc = float(np.sqrt(np.mean(np.sum(d**2, -1))))

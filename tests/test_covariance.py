@@ -462,3 +462,33 @@ def test_a_symmetric_objects_expected_add_s_is_evaluates_add_s_over_its_error(tm
     from stereobj_ba.report import format_report
     row = next(ln for ln in format_report(rep, scene).splitlines() if ln.startswith(name))
     assert f"{o.expected_adds_m * 1e3:.3f}" in row.split()
+
+
+def test_a_body_of_revolutions_keypoint_error_is_after_its_best_phase(tmp_path):
+    # its keypoints unbalanced about the axis (a rim pair 90 degrees apart, a lower ring point, the bottom,
+    # the centre): the error modulo the phase is what is left after the phase that fits the keypoints
+    # best, as evaluate scores it; the orthogonal projection of the pose error overstated it by 8 %
+    d = tmp_path / "scene"
+    write_scene(simulate("small", 3, continuous_object=True, n_frames=80), d)
+    keep = [0, 1, 4, 8, 10]
+    s = json.loads((d / "scene.json").read_text())
+    s["objects"]["cup"]["keypoints"] = [s["objects"]["cup"]["keypoints"][i] for i in keep]
+    (d / "scene.json").write_text(json.dumps(s))
+    rows = [json.loads(x) for x in (d / "annotations.jsonl").read_text().splitlines()]
+    rows = [{**r, "keypoint": keep.index(r["keypoint"])} if r["object"] == "cup" else r
+            for r in rows if r["object"] != "cup" or r["keypoint"] in keep]
+    (d / "annotations.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    scene = sb.load_scene(d)
+    r = sb.solve(scene)
+    o = sb.covariance(scene, r.estimate).objects["cup"]
+    u = o.unobservable[0]
+    J = keypoint_jacobian(r.estimate.world_T_object["cup"], scene.spec.objects["cup"].keypoints)   # (k, 3, 6)
+    w, V = np.linalg.eigh(o.pose)
+    xi = np.random.default_rng(0).standard_normal((4000, 6)) @ (V * np.sqrt(np.clip(w, 0, None))).T
+    Ju = (J @ u).reshape(-1)                                     # the keypoints' motion along the phase
+    D = np.einsum("kij,sj->ski", J, xi).reshape(len(xi), -1)
+    best = D - np.outer(D @ Ju / (Ju @ Ju), Ju)                  # each error less its best phase
+    sampled = np.sqrt(np.mean(np.sum(best ** 2, 1)) / len(J))
+    assert abs(o.keypoint_rmse_m / sampled - 1) < 0.03, (o.keypoint_rmse_m, sampled)     # the old: 6.9 % over
+    plain = np.sqrt(np.mean(np.sum(D ** 2, 1)) / len(J))        # the orthogonal projection's figure
+    assert o.keypoint_rmse_m < 0.95 * plain, (o.keypoint_rmse_m, plain)
