@@ -6,7 +6,10 @@ stores them, as the BOP toolkit reads them (``add_mm``,
 ``adds_mm``: both for every object with a mesh, so every row has the same keys;
 ``add_metric`` names the one the BOP convention reports, "adds" for a symmetric
 object, "add" else); for a symmetric object the closest symmetric twin of the
-truth counts. Rig poses: error percentiles. Labels: the keypoint RMSE (mm) of each object's
+truth counts (the contract's "scorers take the closest"): the twin nearest in keypoints for the
+keypoint RMSE, translation, ADD and ADD-S (so a faceted body of revolution's ADD-S is against the
+twin at its best phase, not BOP's against the listed pose), the smallest rotation error over the
+symmetries for the rotation (a continuous symmetry's: the angle between the axes). Rig poses: error percentiles. Labels: the keypoint RMSE (mm) of each object's
 left_T_object labels in the left camera, pooled over its frames.
 
 A metric with nothing to compare (no rig frame in both, an object without a mesh) is left
@@ -110,12 +113,14 @@ def evaluate(scene: Scene, est: SceneEstimate, truth: SceneEstimate) -> dict:
                                    f"the solution has")
         T = est.world_T_object[name]
         Tt = closest_twin(obj, T, truth.world_T_object[name])
-        d = inv_T(Tt) @ T
         kp_e = transform_points(T, obj.keypoints[None])[0]
         kp_t = transform_points(Tt, obj.keypoints[None])[0]
+        # the rotation error modulo the symmetries: the smallest over the group (BOP's), which is the keypoint
+        # twin's for errors under ~90 degrees, not always beyond
         row = {
-            "rotation_deg": (axis_angle_deg(obj, T, Tt) if obj.symmetry.type == "continuous"
-                             else float(np.degrees(rotation_angle(d[:3, :3])))),
+            "rotation_deg": (axis_angle_deg(obj, T, Tt) if obj.symmetry.type == "continuous" else min(
+                float(np.degrees(rotation_angle((inv_T(truth.world_T_object[name] @ S) @ T)[:3, :3])))
+                for S in symmetry_transforms(obj))),
             "translation_mm": float(np.linalg.norm(T[:3, 3] - Tt[:3, 3]) * 1e3),
             "keypoint_rmse_mm": float(np.sqrt(np.mean(np.sum((kp_e - kp_t) ** 2, 1))) * 1e3),
         }
@@ -124,6 +129,9 @@ def evaluate(scene: Scene, est: SceneEstimate, truth: SceneEstimate) -> dict:
             pe = transform_points(T, pts[None])[0]
             pt = transform_points(Tt, pts[None])[0]
             row["add_mm"] = float(np.mean(np.linalg.norm(pe - pt, axis=1)) * 1e3)
+            # against the closest twin too (the contract: scorers take the closest), which for a faceted body
+            # of revolution is not BOP's ADD-S of the listed pose (its mesh is no symmetry of itself at the
+            # twin's phase: 0.07 against 0.17 mm on the simulator's 32-sided cup)
             row["adds_mm"] = float(np.mean(cKDTree(pt).query(pe)[0]) * 1e3)
             row["add_metric"] = "add" if obj.symmetry.type == "none" else "adds"
         # the labels a network sees: left_T_object in every frame solved in both

@@ -121,6 +121,12 @@ def html_report(rep: CovarianceReport, scene: Scene, solution: SceneEstimate, re
     """A self-contained HTML page (PNG plots embedded) of a covariance report."""
     import matplotlib
     matplotlib.use("Agg")
+    # names are drawn as they are: "$" starts no mathtext ("box_$2^$" raised a parse error, "$x_1$" was typeset)
+    with matplotlib.rc_context({"text.parse_math": False}):
+        return _html_report(rep, scene, solution, residuals)
+
+
+def _html_report(rep: CovarianceReport, scene: Scene, solution: SceneEstimate, residuals: dict) -> str:
     import matplotlib.pyplot as plt
 
     from .frames import inv_T

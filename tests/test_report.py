@@ -189,6 +189,29 @@ def test_add_is_the_mean_over_every_stored_vertex(solved, tmp_path):
     assert ev["add_mm"] == pytest.approx(np.mean(d) * 1e3, rel=1e-9)
 
 
+def test_a_symmetric_objects_rotation_error_is_the_smallest_over_its_symmetries(solved):
+    # the twin nearest in keypoints is the nearest in rotation only for errors under ~90 degrees: beyond,
+    # evaluate gave the keypoint twin's angle (176.5 deg where the group's smallest was 109.5)
+    from scipy.spatial.transform import Rotation
+
+    from stereobj_ba.evaluate import symmetry_transforms
+    from stereobj_ba.frames import inv_T, rotation_angle
+    scene, truth, sol = solved
+    name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "discrete")
+    obj, Tg = scene.spec.objects[name], truth.world_T_object[name]
+    rng = np.random.default_rng(0)
+    worse = 0
+    for R in Rotation.random(300, random_state=rng).as_matrix():
+        D = np.eye(4)
+        D[:3, :3] = R
+        est = replace(sol, world_T_object={**sol.world_T_object, name: Tg @ D})
+        got = evaluate(scene, est, truth)["objects"][name]["rotation_deg"]
+        want = min(np.degrees(rotation_angle((inv_T(Tg @ S) @ Tg @ D)[:3, :3])) for S in symmetry_transforms(obj))
+        assert got == pytest.approx(want, abs=1e-6)
+        worse += np.degrees(rotation_angle(R)) > want + 1
+    assert worse > 30                        # the symmetries did matter in many of the draws
+
+
 def test_a_body_of_revolution_is_scored_by_its_axis_whatever_its_keypoints():
     """About a continuous symmetry's axis the phase is no error: the rotation error is the angle between
     the axes, and the twin of the truth the one nearest in keypoint distance (closed form, checked on a
@@ -218,3 +241,25 @@ def test_a_body_of_revolution_is_scored_by_its_axis_whatever_its_keypoints():
                 got = np.sum((tw[:3, :3] @ kps.T + tw[:3, 3:] - e - Te[:3, 3:]) ** 2)
                 assert got <= min(d) * (1 + 1e-9)
             assert axis_angle_deg(obj, Tt, Tt) < 1e-9
+
+
+def test_an_object_named_with_dollars_is_drawn_as_named(sim_dir, tmp_path):
+    # matplotlib read "$...$" in a name as mathtext: "box_$2^$" raised a ValueError (covariance --html
+    # exited with a traceback), "$x_1$" was typeset
+    import shutil
+    src, _ = sim_dir
+    d = tmp_path / "scene"
+    shutil.copytree(src, d, ignore=shutil.ignore_patterns("solution"))
+    s = json.loads((d / "scene.json").read_text())
+    old = next(iter(s["objects"]))
+    new = "box_$2^$ <&>"
+    s["objects"] = {(new if k == old else k): v for k, v in s["objects"].items()}
+    (d / "scene.json").write_text(json.dumps(s))
+    rows = [json.loads(x) for x in (d / "annotations.jsonl").read_text().splitlines()]
+    (d / "annotations.jsonl").write_text("".join(json.dumps({**r, "object": new if r["object"] == old else r["object"]})
+                                                 + "\n" for r in rows))
+    scene = sb.load_scene(d)
+    sol = sb.solve(scene).estimate
+    page = html_report(sb.covariance(scene, sol), scene, sol, {})
+    _valid_page(page)
+    assert "<td>box_$2^$ &lt;&amp;&gt;</td>" in page
