@@ -89,9 +89,14 @@ def _run(seed: int) -> dict:
     s = _STATE
     meas = _sample(s["meas"], s["pred"], s["scales"], np.random.default_rng(seed))
     bundle = _graph_at(s["scene"], meas, s["recipe"], s["sol"], s["scales"], s["click_rows"])
-    values, *_ = optimize(bundle, s["recipe"], s["scene"], warm=True)
+    values, _, _, _, status = optimize(bundle, s["recipe"], s["scene"], warm=True)
     est = extract_estimate(s["scene"], values, s["sol"], sorted(s["sol"].marker_corners_world))
-    return {n: se3_log(inv_T(s["sol"].world_T_object[n]) @ T) for n, T in est.world_T_object.items()}
+    out = {n: se3_log(inv_T(s["sol"].world_T_object[n]) @ T) for n, T in est.world_T_object.items()}
+    out[_STATUS] = status
+    return out
+
+
+_STATUS = ("status",)        # a re-solve's LM status, beside its objects' errors (a key no object name is)
 
 
 def monte_carlo(scene: Scene, solution: SceneEstimate, report: CovarianceReport, n: int, *, workers: int = 2,
@@ -125,7 +130,8 @@ def monte_carlo(scene: Scene, solution: SceneEstimate, report: CovarianceReport,
                                        f"--workers or samples than {workers} / {n}") from None
             raise
         ex.shutdown()
-    out = {"samples": n, "objects": {}}
+    # a re-solve that stopped at the iteration cap still counts (its spread is the check's), and is counted
+    out = {"samples": n, "objects": {}, "not_converged": sum(r.pop(_STATUS) != "converged" for r in runs)}
     for oname, oc in report.objects.items():
         xi = np.array([r[oname] for r in runs if oname in r])
         from .covariance import best_move_projector, keypoint_jacobian

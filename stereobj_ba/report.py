@@ -57,7 +57,8 @@ def format_report(rep: CovarianceReport, scene: Scene) -> str:
     if rep.monte_carlo:
         mc = rep.monte_carlo
         lines.append("")
-        lines.append(f"Monte Carlo ({mc['samples']} re-solves of re-sampled measurements): keypoint RMSE mm")
+        stalled = f"; {mc['not_converged']} stopped at the iteration cap" if mc.get("not_converged") else ""
+        lines.append(f"Monte Carlo ({mc['samples']} re-solves of re-sampled measurements{stalled}): keypoint RMSE mm")
         if not mc.get("objects"):
             lines.append(f"  {NO_OBJECT}")
         for n, v in mc.get("objects", {}).items():

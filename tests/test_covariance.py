@@ -152,6 +152,18 @@ def test_monte_carlo_agrees_with_the_analytic_covariance(solved):
     mc = monte_carlo(scene, sol, rep, 40, workers=2)
     ratio = mc["mean_keypoint_rmse_m"] / mc["mean_analytic_keypoint_rmse_m"]
     assert 0.8 < ratio < 1.25, mc
+    assert mc["not_converged"] == 0
+
+
+def test_monte_carlo_counts_the_re_solves_that_stopped_at_the_iteration_cap(solved):
+    # their status was dropped: a stalled re-solve counted in the spread unsaid
+    scene, _, sol = solved
+    rep = sb.covariance(scene, sol)
+    capped = replace(rep, recipe=replace(rep.recipe, optimizer=replace(rep.recipe.optimizer, max_iterations=1)))
+    mc = monte_carlo(scene, sol, capped, 4, workers=1)
+    assert mc["not_converged"] == 4
+    from stereobj_ba.report import format_report
+    assert "4 stopped at the iteration cap" in format_report(replace(rep, monte_carlo=mc), scene)
 
 
 def _dies_on_the_third(seed):
