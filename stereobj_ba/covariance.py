@@ -633,8 +633,8 @@ def _frame_covariances(scene, sol, bt, objects, frames) -> list[FrameCovariance]
     for f in frames:
         f = int(f)
         Tl = sol.rig_pose(f)
-        if Tl is None:
-            continue
+        if Tl is None:                  # (it was skipped, unsaid: a frame asked for and not reported)
+            raise StereoObjBAError(f"frame {f} is not a solved rig frame of the solution")
         ks = [keys.X(f)] + okeys
         try:
             J = _joint(bt, ks, [6] * len(ks))

@@ -23,6 +23,7 @@ def _num(x, fmt: str = ".3f", scale: float = 1.0) -> str:
 def format_report(rep: CovarianceReport, scene: Scene) -> str:
     src = "the recipe's sigmas (--fixed-sigmas)" if rep.fixed_sigmas else "sigmas estimated from the residuals"
     lines = [f"labeling error of scene '{scene.spec.name}' ({src})", ""]
+    w = max([14] + [len(n) + 2 for n in rep.objects])      # the name column: a long name keeps the columns apart
     lines.append(f"{'noise family':<16}{'recipe px':>10}{'estimated px':>14}{'used px':>9}{'coordinates':>14}"
                  f"{'redundancy':>12}")
     for f, n in rep.noise.items():
@@ -35,7 +36,7 @@ def format_report(rep: CovarianceReport, scene: Scene) -> str:
     if not rep.objects:
         lines.append(NO_OBJECT)
     else:
-        lines.append(f"{'object':<14}{'kp RMSE mm':>11}{'ADD(-S) mm':>11}{'rot 1-sigma deg (x y z)':>25}"
+        lines.append(f"{'object':<{w}}{'kp RMSE mm':>11}{'ADD(-S) mm':>11}{'rot 1-sigma deg (x y z)':>25}"
                      f"{'trans 1-sigma mm (x y z)':>26}{'worst dir (world) 1-sigma mm':>31}{'camera : clicks':>17}")
     for name, o in rep.objects.items():
         v, s = o.worst_direction()
@@ -43,10 +44,10 @@ def format_report(rep: CovarianceReport, scene: Scene) -> str:
         tr = " ".join(f"{x:.3f}" for x in o.sigma_translation_mm)
         add = _num(o.expected_add_bop_m, scale=1e3)
         share = f"{100 * (1 - o.click_share):.0f}% : {100 * o.click_share:.0f}%"
-        lines.append(f"{name:<14}{_num(o.keypoint_rmse_m, scale=1e3):>11}{add:>11}{rot:>25}{tr:>26}"
+        lines.append(f"{name:<{w}}{_num(o.keypoint_rmse_m, scale=1e3):>11}{add:>11}{rot:>25}{tr:>26}"
                      f"{'[' + ' '.join(f'{x:+.2f}' for x in v) + '] ' + f'{s * 1e3:.3f}':>31}{share:>17}")
         for u in o.unobservable:
-            lines.append(f"{'':<14}unobservable: tangent [{' '.join(f'{x:+.3f}' for x in u)}] "
+            lines.append(f"{'':<{w}}unobservable: tangent [{' '.join(f'{x:+.3f}' for x in u)}] "
                          f"(rotation about the symmetry axis or a direction no click constrains); "
                          f"the numbers above are for the rest")
     if rep.static_cameras:
@@ -62,7 +63,7 @@ def format_report(rep: CovarianceReport, scene: Scene) -> str:
         if not mc.get("objects"):
             lines.append(f"  {NO_OBJECT}")
         for n, v in mc.get("objects", {}).items():
-            lines.append(f"  {n:<14} Monte Carlo {_num(v.get('keypoint_rmse_m'), scale=1e3)}   analytic "
+            lines.append(f"  {n:<{w}} Monte Carlo {_num(v.get('keypoint_rmse_m'), scale=1e3)}   analytic "
                          f"{_num(v.get('analytic_keypoint_rmse_m'), scale=1e3)}   ratio {_num(v.get('ratio'), '.2f')}")
     if rep.frames:
         lines.append("")
@@ -71,9 +72,9 @@ def format_report(rep: CovarianceReport, scene: Scene) -> str:
         if not names:
             lines.append(f"  {NO_OBJECT} ({len(rep.frames)} frames asked for)")
         else:
-            lines.append(f"{'frame':>7}" + "".join(f"{n:>14}" for n in names))
+            lines.append(f"{'frame':>7}" + "".join(f"{n:>{w}}" for n in names))
             for fc in rep.frames:
-                lines.append(f"{fc.frame:>7}" + "".join(f"{_num(fc.keypoint_rmse_m.get(n), scale=1e3):>14}"
+                lines.append(f"{fc.frame:>7}" + "".join(f"{_num(fc.keypoint_rmse_m.get(n), scale=1e3):>{w}}"
                                                         for n in names))
     if rep.timings:
         lines.append("")

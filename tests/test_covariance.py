@@ -504,3 +504,10 @@ def test_a_body_of_revolutions_keypoint_error_is_after_its_best_phase(tmp_path):
     assert abs(o.keypoint_rmse_m / sampled - 1) < 0.03, (o.keypoint_rmse_m, sampled)     # the old: 6.9 % over
     plain = np.sqrt(np.mean(np.sum(D ** 2, 1)) / len(J))        # the orthogonal projection's figure
     assert o.keypoint_rmse_m < 0.95 * plain, (o.keypoint_rmse_m, plain)
+
+
+def test_a_frame_asked_for_that_is_not_solved_is_an_error(solved):
+    scene, _, sol = solved
+    bad = int(sol.rig_frames.max()) + 1000
+    with pytest.raises(StereoObjBAError, match=f"frame {bad} is not a solved rig frame"):
+        sb.covariance(scene, sol, frames=[int(sol.rig_frames[0]), bad])

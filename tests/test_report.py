@@ -263,3 +263,18 @@ def test_an_object_named_with_dollars_is_drawn_as_named(sim_dir, tmp_path):
     page = html_report(sb.covariance(scene, sol), scene, sol, {})
     _valid_page(page)
     assert "<td>box_$2^$ &lt;&amp;&gt;</td>" in page
+
+
+def test_a_long_object_name_keeps_the_report_columns_apart(solved):
+    # names of 14 or more characters ran into the next column ("frametwin..." in the per-frame table)
+    scene, _, sol = solved
+    rep = sb.covariance(scene, sol, frames=[int(sol.rig_frames[0])])
+    long = "a_rather_long_object_name"
+    o = next(iter(rep.objects.values()))
+    fc = rep.frames[0]
+    rep = replace(rep, objects={long: o}, frames=[replace(fc, keypoint_rmse_m={long: next(iter(fc.keypoint_rmse_m.values()))})])
+    text = format_report(rep, scene)
+    row = next(ln for ln in text.splitlines() if ln.startswith(long))
+    assert row.split()[0] == long and float(row.split()[1]) == pytest.approx(o.keypoint_rmse_m * 1e3, abs=1e-3)
+    header = next(ln for ln in text.splitlines() if ln.lstrip().startswith("frame"))
+    assert header.split() == ["frame", long]
