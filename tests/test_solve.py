@@ -343,3 +343,27 @@ def test_a_valid_frame_seeing_only_unplaced_markers_is_listed_as_left_out(tmp_pa
     assert set(scene.rig.frame_numbers.tolist()) == set(r.estimate.rig_frames.tolist()) | set(left_out)
     n10 = int(np.sum(scene.annotations.frame == 10))
     assert n10 > 0 and r.summary["ignored"]["clicks in frames the solve left out (flags.json frames)"] == n10
+
+
+def test_a_solve_gone_astray_writes_nothing_the_readers_would_refuse(small, tmp_path):
+    # a rig frame 2 km away (or NaN) was written, and every later command refused the file the solve made
+    from stereobj_ba.errors import SolveError
+    scene, _ = small
+    r = sb.solve(scene)
+    out = tmp_path / "solution"
+    sb.write_solution(r, out)
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    for value, where in ((2000.0, "rig frame"), (np.nan, "object")):
+        W = r.estimate.world_T_left.copy()
+        objs = dict(r.estimate.world_T_object)
+        if where == "rig frame":
+            W[3, 0, 3] = value
+        else:
+            name = next(iter(objs))
+            objs[name] = objs[name].copy()
+            objs[name][1, 3] = value
+        bad = replace(r, estimate=replace(r.estimate, world_T_left=W, world_T_object=objs))
+        with pytest.raises(SolveError, match=f"went astray: {where}"):
+            sb.write_solution(bad, out)
+        assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    sb.load_solution(out / "solution.json", scene.spec)

@@ -15,9 +15,11 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from ..errors import StereoObjBAError
+import numpy as np
+
+from ..errors import SolveError, StereoObjBAError
 from .atomic import dir_lock, dumps, json_safe, renamed_error, sweep_stale, temp_prefix, write_text_atomic
-from .scene_io import SOLUTION_FORMAT, estimate_to_json, flags_to_json, poses_rows
+from .scene_io import SCENE_EXTENT_M, SOLUTION_FORMAT, estimate_to_json, flags_to_json, poses_rows
 
 OUTPUT_FILES = ("solution.json", "poses.jsonl", "flags.json", "covariance.json")
 
@@ -60,6 +62,23 @@ def keep_previous(out: Path, new_hash: str) -> bool:
     return True
 
 
+def _check_extent(est) -> None:
+    """A solution the readers would refuse (a position over SCENE_EXTENT_M, or not finite: a solve gone
+    astray) is a SolveError naming the variable, and nothing is written (the earlier solution stays)."""
+    parts = [(f"static camera {n!r}", T[:3, 3]) for n, T in est.world_T_static.items()]
+    parts += [(f"marker {t}", c) for t, c in est.marker_corners_world.items()]
+    parts += [(f"object {n!r}", T[:3, 3]) for n, T in est.world_T_object.items()]
+    t = np.asarray(est.world_T_left, float).reshape(-1, 4, 4)[:, :3, 3]
+    bad = np.flatnonzero(~np.all(np.abs(t) <= SCENE_EXTENT_M, 1))          # (NaN fails it too)
+    if len(bad):
+        parts.append((f"rig frame {int(est.rig_frames[bad[0]])}", t[bad[0]]))
+    for what, x in parts:
+        x = np.asarray(x, float)
+        if not np.all(np.abs(x) <= SCENE_EXTENT_M):
+            raise SolveError(f"the solve went astray: {what} is at {np.round(x, 3).tolist()} m (more than "
+                             f"{SCENE_EXTENT_M:g} m from the board, or not finite); no solution written")
+
+
 def write_solution(result, out: str | Path) -> dict:
     """Write a SolveResult's files into ``out``; returns {"dir", "previous_kept", "covariance_kept"}
     (covariance.json is removed unless the solution is the one it describes, solved again).
@@ -76,6 +95,7 @@ def write_solution(result, out: str | Path) -> dict:
                                                          if len(waiting) > 1 else "")
                                + "; a solution lists every object of scene.json: click it, or leave it out of "
                                  "scene.json for now")
+    _check_extent(result.estimate)
     sol = estimate_to_json(result.estimate, SOLUTION_FORMAT)
     if "summary" in sol:
         sol["summary"] = json_safe(sol["summary"])
