@@ -1257,6 +1257,12 @@ def _plan(root: Path, spec, vids: dict, notes: list) -> list[_Stream]:
     skipped = []
     rig = [s for view in ("left", "right") if (s := source(("rig", view), view, images / "rig" / view,
                                                            f"images/rig/{view}", getattr(spec.rig, view), skipped))]
+    if len(rig) == 2 and bool(rig[0].video) != bool(rig[1].video):
+        vid, img = (rig[0], rig[1]) if rig[0].video else (rig[1], rig[0])
+        raise StereoObjBAError(f"the rig's {vid.view} view is a video ({vid.rel}) and its {img.view} view images "
+                               f"({img.rel}): a video's samples are numbered 0, 1, ... at --fps, the images by "
+                               f"their names, so their frames would pair different moments; give both views as "
+                               f"videos (--video {img.view}=PATH) or both as images")
     if len(rig) == 2 and not (rig[0].video or rig[1].video):
         reported = {x["name"].rsplit(".", 1)[0] for x in skipped}    # (a FIFO, say: skipped by its name)
         for src, other in ((rig[0], rig[1]), (rig[1], rig[0])):
@@ -1329,6 +1335,7 @@ class _Output:
     def __init__(self, path: Path, rows: dict, earlier: set | None):
         self.path, self.rows, self.earlier = path, rows, earlier
         self.dirty = False          # rows changed since the last write
+        self.written = None         # called with the file's name after each write (_Provenance.record)
 
     def _write(self) -> None:
         from .io.atomic import write_jsonl_atomic
@@ -1338,6 +1345,8 @@ class _Output:
         except OSError as e:
             raise StereoObjBAError(f"{self.path}: cannot write ({e.strerror or e})") from None
         self.dirty = False
+        if self.written is not None:
+            self.written(self.path.name)
 
     def checkpoint(self) -> None:
         if self.dirty and self.rows and self.earlier is not None and self.earlier <= _row_keys(self.rows):
@@ -1386,6 +1395,8 @@ def _run_stream(runner: _Runner, stream: _Stream, out: _Output, known_ids: dict,
     todo = []
     if stream.name != "rig" and stream.ranges is not None:
         _retarget(stream, out, st)
+        if out.earlier:     # from scratch: the earlier frames now outside every range go, as a resume drops them
+            out.earlier = {k for k in out.earlier if _target_of(stream.ranges, k[0]) is not None}
     for src in stream.sources:
         done = {f for f, r in rows.items() if (src.view or "tags") in r}
         views[src.view] = {"source": src.rel, "images_read": 0, "already_done": 0}
@@ -1443,6 +1454,54 @@ def _run_stream(runner: _Runner, stream: _Stream, out: _Output, known_ids: dict,
     else:
         st["source"] = views[None]["source"] if None in views else None
     return st
+
+
+PROVENANCE = "detect.json"         # detections/detect.json: which detector made each detections file
+
+
+class _Provenance:
+    """detections/detect.json: per detections file, the detector, tag family and parameters its rows were
+    detected with (``{"format": "stereobj-ba.detect/1", "files": {"rig.jsonl": {...}, ...}}``). A resume with
+    other ones would mix two detectors' corners in one file (0.75 px median against 0.13 for OpenCV's rows
+    resumed by the default): it is refused. A file it does not list (simulate's, an older detect's) is
+    resumed, with a note. The entry is written after each write of its file, so it describes its rows."""
+
+    def __init__(self, root: Path, config: dict, notes: list):
+        self.path = root / "detections" / PROVENANCE
+        self.config, self.files = config, {}
+        try:
+            d = json.loads(self.path.read_text(encoding="utf-8")) if self.path.is_file() else {}
+            self.files = {str(k): v for k, v in d.get("files", {}).items() if isinstance(v, dict)}
+        except (OSError, ValueError, AttributeError):
+            notes.append(f"{self.path}: unreadable, so which detector made the earlier detections is not known "
+                         f"(resumed as if this run's; it is written anew)")
+
+    def check(self, out: "_Output", notes: list) -> None:
+        """Before a resume adds rows to ``out``'s earlier ones: they must be this run's detector's."""
+        if not out.rows:
+            return
+        made = self.files.get(out.path.name)
+        if made is None:
+            notes.append(f"{out.path}: no record of the detector its {len(out.rows)} frames were detected with "
+                         f"(simulate's detections, or an older detect's): resumed with this run's")
+        elif made != self.config:
+            raise StereoObjBAError(
+                f"{out.path}: its frames were detected with {_describe(made)} ({self.path}); this run's is "
+                f"{_describe(self.config)}: a resume would mix the two in one file. Pass --no-resume to detect "
+                f"every image again, or the options of the earlier run to resume it")
+
+    def record(self, name: str) -> None:
+        from .io.atomic import write_json_atomic
+        self.files[name] = self.config
+        try:
+            write_json_atomic(self.path, {"format": "stereobj-ba.detect/1", "files": self.files})
+        except OSError as e:
+            raise StereoObjBAError(f"{self.path}: cannot write ({e.strerror or e})") from None
+
+
+def _describe(config: dict) -> str:
+    p = config.get("params") or {}
+    return f"detector {config.get('detector')!r}" + (f" and {json.dumps(p, sort_keys=True)}" if p else " (defaults)")
 
 
 def _check_detections_folder(root: Path) -> None:
@@ -1577,8 +1636,12 @@ def _detect_locked(root, spec, streams, detector, workers, progress, resume, par
     from .io.scene_io import load_rig_detections, load_static_detections
     with dir_lock(root, wait_s=0, doing="detecting tags in it"):
         outputs = _outputs(root, streams, resume, load_rig_detections, load_static_detections)
+        prov = _Provenance(root, {"detector": detector, "family": spec.tag_family,
+                                  "params": json.loads(json.dumps(params or {}, sort_keys=True))}, notes)
         for stream, out in zip(streams, outputs):
             _check_resume_stamps(stream, out)
+            prov.check(out, notes)
+            out.written = prov.record
         if workers is None:
             workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         workers = max(1, int(workers))

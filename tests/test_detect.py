@@ -10,7 +10,7 @@ import pytest
 from conftest import tiny_scene_files, write_scene
 
 from stereobj_ba import detect as D
-from stereobj_ba.errors import SceneFormatError
+from stereobj_ba.errors import SceneFormatError, StereoObjBAError
 from stereobj_ba.io.scene_io import load_rig_detections, load_static_detections
 from stereobj_ba.scene import BOARD, LEFT, MARKERS, RIGHT
 
@@ -679,15 +679,15 @@ def test_a_bad_video_fails_before_any_detection_or_write(tmp_path, monkeypatch, 
     assert before["rig.jsonl"]
     calls = []
     monkeypatch.setattr(D, "detect_tags", lambda *a, **k: calls.append(1) or [])
+    bad = (str(_not_a_video(tmp_path)), 5.0)
     with pytest.raises(SceneFormatError, match="cannot open the video") as e:
-        D.detect_scene(root, workers=1, progress=False, resume=resume,
-                       videos={"left": (str(_not_a_video(tmp_path)), 5.0)})
+        D.detect_scene(root, workers=1, progress=False, resume=resume, videos={"left": bad, "right": bad})
     assert e.value.file.endswith("notes.py")
     assert calls == [] and _files(root) == before        # rig.jsonl was left empty here before the fix
 
     fresh, _ = make_image_scene(tmp_path / "fresh")      # no earlier detections: none written at all
     with pytest.raises(SceneFormatError, match="cannot open the video"):
-        D.detect_scene(fresh, workers=1, progress=False, videos={"left": (str(_not_a_video(tmp_path)), 5.0)})
+        D.detect_scene(fresh, workers=1, progress=False, videos={"left": bad, "right": bad})
     assert not (fresh / "detections").exists() and calls == []
 
 
@@ -1108,3 +1108,47 @@ def test_rig_videos_of_two_rates_resume(tmp_path):
     D.detect_scene(root, workers=1, progress=False, videos=vids20, resume=False)
     s = D.detect_scene(root, workers=1, progress=False, videos=vids20)
     assert s["cameras"]["rig"]["images_read"] == 0 and s["cameras"]["rig"]["already_done"] == 10
+
+
+def test_a_resume_with_another_detector_is_refused_not_mixed(tmp_path):
+    # the files recorded nothing of what made them: a resume with the default after an OpenCV run mixed the
+    # two in one file (0.75 px median corner error against 0.13 px for the default alone)
+    root, _ = make_image_scene(tmp_path / "s")
+    (root / "images" / "static_1" / "000001.png").rename(tmp_path / "later.png")      # detected later
+    D.detect_scene(root, detector="opencv", workers=1, progress=False)
+    made = json.loads((root / "detections" / "detect.json").read_text())
+    assert made["files"]["static_1.jsonl"]["detector"] == "opencv" and set(made["files"]) == {"static_1.jsonl", "rig.jsonl"}
+    (tmp_path / "later.png").rename(root / "images" / "static_1" / "000001.png")
+    before = _files(root)
+    with pytest.raises(StereoObjBAError, match="static_1.jsonl: its frames were detected with detector 'opencv'.*"
+                                                   "--no-resume"):
+        D.detect_scene(root, workers=1, progress=False)
+    assert _files(root) == before
+    s = D.detect_scene(root, detector="opencv", workers=1, progress=False)          # the same: resumed
+    assert s["cameras"]["static_1"]["images_read"] == 1
+    D.detect_scene(root, workers=1, progress=False, resume=False)                   # all again, by the default
+    assert {v["detector"] for v in json.loads((root / "detections" / "detect.json").read_text())["files"].values()} \
+        == {"hybrid"}
+    (root / "detections" / "detect.json").unlink()                                   # e.g. simulate's detections
+    s = D.detect_scene(root, detector="apriltag3", workers=1, progress=False)
+    assert any("no record of the detector" in n for n in s["notes"])
+
+
+def test_a_rig_with_one_view_a_video_and_the_other_images_is_refused(tmp_path):
+    # the video's samples are numbered 0, 1, ... at --fps and the images by their names: rows paired the left
+    # of one moment with the right of another, silently
+    root, _ = make_image_scene(tmp_path / "s")
+    with pytest.raises(StereoObjBAError, match="left view is a video .* right view images .*--video right=PATH"):
+        D.detect_scene(root, workers=1, progress=False, videos={"left": (str(_not_a_video(tmp_path)), 5.0)})
+    assert not (root / "detections").exists()
+
+
+def test_a_no_resume_run_drops_the_earlier_frames_outside_every_range_as_a_resume_does(tmp_path):
+    # every earlier frame now outside targets.json: --no-resume kept the file, old labels and all, where a
+    # resume drops them
+    root, _ = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+    assert _files(root)["static_1.jsonl"]
+    (root / "images" / "static_1" / "targets.json").write_text(json.dumps({"board": [100, 101], "markers": [102, 103]}))
+    s = D.detect_scene(root, workers=1, progress=False, resume=False)
+    assert "kept_earlier" not in s["cameras"]["static_1"] and _files(root)["static_1.jsonl"] == b""
