@@ -810,7 +810,8 @@ def _format_detect(s: dict) -> str:
                         f"{', '.join(map(str, c['earlier_frames_dropped'][:5]))})"
                         if c.get("earlier_frames_dropped") else ""))
         for key, what in (("retargeted", "relabelled as targets.json now says"),
-                          ("dropped_outside_ranges", "dropped: outside every range of targets.json now")):
+                          ("dropped_outside_ranges", "dropped: outside every range of targets.json now"),
+                          ("replaced", "detected again: another image file took its place")):
             if c.get(key):
                 fr = c[key]
                 lines.append(f"{cam}: {len(fr)} earlier frame{'s' if len(fr) != 1 else ''} {what} (first: "

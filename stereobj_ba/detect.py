@@ -1216,6 +1216,7 @@ class _Source:
     video: tuple[Path, float] | None = None
     video_count: int | None = None    # its samples at the fps (None: unknown), from _check_video
     video_native_fps: float | None = None   # its frame rate as the container gives it (None: unknown)
+    stamps: dict = field(default_factory=dict)   # frame -> [size, mtime_ns] of its image file when listed
 
 
 @dataclass
@@ -1386,9 +1387,13 @@ def _retarget(stream: _Stream, out: _Output, st: dict) -> None:
         st["dropped_outside_ranges"] = gone
 
 
-def _run_stream(runner: _Runner, stream: _Stream, out: _Output, known_ids: dict, progress: bool) -> dict:
-    """Detect every pending image of a stream into ``out.rows`` (frame -> contract row); its summary."""
+def _run_stream(runner: _Runner, stream: _Stream, out: _Output, known_ids: dict, progress: bool,
+                stamps: dict | None = None) -> dict:
+    """Detect every pending image of a stream into ``out.rows`` (frame -> contract row); its summary.
+    ``stamps``: image name -> [size, mtime_ns] when detected (_Provenance.images_of), updated here; a frame
+    whose image's stamp changed since is detected again ("replaced")."""
     rows = out.rows
+    stamps = {} if stamps is None else stamps
     st = {"images_read": 0, "already_done": 0, "skipped": stream.skipped, "duplicate_ids": [], "tags_found": 0,
           "unknown_ids": {}}
     views = {}
@@ -1398,7 +1403,24 @@ def _run_stream(runner: _Runner, stream: _Stream, out: _Output, known_ids: dict,
         if out.earlier:     # from scratch: the earlier frames now outside every range go, as a resume drops them
             out.earlier = {k for k in out.earlier if _target_of(stream.ranges, k[0]) is not None}
     for src in stream.sources:
-        done = {f for f, r in rows.items() if (src.view or "tags") in r}
+        key = src.view or "tags"
+        done = {f for f, r in rows.items() if key in r}
+        now = {f: _stamp(p) for f, p in src.files.items()}
+        replaced = sorted(f for f in done & set(src.files)
+                          if stamps.get(f"{src.rel}/{src.files[f].name}") not in (None, now[f]))
+        for f in replaced:          # another image in its place: its earlier detections go, it is read again
+            del rows[f][key]
+            if not any(k in rows[f] for k in ("tags", "left", "right")):
+                del rows[f]
+            done.discard(f)
+            if out.earlier:
+                out.earlier.discard((f, "tags" if src.view is None else src.view))
+                if f not in rows:
+                    out.earlier.discard((f, None))
+            out.dirty = True
+        if replaced:
+            st.setdefault("replaced", []).extend(f"{src.rel}/{src.files[f].name}" for f in replaced)
+        src.stamps = now
         views[src.view] = {"source": src.rel, "images_read": 0, "already_done": 0}
         todo.append((src, *_tasks(stream, src, done, views[src.view])))
     bar = _Progress(stream.name, sum(n or 0 for *_, n in todo) or None, progress,
@@ -1415,6 +1437,8 @@ def _run_stream(runner: _Runner, stream: _Stream, out: _Output, known_ids: dict,
                     continue
                 st["images_read"] += 1
                 views[view]["images_read"] += 1
+                if src.video is None and src.stamps.get(f) is not None:
+                    stamps[name] = src.stamps[f]
                 tags = _unique_tags(dets, name, st["duplicate_ids"])
                 st["tags_found"] += len(tags)
                 for t in tags:
@@ -1464,11 +1488,13 @@ class _Provenance:
     detected with (``{"format": "stereobj-ba.detect/1", "files": {"rig.jsonl": {...}, ...}}``). A resume with
     other ones would mix two detectors' corners in one file (0.75 px median against 0.13 for OpenCV's rows
     resumed by the default): it is refused. A file it does not list (simulate's, an older detect's) is
-    resumed, with a note. The entry is written after each write of its file, so it describes its rows."""
+    resumed, with a note. The entry is written after each write of its file, so it describes its rows. It
+    also keeps each image file's (size, mtime_ns) when read (``images``): a resume detects an image again
+    that another file of the same name replaced."""
 
     def __init__(self, root: Path, config: dict, notes: list):
         self.path = root / "detections" / PROVENANCE
-        self.config, self.files = config, {}
+        self.config, self.files, self.images = config, {}, {}
         try:
             d = json.loads(self.path.read_text(encoding="utf-8")) if self.path.is_file() else {}
             self.files = {str(k): v for k, v in d.get("files", {}).items() if isinstance(v, dict)}
@@ -1484,19 +1510,34 @@ class _Provenance:
         if made is None:
             notes.append(f"{out.path}: no record of the detector its {len(out.rows)} frames were detected with "
                          f"(simulate's detections, or an older detect's): resumed with this run's")
-        elif made != self.config:
+        elif {k: v for k, v in made.items() if k != "images"} != self.config:
             raise StereoObjBAError(
                 f"{out.path}: its frames were detected with {_describe(made)} ({self.path}); this run's is "
                 f"{_describe(self.config)}: a resume would mix the two in one file. Pass --no-resume to detect "
                 f"every image again, or the options of the earlier run to resume it")
 
+    def images_of(self, name: str) -> dict:
+        """image name -> [size, mtime_ns] of the images detected into file ``name`` (kept up to date)."""
+        if name not in self.images:
+            self.images[name] = dict((self.files.get(name) or {}).get("images") or {})
+        return self.images[name]
+
     def record(self, name: str) -> None:
         from .io.atomic import write_json_atomic
-        self.files[name] = self.config
+        self.files[name] = {**self.config, "images": self.images_of(name)}
         try:
             write_json_atomic(self.path, {"format": "stereobj-ba.detect/1", "files": self.files})
         except OSError as e:
             raise StereoObjBAError(f"{self.path}: cannot write ({e.strerror or e})") from None
+
+
+def _stamp(path) -> list | None:
+    """An image file's [size, mtime_ns]: what tells it from another file put in its place."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return [st.st_size, st.st_mtime_ns]
 
 
 def _describe(config: dict) -> str:
@@ -1642,6 +1683,8 @@ def _detect_locked(root, spec, streams, detector, workers, progress, resume, par
             _check_resume_stamps(stream, out)
             prov.check(out, notes)
             out.written = prov.record
+            if not resume:              # every image read again: the earlier stamps go with the earlier rows
+                prov.images[out.path.name] = {}
         if workers is None:
             workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         workers = max(1, int(workers))
@@ -1652,7 +1695,8 @@ def _detect_locked(root, spec, streams, detector, workers, progress, resume, par
         ok = False
         try:
             for stream, out in zip(streams, outputs):
-                summary["cameras"][stream.name] = _run_stream(runner, stream, out, known_ids, progress)
+                summary["cameras"][stream.name] = _run_stream(runner, stream, out, known_ids, progress,
+                                                              prov.images_of(out.path.name))
                 if out.path.exists():
                     summary["written"].append(str(out.path))
             ok = True

@@ -1152,3 +1152,21 @@ def test_a_no_resume_run_drops_the_earlier_frames_outside_every_range_as_a_resum
     (root / "images" / "static_1" / "targets.json").write_text(json.dumps({"board": [100, 101], "markers": [102, 103]}))
     s = D.detect_scene(root, workers=1, progress=False, resume=False)
     assert "kept_earlier" not in s["cameras"]["static_1"] and _files(root)["static_1.jsonl"] == b""
+
+
+def test_a_resume_detects_again_an_image_another_file_replaced(tmp_path):
+    # a resume took every listed frame as done: an image overwritten by another kept the first one's corners
+    import os
+    root, truth = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+    p0, p1 = root / "images" / "static_1" / "000000.png", root / "images" / "static_1" / "000003.png"
+    p0.write_bytes(p1.read_bytes())                      # frame 0's image is now frame 3's (markers)
+    os.utime(p0, ns=(p0.stat().st_atime_ns, p0.stat().st_mtime_ns + 10**9))
+    s = D.detect_scene(root, workers=1, progress=False)
+    cam = s["cameras"]["static_1"]
+    assert cam["images_read"] == 1 and cam["replaced"] == ["images/static_1/000000.png"]
+    row0 = next(json.loads(x) for x in _files(root)["static_1.jsonl"].splitlines() if json.loads(x)["frame"] == 0)
+    row3 = next(json.loads(x) for x in _files(root)["static_1.jsonl"].splitlines() if json.loads(x)["frame"] == 3)
+    assert set(row0["tags"]) == set(row3["tags"])        # the new image's tags (frame 0 keeps its target)
+    s = D.detect_scene(root, workers=1, progress=False)  # and then it is done
+    assert s["cameras"]["static_1"]["images_read"] == 0 and "replaced" not in s["cameras"]["static_1"]
