@@ -46,6 +46,7 @@ from .variance import FamilyNoise, family_noise, recipe_sigmas
 WEAK_PRIOR_SIGMA = 1.0        # rad / m on every object pose: keeps elimination defined (a weaker one makes
                               # the factorisation ill-conditioned next to the 1e-6 m rigid ties); invisible
                               # to the data, whose information is ~1e6 times larger, and subtracted again
+BEST_MOVE_REL = 1e-6          # best_move_projector: a move along which the keypoints move less than this is none
 UNOBSERVABLE_REL = 1e-9       # information eigenvalue / largest one below this = unobservable
 RESCALE_TOL = 0.03            # re-linearise with the estimated sigmas if they moved by more than this
 INFLATION_TOL = 0.01          # widen the estimated sigmas for their own uncertainty where it is more than this
@@ -62,7 +63,8 @@ class ObjectCovariance:
         were perfectly known (the clicks' own share); 1 - click_share comes from the camera side.
     expected_add_m: expected ADD (mean over mesh vertices of the expected displacement).
     expected_adds_m: expected ADD-S (each moved vertex's distance to the nearest vertex: evaluate's
-        ADD-S, the BOP toolkit's), with a mesh only; ``add_metric`` names the one BOP reports.
+        ADD-S, the BOP toolkit's; over the keypoints without a mesh); ``add_metric`` names the one BOP
+        reports.
     symmetric: the object has a symmetry (discrete or continuous).
     """
 
@@ -161,7 +163,13 @@ def best_move_projector(object_p: np.ndarray, unobservable: np.ndarray) -> np.nd
     J = keypoint_jacobian(np.eye(4), object_p)
     M = np.einsum("kia,kib->ab", J, J) / len(J)
     U = np.asarray(unobservable, float)
-    return np.eye(6) - U.T @ np.linalg.pinv(U @ M @ U.T) @ U @ M
+    # a direction that (nearly) moves no keypoint, such as the phase of keypoints on the axis, has no best
+    # move: its eigenvalue of U M U^T is cut below BEST_MOVE_REL of trace(M) (a pseudo-inverse of roundoff
+    # gave |Q| = 16 for keypoints exactly on a tilted axis)
+    w, V = np.linalg.eigh(U @ M @ U.T)
+    keep = w > BEST_MOVE_REL * np.trace(M)
+    inv = (V[:, keep] / w[keep]) @ V[:, keep].T
+    return np.eye(6) - U.T @ inv @ U @ M
 
 
 def adjoint(T: np.ndarray) -> np.ndarray:
@@ -598,27 +606,29 @@ def _objects(scene, meas, sol, bundle, root, dims, root_cov, scales, click_rows,
         kpc = keypoint_covariances(T, obj.keypoints, Q @ Pc @ Q.T)
         total = np.trace(kp, axis1=1, axis2=2).sum()
         share = float(np.clip(np.trace(kpc, axis1=1, axis2=2).sum() / total, 0, 1)) if total > 0 else 0.0
-        objects[name] = ObjectCovariance(name, P, kp, unobs, share, *_expected_add(scene, obj, T, Q @ P @ Q.T),
+        objects[name] = ObjectCovariance(name, P, kp, unobs, share, *_expected_add(scene, obj, T, P),
                                          symmetric=obj.symmetry.type != "none")
     return objects, n_unobs
 
 
-def _expected_add(scene, obj, T, P, n_samples: int = 256) -> tuple[float | None, float | None]:
-    """(expected ADD, expected ADD-S or None without a mesh), over samples of the pose error (first order).
-    ADD-S takes each moved vertex (500 of them) to the nearest of every vertex, as evaluate does."""
+def _expected_add(scene, obj, T, P, n_samples: int = 256) -> tuple[float, float]:
+    """(expected ADD, expected ADD-S), over samples of the pose error (first order), of the mesh's vertices
+    (without a mesh: of the keypoints). ADD-S takes each moved vertex (500 of them) to the nearest of every
+    vertex, as evaluate does. The pose error is ``P``'s own: the best phase of a body of revolution is a
+    keypoint notion (best_move_projector), a large one where its keypoints are near the axis."""
     from scipy.spatial import cKDTree
 
     from .evaluate import _mesh_points, _subsample
     everyone = _mesh_points(scene, obj)
-    pts = obj.keypoints if everyone is None else _subsample(everyone, 500)
+    if everyone is None:
+        everyone = obj.keypoints
+    pts = _subsample(everyone, 500)
     J = keypoint_jacobian(T, pts)                                           # (v, 3, 6)
     w, V = np.linalg.eigh((P + P.T) / 2)
     L = V * np.sqrt(np.clip(w, 0, None))
     xi = np.random.default_rng(0).standard_normal((n_samples, 6)) @ L.T     # samples of the pose error
     d = np.einsum("vij,sj->svi", J, xi)
     add = float(np.mean(np.linalg.norm(d, axis=2)))
-    if everyone is None:
-        return add, None
     moved = transform_points(T, pts[None])[0][None] + d                     # (s, v, 3)
     near = cKDTree(transform_points(T, everyone[None])[0]).query(moved.reshape(-1, 3))[0]
     return add, float(np.mean(near))

@@ -1337,10 +1337,13 @@ class _Output:
         self.path, self.rows, self.earlier = path, rows, earlier
         self.dirty = False          # rows changed since the last write
         self.written = None         # called with the file's name after each write (_Provenance.record)
+        self.writing = None         # and before it (_Provenance.before_write)
 
     def _write(self) -> None:
         from .io.atomic import write_jsonl_atomic
 
+        if self.writing is not None:
+            self.writing(self.path.name)
         try:
             write_jsonl_atomic(self.path, [_ordered(self.rows[f]) for f in sorted(self.rows)], sweep=True)
         except OSError as e:
@@ -1495,6 +1498,7 @@ class _Provenance:
     def __init__(self, root: Path, config: dict, notes: list):
         self.path = root / "detections" / PROVENANCE
         self.config, self.files, self.images = config, {}, {}
+        self.unknown = set()            # files resumed with rows of no record: they stay unlisted
         try:
             d = json.loads(self.path.read_text(encoding="utf-8")) if self.path.is_file() else {}
             self.files = {str(k): v for k, v in d.get("files", {}).items() if isinstance(v, dict)}
@@ -1508,8 +1512,10 @@ class _Provenance:
             return
         made = self.files.get(out.path.name)
         if made is None:
+            self.unknown.add(out.path.name)
             notes.append(f"{out.path}: no record of the detector its {len(out.rows)} frames were detected with "
-                         f"(simulate's detections, or an older detect's): resumed with this run's")
+                         f"(simulate's detections, or an older detect's): resumed with this run's, and left "
+                         f"unrecorded (--no-resume detects it all with one detector, and records it)")
         elif {k: v for k, v in made.items() if k != "images"} != self.config:
             raise StereoObjBAError(
                 f"{out.path}: its frames were detected with {_describe(made)} ({self.path}); this run's is "
@@ -1522,9 +1528,22 @@ class _Provenance:
             self.images[name] = dict((self.files.get(name) or {}).get("images") or {})
         return self.images[name]
 
+    def before_write(self, name: str) -> None:
+        """Before file ``name`` is written with this run's rows: a record of another detector goes first, so a
+        failed or interrupted run between the two writes leaves no record (a note), never a wrong one."""
+        made = self.files.get(name)
+        if made is not None and {k: v for k, v in made.items() if k != "images"} != self.config:
+            del self.files[name]
+            self._save()
+
     def record(self, name: str) -> None:
-        from .io.atomic import write_json_atomic
+        if name in self.unknown:        # its rows are partly of a detector not known: no record to give
+            return
         self.files[name] = {**self.config, "images": self.images_of(name)}
+        self._save()
+
+    def _save(self) -> None:
+        from .io.atomic import write_json_atomic
         try:
             write_json_atomic(self.path, {"format": "stereobj-ba.detect/1", "files": self.files})
         except OSError as e:
@@ -1682,7 +1701,7 @@ def _detect_locked(root, spec, streams, detector, workers, progress, resume, par
         for stream, out in zip(streams, outputs):
             _check_resume_stamps(stream, out)
             prov.check(out, notes)
-            out.written = prov.record
+            out.written, out.writing = prov.record, prov.before_write
             if not resume:              # every image read again: the earlier stamps go with the earlier rows
                 prov.images[out.path.name] = {}
         if workers is None:

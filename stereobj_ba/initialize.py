@@ -334,7 +334,7 @@ def init_static_cameras(scene: Scene, meas: Measurements) -> dict[str, np.ndarra
         m = (st.cam == ci) & (st.target == BOARD)
         if m.sum() < 4:
             path = Path(scene.root) / "detections" / f"{cname}.jsonl"
-            if not path.exists():
+            if (Path(scene.root) / "scene.json").is_file() and not path.exists():    # (a scene read from disk)
                 raise InitializationError(f"{path}: file not found: static camera {cname!r} of scene.json must see "
                                           f"the board (frames with target 'board') to be placed in the world")
             raise InitializationError(

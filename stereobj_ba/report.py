@@ -140,7 +140,8 @@ def _html_report(rep: CovarianceReport, scene: Scene, solution: SceneEstimate, r
         fig, ax = plt.subplots(1, 2, figsize=(10, 3.2))
         x = np.arange(len(names))
         ax[0].bar(x - 0.2, [rep.objects[n].keypoint_rmse_m * 1e3 for n in names], 0.4, label="expected keypoint RMSE")
-        ax[0].bar(x + 0.2, [(rep.objects[n].expected_add_bop_m or 0) * 1e3 for n in names], 0.4,
+        ax[0].bar(x + 0.2, [np.nan if rep.objects[n].expected_add_bop_m is None else rep.objects[n].expected_add_bop_m * 1e3
+                            for n in names], 0.4,
                   label="expected ADD (ADD-S if symmetric)")
         ax[0].set_xticks(x, names, rotation=20)
         ax[0].set_ylabel("mm")

@@ -182,7 +182,8 @@ class Annotations(_ArrayEq):
     object: (n,) str; frame, keypoint: (n,) int64; view: (n,) LEFT/RIGHT;
     uv: (n, 2) raw px; sigma_px: (n,) (nan = recipe's); line: (n,) 1-based;
     extra: (n,) object, each row's keys outside the contract's (a dict, e.g. an annotation tool's
-    "annotator"), or None: save_annotations writes them back (None for the whole: no row has any).
+    "annotator"), or None; save_annotations writes them back. Given as None: no row has any (and so an
+    Annotations pickled before this field existed).
     """
 
     object: np.ndarray
@@ -197,6 +198,10 @@ class Annotations(_ArrayEq):
     def __post_init__(self):
         if self.extra is None:
             object.__setattr__(self, "extra", np.full(len(self.frame), None, object))
+
+    def __setstate__(self, state):      # unpickling runs no __post_init__
+        self.__dict__.update(state)
+        self.__post_init__()
 
     def __len__(self) -> int:
         return len(self.frame)

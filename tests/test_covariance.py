@@ -511,3 +511,31 @@ def test_a_frame_asked_for_that_is_not_solved_is_an_error(solved):
     bad = int(sol.rig_frames.max()) + 1000
     with pytest.raises(StereoObjBAError, match=f"frame {bad} is not a solved rig frame"):
         sb.covariance(scene, sol, frames=[int(sol.rig_frames[0]), bad])
+
+
+def test_the_best_move_along_a_direction_that_moves_no_keypoint_is_none():
+    # keypoints on a tilted axis: its phase moves none of them, so nothing is taken out (a pseudo-inverse of
+    # roundoff gave |Q| = 16 and a keypoint RMSE 3 % over the orthogonal one)
+    from stereobj_ba.covariance import best_move_projector
+    a = np.array([0.3, -0.2, 0.93])
+    a /= np.linalg.norm(a)
+    p = np.array([0.01, 0.02, -0.01])
+    kps = p + np.outer([0.0, 0.03, 0.07], a)
+    u = np.r_[a, np.cross(p, a)]
+    u /= np.linalg.norm(u)
+    assert np.abs(best_move_projector(kps, u[None]) - np.eye(6)).max() < 1e-9
+    off = kps + 0.02 * np.cross(a, [1.0, 0, 0]) / np.linalg.norm(np.cross(a, [1.0, 0, 0]))     # 2 cm off: a move
+    Q = best_move_projector(np.vstack([kps, off]), u[None])
+    J = keypoint_jacobian(np.eye(4), np.vstack([kps, off])).reshape(-1, 6)
+    assert np.abs(J @ Q @ u).max() < 1e-12 and np.abs(Q @ u).max() < 1e-9      # the phase itself is taken out
+
+
+def test_a_symmetric_object_without_a_mesh_has_an_expected_add_s_of_its_keypoints(tmp_path):
+    # without a mesh the ADD(-S) column showed "-" for a symmetric object (ADD fell back to the keypoints,
+    # ADD-S did not)
+    d = tmp_path / "scene"
+    write_scene(simulate("small", 3, n_frames=60), d)
+    (d / "models" / "twinpost.ply").unlink()
+    scene = sb.load_scene(d)
+    o = sb.covariance(scene, sb.solve(scene).estimate).objects["twinpost"]
+    assert o.add_metric == "adds" and o.expected_adds_m is not None and 0 < o.expected_adds_m <= o.expected_add_m

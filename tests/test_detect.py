@@ -1132,6 +1132,27 @@ def test_a_resume_with_another_detector_is_refused_not_mixed(tmp_path):
     (root / "detections" / "detect.json").unlink()                                   # e.g. simulate's detections
     s = D.detect_scene(root, detector="apriltag3", workers=1, progress=False)
     assert any("no record of the detector" in n for n in s["notes"])
+    # ... and stays unrecorded: its rows are not all apriltag3's (a record would refuse their own detector)
+    assert not (root / "detections" / "detect.json").exists()
+
+
+def test_a_run_failing_between_a_detections_file_and_its_record_leaves_no_wrong_record(tmp_path, monkeypatch):
+    # the file was renamed into place with OpenCV's rows and detect.json still said "hybrid": a default resume
+    # then passed the check and mixed the two
+    root, _ = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+
+    def full(self, name):
+        raise StereoObjBAError(f"{self.path}: cannot write (No space left on device)")
+
+    monkeypatch.setattr(D._Provenance, "record", full)
+    with pytest.raises(StereoObjBAError, match="No space left"):
+        D.detect_scene(root, detector="opencv", workers=1, progress=False, resume=False)
+    monkeypatch.undo()
+    files = json.loads((root / "detections" / "detect.json").read_text())["files"]
+    assert "static_1.jsonl" not in files                     # no record, rather than a wrong one
+    s = D.detect_scene(root, workers=1, progress=False)
+    assert any("static_1.jsonl: no record of the detector" in n for n in s["notes"])
 
 
 def test_a_rig_with_one_view_a_video_and_the_other_images_is_refused(tmp_path):

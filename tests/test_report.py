@@ -193,12 +193,13 @@ def test_a_symmetric_objects_rotation_error_is_the_smallest_over_its_symmetries(
     # the twin nearest in keypoints is the nearest in rotation only for errors under ~90 degrees: beyond,
     # evaluate gave the keypoint twin's angle (176.5 deg where the group's smallest was 109.5)
     from scipy.spatial.transform import Rotation
-
-    from stereobj_ba.evaluate import symmetry_transforms
-    from stereobj_ba.frames import inv_T, rotation_angle
     scene, truth, sol = solved
     name = next(n for n, o in scene.spec.objects.items() if o.symmetry.type == "discrete")
     obj, Tg = scene.spec.objects[name], truth.world_T_object[name]
+    c = obj.keypoints - obj.keypoints.mean(0)
+    # the group's rotations, fitted here with scipy (S c[i] = c[p[i]]), not with the code under test
+    group = [np.eye(3)] + [Rotation.align_vectors(c[np.asarray(p)], c)[0].as_matrix()
+                           for p in obj.symmetry.keypoint_permutations]
     rng = np.random.default_rng(0)
     worse = 0
     for R in Rotation.random(300, random_state=rng).as_matrix():
@@ -206,9 +207,9 @@ def test_a_symmetric_objects_rotation_error_is_the_smallest_over_its_symmetries(
         D[:3, :3] = R
         est = replace(sol, world_T_object={**sol.world_T_object, name: Tg @ D})
         got = evaluate(scene, est, truth)["objects"][name]["rotation_deg"]
-        want = min(np.degrees(rotation_angle((inv_T(Tg @ S) @ Tg @ D)[:3, :3])) for S in symmetry_transforms(obj))
-        assert got == pytest.approx(want, abs=1e-6)
-        worse += np.degrees(rotation_angle(R)) > want + 1
+        want = min(np.degrees(Rotation.from_matrix(S.T @ R).magnitude()) for S in group)   # (Tg S)^-1 Tg D
+        assert got == pytest.approx(want, abs=1e-4)
+        worse += np.degrees(Rotation.from_matrix(R).magnitude()) > want + 1
     assert worse > 30                        # the symmetries did matter in many of the draws
 
 

@@ -1357,3 +1357,15 @@ def test_a_rotation_rounded_too_coarsely_says_how_far_off_it_is(tmp_path, scene_
     scene_files["scene.json"]["rig"]["left_T_right"] = np.round(T, 4).tolist()
     with pytest.raises(SceneFormatError, match=r"rig.left_T_right.*within 1e-5: off by [0-9.e-]+; write rotations"):
         sio.load_scene_spec(write_scene(tmp_path, scene_files) / "scene.json")
+
+
+def test_annotations_pickled_before_their_extra_keys_existed_still_save(tmp_path, scene_files):
+    # unpickling runs no __post_init__: the missing field read as None and save_annotations failed
+    import pickle
+    root = write_scene(tmp_path, scene_files)
+    ann = sio.load_scene(root).annotations
+    old = Annotations.__new__(Annotations)
+    old.__setstate__({k: v for k, v in pickle.loads(pickle.dumps(ann)).__dict__.items() if k != "extra"})
+    sio.save_annotations(old, tmp_path / "again.jsonl")
+    assert sio.load_annotations(tmp_path / "again.jsonl").select(np.ones(len(ann), bool)) == replace(
+        ann, extra=None, line=np.arange(1, len(ann) + 1))

@@ -166,8 +166,12 @@ def test_static_camera_without_board_is_named(small):
     m = det.target != 0
     nob = replace(det, frame=det.frame[m], target=det.target[m], tag=det.tag[m], corners=det.corners[m],
                   line=det.line[m])
-    with pytest.raises(InitializationError, match=cam):
+    with pytest.raises(InitializationError, match=f"static camera '{cam}': 0 board corners detected"):
         sb.solve(replace(scene, static={**scene.static, cam: nob}))
+    # a scene made in memory (the simulator's, root "."): no file to call missing
+    sim = simulate("small", 1, n_frames=20).scene
+    with pytest.raises(InitializationError, match=f"static camera '{cam}': 0 board corners detected"):
+        sb.solve(replace(sim, static={**sim.static, cam: nob}))
 
 
 def test_unknown_tag_ids_are_counted_and_ignored(small):
