@@ -1,0 +1,57 @@
+"""Is the predicted keypoint RMSE honest in bench_suggest.py's setting? Its frame sets, fresh click draws.
+
+For each scene of a bench_suggest.py run (its bench_suggest.json), the object's clicks are those of the
+simulated annotator (stereobj_ba.simulate.annotate) in the FPS-chosen and the information-chosen frames,
+drawn again --draws times with other click noise; each is solved and its predicted keypoint RMSE
+(covariance) compared with the actual one (ground truth). Printed: mean actual MSE / mean predicted MSE per
+method (1 if calibrated). The camera and marker errors are one draw per scene, so with few scenes this is
+weak evidence; bench_covariance.py is the full calibration check.
+
+Usage:
+    python bench/bench_suggest.py --frames 2100 --seeds 6 7 8 9 10 --out /tmp/bs
+    python bench/bench_suggest_calibration.py /tmp/bs/bench_suggest.json --frames 2100 [--draws 4]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+
+import numpy as np
+
+import stereobj_ba as sb
+from stereobj_ba.scene import Annotations
+from stereobj_ba.simulate import annotate, simulate
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("results", help="bench_suggest.json of a bench_suggest.py run")
+    ap.add_argument("--frames", type=int, required=True, help="the --frames of that run")
+    ap.add_argument("--object", default="bracket")
+    ap.add_argument("--draws", type=int, default=4)
+    args = ap.parse_args()
+    name = args.object
+    tot = {"fps": [], "info": []}
+    for r in json.loads(open(args.results).read()):
+        seed = r["seed"]
+        sim = simulate("paperlike", seed, n_frames=args.frames)
+        base = sim.scene.annotations.select(sim.scene.annotations.object != name)
+        for lab, frames in (("fps", r["fps_frames"]), ("info", r["info_frames"])):
+            for d in range(args.draws):
+                parts = [base] + [annotate(sim, name, [f], np.random.default_rng([seed, f, 1000 + d])) for f in frames]
+                ann = Annotations(*(np.concatenate([getattr(a, f) for a in parts]) for f in base.__dataclass_fields__))
+                sc = replace(sim.scene, annotations=replace(ann, line=np.arange(1, len(ann) + 1)))
+                res = sb.solve(sc)
+                p = sb.covariance(sc, res.estimate).objects[name].keypoint_rmse_m
+                a = sb.evaluate(sc, res.estimate, sim.truth)["objects"][name]["keypoint_rmse_mm"] / 1e3
+                tot[lab].append((p, a))
+                print(f"seed {seed} {lab} draw {d}: predicted {p * 1e3:.3f} mm, actual {a * 1e3:.3f} mm", flush=True)
+    for lab, v in tot.items():
+        v = np.array(v)
+        print(f"{lab}: mean actual MSE / mean predicted MSE {np.mean(v[:, 1] ** 2) / np.mean(v[:, 0] ** 2):.2f} "
+              f"over {len(v)} solves")
+
+
+if __name__ == "__main__":
+    main()
