@@ -1502,9 +1502,8 @@ class _Provenance:
         try:
             d = json.loads(self.path.read_text(encoding="utf-8")) if self.path.is_file() else {}
             self.files = {str(k): v for k, v in d.get("files", {}).items() if isinstance(v, dict)}
-        except (OSError, ValueError, AttributeError):
-            notes.append(f"{self.path}: unreadable, so which detector made the earlier detections is not known "
-                         f"(resumed as if this run's; it is written anew)")
+        except (OSError, ValueError, AttributeError):     # as if it listed nothing: each file of rows a note
+            notes.append(f"{self.path}: unreadable, so which detector made the earlier detections is not known")
 
     def check(self, out: "_Output", notes: list) -> None:
         """Before a resume adds rows to ``out``'s earlier ones: they must be this run's detector's."""

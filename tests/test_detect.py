@@ -1191,3 +1191,16 @@ def test_a_resume_detects_again_an_image_another_file_replaced(tmp_path):
     assert set(row0["tags"]) == set(row3["tags"])        # the new image's tags (frame 0 keeps its target)
     s = D.detect_scene(root, workers=1, progress=False)  # and then it is done
     assert s["cameras"]["static_1"]["images_read"] == 0 and "replaced" not in s["cameras"]["static_1"]
+
+
+def test_an_unreadable_detect_record_is_no_record(tmp_path):
+    # it was "resumed as if this run's" and then rewritten as this run's, for rows of any detector
+    root, _ = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+    (root / "detections" / "detect.json").write_text("{broken")
+    s = D.detect_scene(root, detector="opencv", workers=1, progress=False)
+    assert sum("no record of the detector" in n for n in s["notes"]) == 2
+    assert (root / "detections" / "detect.json").read_text() == "{broken"
+    D.detect_scene(root, detector="opencv", workers=1, progress=False, resume=False)      # all of it again: recorded
+    made = json.loads((root / "detections" / "detect.json").read_text())["files"]
+    assert {v["detector"] for v in made.values()} == {"opencv"}
