@@ -316,7 +316,7 @@ def test_a_body_of_revolution_clicked_3_times_in_both_views_of_each_frame_is_pla
     r = sb.solve(scene)
     assert "cup" not in r.summary["objects_not_solved"]
     ev = sb.evaluate(scene, r.estimate, sim.truth)
-    assert ev["objects"]["cup"]["keypoint_rmse_mm"] < 2.0, ev["objects"]["cup"]     # measured 0.41
+    assert ev["objects"]["cup"]["keypoint_rmse_mm"] < 2.0, ev["objects"]["cup"]     # measured 0.37
 
 
 def test_a_valid_frame_seeing_only_unplaced_markers_is_listed_as_left_out(tmp_path):
