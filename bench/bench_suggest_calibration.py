@@ -5,11 +5,13 @@ simulated annotator (stereobj_ba.simulate.annotate) in the FPS-chosen and the in
 drawn again --draws times with other click noise; each is solved and its predicted keypoint RMSE
 (covariance) compared with the actual one (ground truth). Printed: mean actual MSE / mean predicted MSE per
 method (1 if calibrated). The camera and marker errors are one draw per scene, so with few scenes this is
-weak evidence; bench_covariance.py is the full calibration check.
+weak evidence; bench_covariance.py is the full calibration check. --camera-noise F scales the static and rig
+corner noise of the scenes (0.02: the clicks' part alone).
 
 Usage:
     python bench/bench_suggest.py --frames 2100 --seeds 6 7 8 9 10 --out /tmp/bs
     python bench/bench_suggest_calibration.py /tmp/bs/bench_suggest.json --frames 2100 [--draws 4]
+        [--camera-noise 0.02] [--methods fps info]
 """
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ import numpy as np
 
 import stereobj_ba as sb
 from stereobj_ba.scene import Annotations
-from stereobj_ba.simulate import annotate, simulate
+from stereobj_ba.simulate import SimNoise, annotate, simulate
 
 
 def main():
@@ -30,14 +32,17 @@ def main():
     ap.add_argument("--frames", type=int, required=True, help="the --frames of that run")
     ap.add_argument("--object", default="bracket")
     ap.add_argument("--draws", type=int, default=4)
+    ap.add_argument("--camera-noise", type=float, default=1.0, help="scale of the static and rig corner noise")
+    ap.add_argument("--methods", nargs="+", default=["fps", "info"], choices=["fps", "info"])
     args = ap.parse_args()
     name = args.object
     tot = {"fps": [], "info": []}
     for r in json.loads(open(args.results).read()):
         seed = r["seed"]
-        sim = simulate("paperlike", seed, n_frames=args.frames)
+        sim = simulate("paperlike", seed, SimNoise().family_scaled(args.camera_noise, args.camera_noise, 1.0),
+                       n_frames=args.frames)
         base = sim.scene.annotations.select(sim.scene.annotations.object != name)
-        for lab, frames in (("fps", r["fps_frames"]), ("info", r["info_frames"])):
+        for lab, frames in ((m, r[f"{m}_frames"]) for m in args.methods):
             for d in range(args.draws):
                 parts = [base] + [annotate(sim, name, [f], np.random.default_rng([seed, f, 1000 + d])) for f in frames]
                 ann = Annotations(*(np.concatenate([getattr(a, f) for a in parts]) for f in base.__dataclass_fields__))
@@ -48,6 +53,8 @@ def main():
                 tot[lab].append((p, a))
                 print(f"seed {seed} {lab} draw {d}: predicted {p * 1e3:.3f} mm, actual {a * 1e3:.3f} mm", flush=True)
     for lab, v in tot.items():
+        if not v:
+            continue
         v = np.array(v)
         print(f"{lab}: mean actual MSE / mean predicted MSE {np.mean(v[:, 1] ** 2) / np.mean(v[:, 0] ** 2):.2f} "
               f"over {len(v)} solves")
