@@ -559,7 +559,7 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_a
     from .covariance import covariance as run_covariance, is_sequential
     from .io.scene_io import load_scene
     from .initialize import placement_rule
-    from .suggest import default_method, right_view_share, suggest_frames
+    from .suggest import INFORMATION_NEEDS_JOINT, default_method, right_view_share, suggest_frames
 
     sc = load_scene(scene)
     if name not in sc.spec.objects:        # before any solve in memory
@@ -568,8 +568,7 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_a
     used = method or default_method(sc, sol, name)
     _only_with("--min-angle", "--method information", used == "information", "min_angle")
     if used == "information":
-        _require_joint(sol, sol_path or "the solve in memory", "a measure of which frames would inform it most",
-                       "use --method fps, or solve with the default recipe")
+        _require_joint(sol, sol_path or "the solve in memory", *INFORMATION_NEEDS_JOINT)
     report = None
     if name in sc.spec.objects and name in sol.world_T_object and not is_sequential(sol):
         recipe = _graph_recipe(sol, given)

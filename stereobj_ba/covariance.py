@@ -639,6 +639,13 @@ def _frame_covariances(scene, sol, bt, objects, frames) -> list[FrameCovariance]
         frames = sol.rig_frames
     names = [n for n in scene.spec.objects if n in objects]
     okeys = [keys.O(list(scene.spec.objects).index(n)) for n in names]
+    # per object, once: the orthogonal projection off its unobservable directions (the covariance written)
+    # and its best-move projector (the keypoint error, after the best phase)
+    ortho, best = {}, {}
+    for n in names:
+        u = objects[n].unobservable
+        ortho[n] = np.eye(6) - u.T @ np.linalg.pinv(u @ u.T) @ u if len(u) else None
+        best[n] = best_move_projector(scene.spec.objects[n].keypoints, u)
     out = []
     for f in frames:
         f = int(f)
@@ -658,14 +665,10 @@ def _frame_covariances(scene, sol, bt, objects, frames) -> list[FrameCovariance]
             A[:, :6] = -adjoint(inv_T(L))
             A[:, 6 * (1 + i):6 * (2 + i)] = np.eye(6)
             S = A @ J @ A.T
-            u = objects[n].unobservable
-            if len(u):
-                Q = np.eye(6) - u.T @ np.linalg.pinv(u @ u.T) @ u
-                S = Q @ S @ Q.T
+            if ortho[n] is not None:
+                S = ortho[n] @ S @ ortho[n].T
             covs[n] = (S + S.T) / 2
-            kps = scene.spec.objects[n].keypoints
-            Q = best_move_projector(kps, u)                    # its keypoint error: after the best phase
-            kp = keypoint_covariances(L, kps, Q @ covs[n] @ Q.T)
+            kp = keypoint_covariances(L, scene.spec.objects[n].keypoints, best[n] @ covs[n] @ best[n].T)
             rmse[n] = float(np.sqrt(np.mean(np.trace(kp, axis1=1, axis2=2))))
         out.append(FrameCovariance(f, covs, rmse))
     return out

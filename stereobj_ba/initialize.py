@@ -586,18 +586,16 @@ def _stereo_pose(obj, ck, rows, mf, cam_T_world, Kv):
     each triangulated from its two clicks, the CAD keypoints fitted to them (Kabsch); None if too few.
     The placement rule's "3 in both views of one frame" (can_place) for a frame with under 4 clicks in
     either view: a body of revolution is placed from one frame's clicks only."""
-    kp = ck.keypoint[rows]
-    left = {int(k): i for i, k in zip(np.flatnonzero(mf & (ck.view[rows] == LEFT)), kp[mf & (ck.view[rows] == LEFT)])}
-    pairs = [(k, left[int(k)], i) for i, k in zip(np.flatnonzero(mf & (ck.view[rows] == RIGHT)),
-                                                  kp[mf & (ck.view[rows] == RIGHT)]) if int(k) in left]
-    if len(pairs) < 3:
+    sl, sr = (np.flatnonzero(mf & (ck.view[rows] == v)) for v in (LEFT, RIGHT))
+    # (a keypoint is clicked once per frame and view: the reader refuses a repeat)
+    ks, il, ir = np.intersect1d(ck.keypoint[rows][sl], ck.keypoint[rows][sr], return_indices=True)
+    if len(ks) < 3:
         return None
-    ks = np.array([p[0] for p in pairs])
     src = obj.keypoints[ks]
     if np.linalg.svd(src - src.mean(0), compute_uv=False)[1] < MIN_SPREAD_M:
         return None                     # on one line: the fit would turn freely about it
-    idx = np.array([p[1] for p in pairs] + [p[2] for p in pairs])
-    X = triangulate_dlt(np.tile(np.arange(len(pairs)), 2), len(pairs), cam_T_world[idx], Kv[idx], ck.uv[rows][idx])
+    idx = np.r_[sl[il], sr[ir]]
+    X = triangulate_dlt(np.tile(np.arange(len(ks)), 2), len(ks), cam_T_world[idx], Kv[idx], ck.uv[rows][idx])
     if not np.all(np.isfinite(X)):
         return None
     return kabsch(src, X)

@@ -132,9 +132,9 @@ def monte_carlo(scene: Scene, solution: SceneEstimate, report: CovarianceReport,
         ex.shutdown()
     # a re-solve that stopped at the iteration cap still counts (its spread is the check's), and is counted
     out = {"samples": n, "objects": {}, "not_converged": sum(r.pop(_STATUS) != "converged" for r in runs)}
+    from .covariance import best_move_projector, keypoint_jacobian
     for oname, oc in report.objects.items():
         xi = np.array([r[oname] for r in runs if oname in r])
-        from .covariance import best_move_projector, keypoint_jacobian
         # the observable part only: each error less its best move along the unobservable directions, as
         # the analytic keypoint RMSE takes it
         xi = xi @ best_move_projector(scene.spec.objects[oname].keypoints, oc.unobservable).T

@@ -372,6 +372,11 @@ def default_method(scene: Scene, solution: SceneEstimate, name: str) -> str:
     return "information" if len(done) >= 2 and name in solution.world_T_object else "fps"
 
 
+# require_joint's words for the information method (the command line says them with the solution's path)
+INFORMATION_NEEDS_JOINT = ("a measure of which frames would inform it most",
+                           "use --method fps, or solve with the default recipe")
+
+
 def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, method: str | None = None,
                    report: CovarianceReport | None = None, right_p: float | None = None,
                    min_angle_deg: float = MIN_VIEW_ANGLE_DEG) -> list[Suggestion]:
@@ -404,7 +409,7 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
         return []
     order = _fps(positions(cand), seeds, k) if method == "fps" else None
     if method == "information":
-        require_joint(solution, "a measure of which frames would inform it most", "use --method fps, or solve with the default recipe")
+        require_joint(solution, *INFORMATION_NEEDS_JOINT)
     elif is_sequential(solution):          # no covariance to predict the RMSEs with (require_joint says why)
         return [Suggestion(int(cand[i]), int(left[0][i].sum()), None) for i in order]
     if report is None or report.bayes_tree is None:
