@@ -198,9 +198,10 @@ def clicks(scene: Scene, recipe: GraphRecipe) -> Clicks:
         if np.any(counts > 1):
             dup = np.flatnonzero(~np.isin(np.arange(len(ann)), first))[0]
             same = np.flatnonzero(np.all(key == key[dup], 1))[0]
-            raise StereoObjBAError(f"annotations.jsonl:{ann.line[dup]}: key 'keypoint': object {ann.object[dup]!r} "
+            where = f"line {ann.line[same]}" if ann.line[same] != ann.line[dup] else f"row {same} (this is row {dup})"
+            raise StereoObjBAError(f"annotations.jsonl:{ann.line[dup]}: key 'keypoint': object {str(ann.object[dup])!r} "
                                    f"keypoint {ann.keypoint[dup]} in frame {ann.frame[dup]} "
-                                   f"({('left', 'right')[ann.view[dup]]}) is already clicked on line {ann.line[same]}")
+                                   f"({('left', 'right')[ann.view[dup]]}) is already clicked on {where}")
     sigma = np.where(np.isnan(ann.sigma_px), recipe.noise.click_px, ann.sigma_px)
     uv = np.zeros_like(ann.uv)
     S = np.zeros((len(ann), 2, 2))

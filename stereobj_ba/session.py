@@ -131,25 +131,49 @@ _WAIT_RIVAL = ("two phases about the axis fit this frame's clicks (a rim seen ed
                "look alike): this one waits for a click that tells them apart (or resolve())")
 PHASE_RIVAL_CHI2 = 3.84   # another phase fitting within this (chi-square 1 dof, 95 %) leaves the frame unposed
 PHASE_FIX_SIGMA = 0.1     # rad: a click fixes its frame's phase if it alone gives it this sigma or less
+CONVERGED_STEP_M = 2e-6   # an edit's iSAM2 update that moved the object's keypoints less than this is not repeated
+MAX_UPDATES = 6           # iSAM2 updates an edit may take (Gauss-Newton steps) to converge
 
 
 class Session:
     """A solved scene kept live for an annotation tool (module docstring)."""
 
-    def __init__(self, scene: Scene, result: SolveResult | None = None, recipe="default",
+    def __init__(self, scene: Scene, result: SolveResult | None = None, recipe=None,
                  relinearize_threshold: float = 0.01):
+        """scene: its clicks are the session's first; result: its solve (solve(scene, recipe)), or None to
+        solve it here with ``recipe`` (name, path or GraphRecipe; default "default"). A recipe given with a
+        result must be the result's."""
+        if not isinstance(scene, Scene):
+            raise StereoObjBAError(f"Session(scene, ...): scene must be a Scene (load_scene), got {type(scene).__name__}")
+        if result is not None and not isinstance(result, SolveResult):
+            raise StereoObjBAError(f"Session(scene, result, ...): result must be a SolveResult (solve(scene)), got "
+                                   f"{type(result).__name__}; give the recipe by keyword: Session(scene, recipe=...)")
+        if not (isinstance(relinearize_threshold, (int, float, np.integer, np.floating))
+                and not isinstance(relinearize_threshold, bool) and math.isfinite(relinearize_threshold)
+                and relinearize_threshold >= 0):
+            raise StereoObjBAError(f"relinearize_threshold must be a non-negative number, got {relinearize_threshold!r}")
         self.scene = scene
-        self.relinearize_threshold = relinearize_threshold
+        self.relinearize_threshold = float(relinearize_threshold)
         a = scene.annotations
         self._clicks = [_Click(str(a.object[i]), int(a.frame[i]), int(a.view[i]), int(a.keypoint[i]),
                                np.array(a.uv[i], float), float(a.sigma_px[i]), extra=a.extra[i])
                         for i in range(len(a))]
+        if result is not None and recipe is not None:
+            from .recipe import GraphRecipe, load_recipe
+            if (recipe if isinstance(recipe, GraphRecipe) else load_recipe(recipe)) != result.recipe:
+                raise StereoObjBAError(f"Session: the recipe given is not the one the result was solved with "
+                                       f"({result.recipe.name!r}): give one of the two")
         if result is None:
-            result = solve(scene, recipe)
+            result = solve(scene, "default" if recipe is None else recipe)
         elif result.bundle is None and result.values is not None:     # e.g. unpickled: its graph did not travel
             self._check_result(result, scene)
             result = solve(scene, result.recipe, start=result)
         self._adopt(result)
+
+    def __reduce__(self):
+        raise TypeError("a Session holds a live iSAM2 and cannot be pickled or copied: keep its clicks "
+                        "(save_annotations(session.annotations, ...)) and its solve (session.resolve(), a SolveResult "
+                        "that pickles), and rebuild with Session(scene_with_those_clicks, result)")
 
     # ----------------------------------------------------------------- the graph
     def _adopt(self, result: SolveResult, scene: Scene | None = None) -> None:
@@ -288,9 +312,13 @@ class Session:
         return pose_labels(self.estimate, self.scene.spec.objects)
 
     def click_state(self, click_id: int) -> dict:
+        """One click as add_click takes it (object, frame, view, keypoint, uv, sigma_px: None for the recipe's,
+        extra: its line's other keys or None) and where it stands (in_graph, flagged)."""
         c = self._click(click_id)
         return {"object": c.object, "frame": c.frame, "view": VIEWS[c.view], "keypoint": c.keypoint,
-                "uv": c.uv.tolist(), "in_graph": c.factor is not None, "flagged": c.flagged}
+                "uv": c.uv.tolist(), "sigma_px": None if not np.isfinite(c.sigma_px) else float(c.sigma_px),
+                "extra": None if c.extra is None else dict(c.extra),
+                "in_graph": c.factor is not None, "flagged": c.flagged}
 
     # ----------------------------------------------------------------- predicting
     def _object_index(self, name: str) -> int:
@@ -512,17 +540,22 @@ class Session:
         return can_place(self.scene.spec.objects[name], [x.frame for x in cs], [x.view for x in cs],
                          [label(x) for x in cs])
 
-    def add_click(self, name: str, frame: int, view: str, keypoint: int, uv, sigma_px: float | None = None
-                  ) -> ClickResult:
-        """Add one click (raw pixels) and update the poses; see the module docstring for what is tested."""
+    def add_click(self, name: str, frame: int, view: str, keypoint: int, uv, sigma_px: float | None = None,
+                  extra: dict | None = None) -> ClickResult:
+        """Add one click (raw pixels) and update the poses; see the module docstring for what is tested.
+        extra: keys of the click's annotations.jsonl line outside the contract's, kept as they are (an undo
+        of remove_click passes click_state()'s "sigma_px" and "extra" back)."""
         import time
         t0 = time.perf_counter()
         oi, v, frame, keypoint, uv = self._check_click(name, frame, view, keypoint, uv, sigma_px)
+        if extra is not None and not isinstance(extra, dict):
+            raise StereoObjBAError(f"extra must be a dict of the line's other keys, got {type(extra).__name__}")
         for i, c in enumerate(self._clicks):
             if not c.removed and (c.object, c.frame, c.view, c.keypoint) == (name, frame, v, keypoint):
                 raise StereoObjBAError(f"object {name!r} keypoint {keypoint} in frame {frame} ({view}) is already "
                                        f"clicked (id {i}): move_click or remove_click it")
-        c = _Click(name, frame, v, keypoint, uv, float("nan") if sigma_px is None else float(sigma_px))
+        c = _Click(name, frame, v, keypoint, uv, float("nan") if sigma_px is None else float(sigma_px),
+                   extra=None if not extra else dict(extra))
         self._clicks.append(c)
         cid = len(self._clicks) - 1
         self._estimate = None
@@ -536,8 +569,11 @@ class Session:
         before = {i: x.flagged for i, x in enumerate(self._clicks) if not x.removed and i != cid}
         snap = {i: (x.flagged, x.factor, x.waits_for_phase, x.fixes_phase)
                 for i, x in enumerate(self._clicks) if not x.removed}
+        T0 = self._keypoints_now(oi)
         try:
             done = self._add_factor(c, oi)
+            if done is not None and done is not _WAIT and done is not _WAIT_RIVAL:
+                self._converge(oi, T0)
         except RuntimeError:               # iSAM2 refused the update: its state is not to be trusted
             self._broken = True
             done = None
@@ -682,6 +718,27 @@ class Session:
                         return None
         return r_px, math.sqrt(d2)
 
+    def _keypoints_now(self, oi: int) -> np.ndarray | None:
+        """The object's keypoints in the world (n, 3) at the current estimate (None: not placed)."""
+        k = keys.O(oi)
+        if not self.isam.valueExists(k):
+            return None
+        T = self.isam.calculateEstimatePose3(k).matrix()
+        return self.scene.spec.objects[self._names[oi]].keypoints @ T[:3, :3].T + T[:3, 3]
+
+    def _converge(self, oi: int, before: np.ndarray | None) -> None:
+        """Repeat iSAM2 updates (each one Gauss-Newton step, relinearised) while the last moved the object's
+        keypoints by CONVERGED_STEP_M or more, at most MAX_UPDATES in all. One step from a stale
+        linearisation leaves a weakly placed object (just placed, or its first click in a new frame or
+        view) far from the optimum of the graph: 0.2 mm where the batch solve's own error was 0.66 mm."""
+        for _ in range(MAX_UPDATES - 1):
+            now = self._keypoints_now(oi)
+            if before is None or now is None or np.max(np.linalg.norm(now - before, axis=1)) < CONVERGED_STEP_M:
+                break
+            self.isam.update()
+            before = now
+        self._estimate = None
+
     def settle(self, updates: int = 1) -> None:
         """More iSAM2 steps without new clicks (relinearise, re-solve), e.g. while the tool is idle: each
         update is one Gauss-Newton step from where the last left off (bench/bench_session.py: one brings
@@ -699,24 +756,34 @@ class Session:
         """Take a click out; "incremental" or "re-solved" (iSAM2 refused, e.g. the object lost its pose; or
         the object's clicks left in the graph no longer meet the placement rule, so a solve takes it out as
         the batch solve of the same clicks would). All or nothing."""
-        c = self._click(click_id)
+        return self._remove(self._click(click_id), keep_relabel=False, short_ok=False)
+
+    def _remove(self, c: _Click, keep_relabel: bool, short_ok: bool) -> str:
+        """remove_click's work. keep_relabel: the frame's relabel stays even if this was its last click;
+        short_ok: an object left short of the placement rule is not re-solved ("short" then; a move's add
+        follows at once)."""
         oi = self._names.index(c.object)
         relabel = self._relabels.get((c.object, c.frame))
         old = None if c.factor is None else self.isam.getFactorsUnsafe().at(c.factor)
         c.removed = True
         self._estimate = None
-        if not self._frame_clicked(c.object, c.frame):
+        if not keep_relabel and not self._frame_clicked(c.object, c.frame):
             # the frame's click set is gone: the solve's relabel of it no longer applies to new clicks
             self._relabels.pop((c.object, c.frame), None)
         if c.factor is None:
             return "incremental"
+        T0 = self._keypoints_now(oi)
         try:
             self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [c.factor])
             c.factor = None
+            if not self.isam.valueExists(keys.O(oi)) or self._placeable(c.object, in_graph=True):
+                self._converge(oi, T0)
         except RuntimeError:
             self._broken = True
         if not self._broken and (not self.isam.valueExists(keys.O(oi)) or self._placeable(c.object, in_graph=True)):
             return "incremental"
+        if not self._broken and short_ok:
+            return "short"
         try:
             self.resolve()
         except StereoObjBAError:
@@ -737,20 +804,25 @@ class Session:
         self._estimate = None
 
     def move_click(self, click_id: int, uv) -> ClickResult:
-        """Move a click to other pixels (remove and add: it gets a new id). All or nothing: if the add
-        fails, the click is back as it was."""
+        """Move a click to other pixels (remove and add: it gets a new id; its sigma_px, its line's other
+        keys and its frame's reading of a symmetric object's labels go with it). All or nothing: if the
+        add fails, the click is back as it was."""
         c = self._click(click_id)
         sigma = None if not np.isfinite(c.sigma_px) else c.sigma_px
         self._check_click(c.object, c.frame, VIEWS[c.view], c.keypoint, uv, sigma)
         old = None if c.factor is None else self.isam.getFactorsUnsafe().at(c.factor)
         relabel = self._relabels.get((c.object, c.frame))
-        how = self.remove_click(click_id)
+        # the object left short of the placement rule for a moment is not re-solved: the add follows
+        how = self._remove(c, keep_relabel=True, short_ok=True)
         try:
-            r = self.add_click(c.object, c.frame, VIEWS[c.view], c.keypoint, uv, sigma)
+            r = self.add_click(c.object, c.frame, VIEWS[c.view], c.keypoint, uv, sigma, extra=c.extra)
+            if how == "short" and r.how == "incremental" and not self._placeable(c.object, in_graph=True):
+                self.resolve()             # the moved click did not go in (flagged): a solve judges the rest
+                c2 = self._clicks[r.id]
+                r = replace(r, how="re-solved", flagged=c2.flagged)
         except StereoObjBAError:           # a re-solved removal rebuilt the graph without it: again with it
             self._put_back(c, relabel, old, rebuild=how == "re-solved")
             raise
-        self._clicks[r.id].extra = c.extra         # the same click moved: its line's other keys go with it
         return replace(r, how="re-solved" if how == "re-solved" else r.how)
 
     def click_ids(self) -> list[int]:

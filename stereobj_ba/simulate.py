@@ -501,7 +501,8 @@ def _round_px(a: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------------------- the simulation
 def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None, *,
-             n_frames: int | None = None, continuous_object: bool = False) -> SimulatedScene:
+             n_frames: int | None = None, continuous_object: bool = False,
+             noise_seed: int | None = None) -> SimulatedScene:
     """Simulate one capture (see the module docstring for the set-up).
 
     Args:
@@ -513,6 +514,11 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
         n_frames: overrides the preset's rig frame count.
         continuous_object: add a body of revolution ("cup") with a continuous
             symmetry about its z axis.
+        noise_seed: if given, the static and rig corner noise are drawn from
+            ``SeedSequence([seed, noise_seed])`` instead: the same geometry,
+            detections, misses and clicks with another draw of the camera
+            side's errors (for calibration runs; the ground truth is
+            unchanged).
 
     Detections: static cameras add a bias per (camera, phase, tag, corner)
     drawn once (``static_bias_px``) plus per-frame jitter
@@ -564,6 +570,9 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
         raise ValueError(f"n_frames must be positive, got {n_rig}")
     streams = [np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(8)]
     g_geo, g_traj, g_static, g_rig, g_miss, g_click, g_out, g_swap = streams
+    if noise_seed is not None:
+        g_static, g_rig = (np.random.default_rng(s)
+                           for s in np.random.SeedSequence([int(seed), int(noise_seed)]).spawn(2))
 
     # ---- geometry
     cams = _make_cameras(g_geo)

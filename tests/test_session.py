@@ -864,3 +864,87 @@ def test_the_removal_rule_reads_relabelled_frames_in_the_solves_labels():
     hows = [s.remove_click(ids[(A, 3)]), s.remove_click(ids[(B, 3)])]
     placed = name in sb.solve(replace(sc, annotations=s.annotations)).estimate.world_T_object
     assert (s.world_T_object(name) is not None) == placed and "re-solved" in hows, (hows, placed)
+
+
+def test_a_moved_last_click_of_a_relabelled_frame_keeps_the_frames_labels(small):
+    # moving a frame's only click took it out first, which dropped the solve's relabel of the frame: the
+    # click came back read in the other labels, 187 px off, and was flagged
+    scene, _ = small
+    sc, name = _twin_labelled(scene, 1)
+    s = sb.Session(sc)
+    (rl,) = [d for d in s.result.flags.relabels if d["object"] == name]
+    ids = [i for i in s.click_ids() if (s.click_state(i)["object"], s.click_state(i)["frame"]) == (name, rl["frame"])]
+    for i in ids[1:]:
+        s.remove_click(i)
+    st = s.click_state(ids[0])
+    r = s.move_click(ids[0], np.array(st["uv"]) + 0.3)
+    assert r.how == "incremental" and not r.flagged and r.residual_px < 5
+    assert s.predict(name, rl["frame"], "left").permutation is not None
+
+
+def test_a_move_from_the_fewest_clicks_that_place_an_object_is_one_update(small):
+    # the removal half of a move left the object short of the placement rule: it re-solved to take the
+    # object out, and the add re-solved to put it back (two solves for a 0.3 px move)
+    s, out, err = _bracket_from_nothing(small, 0, 4, {})
+    assert out[-1].how == "re-solved" and s.world_T_object("bracket") is not None
+    e0 = err()
+    st = s.click_state(out[1].id)
+    r = s.move_click(out[1].id, np.array(st["uv"]) + [0.3, 0.0])
+    assert r.how == "incremental" and not r.flagged
+    assert abs(err() - e0) < 2e-3
+    assert np.allclose(s.click_state(r.id)["uv"], np.array(st["uv"]) + [0.3, 0.0])
+
+
+def test_an_edit_converges_to_the_optimum_of_the_graph_not_one_step_short(small):
+    # one iSAM2 update is one Gauss-Newton step: after the first click in a second frame (the other view)
+    # of an object placed from 4 clicks, it left the object 0.2 mm from the optimum of the same graph
+    scene, truth = small
+    s, out, err = _bracket_from_nothing(small, 0, 4, {})
+    a = scene.annotations
+    f2 = int(np.unique(a.frame[a.object == "bracket"])[3])
+    uv, front = _truth_uv(scene, truth, "bracket", f2, "right")
+    k = int(np.flatnonzero(front)[0])
+    r = s.add_click("bracket", f2, "right", k, uv[k] + [0.5, -0.4])
+    assert r.how == "incremental"
+    T = s.world_T_object("bracket")
+    b = sb.solve(replace(s.scene, annotations=s.annotations), start=s.result)
+    assert b.summary["sigma_scales"]["clicks"] == pytest.approx(s._scale)       # the same graph
+    d = np.abs(_kp(scene, "bracket", T) - _kp(scene, "bracket", b.estimate.world_T_object["bracket"])).max()
+    assert d < 2e-6
+
+
+def test_a_removed_click_can_be_put_back_as_it_was(small, tmp_path):
+    # click_state gives what add_click takes, the click's own sigma and its line's other keys included
+    scene, _ = small
+    a = scene.annotations
+    extra = np.empty(len(a), object)
+    extra[0] = {"annotator": "bob", "nested": {"a": [1, 2]}}
+    sc = replace(scene, annotations=replace(a, sigma_px=np.where(np.arange(len(a)) == 0, 1.5, a.sigma_px),
+                                            extra=extra))
+    s = sb.Session(sc)
+    st = s.click_state(0)
+    assert st["sigma_px"] == 1.5 and st["extra"] == extra[0]
+    s.remove_click(0)
+    s.add_click(st["object"], st["frame"], st["view"], st["keypoint"], st["uv"], st["sigma_px"], extra=st["extra"])
+    sb.save_annotations(s.annotations, tmp_path / "a.jsonl")
+    back = json.loads((tmp_path / "a.jsonl").read_text().splitlines()[-1])
+    assert back["sigma_px"] == 1.5 and back["annotator"] == "bob" and back["nested"] == {"a": [1, 2]}
+    with pytest.raises(StereoObjBAError, match="extra must be a dict"):
+        s.add_click(st["object"], st["frame"], "right", st["keypoint"], st["uv"], extra=["x"])
+
+
+def test_session_arguments_and_pickling_say_what_is_wrong(small):
+    import pickle
+    scene, _ = small
+    with pytest.raises(StereoObjBAError, match="by keyword"):
+        sb.Session(scene, "default")
+    with pytest.raises(StereoObjBAError, match="must be a Scene"):
+        sb.Session("data_samples/small")
+    with pytest.raises(StereoObjBAError, match="relinearize_threshold"):
+        sb.Session(scene, relinearize_threshold=float("nan"))
+    r = sb.solve(scene)
+    with pytest.raises(StereoObjBAError, match="not the one the result was solved with"):
+        sb.Session(scene, r, recipe="sequential")
+    s = sb.Session(scene, r, recipe="default")
+    with pytest.raises(TypeError, match="cannot be pickled"):
+        pickle.dumps(s)

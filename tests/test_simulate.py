@@ -123,6 +123,21 @@ def test_noise_does_not_change_the_geometry(noiseless):
     assert np.array_equal(a.rig_frames, b.rig_frames) and np.array_equal(a.world_T_left, b.world_T_left)
 
 
+def test_noise_seed_redraws_only_the_camera_side_errors():
+    a = simulate("small", seed=2, n_frames=60)
+    b = simulate("small", seed=2, n_frames=60, noise_seed=5)
+    assert a.truth == b.truth and a.scene.spec == b.scene.spec
+    assert a.scene.annotations == b.scene.annotations          # clicks: same draw
+    assert b.scene == simulate("small", seed=2, n_frames=60, noise_seed=5).scene
+    n = SimNoise()
+    pairs = [(a.scene.rig, b.scene.rig, n.rig_corner_px)] + [
+        (a.scene.static[c], b.scene.static[c], np.hypot(n.static_bias_px, n.static_jitter_px)) for c in a.scene.static]
+    for da, db, level in pairs:
+        assert np.array_equal(da.tag, db.tag) and np.array_equal(da.frame, db.frame)     # same detections
+        d = (da.corners - db.corners).ravel()
+        # another draw of the same noise: the difference of two draws has sqrt(2) x its level
+        assert abs(d.std() / (np.sqrt(2) * level) - 1) < 0.2 and abs(d.mean()) < 0.1
+
 def test_n_frames_and_stamps(noiseless):
     rig = noiseless.scene.rig
     assert list(rig.frame_numbers) == list(range(60))
