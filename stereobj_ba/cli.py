@@ -370,12 +370,15 @@ def solve(scene, graph, out, warm):
     from .io.outputs import check_previous, write_solution
     from .io.scene_io import load_scene, load_solution
     from .recipe import load_recipe
-    from .solve import solve as run
+    from .solve import holds_a_family, solve as run
 
     t0 = time.perf_counter()               # the stage times leave out the imports (~1 s: gtsam, scipy, trimesh)
     recipe = load_recipe(graph)
     if warm and recipe.mode == "sequential":
         raise click.UsageError("--warm does nothing with a sequential recipe (it runs no joint optimisation)")
+    if warm and holds_a_family(recipe):
+        raise click.UsageError("--warm does nothing with a recipe that holds a family (free.* = false): a held "
+                               "family keeps its sequential-pipeline value, which a warm start would replace")
     sc = load_scene(scene)
     for o in sc.spec.objects.values():     # a broken model file fails here, not in every later command
         load_mesh(sc.root, o.model)

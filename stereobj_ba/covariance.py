@@ -448,6 +448,17 @@ def require_joint(solution: SceneEstimate, use: str = "its labeling error",
                                f"would understate its error; {instead}")
 
 
+def require_all_free(recipe: GraphRecipe) -> None:
+    """Refuse a recipe that holds a family (free.* = false): the graph holds it exactly, so its covariance
+    would give that family no error (0.000 mm) and understate everything that depends on it."""
+    held = [k for k, v in vars(recipe.free).items() if not v]
+    if held:
+        raise StereoObjBAError(f"the solution was solved with recipe {recipe.name!r}, which holds "
+                               f"{', '.join(f'free.{k} = false' for k in held)} at the sequential pipeline's "
+                               f"values: the graph gives what it holds no error and understates the rest; solve "
+                               f"with a recipe that frees every family for an error you can trust")
+
+
 def check_solution_fits(scene: Scene, solution: SceneEstimate) -> None:
     """A solution that does not belong to the scene (edited, or of another scene) is a one-line error."""
     def bad(what):
@@ -505,6 +516,7 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
     elif not isinstance(recipe, GraphRecipe):
         recipe = load_recipe(recipe)
     require_joint(solution, sequential_recipe=recipe.mode == "sequential")
+    require_all_free(recipe)
     # the clicks as the solve left them (relabels, dropped and downweighted clicks); the noise
     # estimate leaves every flagged click out, as the solve's does
     meas, click_rows, noise_rows = solved_clicks(scene, build_measurements(scene, recipe), solution,

@@ -8,6 +8,7 @@ settings. ``load_recipe("default")`` finds a shipped recipe by name;
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
 from importlib import resources
@@ -33,12 +34,23 @@ class Noise:
     estimate: bool = True            # estimate each family's noise from its residuals and re-solve with it
 
 
+# each kernel's parameter (in sigmas) where a recipe names the kernel without one: 95 % asymptotic efficiency
+# at Gaussian noise in one dimension, in GTSAM's parametrisation (Huber 1.345, Cauchy 2.3849, Tukey 4.6851;
+# Geman-McClure's weight c^4 / (c^2 + r^2)^2 gives 3.7874). Tukey at Huber's 1.345 gave every click beyond
+# 1.345 sigma no weight at all.
+DEFAULT_K = {"none": 1.345, "huber": 1.345, "cauchy": 2.3849, "tukey": 4.6851, "geman_mcclure": 3.7874}
+
+
 @dataclass(frozen=True)
 class Kernel:
-    """A robust kernel: name in KERNELS and its parameter in sigmas."""
+    """A robust kernel: name in KERNELS and its parameter in sigmas (left out or nan: DEFAULT_K's)."""
 
     name: str = "none"
-    k: float = 1.345
+    k: float = math.nan
+
+    def __post_init__(self):
+        if isinstance(self.k, float) and math.isnan(self.k):
+            object.__setattr__(self, "k", DEFAULT_K.get(self.name, DEFAULT_K["none"]))
 
 
 DEFAULT_KERNELS = {"static_corners": Kernel(), "rig_corners": Kernel(), "clicks": Kernel("huber", 1.345)}
@@ -131,7 +143,11 @@ def _section(cls, data, source: str, section: str, base=None):
         default = names[k].default
         want = type(default)
         if want is float and isinstance(v, int) and not isinstance(v, bool):
-            v = float(v)
+            try:
+                v = float(v)
+            except OverflowError:
+                raise RecipeError(f"{where}.{k}: must be finite, got an integer of {len(str(abs(v)))} digits",
+                                  key) from None
         if not isinstance(v, want) or (want is not bool and isinstance(v, bool)):
             raise RecipeError(f"{where}.{k}: expected {_TOML_TYPES[want]}, got {_toml_type(v)}", key)
         if want is float and not math.isfinite(v):
@@ -173,7 +189,9 @@ def parse_recipe(data: dict, source: str = "<recipe>") -> GraphRecipe:
     for fam, kd in data.get("robust", {}).items():
         if fam not in FAMILIES:
             raise RecipeError(f"{source}: robust.{fam}: unknown family (known: {', '.join(FAMILIES)})", f"robust.{fam}")
-        kern = _section(Kernel, kd, source, f"robust.{fam}", DEFAULT_KERNELS[fam])     # e.g. { k = 2 } keeps Huber
+        if isinstance(kd, dict) and "k" not in kd and kd.get("name") in DEFAULT_K:
+            kd = {**kd, "k": DEFAULT_K[kd["name"]]}              # a kernel named alone takes its own k
+        kern = _section(Kernel, kd, source, f"robust.{fam}", DEFAULT_KERNELS[fam])     # { k = 2 } keeps Huber
         if kern.name not in KERNELS:
             raise RecipeError(f"{source}: robust.{fam}.name: unknown kernel {kern.name!r} (known: {', '.join(KERNELS)})",
                               f"robust.{fam}.name")
@@ -248,7 +266,8 @@ def shipped_recipes() -> list[str]:
 def load_recipe(name_or_path: str | Path = "default") -> GraphRecipe:
     """A shipped recipe by name ("default", "sequential") or a TOML file by path."""
     s = str(name_or_path)
-    if s.endswith(".toml") or "/" in s or Path(s).is_file():
+    # a bare shipped name is the shipped recipe, whatever the current directory holds (./default for a file)
+    if s.endswith(".toml") or "/" in s or os.sep in s or (Path(s).is_file() and s not in shipped_recipes()):
         p = Path(s)
         if not p.exists():
             raise RecipeError(f"{p}: recipe file not found")
@@ -317,6 +336,18 @@ def _toml_line(text: str, key: str) -> int | None:
             if m == len(want):
                 break
     return best
+
+
+def checked_recipe(recipe: GraphRecipe) -> GraphRecipe:
+    """A recipe made in code, checked as a file's would be (RecipeError naming the key); a family it gives
+    no kernel takes default.toml's. Its source is kept."""
+    if not isinstance(recipe, GraphRecipe):
+        raise RecipeError(f"a recipe is a name, a .toml path or a GraphRecipe, got {type(recipe).__name__}")
+    try:
+        data = recipe_to_dict(recipe)
+    except (TypeError, AttributeError) as e:
+        raise RecipeError(f"<recipe made in code>: not a recipe of this version's tables ({e})") from None
+    return replace(parse_recipe(data, "<recipe made in code>"), source=recipe.source)
 
 
 def recipe_to_dict(recipe: GraphRecipe) -> dict:

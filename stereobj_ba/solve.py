@@ -23,7 +23,7 @@ from .graph import build_graph
 from .graph.build import GraphBundle, elimination_ordering
 from .initialize import Initialization, can_place, placement_rule, sequential_pipeline
 from .measurements import Measurements, build_measurements
-from .recipe import GraphRecipe, load_recipe, recipe_source, recipe_to_dict
+from .recipe import GraphRecipe, checked_recipe, load_recipe, recipe_source, recipe_to_dict
 from .residuals import FAMILIES, residual_summary, residuals, whitened_chi2
 from .variance import counted_redundancy, family_noise, recipe_sigmas
 
@@ -597,6 +597,12 @@ def _start_state(start: SceneEstimate | None, recipe: GraphRecipe, scene: Scene,
     return scales or {}, np.union1d(np.array(rows, int), aside)
 
 
+def holds_a_family(recipe: GraphRecipe) -> bool:
+    """Whether the recipe holds a variable family at its sequential-pipeline value (a ``free.*`` false)."""
+    f = recipe.free
+    return not (f.static_cameras and f.markers and f.rig and f.objects)
+
+
 def solve(scene: Scene, recipe: GraphRecipe | str = "default",
           start: SolveResult | SceneEstimate | None = None) -> SolveResult:
     """Solve a scene with a recipe (name, path or GraphRecipe). See module docstring.
@@ -605,14 +611,17 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default",
     (a SolveResult, or a SceneEstimate such as ``load_solution``'s). Its poses seed LM wherever it has
     them, so only new rig frames are posed by PnP and only new objects triangulated; what is solved, the
     outlier test and the noise estimation are the same as without it, and so is the optimum LM reaches
-    from a good seed. Ignored by the sequential recipe (the paper's pipeline is the answer there).
+    from a good seed. Ignored by the sequential recipe (the paper's pipeline is the answer there) and by
+    a recipe that holds a family (``free.* = false``): a held family keeps its sequential-pipeline value,
+    which a warm start's values would replace.
 
     Which rig frames are solved is decided at the optimum: a frame PnP left out against the markers as
     the static cameras triangulated them, but that the optimised markers pose consistently, is posed
     and the scene solved again from the result (summary ``frames_reposed``; markers seeded 13-38 mm off
     left out 8 or 20 of 80 frames that a warm re-solve then took in)."""
-    if not isinstance(recipe, GraphRecipe):
-        recipe = load_recipe(recipe)
+    recipe = load_recipe(recipe) if not isinstance(recipe, GraphRecipe) else checked_recipe(recipe)
+    if holds_a_family(recipe):
+        start = None
     res = _solve_pass(scene, recipe, start)
     if recipe.mode == "sequential":
         return res

@@ -7,7 +7,7 @@ from dataclasses import replace
 import pytest
 
 from stereobj_ba.errors import RecipeError, StereoObjBAError
-from stereobj_ba.recipe import FAMILIES, KERNELS, GraphRecipe, _recipes_dir, load_recipe, parse_recipe, shipped_recipes
+from stereobj_ba.recipe import FAMILIES, KERNELS, GraphRecipe, Kernel, Noise, _recipes_dir, load_recipe, parse_recipe, shipped_recipes
 
 
 def test_shipped_recipes_are_found():
@@ -51,6 +51,48 @@ def test_shipped_name_not_shadowed_by_a_directory(tmp_path, monkeypatch):
     (tmp_path / "default").mkdir()          # e.g. an output folder
     monkeypatch.chdir(tmp_path)
     assert load_recipe("default").mode == "joint"
+
+
+def test_shipped_name_not_shadowed_by_a_file_of_that_name(tmp_path, monkeypatch):
+    # a bare name is the shipped recipe: a file "default" in the current directory had replaced it (an
+    # invalid one failed every solve, a valid one was used without a word); ./default is the file
+    (tmp_path / "default").write_text('mode = "sequential"\n')
+    monkeypatch.chdir(tmp_path)
+    assert load_recipe("default").mode == "joint"
+    assert load_recipe("./default").mode == "sequential"
+
+
+def test_a_kernel_named_alone_takes_its_own_parameter():
+    # Tukey at Huber's 1.345 gave every click beyond 1.345 sigma no weight (40 % of good 2-D clicks)
+    from stereobj_ba.recipe import DEFAULT_K, Kernel
+    for name, k in DEFAULT_K.items():
+        assert parse_recipe({"robust": {"clicks": {"name": name}}}).robust["clicks"].k == k
+        assert Kernel(name).k == k
+    assert DEFAULT_K["tukey"] == pytest.approx(4.6851) and DEFAULT_K["cauchy"] == pytest.approx(2.3849)
+    assert parse_recipe({"robust": {"clicks": {"k": 2}}}).robust["clicks"] == Kernel("huber", 2.0)
+    assert parse_recipe({"robust": {"clicks": {"name": "tukey", "k": 3}}}).robust["clicks"] == Kernel("tukey", 3.0)
+
+
+def test_a_huge_integer_is_an_error_not_an_overflow_traceback():
+    with pytest.raises(RecipeError, match=r"noise.click_px: must be finite, got an integer of 401 digits"):
+        parse_recipe({"noise": {"click_px": 10 ** 400}})
+    with pytest.raises(RecipeError, match=r"robust.clicks.k: must be finite"):
+        parse_recipe({"robust": {"clicks": {"k": 10 ** 400}}})
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda R: R(name="x", noise=Noise(click_px=-1.0)), r"noise.click_px: must be positive"),
+    (lambda R: R(name=""), r"name: must be printable text"),
+    (lambda R: R(name="x", robust={"clicks": Kernel("hubr")}), r"unknown kernel 'hubr'"),
+])
+def test_a_recipe_made_in_code_is_checked_as_a_files(make, match):
+    from stereobj_ba.recipe import checked_recipe
+    with pytest.raises(RecipeError, match=match):
+        checked_recipe(make(GraphRecipe))
+    # a family it gives no kernel takes default.toml's (the graph builder had raised KeyError)
+    r = checked_recipe(GraphRecipe(name="x", robust={"clicks": Kernel("cauchy")}))
+    assert r.robust["rig_corners"] == load_recipe("default").robust["rig_corners"]
+    assert checked_recipe(load_recipe("default")) == load_recipe("default")
 
 
 def test_toml_path(tmp_path):

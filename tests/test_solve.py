@@ -247,6 +247,27 @@ def test_held_objects_stay_at_their_seed(small):
         assert np.abs(d).max() < 1e-6, (n, np.abs(d).max())
 
 
+def test_a_held_family_is_held_at_its_sequential_value_warm_or_cold(small, tmp_path):
+    # a warm start had held the objects at the earlier joint optimum instead (0.31 mm against 0.16 mm cold),
+    # and covariance gave them 0.000 mm: now the start is not used, covariance refuses, --warm is refused
+    from stereobj_ba.cli import main
+    from click.testing import CliRunner
+    scene, _ = small
+    rec = sb.load_recipe("default")
+    held = replace(rec, free=replace(rec.free, objects=False))
+    warm = sb.solve(scene, rec)
+    a, b = sb.solve(scene, held), sb.solve(scene, held, start=warm)
+    for n, T in a.estimate.world_T_object.items():
+        assert np.abs(b.estimate.world_T_object[n] - T).max() < 1e-9
+        assert np.abs(warm.estimate.world_T_object[n] - T).max() > 1e-6     # the start would have moved it
+    with pytest.raises(sb.StereoObjBAError, match=r"holds free.objects = false"):
+        sb.covariance(scene, a.estimate, held)
+    p = tmp_path / "held.toml"
+    p.write_text("[free]\nobjects = false\n")
+    r = CliRunner().invoke(main, ["solve", str(scene.root), "--graph", str(p), "--warm", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "--warm does nothing with a recipe that holds a family" in r.output
+
+
 @pytest.mark.parametrize("kernel", [("huber", 1.345), ("cauchy", 2.0), ("geman_mcclure", 2.0), ("tukey", 4.685)])
 def test_object_alignment_descends_the_graphs_robust_cost(kernel):
     # align_objects accepts a step by the graph's own robust cost (sum of 2 rho): judged by n^2 w(n) instead,
