@@ -572,9 +572,11 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_a
     _only_with("--min-angle", "--method information", used == "information", "min_angle")
     if used == "information":
         _require_joint(sol, sol_path or "the solve in memory", *INFORMATION_NEEDS_JOINT)
+    predicts = name in sol.world_T_object and not is_sequential(sol)
+    _only_with("--right-view-p", "a predicted RMSE (a joint solution in which the object is placed)", predicts)
     report = None
-    if name in sc.spec.objects and name in sol.world_T_object and not is_sequential(sol):
-        recipe = _graph_recipe(sol, given)
+    recipe = _graph_recipe(sol, given) if given is not None or predicts else None    # --graph checked either way
+    if predicts:
         report = run_covariance(sc, sol, recipe)
     right_p = right_view_share(sc.annotations) if right_view_p is None else right_view_p
     out = suggest_frames(sc, sol, name, k, used, report=report, right_p=right_p, min_angle_deg=min_angle)
@@ -583,8 +585,13 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_a
     spaced = (f", at least {min_angle:g} degrees from the annotated frames and each other (--min-angle)"
               if used == "information" and min_angle > 0 else "")
     if not out:
-        click.echo(f"no unannotated solved frame shows {name!r} well (60% of its keypoints visible){spaced}"
-                   if name in sol.world_T_object else f"every solved frame is annotated for {name!r} already")
+        if name not in sol.world_T_object:
+            click.echo(f"every solved frame is annotated for {name!r} already")
+        elif spaced and suggest_frames(sc, sol, name, 1, used, report=report, right_p=right_p, min_angle_deg=0):
+            click.echo(f"every unannotated solved frame that shows {name!r} well sees it from within {min_angle:g} "
+                       f"degrees of an annotated frame (--min-angle; 0 allows them)")
+        else:
+            click.echo(f"no unannotated solved frame shows {name!r} well (60% of its keypoints visible)")
         return
     pred = out[0].predicted_keypoint_rmse_m is not None
     how = (f"; predicted keypoint RMSE after clicking each and those above, the right view too in "

@@ -30,14 +30,16 @@ Every suggestion carries the predicted keypoint RMSE after clicking it (and thos
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .camera import ideal_sqrt_information
-from .covariance import CovarianceReport, is_sequential, keypoint_jacobian, require_joint
+from .covariance import CovarianceReport, best_move_projector, is_sequential, keypoint_jacobian, require_joint
 from .errors import StereoObjBAError
 from .frames import corner_points, inv_T, skew, transform_points
+from .graph.build import PHASE_PRIOR_SIGMA
 from .initialize import placement_rule, project_ideal
 from .io.mesh import load_mesh
 from .measurements import build_measurements
@@ -136,12 +138,13 @@ def frame_information(scene: Scene, meas, sol: SceneEstimate, name: str, frames:
     T = sol.world_T_object[name]
     rig = scene.spec.rig
     c_T_l = [np.eye(4), inv_T(rig.left_T_right)]
-    HOO = np.zeros((len(frames), 6, 6))
-    HOX = np.zeros((len(frames), 6, 6))
-    HXX = np.zeros((len(frames), 6, 6))
+    # per view, the information on [O, X, phase]: a body of revolution's clicked frame gets its own phase
+    # about the axis in the graph (build.phased_frame_ties), which its clicks pay for; others ignore it
+    H = np.zeros((2, len(frames), 13, 13))
     n_left = np.zeros(len(frames), int)
     Jkp = keypoint_jacobian(T, obj.keypoints)                       # (n_kp, 3, 6)
     kw = transform_points(T, obj.keypoints)
+    cont = obj.symmetry.type == "continuous"
     for v, weight in ((0, 1.0), (1, right_p)):
         if weight <= 0:
             continue
@@ -162,10 +165,28 @@ def frame_information(scene: Scene, meas, sol: SceneEstimate, name: str, frames:
         pc = np.einsum("nij,nj->ni", cTw[:, :3, :3], kw[k_i]) + cTw[:, :3, 3]
         _, Juv = project_ideal(pc, K)
         JO = S @ Juv @ cTw[:, :3, :3] @ Jkp[k_i]
-        np.add.at(HOO, f_i, weight * np.einsum("nki,nkj->nij", JO, JO))
-        np.add.at(HOX, f_i, weight * np.einsum("nki,nkj->nij", JO, JX))
-        np.add.at(HXX, f_i, weight * np.einsum("nki,nkj->nij", JX, JX))
-    return HOO, HOX, HXX, n_left
+        J = np.concatenate([JO, JX, (JO @ obj.symmetry_twist)[:, :, None] if cont else np.zeros((len(f_i), 2, 1))], 2)
+        np.add.at(H[v], f_i, np.einsum("nki,nkj->nij", J, J))
+    if cont:       # the phase integrated out, over the two outcomes (right view clicked with p, or not)
+        def phase_out(h):
+            return h[:, :12, :12] - h[:, :12, 12:] @ h[:, 12:, :12] / (h[:, 12:, 12:] + PHASE_PRIOR_SIGMA ** -2)
+        Hm = (1 - right_p) * phase_out(H[0]) + right_p * phase_out(H[0] + H[1])
+    else:
+        Hm = H[0, :, :12, :12] + right_p * H[1, :, :12, :12]
+    return Hm[:, :6, :6], Hm[:, :6, 6:], Hm[:, 6:, 6:], n_left
+
+
+def expected_weight(kernel) -> float:
+    """E[w(r)] of a robust kernel for a 2-D click residual of unit Gaussian noise (r Rayleigh): the share of
+    its information a good click gives on average once linearised with its weight, as the solve's graph
+    does (Huber 1.345: 0.896)."""
+    from .graph.build import _kernel
+    m = _kernel(kernel)
+    if m is None:
+        return 1.0
+    r = (np.arange(6000) + 0.5) * (12.0 / 6000)
+    pdf = r * np.exp(-r * r / 2)
+    return float(np.sum(np.array([m.weight(x) for x in r]) * pdf) / np.sum(pdf))
 
 
 def _rmse(Jkp, Sigma):
@@ -215,6 +236,7 @@ class InformationModel:
         meas = build_measurements(scene, recipe)
         scale = report.sigma_scales["clicks"]
         sigma_px = float(np.median(meas.clicks.sigma_px)) * scale if len(meas.clicks) else recipe.noise.click_px * scale
+        sigma_px /= math.sqrt(expected_weight(recipe.robust["clicks"]))      # a good click's robust weight
         HOO, HOX, HXX, self.n_left = frame_information(scene, meas, solution, name, self.cand, sigma_px, right_p, left)
         names = list(scene.spec.objects)
         oi = names.index(name)
@@ -267,8 +289,8 @@ class InformationModel:
         self.Lam = (Lam + np.swapaxes(Lam, 1, 2)) / 2
         self.A, self.P, self.Sigma0 = A, P, Szz
         self.Jkp = keypoint_jacobian(solution.world_T_object[name], scene.spec.objects[name].keypoints)
-        U = report.objects[name].unobservable
-        self.Q = np.eye(6) - (U.T @ np.linalg.pinv(U @ U.T) @ U if len(U) else 0)
+        # the error left after the best move along an unobservable direction, as the report's RMSE
+        self.Q = best_move_projector(scene.spec.objects[name].keypoints, report.objects[name].unobservable)
 
     def start(self):
         return self.Sigma0.copy(), self.A @ self.Sigma0
@@ -392,6 +414,9 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
     if method not in ("fps", "information"):
         raise StereoObjBAError(f"unknown method {method!r} (fps, information)")
 
+    if method == "information":            # before any early answer: a sequential solution is refused
+        require_joint(solution, *INFORMATION_NEEDS_JOINT)
+
     def positions(frames):                 # left camera positions of solved frames
         return solution.world_T_left[np.searchsorted(solution.rig_frames, frames), :3, 3]
     seeds = positions(done[np.isin(done, solution.rig_frames)])
@@ -408,9 +433,7 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
     if len(cand) == 0 or k <= 0:
         return []
     order = _fps(positions(cand), seeds, k) if method == "fps" else None
-    if method == "information":
-        require_joint(solution, *INFORMATION_NEEDS_JOINT)
-    elif is_sequential(solution):          # no covariance to predict the RMSEs with (require_joint says why)
+    if method == "fps" and is_sequential(solution):          # no covariance to predict the RMSEs with (require_joint says why)
         return [Suggestion(int(cand[i]), int(left[0][i].sum()), None) for i in order]
     if report is None or report.bayes_tree is None:
         from .covariance import covariance

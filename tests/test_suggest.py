@@ -187,3 +187,82 @@ def test_cli_says_when_the_angle_rule_leaves_fewer_frames(case):
     r = CliRunner().invoke(main, ["suggest-frames", str(scene.root), "--object", "hammer", "--method", "fps",
                                   "--min-angle", "9"])
     assert r.exit_code == 2 and "--min-angle does nothing without --method information" in r.output, r.output
+
+
+def _predicted_and_resolved(sim, scene, sol, rep, name, k, draws):
+    """Suggest k frames (right views clicked: right_p 1), click them with fresh draws, re-solve: the last
+    suggestion's predicted RMSE and the re-solved ones."""
+    out = suggest_frames(scene, sol, name, k, "information", report=rep, right_p=1.0)
+    after = []
+    for d in range(draws):
+        sc = _with_clicks(scene, annotate(sim, name, [s.frame for s in out], np.random.default_rng(d), right_p=1.0))
+        after.append(sb.covariance(sc, sb.solve(sc).estimate).objects[name].keypoint_rmse_m)
+    return out[-1].predicted_keypoint_rmse_m, np.array(after)
+
+
+def test_the_prediction_counts_the_click_kernels_weight(case):
+    # the graph linearises each click with its Huber weight (0.90 on average for good clicks): with weight 1
+    # the model predicted 1.5-1.9 % too low; without a kernel there is nothing to count
+    from stereobj_ba.recipe import Kernel
+    from stereobj_ba.suggest import expected_weight
+    assert expected_weight(Kernel("huber", 1.345)) == pytest.approx(0.8964, abs=2e-4)
+    assert expected_weight(Kernel("none")) == 1.0
+    sim, scene, sol, rep = case
+    pred, after = _predicted_and_resolved(sim, scene, sol, rep, "bracket", 4, 3)
+    assert abs(after.mean() / pred - 1) < 0.01, after / pred
+
+
+@pytest.fixture(scope="module")
+def cup_case(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sug_cup")
+    sim = simulate("small", 2, continuous_object=True)
+    write_scene(sim, d)
+    scene = sb.load_scene(d)
+    sol = sb.solve(scene).estimate
+    return sim, scene, sol, sb.covariance(scene, sol)
+
+
+def test_a_body_of_revolutions_prediction_pays_for_each_frames_phase(cup_case):
+    # each clicked frame of a body of revolution has its own phase about the axis in the graph: the model
+    # that credited its clicks to the object's pose alone predicted 4-7 % too low
+    sim, scene, sol, rep = cup_case
+    pred, after = _predicted_and_resolved(sim, scene, sol, rep, "cup", 3, 2)
+    assert abs(after.mean() / pred - 1) < 0.025, after / pred
+
+
+def test_the_models_start_is_the_reports_rmse_for_keypoints_unbalanced_about_the_axis(cup_case):
+    # the model took the error modulo the phase by an orthogonal projection, the report by the best move
+    # in keypoint distance: 0.394 against 0.358 mm for keypoints off balance about the axis
+    sim, scene, sol, rep = cup_case
+    obj = scene.spec.objects["cup"]
+    a = scene.annotations
+    keep = np.array([k for k in (0, 1, 4, 8, 10) if k < len(obj.keypoints)])
+    new_id = {int(k): i for i, k in enumerate(keep)}
+    m = (a.object != "cup") | np.isin(a.keypoint, keep)
+    kp = np.array([new_id.get(int(k), int(k)) if o == "cup" else int(k) for o, k in zip(a.object, a.keypoint)])
+    ann = replace(a, keypoint=kp).select(m)
+    spec = replace(scene.spec, objects={**scene.spec.objects, "cup": replace(obj, keypoints=obj.keypoints[keep])})
+    sc = replace(scene, spec=spec, annotations=replace(ann, line=np.arange(1, len(ann) + 1)))
+    s2 = sb.solve(sc).estimate
+    r2 = sb.covariance(sc, s2)
+    model = InformationModel(sc, s2, "cup", candidate_frames(sc, s2, "cup"), r2)
+    orth = np.eye(6) - np.outer(r2.objects["cup"].unobservable[0], r2.objects["cup"].unobservable[0])
+    assert not np.allclose(orth, model.Q, atol=1e-3)                 # unbalanced: the two projections differ
+    assert model.rmse(model.start()) == pytest.approx(r2.objects["cup"].keypoint_rmse_m, rel=1e-5)
+
+
+def test_cli_refuses_right_view_p_and_graph_where_they_do_nothing(case, tmp_path):
+    sim, scene, sol, rep = case
+    seq = tmp_path / "seq"
+    r = CliRunner().invoke(main, ["solve", str(scene.root), "--graph", "sequential", "--out", str(seq)])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(main, ["suggest-frames", str(scene.root), "--object", "bracket", "--solution", str(seq),
+                                  "--right-view-p", "0.3"])
+    assert r.exit_code == 2 and "--right-view-p does nothing without a predicted RMSE" in r.output
+    other = tmp_path / "other.toml"
+    other.write_text("[noise]\nclick_px = 2.0\n")
+    r = CliRunner().invoke(main, ["suggest-frames", str(scene.root), "--object", "bracket", "--solution", str(seq),
+                                  "--graph", str(other)])
+    assert r.exit_code == 2 and "not the recipe the solution was solved with" in r.output
+    with pytest.raises(sb.StereoObjBAError, match="sequential recipe"):
+        suggest_frames(scene, sb.load_solution(seq / "solution.json", scene.spec), "bracket", 0, "information")
