@@ -214,8 +214,10 @@ def parse_recipe(data: dict, source: str = "<recipe>") -> GraphRecipe:
 def _optimizer(data, source) -> "Optimizer":
     o = _section(Optimizer, data, source, "optimizer")
     if not 0 < o.lambda_initial <= o.lambda_upper_bound:
+        # the line to name: the one of the two the recipe sets (lambda_initial if both)
+        which = "lambda_upper_bound" if isinstance(data, dict) and "lambda_initial" not in data else "lambda_initial"
         raise RecipeError(f"{source}: optimizer: lambda_initial ({o.lambda_initial:g}) must be positive and at most "
-                          f"lambda_upper_bound ({o.lambda_upper_bound:g})", "optimizer.lambda_initial")
+                          f"lambda_upper_bound ({o.lambda_upper_bound:g})", f"optimizer.{which}")
     return o
 
 
@@ -324,7 +326,7 @@ def _toml_line(text: str, key: str) -> int | None:
             lhs, rhs = line.split("=", 1)
             path = table + names(lhs)
             for q in ('"""', "'''"):
-                if rhs.count(q) % 2:              # opens a multi-line string it does not close
+                if rhs.lstrip().startswith(q) and rhs.count(q) % 2:    # opens a multi-line string it does not close
                     in_string = q
         else:
             continue

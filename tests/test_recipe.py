@@ -263,6 +263,9 @@ def test_every_key_left_out_is_default_tomls():
     ('[noise]\nclick_px = "1"\n', r"mine.toml:2: noise.click_px: expected a number, got a string$"),
     ('[optimizer]\nmax_iterations = 2.5\n', r"mine.toml:2: optimizer.max_iterations: expected an integer, got a number$"),
     ('name = ["x"]\n', r"mine.toml:1: name: expected a string, got an array$"),
+    # a literal string holding triple quotes opens no multi-line string; the bound the recipe sets is named
+    ("description = 'quote \"\"\" here'\n[noise]\nclick_px = -1\n", r"mine.toml:3: noise.click_px: must be positive"),
+    ('optimizer.lambda_upper_bound = 1e-6\n', r"mine.toml:1: optimizer: lambda_initial"),
 ])
 def test_a_recipe_error_names_the_line_of_its_key(tmp_path, text, match):
     """The file's line of the key (multi-line strings are no keys; quoted keys are read unquoted)."""
