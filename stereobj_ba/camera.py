@@ -14,11 +14,14 @@ order.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
 
 VALID_DIST_LENGTHS = (0, 4, 5, 8, 12, 14)
+FOLD_TOL_PX = 1e-6        # a raw pixel whose undistortion reprojects further off than this has no ray (nan)
+FOLD_DIRECTIONS = 180     # directions from the optical axis in which the lens's fold radius is found
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,7 +71,11 @@ class CameraModel:
 
     def normalize(self, uv: np.ndarray, newton_steps: int = 12) -> np.ndarray:
         """Raw pixels (n, 2) -> normalised image coords (n, 2), exact inverse of project (Newton on the
-        points not yet within 1e-11 px: near a strong barrel lens's fold 4 steps left 0.0017 px)."""
+        points not yet within 1e-11 px: near a strong barrel lens's fold 4 steps left 0.0017 px).
+
+        A raw pixel the lens model cannot produce gives nan: one beyond its fold, where the distortion
+        turns back so that no ray projects there (Newton then ends off by pixels, or on the far side of
+        the fold where d raw / d xy flips its sign; a fitted lens can fold inside its own image)."""
         uv = np.asarray(uv, float).reshape(-1, 2)
         if len(uv) == 0:
             return np.zeros((0, 2))
@@ -76,16 +83,50 @@ class CameraModel:
             return (uv - self.K[:2, 2]) / self.K[[0, 1], [0, 1]]
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-12)   # Newton polishes the rest
         xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist, None, None, None, crit).reshape(-1, 2)
+        err = np.full(len(uv), np.inf)     # each point's round-trip error (px) and det(d raw / d xy) at its xy
+        det = np.ones(len(uv))
         todo = np.arange(len(uv))
         for _ in range(newton_steps):
             f, J = self._forward_and_jacobian(xy[todo])
             r = f - uv[todo]
-            going = np.max(np.abs(r), axis=1) >= 1e-11
-            if not going.any():
-                break
+            err[todo], det[todo] = np.max(np.abs(r), axis=1), np.linalg.det(J)
+            going = err[todo] >= 1e-11
             todo, r, J = todo[going], r[going], J[going]
+            if not len(todo):
+                break
             xy[todo] -= np.linalg.solve(J, r[..., None])[..., 0]
+        if len(todo):                      # stepped after their last check
+            f, J = self._forward_and_jacobian(xy[todo])
+            err[todo], det[todo] = np.max(np.abs(f - uv[todo]), axis=1), np.linalg.det(J)
+        bad = (err > FOLD_TOL_PX) | ~(det > 0)
+        # a lens whose distortion turns back up again has a far branch where Newton can also land: only
+        # the branch inside the first fold along the point's direction is a ray's
+        theta, r_fold = self._fold_radius
+        if np.isfinite(r_fold).any():
+            a = np.arctan2(xy[:, 1], xy[:, 0])
+            j = np.rint((a + np.pi) / (2 * np.pi) * (len(theta) - 1)).astype(int) % (len(theta) - 1)
+            lim = np.minimum(r_fold[j], np.minimum(r_fold[(j + 1) % (len(theta) - 1)], r_fold[j - 1]))
+            bad |= ~(np.linalg.norm(xy, axis=1) <= lim)
+        xy[bad] = np.nan
         return xy
+
+    @property
+    def _fold_radius(self):
+        """(angles (m,), radii (m,)): along each direction from the optical axis, the normalised radius at
+        which the projected pixel stops moving outward (the lens's fold; inf if it never does by 5).
+        Cached by (K, dist) outside the instance, whose pickle (spec_digest) must not change."""
+        return _fold_radius(tuple(self.K.ravel().tolist()), tuple(np.asarray(self.dist, float).tolist()))
+
+    def max_image_radius(self) -> float:
+        """The largest normalised radius of a pixel of the image (its border sampled every 8 px; pixels
+        beyond the lens's fold left out): the guard against points far outside the view whose distortion
+        folds them back into it."""
+        w, h = self.width, self.height
+        u, v = np.linspace(-0.5, w - 0.5, max(2, w // 8)), np.linspace(-0.5, h - 0.5, max(2, h // 8))
+        border = np.concatenate([np.c_[u, np.full_like(u, -0.5)], np.c_[u, np.full_like(u, h - 0.5)],
+                                 np.c_[np.full_like(v, -0.5), v], np.c_[np.full_like(v, w - 0.5), v]])
+        r = np.linalg.norm(self.normalize(border), axis=1)
+        return float(np.nanmax(r)) if np.isfinite(r).any() else float("nan")
 
     def _forward_and_jacobian(self, xy: np.ndarray, h: float = 1e-7):
         f = self.project_normalized(xy)
@@ -121,3 +162,24 @@ def ideal_sqrt_information(camera: CameraModel, ideal_uv: np.ndarray, sigma_px: 
     """
     J = camera.raw_from_ideal_jacobian(ideal_uv)
     return J / np.asarray(sigma_px, float).reshape(-1, 1, 1)
+
+
+@lru_cache(maxsize=64)
+def _fold_radius(K: tuple, dist: tuple):
+    """CameraModel._fold_radius: per direction a coarse search along the ray (geometric steps), then a
+    fine one (1e-3 relative) between the last samples before the projected radius turns back."""
+    cam = CameraModel("fold", 1, 1, np.array(K).reshape(3, 3), np.array(dist))
+    theta = np.linspace(-np.pi, np.pi, FOLD_DIRECTIONS + 1)
+    d = np.stack([np.cos(theta), np.sin(theta)], 1)
+
+    def radii(r):                                   # (m, n) projected normalised radius at radii r (m, n)
+        uv = cam.project_normalized((r[..., None] * d[:, None, :]).reshape(-1, 2)).reshape(*r.shape, 2)
+        return np.linalg.norm((uv - cam.K[:2, 2]) / cam.K[[0, 1], [0, 1]], axis=2)
+    r = np.broadcast_to(np.geomspace(1e-3, 5.0, 160), (len(theta), 160))
+    back = np.diff(radii(r), axis=1) <= 0
+    first = np.where(back.any(1), np.argmax(back, 1), -1)
+    lo, hi = r[0, np.maximum(first - 1, 0)], r[0, np.minimum(first + 1, 159)]
+    fine = lo[:, None] + (hi - lo)[:, None] * np.linspace(0, 1, 60)[None]
+    back = np.diff(radii(fine), axis=1) <= 0
+    rf = fine[np.arange(len(theta)), np.argmax(back, 1)]
+    return theta, np.where(first >= 0, rf, np.inf)

@@ -79,11 +79,13 @@ def rotation_angle(R: np.ndarray) -> np.ndarray:
 
 def log_rotation(R: np.ndarray) -> np.ndarray:
     """SO(3) Log of (..., 3, 3) rotations to rotation vectors (..., 3)."""
-    theta = rotation_angle(R)
     w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
-    s = np.sin(theta)
-    small = s < 1e-9
-    scale = np.where(small, 0.5, theta / (2 * np.where(small, 1.0, s)))
+    # the angle from atan2(sin, cos) with |w| = 2 sin(theta): arccos of the trace alone, divided by sin,
+    # lost 1e-7 near pi (1 / (pi - theta)^2 times the rounding)
+    nw = np.linalg.norm(w, axis=-1)
+    theta = np.arctan2(nw / 2, (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2)
+    small = nw < 2e-9
+    scale = np.where(small, 0.5, theta / np.where(small, 1.0, nw))
     out = w * scale[..., None]
     # near pi: use the symmetric part
     near_pi = (theta > np.pi - 1e-4)

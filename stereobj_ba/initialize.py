@@ -382,6 +382,9 @@ def init_markers(scene: Scene, meas: Measurements, world_T_static: dict[str, np.
         for c in range(4):
             X[np.searchsorted(uid, t * 4 + c)] = world[c]
     good = np.all(np.isfinite(X), 1)
+    # a marker one camera sees keeps its IPPE square: refined as four free points from one view, its
+    # corners slid along their rays (sides 0.4 mm off at the median, 8 mm at worst, for no gain)
+    good &= ~np.isin(uid // 4, single)
     X[good], _ = refine_points(X[good], np.searchsorted(np.flatnonzero(good), inv[good[inv]]),
                                cam_T_world[cams][good[inv]], Ks[cams][good[inv]], st.uv[m][good[inv]],
                                st.sqrt_info[m][good[inv]]) if good.any() else (X[good], None)

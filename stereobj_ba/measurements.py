@@ -125,6 +125,13 @@ def static_corners(scene: Scene, recipe: GraphRecipe, ignored: dict) -> StaticCo
         sigma = np.sqrt(nz.static_bias_px**2 + nz.static_jitter_px**2 / n)
         uv_raw = mean.reshape(-1, 2)
         uv, S = _ideal(scene.camera(cname), uv_raw, sigma)
+        folded = ~np.all(np.isfinite(uv).reshape(-1, 8), 1)          # a tag with a corner beyond the fold
+        if folded.any():
+            ignored[f"{cname}: tags with a corner beyond the fold of its lens model (no ray projects there)"] = \
+                int(folded.sum())
+            keep4 = np.repeat(~folded, 4)
+            uniq, g_target, g_tag = uniq[~folded], g_target[~folded], g_tag[~folded]
+            n, sigma, uv_raw, uv, S = n[keep4], sigma[keep4], uv_raw[keep4], uv[keep4], S[keep4]
         cols["cam"].append(np.full(len(n), ci))
         cols["target"].append(np.repeat(g_target, 4))
         cols["tag"].append(np.repeat(g_tag, 4))
@@ -185,6 +192,13 @@ def rig_corners(scene: Scene, recipe: GraphRecipe, ignored: dict, previous: "Rig
     for v, cname in ((LEFT, scene.spec.rig.left), (RIGHT, scene.spec.rig.right)):
         m = view == v
         uv[m], S[m] = _ideal(scene.camera(cname), uv_raw[m], sigma[m])
+    folded = np.repeat(~np.all(np.isfinite(uv).reshape(-1, 8), 1), 4)      # a detection with a corner beyond it
+    if folded.any():
+        ignored["rig: tags with a corner beyond the fold of the lens model (no ray projects there)"] = \
+            int(folded.sum() // 4)
+        k = ~folded
+        frame, view, tag, corner, uv_raw, uv, sigma, S, line = (a[k] for a in (frame, view, tag, corner, uv_raw, uv,
+                                                                                sigma, S, line))
     return RigCorners(frame, view, tag, corner, uv_raw, uv, sigma, S, line), valid, left_out
 
 
@@ -209,6 +223,13 @@ def clicks(scene: Scene, recipe: GraphRecipe) -> Clicks:
         m = ann.view == v
         if m.any():
             uv[m], S[m] = _ideal(scene.camera(cname), ann.uv[m], sigma[m])
+    bad = np.flatnonzero(~np.all(np.isfinite(uv), 1))
+    if len(bad):
+        i = bad[0]
+        cname = (scene.spec.rig.left, scene.spec.rig.right)[ann.view[i]]
+        raise StereoObjBAError(f"annotations.jsonl:{ann.line[i]}: key 'uv': {ann.uv[i].tolist()} lies beyond the fold "
+                               f"of camera {cname!r}'s lens model (no ray projects there: its calibration does not "
+                               f"hold at that pixel)" + (f"; {len(bad) - 1} more such clicks" if len(bad) > 1 else ""))
     return Clicks(obj, ann.keypoint.copy(), ann.frame.copy(), ann.view.copy(), ann.uv.copy(), uv, sigma, S,
                   ann.line.copy(), np.arange(len(ann)))
 

@@ -520,6 +520,9 @@ class Session:
         if not np.all(np.isfinite(uv)) or not (-cam.width <= uv[0] <= 2 * cam.width and
                                                -cam.height <= uv[1] <= 2 * cam.height):
             raise StereoObjBAError(f"click {uv.tolist()} is not a pixel of the {cam.width}x{cam.height} {view} image")
+        if not np.all(np.isfinite(cam.normalize(uv[None]))):
+            raise StereoObjBAError(f"click {uv.tolist()} lies beyond the fold of camera {cam.name!r}'s lens model (no "
+                                   f"ray projects there: its calibration does not hold at that pixel)")
         from .io.scene_io import SIGMA_RANGE_PX
         if sigma_px is not None and not (isinstance(sigma_px, (int, float, np.integer, np.floating))
                                          and not isinstance(sigma_px, bool) and np.isfinite(sigma_px)

@@ -344,12 +344,27 @@ def pose_labels(est: SceneEstimate, object_names) -> PoseLabels:
 
 
 # --------------------------------------------------------------------------- the whole solve
-def _noise_of(scene, meas, est, click_rows):
-    chi2 = whitened_chi2(scene, meas, est, click_rows)
+def _noise_of(scene, meas, est, click_rows, recipe: GraphRecipe | None = None):
+    """Each family's noise estimate (variance.family_noise). With ``recipe``, a family whose robust kernel
+    and no outlier test keeps gross measurements out (a kernel on static or rig corners; on clicks with
+    outliers.enabled false) reads its scale robustly (variance.robust_chi2)."""
+    res = residuals(scene, meas, est, click_rows)
+    chi2 = whitened_chi2(scene, meas, est, click_rows, res=res)
     cont = [n for n in est.world_T_object if scene.spec.objects[n].symmetry.type == "continuous"]
     red = counted_redundancy({f: chi2[f][1] for f in FAMILIES}, len(est.world_T_static), len(est.rig_frames),
                              len(est.marker_corners_world), len(est.world_T_object), len(cont),
                              sum(len(est.phases.get(n, {})) for n in cont))
+    if recipe is not None and recipe.mode == "joint":
+        from .residuals import residual_rows
+        from .variance import robust_chi2
+        rows = residual_rows(meas, est, click_rows)
+        sig = {"static_corners": meas.static.sigma_px, "rig_corners": meas.rig.sigma_px,
+               "clicks": meas.clicks.sigma_px}
+        for f in FAMILIES:
+            tested = f == "clicks" and recipe.outliers.enabled
+            if recipe.robust[f].name != "none" and not tested:
+                norms = np.linalg.norm(res[f] / sig[f][rows[f], None], axis=1)
+                chi2[f] = (robust_chi2(norms, red[f], recipe.robust[f]), chi2[f][1])
     return family_noise(chi2, red, recipe_sigmas(meas))
 
 
@@ -476,7 +491,7 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
             e_of = dict(zip(rows_all.tolist(), e.tolist()))
             state.residual = {int(r): float(np.sqrt(e_of[int(r)])) for r in state.flagged if int(r) in e_of}
         used = state.used_rows(meas, frames, out.action if out.enabled else "none")
-        noise = _noise_of(scene, meas, est, np.setdiff1d(used, state.flagged))
+        noise = _noise_of(scene, meas, est, np.setdiff1d(used, state.flagged), recipe)
         moved = {}
         if recipe.noise.estimate:
             moved = {f: noise[f].used_scale for f in FAMILIES
@@ -503,7 +518,7 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
     else:
         unsettled = rounds > 1      # the last fit's clicks and noise were not read again
     used = state.used_rows(meas, frames, out.action if out.enabled else "none")
-    noise = _noise_of(scene, meas, est, np.setdiff1d(used, state.flagged))
+    noise = _noise_of(scene, meas, est, np.setdiff1d(used, state.flagged), recipe)
     reason = (f"Levenberg-Marquardt, {it} iterations, error {e0:.6g} -> {e1:.6g}" if rounds == 1 else
               f"Levenberg-Marquardt, {it} iterations in {rounds} rounds, first error {e0:.6g}, final error "
               f"{e1:.6g} (not comparable: the final graph has the estimated sigmas and the flagged clicks out)")

@@ -88,3 +88,33 @@ def recipe_sigmas(meas) -> dict:
     med = lambda a: float(np.median(a)) if len(a) else float("nan")
     return {"static_corners": med(meas.static.sigma_px), "rig_corners": med(meas.rig.sigma_px),
             "clicks": med(meas.clicks.sigma_px)}
+
+
+def robust_chi2(norms: np.ndarray, redundancy: float, kernel) -> float:
+    """The chi2 a family's sigma scale is read from (s = sqrt(chi2 / r)) when its robust kernel, not an
+    outlier test, is what keeps gross measurements out: s solves Huber's proposal 2 for 2-D residuals,
+    sum_i psi(n_i / s)^2 = r E[psi(rho)^2] / 2 with psi(u) = w(u) u, bounded for every kernel (rho Rayleigh,
+    unit Gaussian noise; n_i the whitened residual norms with the recipe's sigmas; w = 1 gives the plain
+    chi2 / r). The plain chi2 of a family with 5 % gross clicks read a 6.6x sigma, which stretched Huber's
+    corner as far and disarmed it. Started from the median (robust to any kernel), by fixed-point
+    iteration."""
+    from .graph.build import _kernel
+    n = np.asarray(norms, float)
+    n = n[np.isfinite(n)]
+    m = _kernel(kernel)
+    if m is None or len(n) == 0 or redundancy <= 0:
+        return float(np.sum(n ** 2))
+    rho = (np.arange(4000) + 0.5) * (12.0 / 4000)
+    pdf = rho * np.exp(-rho ** 2 / 2)
+    w = np.vectorize(m.weight)
+    b = float(np.sum((w(rho) * rho) ** 2 * pdf) / np.sum(pdf))   # E[psi(rho)^2]: 2 without a kernel
+    s = max(float(np.median(n)) / np.sqrt(2 * np.log(2)), 1e-12)   # the Rayleigh median is sqrt(2 ln 2)
+    target = redundancy * b / 2
+    for _ in range(100):
+        u = n / s
+        s_new = s * np.sqrt(float(np.sum((w(u) * u) ** 2)) / target)
+        if abs(s_new / s - 1) < 1e-10:
+            s = s_new
+            break
+        s = s_new
+    return float(s * s * redundancy)

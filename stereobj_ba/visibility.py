@@ -21,9 +21,7 @@ class ImageView:
 
     def __init__(self, cam: CameraModel):
         self.cam = cam
-        w, h = cam.width, cam.height
-        corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
-        self.r_lim = 1.1 * float(np.max(np.linalg.norm(cam.normalize(corners), axis=1)))
+        self.r_lim = 1.1 * cam.max_image_radius()
 
     def project(self, cam_p: np.ndarray):
         """Camera-frame points (..., 3) -> raw pixels (..., 2) (nan where not projectable), inside mask (...)."""

@@ -168,3 +168,59 @@ def test_camera_equality():
     assert a == CameraModel("c", W, H, K.copy(), np.array([0.1, 0.0, 0.0, 0.0]))
     assert a != CameraModel("c", W, H, K, np.array([0.1, 0.0, 0.0, 0.0, 0.0]))
     assert a != CameraModel("d", W, H, K, a.dist)
+
+
+def _folding(f=1000.0, w=1920, h=1080, dist=(-0.25, 0.1, 0.0, 0.0, -0.03)):
+    """A radial lens that folds inside its own image: its projected radius peaks at r_fold and turns back."""
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+    cam = CameraModel("fold", w, h, K, np.array(dist, float))
+    r = np.linspace(0, 3, 300001)
+    k1, k2, _, _, k3 = dist
+    rd = r * (1 + k1 * r ** 2 + k2 * r ** 4 + k3 * r ** 6)
+    i = int(np.argmax(np.diff(rd) <= 0))
+    return cam, r[i], rd[i]
+
+
+def test_a_pixel_beyond_the_lenss_fold_has_no_ray():
+    # such a pixel came back as a non-inverse: 205 px off at the image corner, with d raw / d xy's sign flipped
+    cam, r_fold, rd_max = _folding()
+    assert rd_max * 1000 < np.hypot(960, 540)               # the fold is inside the image
+    u, v = np.meshgrid(np.linspace(-0.5, 1919.5, 97), np.linspace(-0.5, 1079.5, 55))
+    uv = np.c_[u.ravel(), v.ravel()]
+    xy = cam.normalize(uv)
+    beyond = np.linalg.norm((uv - cam.K[:2, 2]) / 1000.0, axis=1) > rd_max
+    ok = np.all(np.isfinite(xy), 1)
+    near = np.abs(np.linalg.norm((uv - cam.K[:2, 2]) / 1000.0, axis=1) / rd_max - 1) < 1e-3
+    assert np.array_equal(ok[~near], ~beyond[~near])          # nan exactly where no ray projects
+    assert np.abs(cam.project_normalized(xy[ok]) - uv[ok]).max() < 1e-6
+    assert np.linalg.norm(xy[ok], axis=1).max() <= r_fold * (1 + 1e-3)    # the near branch, never the far one
+    assert cam.max_image_radius() == pytest.approx(r_fold, rel=1e-2)       # the border sampled every 8 px
+
+
+def test_measurements_leave_out_what_lies_beyond_a_lenss_fold_and_say_so():
+    from dataclasses import replace
+
+    import stereobj_ba as sb
+    from stereobj_ba.errors import StereoObjBAError
+    from stereobj_ba.measurements import build_measurements
+    sc = sb.load_scene("data_samples/small")
+    left = sc.camera(sc.spec.rig.left)
+    f = float(left.K[0, 0])
+    # a lens on the left view that folds at 0.6x the half-diagonal
+    k1 = -1.0 / (3 * (0.6 * np.hypot(left.width, left.height) / 2 / f / (2 / 3)) ** 2)
+    fold = CameraModel(left.name, left.width, left.height, left.K, np.array([k1, 0.0, 0.0, 0.0]))
+    r_max = (2 / 3) * np.sqrt(-1 / (3 * k1))                  # r (1 + k1 r^2) peaks at r = sqrt(-1 / 3 k1)
+    spec = replace(sc.spec, cameras={**sc.spec.cameras, left.name: fold})
+    rec = sb.load_recipe("default")
+    a = sc.annotations
+    with pytest.raises(StereoObjBAError, match=r"annotations.jsonl:\d+: key 'uv': .* beyond the fold"):
+        build_measurements(replace(sc, spec=spec, annotations=replace(a, uv=np.where((a.view == 0)[:, None],
+                                                                                      [[2.0, 2.0]], a.uv))), rec)
+    m = build_measurements(replace(sc, spec=spec, annotations=a.select(a.view == 1)), rec)
+    rig = sc.rig
+    valid = np.isin(rig.frame, m.valid_frames) & np.isin(rig.tag, list(sc.spec.markers))
+    far = np.any(np.linalg.norm((rig.corners - left.K[:2, 2]) / f, axis=2) > r_max, 1) & (rig.view == 0)
+    assert (far & valid).sum() > 0
+    key = "rig: tags with a corner beyond the fold of the lens model (no ray projects there)"
+    assert m.ignored[key] == int((far & valid).sum())
+    assert len(m.rig.frame) == 4 * int((valid & ~far).sum()) and np.all(np.isfinite(m.rig.uv))

@@ -294,3 +294,44 @@ def test_is_rigid_and_projection():
     assert not is_rigid(np.eye(3))
     np.testing.assert_allclose(project_to_rotation(R + 1e-4), R, atol=1e-3)
     assert abs(np.linalg.det(project_to_rotation(R * 2.0)) - 1) < 1e-12
+
+
+def test_log_rotation_is_exact_near_pi():
+    # the angle from arccos of the trace, divided by sin, lost 1e-7 just outside the eigenvector branch
+    import gtsam
+
+    from stereobj_ba.frames import log_rotation
+    rng = np.random.default_rng(1)
+    worst = 0.0
+    for d in (1e-3, 1.2e-4, 1.0001e-4, 1e-5, 1e-7):
+        for _ in range(100):
+            a = rng.normal(size=3)
+            a /= np.linalg.norm(a)
+            R = rodrigues(a * (np.pi - d))
+            worst = max(worst, np.abs(log_rotation(R) - gtsam.Rot3.Logmap(gtsam.Rot3(R))).max())
+    assert worst < 1e-11
+    np.testing.assert_allclose(log_rotation(rodrigues(np.array([1e-12, -2e-12, 3e-12]))), [1e-12, -2e-12, 3e-12],
+                               rtol=1e-9, atol=0)
+
+
+def test_a_marker_one_static_camera_sees_keeps_its_ippe_square():
+    # refined as four free points from one view its corners slid along their rays: sides 0.1-0.5 mm off
+    from dataclasses import replace
+
+    import stereobj_ba as sb
+    from stereobj_ba.initialize import init_markers, init_static_cameras
+    from stereobj_ba.measurements import build_measurements
+    from stereobj_ba.scene import MARKERS
+    sc = sb.load_scene("data_samples/small")
+    s2 = sc.static["static_2"]
+    keep = s2.target != MARKERS
+    s2 = replace(s2, frame=s2.frame[keep], target=s2.target[keep], tag=s2.tag[keep], corners=s2.corners[keep],
+                 line=s2.line[keep])
+    sc = replace(sc, static={**sc.static, "static_2": s2})
+    meas = build_measurements(sc, sb.load_recipe("default"))
+    corners, squares, unused = init_markers(sc, meas, init_static_cameras(sc, meas))
+    assert corners and not unused
+    for t, c in corners.items():
+        side = sc.spec.markers[t]
+        sides = np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)
+        np.testing.assert_allclose(sides, side, atol=1e-9)

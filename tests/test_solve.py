@@ -392,3 +392,25 @@ def test_a_solve_gone_astray_writes_nothing_the_readers_would_refuse(small, tmp_
             sb.write_solution(bad, out)
         assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
     sb.load_solution(out / "solution.json", scene.spec)
+
+
+def test_a_robust_kernel_without_the_outlier_test_reads_its_noise_robustly():
+    # with outliers.enabled false the clicks' sigma was read from the plain chi2, gross clicks included
+    # (6.6x the recipe's on a scene with 5 % of them), which stretched Huber's corner as far and disarmed it
+    from stereobj_ba.recipe import Kernel
+    from stereobj_ba.simulate import SimNoise
+    from stereobj_ba.variance import robust_chi2
+    rng = np.random.default_rng(0)
+    n = np.linalg.norm(rng.normal(0, 1.7, (20000, 2)), axis=1)
+    assert robust_chi2(n, 40000, Kernel("none")) == pytest.approx(np.sum(n ** 2))
+    for k in ("huber", "cauchy", "tukey", "geman_mcclure"):     # Gaussian residuals: the plain estimate
+        assert np.sqrt(robust_chi2(n, 40000, Kernel(k)) / 40000) == pytest.approx(1.7, rel=0.02), k
+    sim = simulate("small", 5, SimNoise(outlier_click_fraction=0.05))
+    rec = sb.load_recipe("default")
+    off = replace(rec, outliers=replace(rec.outliers, enabled=False))
+    r = sb.solve(sim.scene, off)
+    assert 0.8 < r.summary["sigma_scales"]["clicks"] < 1.3
+    ev = sb.evaluate(sim.scene, r.estimate, sim.truth)["objects"]
+    plain = sb.evaluate(sim.scene, sb.solve(sim.scene, off.with_noise(estimate=False)).estimate, sim.truth)["objects"]
+    for n_ in ev:                        # as good as with the recipe's sigma kept (Huber at its own corner)
+        assert ev[n_]["keypoint_rmse_mm"] < 1.15 * plain[n_]["keypoint_rmse_mm"] + 0.02, n_
