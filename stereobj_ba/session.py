@@ -131,7 +131,10 @@ _WAIT_RIVAL = ("two phases about the axis fit this frame's clicks (a rim seen ed
                "look alike): this one waits for a click that tells them apart (or resolve())")
 PHASE_RIVAL_CHI2 = 3.84   # another phase fitting within this (chi-square 1 dof, 95 %) leaves the frame unposed
 PHASE_FIX_SIGMA = 0.1     # rad: a click fixes its frame's phase if it alone gives it this sigma or less
-CONVERGED_STEP_M = 2e-6   # an edit's iSAM2 update that moved the object's keypoints less than this is not repeated
+# an edit's iSAM2 update that moved the object's keypoints less than this is not repeated: a Gauss-Newton step
+# s from a stale linearisation leaves about c s^2, c ~ 1.5e-5 / um for an object just placed from 4 clicks
+# (steps of 3664, 197, 0.19 um), so 50 um leaves well under 0.1 um; a click on a placed object moves it less
+CONVERGED_STEP_M = 5e-5
 MAX_UPDATES = 6           # iSAM2 updates an edit may take (Gauss-Newton steps) to converge
 
 
@@ -733,7 +736,8 @@ class Session:
         """Repeat iSAM2 updates (each one Gauss-Newton step, relinearised) while the last moved the object's
         keypoints by CONVERGED_STEP_M or more, at most MAX_UPDATES in all. One step from a stale
         linearisation leaves a weakly placed object (just placed, or its first click in a new frame or
-        view) far from the optimum of the graph: 0.2 mm where the batch solve's own error was 0.66 mm."""
+        view) far from the optimum of the graph: 0.2 mm where the batch solve's own error was 0.66 mm
+        (its first step was 3.7 mm)."""
         for _ in range(MAX_UPDATES - 1):
             now = self._keypoints_now(oi)
             if before is None or now is None or np.max(np.linalg.norm(now - before, axis=1)) < CONVERGED_STEP_M:
@@ -744,8 +748,10 @@ class Session:
 
     def settle(self, updates: int = 1) -> None:
         """More iSAM2 steps without new clicks (relinearise, re-solve), e.g. while the tool is idle: each
-        update is one Gauss-Newton step from where the last left off (bench/bench_session.py: one brings
-        the objects from ~3-6 um to ~1-3 um of the batch optimum of the same graph)."""
+        update is one Gauss-Newton step from where the last left off. An edit already repeats its own while
+        its object moves 50 um or more (CONVERGED_STEP_M); what is left is the rig frames' and markers'
+        relinearisation (bench/bench_session.py: 0.3-2.9 um from the optimum of the same graph, before
+        and after one settle alike)."""
         if not _is_int(updates) or updates < 0:
             raise StereoObjBAError(f"updates must be a non-negative integer, got {updates!r}")
         for _ in range(int(updates)):
