@@ -619,7 +619,7 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_a
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--preset", type=click.Choice(["small", "paperlike"]), default="small", show_default=True)
 @click.option("--seed", type=click.IntRange(0, 2**63 - 1), default=0, show_default=True)
-@click.option("--noise-scale", type=click.FloatRange(min=0), default=1.0, show_default=True, callback=_finite,
+@click.option("--noise-scale", type=click.FloatRange(0, 1000), default=1.0, show_default=True, callback=_finite,
               help="Multiply every pixel noise level of the preset.")
 @click.option("--noiseless", is_flag=True, help="Exact measurements (checks the solver recovers the truth).")
 @click.option("--frames", "n_frames", type=click.IntRange(1, MAX_SIM_FRAMES), default=None,

@@ -1183,7 +1183,7 @@ def _read_rows(path: Path, loader) -> dict[int, dict]:
     """frame -> row of an existing detections file, validated by its scene_io loader first."""
     loader(path)
     rows = {}
-    for line in path.read_text(encoding="utf-8").split("\n"):    # as scene_io splits: at "\n" only
+    for line in path.read_text(encoding="utf-8-sig").split("\n"):    # as scene_io reads: a BOM, "\n" only
         if line.strip():
             o = json.loads(line)
             rows[o["frame"]] = o

@@ -86,7 +86,105 @@ def test_changed_inputs_keep_the_previous_solution(scene_dir, tmp_path):
     assert now["summary"]["input_hash"] != first["summary"]["input_hash"]
 
 
+def _two_solutions(scene_dir, tmp_path):
+    """A scene solved twice from other clicks (so out/ has previous/) and covered, its clicks changed once
+    more; the bytes of every output file and of previous/."""
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    ann = (d / "annotations.jsonl").read_text().splitlines()
+    (d / "annotations.jsonl").write_text("\n".join(ann[:-2]) + "\n")
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    assert CliRunner().invoke(main, ["covariance", str(d)]).exit_code == 0
+    (d / "annotations.jsonl").write_text("\n".join(ann[:-4]) + "\n")
+    out = d / "solution"
+    snap = {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    assert Path("previous/solution.json") in snap and Path("covariance.json") in snap
+    return d, out, snap
+
+
+def test_a_write_failing_between_its_renames_leaves_the_earlier_set_whole(scene_dir, tmp_path, monkeypatch):
+    # a failed rename (or a Ctrl-C) between the renames had left the new poses.jsonl beside the old
+    # solution.json, covariance.json deleted
+    import stereobj_ba.io.outputs as outputs
+    d, out, snap = _two_solutions(scene_dir, tmp_path)
+    real, calls = os.replace, []
+
+    def flaky(src, dst):
+        calls.append(dst)
+        if Path(dst) == out / "flags.json":          # the second rename into place, not a staging write
+            raise OSError(5, "Input/output error")
+        return real(src, dst)
+    monkeypatch.setattr(outputs.os, "replace", flaky)
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    monkeypatch.undo()
+    assert r.exit_code == 2 and out / "poses.jsonl" in [Path(c) for c in calls]
+    now = {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    assert now == snap
+
+
+def test_a_ctrl_c_between_the_renames_waits_for_them(scene_dir, tmp_path, monkeypatch):
+    import signal
+
+    import stereobj_ba.io.outputs as outputs
+    d, out, snap = _two_solutions(scene_dir, tmp_path)
+    real = os.replace
+
+    def interrupted(src, dst):
+        if Path(dst) == out / "poses.jsonl":         # the first rename into place
+            signal.raise_signal(signal.SIGINT)
+        return real(src, dst)
+    monkeypatch.setattr(outputs.os, "replace", interrupted)
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    monkeypatch.undo()
+    assert r.exit_code != 0            # the Ctrl-C, after the last rename
+    new = json.loads((out / "solution.json").read_text())["summary"]["input_hash"]
+    assert new != json.loads(snap[Path("solution.json")])["summary"]["input_hash"]
+    assert (out / "previous" / "solution.json").read_bytes() == snap[Path("solution.json")]
+    assert not (out / "covariance.json").exists() and not list(out.glob(".previous*"))
+
+
+def _edit_json(path, fn):
+    d = json.loads(path.read_text())
+    fn(d)
+    path.write_text(json.dumps(d))
+
+
+@pytest.mark.parametrize("damage, needle", [
+    # a dangling link had read as "no clicks yet"
+    (lambda d: ((d / "annotations.jsonl").unlink(), (d / "annotations.jsonl").symlink_to("/nonexistent/a.jsonl")),
+     "annotations.jsonl: a symbolic link to /nonexistent/a.jsonl, which does not exist"),
+    # a face past the last vertex passed every check, and suggest-frames and the report raised IndexError
+    (lambda d: (d / "models" / "hammer.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+        "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n0.1 0 0\n0 0.1 0\n3 0 1 7\n"),
+     "a face refers to vertex 7, and the mesh has vertices 0..2"),
+    # a width with extra zeros cost 931 GiB in suggest-frames
+    (lambda d: _edit_json(d / "scene.json", lambda s: s["cameras"]["left"].update(width=10 ** 12)),
+     "cameras.left.width"),
+    # a lone surrogate in an object name raised UnicodeEncodeError in the input hash
+    (lambda d: _edit_json(d / "scene.json", lambda s: s["objects"].update({"\ud800x": s["objects"]["hammer"]})),
+     "is empty or holds a control character"),
+])
+def test_damaged_scenes_are_one_line_errors(scene_dir, tmp_path, damage, needle):
+    d = fresh(scene_dir, tmp_path)
+    damage(d)
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 2 and needle in r.output and "Traceback" not in r.output, r.output
+
+
+def test_a_leftover_previous_staging_file_is_no_error(scene_dir, tmp_path):
+    # it said only "Not a directory"
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    (d / "solution" / ".previous.tmp").write_text("x")
+    ann = (d / "annotations.jsonl").read_text().splitlines()
+    (d / "annotations.jsonl").write_text("\n".join(ann[:-2]) + "\n")
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 0 and (d / "solution" / "previous" / "solution.json").is_file(), r.output
+
+
 @pytest.mark.parametrize("args,needle", [
+    (["simulate", "{tmp}/sim", "--noise-scale", "1e308"], "'--noise-scale'"),      # had raised in the JSON writer
     (["solve", "/nonexistent/scene"], "not a scene directory"),
     (["detect", "/nonexistent/scene"], "/nonexistent/scene: not a scene directory"),      # as the others say it
     (["solve", "{scene}", "--graph", "nosuch"], "no recipe named 'nosuch'"),

@@ -921,6 +921,17 @@ def test_resume_reads_rows_split_as_the_loaders_split_them(tmp_path):
     assert s["cameras"]["static_1"]["already_done"] == len([x for x in lines if x.strip()])
 
 
+def test_resume_reads_a_file_that_starts_with_a_bom(tmp_path):
+    # the loaders accept a BOM; the resume reader raised JSONDecodeError (a traceback) on it
+    root, _ = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+    p = root / "detections" / "static_1.jsonl"
+    n = len([x for x in p.read_text().split("\n") if x.strip()])
+    p.write_bytes(b"\xef\xbb\xbf" + p.read_bytes())
+    s = D.detect_scene(root, workers=1, progress=False)
+    assert s["cameras"]["static_1"]["already_done"] == n
+
+
 def _with_exif_orientation(jpeg: bytes, orientation: int) -> bytes:
     """The JPEG with an APP1 EXIF segment holding only an Orientation tag (0x0112)."""
     import struct

@@ -30,4 +30,8 @@ def load_mesh(root: str | Path, model: str, process: bool = False):
         raise SceneFormatError(str(path), "the mesh has no vertices or no faces")
     if not np.all(np.isfinite(mesh.vertices)):
         raise SceneFormatError(str(path), "the mesh has non-finite vertex coordinates")
+    faces = np.asarray(mesh.faces)
+    if faces.min() < 0 or faces.max() >= len(mesh.vertices):
+        raise SceneFormatError(str(path), f"a face refers to vertex {int(faces.max() if faces.max() >= len(mesh.vertices) else faces.min())}, "
+                                          f"and the mesh has vertices 0..{len(mesh.vertices) - 1}")
     return mesh

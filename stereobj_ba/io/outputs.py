@@ -18,7 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SolveError, StereoObjBAError
-from .atomic import dir_lock, dumps, json_safe, renamed_error, sweep_stale, temp_prefix, write_text_atomic
+from ..procs import interrupts_held
+from .atomic import (dir_lock, dumps, json_safe, remove_path, renamed_error, sweep_stale, temp_prefix,
+                     write_text_atomic)
 from .scene_io import SCENE_EXTENT_M, SOLUTION_FORMAT, estimate_to_json, flags_to_json, poses_rows
 
 OUTPUT_FILES = ("solution.json", "poses.jsonl", "flags.json", "covariance.json")
@@ -40,25 +42,45 @@ def check_previous(out: Path) -> Path:
     return prev
 
 
-def keep_previous(out: Path, new_hash: str) -> bool:
-    """Move an existing solution made from other inputs to out/previous/. Returns True if moved."""
+def keep_previous(out: Path, new_hash: str, undo: list | None = None) -> bool:
+    """Copy an existing solution made from other inputs to out/previous/. Returns True if it did.
+
+    undo: if given, the older previous/ is not deleted but set aside, and (restore, finish) callables are
+    appended: restore puts the older previous/ back (a write that failed after this), finish deletes it."""
     if not (out / "solution.json").exists() or _stored_hash(out) == new_hash:
         return False
     prev = check_previous(out)
     staging = out / ".previous.tmp"
-    if staging.exists():
-        shutil.rmtree(staging)
+    older = out / ".previous.old.tmp"
+    for p in (staging, older):            # a leftover staging path may be a file, a link or a tree
+        remove_path(p)
     staging.mkdir()
     try:
         for name in OUTPUT_FILES:
             if (out / name).exists():
                 shutil.copy2(out / name, staging / name)
         if prev.exists():
-            shutil.rmtree(prev)
+            os.replace(prev, older)           # set aside, not deleted, until the new files are in place
         os.replace(staging, prev)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
+        if older.exists() and not prev.exists():
+            os.replace(older, prev)
         raise
+
+    had_older = older.exists()
+
+    def restore():                            # previous/ as it was: the older one, or none
+        shutil.rmtree(prev, ignore_errors=True)
+        if had_older:
+            os.replace(older, prev)
+
+    def finish():
+        shutil.rmtree(older, ignore_errors=True)
+    if undo is not None:
+        undo.append((restore, finish))
+    else:
+        finish()
     return True
 
 
@@ -111,21 +133,46 @@ def write_solution(result, out: str | Path) -> dict:
             staging = Path(tempfile.mkdtemp(prefix=temp_prefix("solution"), suffix=".tmp", dir=out))
         except OSError as e:
             raise OSError(e.errno, e.strerror, str(out)) from None
-        placed = []
+        placed, undo, committed = [], [], False
+        backup = staging / "old"
         try:
             for name, text in texts.items():
                 write_text_atomic(staging / name, text)
-            moved = keep_previous(out, result.summary["input_hash"])
-            stale_cov = out / "covariance.json"
-            cov_kept = stale_cov.exists() and not moved and _same_solution(out, texts)
-            if stale_cov.exists() and not cov_kept:   # a covariance of another solution would lie
-                stale_cov.unlink()
-            for name in texts:       # solution.json last: a reader that sees it sees its poses and flags
-                os.replace(staging / name, out / name)
-                placed.append(name)
+            # from here to the last rename: Ctrl-C and SIGTERM wait, and a failure puts the earlier set back
+            # (the old files, hard-linked aside, and the older previous/): the old set or the new, never a mix
+            with interrupts_held():
+                backup.mkdir()
+                for name in OUTPUT_FILES:
+                    if (out / name).is_file():
+                        _link_or_copy(out / name, backup / name)
+                moved = keep_previous(out, result.summary["input_hash"], undo)
+                stale_cov = out / "covariance.json"
+                cov_kept = stale_cov.exists() and not moved and _same_solution(out, texts)
+                if stale_cov.exists() and not cov_kept:   # a covariance of another solution would lie
+                    stale_cov.unlink()
+                for name in texts:       # solution.json last: a reader that sees it sees its poses and flags
+                    os.replace(staging / name, out / name)
+                    placed.append(name)
+                committed = True         # (a Ctrl-C held until here arrives as the block ends: the set stays)
+                for _, finish in undo:
+                    finish()
         except BaseException as e:
+            if not committed and not created and backup.is_dir():      # the earlier set back, whole
+                for name in OUTPUT_FILES:
+                    try:
+                        if (backup / name).exists():
+                            os.replace(backup / name, out / name)
+                        elif name in placed:
+                            (out / name).unlink()
+                    except OSError:
+                        pass
+                for restore, _ in undo:
+                    try:
+                        restore()
+                    except OSError:
+                        pass
             shutil.rmtree(staging, ignore_errors=True)
-            if created:              # a failed first solve leaves nothing behind (another's solution stays)
+            if created and not committed:    # a failed first solve leaves nothing behind (another's solution stays)
                 for name in placed:
                     try:
                         (out / name).unlink()
@@ -140,6 +187,14 @@ def write_solution(result, out: str | Path) -> dict:
             raise
         shutil.rmtree(staging, ignore_errors=True)
     return {"dir": str(out), "previous_kept": moved, "covariance_kept": cov_kept}
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    """dst the same file as src (a hard link; a copy where the file system has none)."""
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
 
 
 def _same_solution(out: Path, texts: dict) -> bool:

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -74,6 +75,7 @@ FLAGS_FORMAT = "stereobj-ba.flags/1"
 INT64_MIN, INT64_MAX = -(2 ** 63), 2 ** 63 - 1
 MAX_FRAME = 9_999_999       # frame numbers index graph keys (keys.FRAME_STRIDE): 7.7 days at 15 fps
 FOCAL_RANGE_PX = (1.0, 1e7)          # fx, fy
+MAX_IMAGE_SIDE_PX = 100_000           # an image side beyond this is a typo (its extra zeros cost gigabytes)
 SIGMA_RANGE_PX = (1e-4, 1e4)         # a click's sigma_px
 TAG_SIZE_RANGE_M = (1e-3, 5.0)       # a tag's black square side (metres: 70.3 is millimetres by mistake)
 SCENE_EXTENT_M = 1e3                 # a pose's translation (world, camera, rig): more is a typo or not metres
@@ -358,6 +360,9 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
         h = ctx.get(c, "height", int, p)
         if w <= 0 or h <= 0:
             raise ctx.error(f"{p}.width", f"image size must be positive, got {w}x{h}")
+        if max(w, h) > MAX_IMAGE_SIDE_PX:
+            raise ctx.error(f"{p}.width" if w > MAX_IMAGE_SIDE_PX else f"{p}.height",
+                            f"image size {w}x{h} is implausible (a side of at most {MAX_IMAGE_SIDE_PX:,} px)")
         K = ctx.array(ctx.get(c, "K", path=p), (3, 3), f"{p}.K")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or np.any(K[[0, 1, 2, 2], [1, 0, 0, 1]] != 0) or K[2, 2] != 1:
             raise ctx.error(f"{p}.K", "must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (OpenCV has no skew)")
@@ -426,6 +431,8 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
 
     objects = {}
     for oname, o in ctx.get(d, "objects", dict).items():
+        if not oname or not oname.isprintable():      # names go into messages, reports and file rows
+            raise ctx.error("objects", f"object name {oname!r} is empty or holds a control character")
         p = f"objects.{oname}"
         ctx.check_type(o, dict, p)
         model = ctx.get(o, "model", str, p)
@@ -832,6 +839,9 @@ def load_scene(root: str | Path) -> Scene:
         raise SceneFormatError(str(rp), "file not found (every scene needs the rig's detections)")
     rig = load_rig_detections(rp, spec)
     ap = root / "annotations.jsonl"
+    if os.path.lexists(ap) and not ap.exists():      # a dangling link is no "no clicks yet"
+        raise SceneFormatError(str(ap), f"a symbolic link to {os.readlink(ap) if ap.is_symlink() else '?'}, which "
+                                        f"does not exist (or a loop of links)")
     ann = load_annotations(ap, spec) if ap.exists() else Annotations.empty()
     return Scene(root, spec, static, rig, ann)
 
