@@ -16,14 +16,17 @@ from stereobj_ba.covariance import joint_marginal
 from stereobj_ba.suggest import InformationModel, candidate_frames, suggest_frames, visible_keypoints
 
 
-@pytest.fixture(scope="module")
-def case(tmp_path_factory):
-    d = tmp_path_factory.mktemp("sug")
-    sim = simulate("small", 51, n_frames=120)
+def _solved_case(d, sim):
+    """(sim, scene, solution, covariance report) of a simulated scene written to d."""
     write_scene(sim, d)
     scene = sb.load_scene(d)
     sol = sb.solve(scene).estimate
     return sim, scene, sol, sb.covariance(scene, sol)
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    return _solved_case(tmp_path_factory.mktemp("sug"), simulate("small", 51, n_frames=120))
 
 
 def test_fps_suggestions_are_new_visible_and_spread(case):
@@ -214,12 +217,7 @@ def test_the_prediction_counts_the_click_kernels_weight(case):
 
 @pytest.fixture(scope="module")
 def cup_case(tmp_path_factory):
-    d = tmp_path_factory.mktemp("sug_cup")
-    sim = simulate("small", 2, continuous_object=True)
-    write_scene(sim, d)
-    scene = sb.load_scene(d)
-    sol = sb.solve(scene).estimate
-    return sim, scene, sol, sb.covariance(scene, sol)
+    return _solved_case(tmp_path_factory.mktemp("sug_cup"), simulate("small", 2, continuous_object=True))
 
 
 def test_a_body_of_revolutions_prediction_pays_for_each_frames_phase(cup_case):
