@@ -43,8 +43,11 @@ def main():
     noise = SimNoise().family_scaled(args.camera_noise, args.camera_noise, 1.0)
     for r in json.loads(open(args.results).read()):
         seed = r["seed"]
-        sims = [simulate("paperlike", seed, noise, n_frames=args.frames,
-                         noise_seed=1000 + d if args.redraw_cameras else None) for d in range(args.draws)]
+        if args.redraw_cameras:
+            sims = [simulate("paperlike", seed, noise, n_frames=args.frames, noise_seed=1000 + d)
+                    for d in range(args.draws)]
+        else:                              # one draw of the camera side per scene: one simulation
+            sims = [simulate("paperlike", seed, noise, n_frames=args.frames)] * args.draws
         for lab, frames in ((m, r[f"{m}_frames"]) for m in args.methods):
             for d in range(args.draws):
                 sim = sims[d]

@@ -101,32 +101,54 @@ class CameraModel:
         bad = (err > FOLD_TOL_PX) | ~(det > 0)
         # a lens whose distortion turns back up again has a far branch where Newton can also land: only
         # the branch inside the first fold along the point's direction is a ray's
-        theta, r_fold = self._fold_radius
+        theta, r_fold, _ = self._fold_radius
         if np.isfinite(r_fold).any():
+            n = len(theta) - 1                 # the last direction is the first again (-pi and pi)
             a = np.arctan2(xy[:, 1], xy[:, 0])
-            j = np.rint((a + np.pi) / (2 * np.pi) * (len(theta) - 1)).astype(int) % (len(theta) - 1)
-            lim = np.minimum(r_fold[j], np.minimum(r_fold[(j + 1) % (len(theta) - 1)], r_fold[j - 1]))
+            j = np.rint((a + np.pi) / (2 * np.pi) * n).astype(int) % n
+            lim = np.minimum(r_fold[j], np.minimum(r_fold[(j + 1) % n], r_fold[(j - 1) % n]))
             bad |= ~(np.linalg.norm(xy, axis=1) <= lim)
         xy[bad] = np.nan
         return xy
 
     @property
     def _fold_radius(self):
-        """(angles (m,), radii (m,)): along each direction from the optical axis, the normalised radius at
-        which the projected pixel stops moving outward (the lens's fold; inf if it never does by 5).
+        """(angles (m,), radii (m,), projected radii (m,)): along each direction from the optical axis, the
+        normalised radius at which the projected pixel stops moving outward (the lens's fold; inf if it
+        never does by 5), and how far out (in focal lengths) the projection gets there (inf likewise).
         Cached by (K, dist) outside the instance, whose pickle (spec_digest) must not change."""
         return _fold_radius(tuple(self.K.ravel().tolist()), tuple(np.asarray(self.dist, float).tolist()))
 
+    def beyond_fold(self, uv) -> str:
+        """Why a raw pixel the lens model cannot produce (normalize gives nan) cannot be used, in words."""
+        return (f"{np.asarray(uv, float).tolist()} lies beyond the fold of camera {self.name!r}'s lens model (no "
+                f"ray projects there: its calibration does not hold at that pixel)")
+
     def max_image_radius(self) -> float:
         """The largest normalised radius of a pixel of the image (its border sampled every 8 px; pixels
-        beyond the lens's fold left out): the guard against points far outside the view whose distortion
-        folds them back into it."""
+        beyond the lens's fold left out), at most the lens's fold radius."""
         w, h = self.width, self.height
         u, v = np.linspace(-0.5, w - 0.5, max(2, w // 8)), np.linspace(-0.5, h - 0.5, max(2, h // 8))
         border = np.concatenate([np.c_[u, np.full_like(u, -0.5)], np.c_[u, np.full_like(u, h - 0.5)],
                                  np.c_[np.full_like(v, -0.5), v], np.c_[np.full_like(v, w - 0.5), v]])
         r = np.linalg.norm(self.normalize(border), axis=1)
-        return float(np.nanmax(r)) if np.isfinite(r).any() else float("nan")
+        fold = float(np.min(self._fold_radius[1]))
+        return float(np.nanmax(r)) if np.isfinite(r).any() else fold     # folded inside every border pixel
+
+    def ray_limit(self) -> float:
+        """The guard against points far outside the view whose distortion folds them back into it: a
+        normalised radius beyond which no point is taken as seen, 1.1 x the image's largest, but never past
+        the lens's fold (where the projection turns back into the image)."""
+        return min(1.1 * self.max_image_radius(), float(np.min(self._fold_radius[1])))
+
+    @property
+    def folds_in_image(self) -> bool:
+        """Whether some pixel of the image lies beyond the lens's fold (has no ray)."""
+        _, _, raw = self._fold_radius
+        c = self.K[:2, 2]
+        corners = np.array([[-0.5, -0.5], [self.width - 0.5, -0.5], [-0.5, self.height - 0.5],
+                            [self.width - 0.5, self.height - 0.5]])
+        return bool(np.min(raw) * min(self.K[0, 0], self.K[1, 1]) <= np.max(np.linalg.norm(corners - c, axis=1)))
 
     def _forward_and_jacobian(self, xy: np.ndarray, h: float = 1e-7):
         f = self.project_normalized(xy)
@@ -180,6 +202,9 @@ def _fold_radius(K: tuple, dist: tuple):
     first = np.where(back.any(1), np.argmax(back, 1), -1)
     lo, hi = r[0, np.maximum(first - 1, 0)], r[0, np.minimum(first + 1, 159)]
     fine = lo[:, None] + (hi - lo)[:, None] * np.linspace(0, 1, 60)[None]
-    back = np.diff(radii(fine), axis=1) <= 0
-    rf = fine[np.arange(len(theta)), np.argmax(back, 1)]
-    return theta, np.where(first >= 0, rf, np.inf)
+    d_fine = radii(fine)
+    back = np.diff(d_fine, axis=1) <= 0
+    i = np.argmax(back, 1)
+    rows = np.arange(len(theta))
+    found = first >= 0
+    return theta, np.where(found, fine[rows, i], np.inf), np.where(found, d_fine[rows, i], np.inf)

@@ -563,6 +563,7 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_a
     from .io.scene_io import load_scene
     from .initialize import placement_rule
     from .suggest import INFORMATION_NEEDS_JOINT, default_method, right_view_share, suggest_frames
+    from .solve import holds_a_family
 
     sc = load_scene(scene)
     if name not in sc.spec.objects:        # before any solve in memory
@@ -573,9 +574,11 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_a
     if used == "information":
         _require_joint(sol, sol_path or "the solve in memory", *INFORMATION_NEEDS_JOINT)
     predicts = name in sol.world_T_object and not is_sequential(sol)
-    _only_with("--right-view-p", "a predicted RMSE (a joint solution in which the object is placed)", predicts)
-    report = None
     recipe = _graph_recipe(sol, given) if given is not None or predicts else None    # --graph checked either way
+    predicts = predicts and not (used == "fps" and holds_a_family(recipe))   # (information: covariance refuses)
+    _only_with("--right-view-p", "a predicted RMSE (a joint solution in which the object is placed, every "
+               "family free)", predicts)
+    report = None
     if predicts:
         report = run_covariance(sc, sol, recipe)
     right_p = right_view_share(sc.annotations) if right_view_p is None else right_view_p
@@ -607,7 +610,8 @@ def suggest_frames_cmd(scene, name, k, method, solution_dir, right_view_p, min_a
                    f"whether it is in view "
                    f"and the RMSE are known once it can be placed: {placement_rule(sc.spec.objects[name])})")
     elif out[0].predicted_keypoint_rmse_m is None:
-        click.echo("(a sequential solution: no covariance to predict the RMSE with; solve with the default recipe)")
+        click.echo("(a sequential solution, or one whose recipe holds a family: no covariance to predict the RMSE "
+                   "with; solve with the default recipe)")
     if len(out) < k:
         click.echo(f"(only {len(out)} frame{'s' if len(out) != 1 else ''} left to suggest: " +
                    ("solved frames)" if out[0].visible_keypoints is None else

@@ -38,10 +38,10 @@ from .graph.build import Fragment, GraphBundle
 from .initialize import project_ideal
 from .measurements import Measurements, build_measurements
 from .recipe import GraphRecipe, Kernel, load_recipe, solved_recipe
-from .residuals import FAMILIES, whitened_chi2
+from .residuals import FAMILIES, residual_rows, residuals, whitened_chi2
 from .robust import solved_clicks
 from .scene import Scene, SceneEstimate
-from .variance import FamilyNoise, family_noise, recipe_sigmas
+from .variance import FamilyNoise, family_noise, recipe_sigmas, robust_family_chi2
 
 WEAK_PRIOR_SIGMA = 1.0        # rad / m on every object pose: keeps elimination defined (a weaker one makes
                               # the factorisation ill-conditioned next to the 1e-6 m rigid ties); invisible
@@ -451,7 +451,8 @@ def require_joint(solution: SceneEstimate, use: str = "its labeling error",
 def require_all_free(recipe: GraphRecipe) -> None:
     """Refuse a recipe that holds a family (free.* = false): the graph holds it exactly, so its covariance
     would give that family no error (0.000 mm) and understate everything that depends on it."""
-    held = [k for k, v in vars(recipe.free).items() if not v]
+    from .recipe import held_families
+    held = held_families(recipe)
     if held:
         raise StereoObjBAError(f"the solution was solved with recipe {recipe.name!r}, which holds "
                                f"{', '.join(f'free.{k} = false' for k in held)} at the sequential pipeline's "
@@ -522,7 +523,9 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
     meas, click_rows, noise_rows = solved_clicks(scene, build_measurements(scene, recipe), solution,
                                                  recipe.outliers.downweight)
     solved_scales = {f: float(summary.get("sigma_scales", {}).get(f, 1.0)) for f in FAMILIES}
-    chi2 = whitened_chi2(scene, meas, solution, noise_rows)
+    res = residuals(scene, meas, solution, noise_rows)
+    chi2 = whitened_chi2(scene, meas, solution, noise_rows, res=res)
+    res_rows = residual_rows(meas, solution, noise_rows)
     scales = {f: 1.0 for f in FAMILIES} if fixed_sigmas else solved_scales
     tm["measurements"] = time.perf_counter() - t0
 
@@ -551,7 +554,8 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
         red = {"static_corners": chi2["static_corners"][1] - lev["static_corners"],
                "clicks": chi2["clicks"][1] - lev["clicks"]}
         red["rig_corners"] = chi2["rig_corners"][1] - (n_free - lev["static_corners"] - lev["clicks"])
-        noise = family_noise(chi2, red, recipe_sigmas(meas))
+        # a family its kernel keeps clean reads its sigma robustly, as the solve does
+        noise = family_noise(robust_family_chi2(meas, res, res_rows, red, recipe, chi2), red, recipe_sigmas(meas))
         if fixed_sigmas:
             break
         want = {f: noise[f].used_scale for f in FAMILIES}

@@ -95,6 +95,9 @@ class Measurements:
     ignored: dict[str, int] = field(default_factory=dict)  # unknown tag ids etc., counted
 
 
+VIEW_NAMES = ("left", "right")
+
+
 def _ideal(camera: CameraModel, uv_raw: np.ndarray, sigma: np.ndarray):
     uv = camera.to_ideal(uv_raw)
     return uv, ideal_sqrt_information(camera, uv, sigma)
@@ -174,6 +177,16 @@ def rig_corners(scene: Scene, recipe: GraphRecipe, ignored: dict, previous: "Rig
     known = np.isin(det.tag, list(scene.spec.markers))
     if (~known).any():
         ignored["rig: unknown tag ids"] = int((~known).sum())
+    # a tag with a corner beyond a view's lens fold is left out before the valid-frame rule counts tags
+    for v, cname in ((LEFT, scene.spec.rig.left), (RIGHT, scene.spec.rig.right)):
+        cam = scene.camera(cname)
+        m = np.flatnonzero(known & (det.view == v))
+        if len(m) and cam.folds_in_image:
+            folded = ~np.all(np.isfinite(cam.normalize(det.corners[m].reshape(-1, 2))).reshape(-1, 8), 1)
+            if folded.any():
+                ignored[f"rig {VIEW_NAMES[v]}: tags with a corner beyond the fold of its lens model (no ray "
+                        f"projects there)"] = int(folded.sum())
+                known[m[folded]] = False
     valid, left_out = valid_rig_frames(scene, recipe, known)
     keep = known & np.isin(det.frame, valid)
     frame = np.repeat(det.frame[keep], 4)
@@ -192,13 +205,6 @@ def rig_corners(scene: Scene, recipe: GraphRecipe, ignored: dict, previous: "Rig
     for v, cname in ((LEFT, scene.spec.rig.left), (RIGHT, scene.spec.rig.right)):
         m = view == v
         uv[m], S[m] = _ideal(scene.camera(cname), uv_raw[m], sigma[m])
-    folded = np.repeat(~np.all(np.isfinite(uv).reshape(-1, 8), 1), 4)      # a detection with a corner beyond it
-    if folded.any():
-        ignored["rig: tags with a corner beyond the fold of the lens model (no ray projects there)"] = \
-            int(folded.sum() // 4)
-        k = ~folded
-        frame, view, tag, corner, uv_raw, uv, sigma, S, line = (a[k] for a in (frame, view, tag, corner, uv_raw, uv,
-                                                                                sigma, S, line))
     return RigCorners(frame, view, tag, corner, uv_raw, uv, sigma, S, line), valid, left_out
 
 
@@ -227,9 +233,8 @@ def clicks(scene: Scene, recipe: GraphRecipe) -> Clicks:
     if len(bad):
         i = bad[0]
         cname = (scene.spec.rig.left, scene.spec.rig.right)[ann.view[i]]
-        raise StereoObjBAError(f"annotations.jsonl:{ann.line[i]}: key 'uv': {ann.uv[i].tolist()} lies beyond the fold "
-                               f"of camera {cname!r}'s lens model (no ray projects there: its calibration does not "
-                               f"hold at that pixel)" + (f"; {len(bad) - 1} more such clicks" if len(bad) > 1 else ""))
+        raise StereoObjBAError(f"annotations.jsonl:{ann.line[i]}: key 'uv': {scene.camera(cname).beyond_fold(ann.uv[i])}"
+                               + (f"; {len(bad) - 1} more such clicks" if len(bad) > 1 else ""))
     return Clicks(obj, ann.keypoint.copy(), ann.frame.copy(), ann.view.copy(), ann.uv.copy(), uv, sigma, S,
                   ann.line.copy(), np.arange(len(ann)))
 

@@ -61,8 +61,9 @@ def restore_sigterm(previous) -> None:
 
 @contextmanager
 def interrupts_held():
-    """Hold Ctrl-C (SIGINT) and SIGTERM while the body runs and deliver them after it: for imports that a
-    KeyboardInterrupt breaks. trimesh's optional imports catch BaseException, so a Ctrl-C during them was
+    """Hold Ctrl-C (SIGINT) and SIGTERM while the body runs and deliver them after it: for work a
+    KeyboardInterrupt must not cut in two (a solution's renames and their undoing, io/outputs.py) and for
+    imports that one breaks. trimesh's optional imports catch BaseException, so a Ctrl-C during them was
     lost (the command ran on); gtsam's module initialisation turns one into ImportError "initialization
     failed" (a traceback). Outside the main thread (where no handler can be set): nothing is held."""
     if threading.current_thread() is not threading.main_thread():

@@ -340,6 +340,11 @@ def _toml_line(text: str, key: str) -> int | None:
     return best
 
 
+def held_families(recipe: GraphRecipe) -> list[str]:
+    """The variable families the recipe holds at their sequential-pipeline values (``free.*`` false)."""
+    return [f.name for f in fields(Free) if not getattr(recipe.free, f.name)]
+
+
 def checked_recipe(recipe: GraphRecipe) -> GraphRecipe:
     """A recipe made in code, checked as a file's would be (RecipeError naming the key); a family it gives
     no kernel takes default.toml's. Its source is kept."""

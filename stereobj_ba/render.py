@@ -254,7 +254,7 @@ class _Cam:
         big = cv2.resize(xy, (nx * s, ny * s), interpolation=cv2.INTER_LINEAR)
         # rays[j, i] is the ray of pixel (i - 1, j - 1): a 1-pixel ring around the image for crops
         self.rays = np.ascontiguousarray(big[s * pad:s * pad + H + 2, s * pad:s * pad + W + 2])
-        self.r_lim = 1.1 * cam.max_image_radius()
+        self.r_lim = cam.ray_limit()
         # a coarse grid for smooth full-image fields (table coordinates, illumination): sample i sits at
         # pixel COARSE * (i - 1) + COARSE / 2 - 0.5, so cv2.resize by COARSE and a crop of COARSE
         # gives pixel centres

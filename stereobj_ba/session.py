@@ -90,7 +90,8 @@ class ClickPrediction:
 
 @dataclass(frozen=True)
 class ClickResult:
-    """What adding a click did. how: "incremental" (one iSAM2 update), "re-solved" (resolve()) or
+    """What adding a click did. how: "incremental" (iSAM2 updates: one, repeated while it moves the object
+    CONVERGED_STEP_M or more), "re-solved" (resolve()) or
     "waiting" (kept for a later solve; ``why`` says why). residual_px / residual_sigmas: the click against
     its prediction before it was added (raw px; the predictive test's sqrt(chi2)); flagged: the test put
     it out (dropped) or downweighted it; changed: the ids of other clicks whose flag a re-solve changed, or
@@ -163,7 +164,8 @@ class Session:
                         for i in range(len(a))]
         if result is not None and recipe is not None:
             from .recipe import GraphRecipe, load_recipe
-            if (recipe if isinstance(recipe, GraphRecipe) else load_recipe(recipe)) != result.recipe:
+            given = recipe if isinstance(recipe, GraphRecipe) else load_recipe(recipe)
+            if given.settings_only() != result.recipe.settings_only():      # the same settings by any name
                 raise StereoObjBAError(f"Session: the recipe given is not the one the result was solved with "
                                        f"({result.recipe.name!r}): give one of the two")
         if result is None:
@@ -524,8 +526,7 @@ class Session:
                                                -cam.height <= uv[1] <= 2 * cam.height):
             raise StereoObjBAError(f"click {uv.tolist()} is not a pixel of the {cam.width}x{cam.height} {view} image")
         if not np.all(np.isfinite(cam.normalize(uv[None]))):
-            raise StereoObjBAError(f"click {uv.tolist()} lies beyond the fold of camera {cam.name!r}'s lens model (no "
-                                   f"ray projects there: its calibration does not hold at that pixel)")
+            raise StereoObjBAError(f"click {cam.beyond_fold(uv)}")
         from .io.scene_io import SIGMA_RANGE_PX
         if sigma_px is not None and not (isinstance(sigma_px, (int, float, np.integer, np.floating))
                                          and not isinstance(sigma_px, bool) and np.isfinite(sigma_px)
@@ -822,13 +823,18 @@ class Session:
         old = None if c.factor is None else self.isam.getFactorsUnsafe().at(c.factor)
         relabel = self._relabels.get((c.object, c.frame))
         # the object left short of the placement rule for a moment is not re-solved: the add follows
+        import time
+        t0 = time.perf_counter()
+        before = {i: x.flagged for i, x in enumerate(self._clicks) if not x.removed and i != click_id}
         how = self._remove(c, keep_relabel=True, short_ok=True)
         try:
             r = self.add_click(c.object, c.frame, VIEWS[c.view], c.keypoint, uv, sigma, extra=c.extra)
-            if how == "short" and r.how == "incremental" and not self._placeable(c.object, in_graph=True):
-                self.resolve()             # the moved click did not go in (flagged): a solve judges the rest
-                c2 = self._clicks[r.id]
-                r = replace(r, how="re-solved", flagged=c2.flagged)
+            if how == "short" and r.how != "re-solved" and not self._placeable(c.object, in_graph=True):
+                self.resolve()             # the moved click did not go in (flagged, or waiting): a solve judges
+                changed = tuple(i for i, f in before.items() if not self._clicks[i].removed
+                                and self._clicks[i].flagged != f)
+                r = replace(r, how="re-solved", flagged=self._clicks[r.id].flagged, changed=changed, why=None,
+                            seconds=time.perf_counter() - t0)
         except StereoObjBAError:           # a re-solved removal rebuilt the graph without it: again with it
             self._put_back(c, relabel, old, rebuild=how == "re-solved")
             raise

@@ -356,15 +356,8 @@ def _noise_of(scene, meas, est, click_rows, recipe: GraphRecipe | None = None):
                              sum(len(est.phases.get(n, {})) for n in cont))
     if recipe is not None and recipe.mode == "joint":
         from .residuals import residual_rows
-        from .variance import robust_chi2
-        rows = residual_rows(meas, est, click_rows)
-        sig = {"static_corners": meas.static.sigma_px, "rig_corners": meas.rig.sigma_px,
-               "clicks": meas.clicks.sigma_px}
-        for f in FAMILIES:
-            tested = f == "clicks" and recipe.outliers.enabled
-            if recipe.robust[f].name != "none" and not tested:
-                norms = np.linalg.norm(res[f] / sig[f][rows[f], None], axis=1)
-                chi2[f] = (robust_chi2(norms, red[f], recipe.robust[f]), chi2[f][1])
+        from .variance import robust_family_chi2
+        chi2 = robust_family_chi2(meas, res, residual_rows(meas, est, click_rows), red, recipe, chi2)
     return family_noise(chi2, red, recipe_sigmas(meas))
 
 
@@ -614,8 +607,8 @@ def _start_state(start: SceneEstimate | None, recipe: GraphRecipe, scene: Scene,
 
 def holds_a_family(recipe: GraphRecipe) -> bool:
     """Whether the recipe holds a variable family at its sequential-pipeline value (a ``free.*`` false)."""
-    f = recipe.free
-    return not (f.static_cameras and f.markers and f.rig and f.objects)
+    from .recipe import held_families
+    return bool(held_families(recipe))
 
 
 def solve(scene: Scene, recipe: GraphRecipe | str = "default",

@@ -184,9 +184,8 @@ def expected_weight(kernel) -> float:
     m = _kernel(kernel)
     if m is None:
         return 1.0
-    r = (np.arange(6000) + 0.5) * (12.0 / 6000)
-    pdf = r * np.exp(-r * r / 2)
-    return float(np.sum(np.array([m.weight(x) for x in r]) * pdf) / np.sum(pdf))
+    from .variance import rayleigh_mean
+    return rayleigh_mean(np.vectorize(m.weight))
 
 
 def _rmse(Jkp, Sigma):
@@ -394,6 +393,13 @@ def default_method(scene: Scene, solution: SceneEstimate, name: str) -> str:
     return "information" if len(done) >= 2 and name in solution.world_T_object else "fps"
 
 
+def _holds(solution: SceneEstimate, report) -> bool:
+    """Whether the solution's recipe holds a family (covariance refuses it: no predicted RMSE)."""
+    from .solve import holds_a_family
+    recipe = report.recipe if report is not None and report.recipe is not None else solved_recipe(solution)
+    return holds_a_family(recipe)
+
+
 # require_joint's words for the information method (the command line says them with the solution's path)
 INFORMATION_NEEDS_JOINT = ("a measure of which frames would inform it most",
                            "use --method fps, or solve with the default recipe")
@@ -433,7 +439,8 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
     if len(cand) == 0 or k <= 0:
         return []
     order = _fps(positions(cand), seeds, k) if method == "fps" else None
-    if method == "fps" and is_sequential(solution):          # no covariance to predict the RMSEs with (require_joint says why)
+    if method == "fps" and (is_sequential(solution) or _holds(solution, report)):
+        # no covariance to predict the RMSEs with (require_joint, covariance.require_all_free say why)
         return [Suggestion(int(cand[i]), int(left[0][i].sum()), None) for i in order]
     if report is None or report.bayes_tree is None:
         from .covariance import covariance

@@ -90,6 +90,13 @@ def recipe_sigmas(meas) -> dict:
             "clicks": med(meas.clicks.sigma_px)}
 
 
+def rayleigh_mean(fn) -> float:
+    """E[fn(rho)] for rho the norm of a 2-D unit Gaussian (Rayleigh), by the midpoint rule on [0, 12]."""
+    rho = (np.arange(6000) + 0.5) * (12.0 / 6000)
+    pdf = rho * np.exp(-rho ** 2 / 2)
+    return float(np.sum(fn(rho) * pdf) / np.sum(pdf))
+
+
 def robust_chi2(norms: np.ndarray, redundancy: float, kernel) -> float:
     """The chi2 a family's sigma scale is read from (s = sqrt(chi2 / r)) when its robust kernel, not an
     outlier test, is what keeps gross measurements out: s solves Huber's proposal 2 for 2-D residuals,
@@ -104,10 +111,8 @@ def robust_chi2(norms: np.ndarray, redundancy: float, kernel) -> float:
     m = _kernel(kernel)
     if m is None or len(n) == 0 or redundancy <= 0:
         return float(np.sum(n ** 2))
-    rho = (np.arange(4000) + 0.5) * (12.0 / 4000)
-    pdf = rho * np.exp(-rho ** 2 / 2)
     w = np.vectorize(m.weight)
-    b = float(np.sum((w(rho) * rho) ** 2 * pdf) / np.sum(pdf))   # E[psi(rho)^2]: 2 without a kernel
+    b = rayleigh_mean(lambda rho: (w(rho) * rho) ** 2)          # E[psi(rho)^2]: 2 without a kernel
     s = max(float(np.median(n)) / np.sqrt(2 * np.log(2)), 1e-12)   # the Rayleigh median is sqrt(2 ln 2)
     target = redundancy * b / 2
     for _ in range(100):
@@ -118,3 +123,22 @@ def robust_chi2(norms: np.ndarray, redundancy: float, kernel) -> float:
             break
         s = s_new
     return float(s * s * redundancy)
+
+
+def kernel_read(recipe) -> list[str]:
+    """The families whose robust kernel, not an outlier test, keeps gross measurements out (a kernel on the
+    static or rig corners; on the clicks with outliers.enabled false): their sigma is read robustly."""
+    return [f for f in FAMILIES if recipe.robust[f].name != "none"
+            and not (f == "clicks" and recipe.outliers.enabled)]
+
+
+def robust_family_chi2(meas, res: dict, rows: dict, redundancy: dict, recipe, chi2: dict) -> dict:
+    """``chi2`` (family -> (chi2, n), as residuals.whitened_chi2 gives it) with each family of
+    :func:`kernel_read` given its :func:`robust_chi2` instead (res, rows: residuals.residuals and
+    residual_rows of the same fit). The solve and covariance read the same way."""
+    sig = {"static_corners": meas.static.sigma_px, "rig_corners": meas.rig.sigma_px, "clicks": meas.clicks.sigma_px}
+    out = dict(chi2)
+    for f in kernel_read(recipe):
+        norms = np.linalg.norm(res[f] / sig[f][rows[f], None], axis=1)
+        out[f] = (robust_chi2(norms, redundancy[f], recipe.robust[f]), chi2[f][1])
+    return out

@@ -21,7 +21,7 @@ class ImageView:
 
     def __init__(self, cam: CameraModel):
         self.cam = cam
-        self.r_lim = 1.1 * cam.max_image_radius()
+        self.r_lim = cam.ray_limit()
 
     def project(self, cam_p: np.ndarray):
         """Camera-frame points (..., 3) -> raw pixels (..., 2) (nan where not projectable), inside mask (...)."""

@@ -221,6 +221,24 @@ def test_measurements_leave_out_what_lies_beyond_a_lenss_fold_and_say_so():
     valid = np.isin(rig.frame, m.valid_frames) & np.isin(rig.tag, list(sc.spec.markers))
     far = np.any(np.linalg.norm((rig.corners - left.K[:2, 2]) / f, axis=2) > r_max, 1) & (rig.view == 0)
     assert (far & valid).sum() > 0
-    key = "rig: tags with a corner beyond the fold of the lens model (no ray projects there)"
+    key = "rig left: tags with a corner beyond the fold of its lens model (no ray projects there)"
     assert m.ignored[key] == int((far & valid).sum())
     assert len(m.rig.frame) == 4 * int((valid & ~far).sum()) and np.all(np.isfinite(m.rig.uv))
+
+
+def test_the_view_guard_stops_at_the_lenss_fold():
+    # 1.1 x the image's largest valid radius let points past the fold fold back into the image (1.02 and
+    # 1.09 x the fold radius counted as seen, at the wrong pixels); a lens folding inside every border pixel
+    # made nothing visible, the optical axis included
+    from stereobj_ba.visibility import ImageView
+    cam, r_fold, _ = _folding()
+    view = ImageView(cam)
+    for f, seen in ((0.5, True), (0.97, True), (1.02, False), (1.09, False)):
+        p = np.array([[f * r_fold, 0.0, 1.0]])            # along +x the fold (936 px out) is inside the image
+        uv, inside = view.project(p)
+        assert 0 <= cam.project(p)[0, 0] < cam.width
+        assert bool(inside[0]) == seen, f
+    tiny, r2, _ = _folding(dist=(-3.7, 0.0, 0.0, 0.0, 0.0))
+    assert not np.isfinite(tiny.normalize([[-0.5, -0.5], [959.5, -0.5]])).any()       # every border pixel folded
+    _, inside = ImageView(tiny).project(np.array([[0.0, 0.0, 1.0], [0.5 * r2, 0.0, 1.0]]))
+    assert inside.all()

@@ -122,6 +122,27 @@ def test_a_write_failing_between_its_renames_leaves_the_earlier_set_whole(scene_
     assert now == snap
 
 
+def test_a_backup_that_fails_half_way_is_never_put_back(scene_dir, tmp_path, monkeypatch):
+    # a copy cut short by a full disk (where hard links fail) had been "restored" over the good solution.json
+    import errno
+
+    import stereobj_ba.io.outputs as outputs
+    d, out, snap = _two_solutions(scene_dir, tmp_path)
+
+    def no_link(src, dst):
+        raise OSError(errno.EXDEV, "Invalid cross-device link")
+
+    def half_copy(src, dst):
+        Path(dst).write_bytes(Path(src).read_bytes()[:100])
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(outputs.os, "link", no_link)
+    monkeypatch.setattr(outputs.shutil, "copy2", half_copy)
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    monkeypatch.undo()
+    assert r.exit_code == 2 and "No space left" in r.output
+    assert {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()} == snap
+
+
 def test_a_ctrl_c_between_the_renames_waits_for_them(scene_dir, tmp_path, monkeypatch):
     import signal
 
@@ -163,7 +184,7 @@ def _edit_json(path, fn):
      "cameras.left.width"),
     # a lone surrogate in an object name raised UnicodeEncodeError in the input hash
     (lambda d: _edit_json(d / "scene.json", lambda s: s["objects"].update({"\ud800x": s["objects"]["hammer"]})),
-     "is empty or holds a control character"),
+     "is empty or not printable text"),
 ])
 def test_damaged_scenes_are_one_line_errors(scene_dir, tmp_path, damage, needle):
     d = fresh(scene_dir, tmp_path)

@@ -945,6 +945,8 @@ def test_session_arguments_and_pickling_say_what_is_wrong(small):
     r = sb.solve(scene)
     with pytest.raises(StereoObjBAError, match="not the one the result was solved with"):
         sb.Session(scene, r, recipe="sequential")
+    from stereobj_ba.recipe import _recipes_dir
+    sb.Session(scene, r, recipe=str(_recipes_dir() / "default.toml"))     # the same settings by path: taken
     s = sb.Session(scene, r, recipe="default")
     with pytest.raises(TypeError, match="cannot be pickled"):
         pickle.dumps(s)

@@ -410,6 +410,8 @@ def test_a_robust_kernel_without_the_outlier_test_reads_its_noise_robustly():
     off = replace(rec, outliers=replace(rec.outliers, enabled=False))
     r = sb.solve(sim.scene, off)
     assert 0.8 < r.summary["sigma_scales"]["clicks"] < 1.3
+    rep = sb.covariance(sim.scene, r.estimate, off)          # reads it the same way (it had read 5x)
+    assert rep.noise["clicks"].sigma_scale == pytest.approx(r.summary["sigma_scales"]["clicks"], rel=0.1)
     ev = sb.evaluate(sim.scene, r.estimate, sim.truth)["objects"]
     plain = sb.evaluate(sim.scene, sb.solve(sim.scene, off.with_noise(estimate=False)).estimate, sim.truth)["objects"]
     for n_ in ev:                        # as good as with the recipe's sigma kept (Huber at its own corner)

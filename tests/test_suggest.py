@@ -264,3 +264,19 @@ def test_cli_refuses_right_view_p_and_graph_where_they_do_nothing(case, tmp_path
     assert r.exit_code == 2 and "not the recipe the solution was solved with" in r.output
     with pytest.raises(sb.StereoObjBAError, match="sequential recipe"):
         suggest_frames(scene, sb.load_solution(seq / "solution.json", scene.spec), "bracket", 0, "information")
+
+
+def test_a_solution_whose_recipe_holds_a_family_gets_fps_without_predictions(case, tmp_path):
+    # covariance refuses such a solution (it gives the held family no error): suggest-frames had failed
+    # outright, fps included; now fps answers without RMSEs, and information is refused with the reason
+    sim, scene, sol, rep = case
+    held = tmp_path / "held.toml"
+    held.write_text("[free]\nmarkers = false\n")
+    out = tmp_path / "held"
+    assert CliRunner().invoke(main, ["solve", str(scene.root), "--graph", str(held), "--out", str(out)]).exit_code == 0
+    r = CliRunner().invoke(main, ["suggest-frames", str(scene.root), "--object", "bracket", "--solution", str(out),
+                                  "--method", "fps", "-n", "2"])
+    assert r.exit_code == 0 and "holds a family" in r.output and "0." not in r.output.split("kp RMSE mm")[1], r.output
+    r = CliRunner().invoke(main, ["suggest-frames", str(scene.root), "--object", "bracket", "--solution", str(out),
+                                  "--method", "information"])
+    assert r.exit_code == 2 and "holds free.markers = false" in r.output

@@ -133,60 +133,68 @@ def write_solution(result, out: str | Path) -> dict:
             staging = Path(tempfile.mkdtemp(prefix=temp_prefix("solution"), suffix=".tmp", dir=out))
         except OSError as e:
             raise OSError(e.errno, e.strerror, str(out)) from None
-        placed, undo, committed = [], [], False
+        placed, undo, backed, removed, committed = [], [], [], [], False
         backup = staging / "old"
-        try:
-            for name, text in texts.items():
-                write_text_atomic(staging / name, text)
-            # from here to the last rename: Ctrl-C and SIGTERM wait, and a failure puts the earlier set back
-            # (the old files, hard-linked aside, and the older previous/): the old set or the new, never a mix
-            with interrupts_held():
+        # from the first change on disk to the last rename Ctrl-C and SIGTERM wait, the putting back of the
+        # earlier set after a failure included: the old set or the new one, never a mix
+        with interrupts_held():
+            try:
+                for name, text in texts.items():
+                    write_text_atomic(staging / name, text)
                 backup.mkdir()
-                for name in OUTPUT_FILES:
+                for name in OUTPUT_FILES:         # the old files aside (hard links), each listed once whole
                     if (out / name).is_file():
                         _link_or_copy(out / name, backup / name)
+                        backed.append(name)
                 moved = keep_previous(out, result.summary["input_hash"], undo)
                 stale_cov = out / "covariance.json"
                 cov_kept = stale_cov.exists() and not moved and _same_solution(out, texts)
                 if stale_cov.exists() and not cov_kept:   # a covariance of another solution would lie
                     stale_cov.unlink()
+                    removed.append("covariance.json")
                 for name in texts:       # solution.json last: a reader that sees it sees its poses and flags
                     os.replace(staging / name, out / name)
                     placed.append(name)
-                committed = True         # (a Ctrl-C held until here arrives as the block ends: the set stays)
+                committed = True
                 for _, finish in undo:
                     finish()
-        except BaseException as e:
-            if not committed and not created and backup.is_dir():      # the earlier set back, whole
-                for name in OUTPUT_FILES:
+            except BaseException as e:
+                failed = [] if committed else _put_back(out, backup, backed, placed + removed, undo)
+                if not failed:                   # (else the old files stay where the message says)
+                    shutil.rmtree(staging, ignore_errors=True)
+                if created and not committed:
                     try:
-                        if (backup / name).exists():
-                            os.replace(backup / name, out / name)
-                        elif name in placed:
-                            (out / name).unlink()
+                        out.rmdir()      # a failed first solve leaves nothing behind (another's solution stays)
                     except OSError:
                         pass
-                for restore, _ in undo:
-                    try:
-                        restore()
-                    except OSError:
-                        pass
-            shutil.rmtree(staging, ignore_errors=True)
-            if created and not committed:    # a failed first solve leaves nothing behind (another's solution stays)
-                for name in placed:
-                    try:
-                        (out / name).unlink()
-                    except OSError:
-                        pass
-                try:
-                    out.rmdir()
-                except OSError:
-                    pass
-            if isinstance(e, OSError) and not isinstance(e, BrokenPipeError):
-                raise renamed_error(e, staging, out) from None
-            raise
+                if failed:
+                    raise StereoObjBAError(f"{out}: writing the solution failed ({e}), and so did putting the earlier "
+                                           f"one back ({'; '.join(failed)}): its files are in {backup}") from None
+                if isinstance(e, OSError) and not isinstance(e, BrokenPipeError):
+                    raise renamed_error(e, staging, out) from None
+                raise
         shutil.rmtree(staging, ignore_errors=True)
     return {"dir": str(out), "previous_kept": moved, "covariance_kept": cov_kept}
+
+
+def _put_back(out: Path, backup: Path, backed: list, changed: list, undo: list) -> list[str]:
+    """After a failed write: each file it replaced or removed back from ``backup`` (only those backed up
+    whole), a new one it placed where there was none removed, previous/ as it was. Returns what failed."""
+    failed = []
+    for name in changed:
+        try:
+            if name in backed:
+                os.replace(backup / name, out / name)
+            else:
+                (out / name).unlink()
+        except OSError as e:
+            failed.append(f"{name}: {e.strerror or e}")
+    for restore, _ in undo:
+        try:
+            restore()
+        except OSError as e:
+            failed.append(f"previous/: {e.strerror or e}")
+    return failed
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:

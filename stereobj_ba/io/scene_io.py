@@ -432,7 +432,8 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
     objects = {}
     for oname, o in ctx.get(d, "objects", dict).items():
         if not oname or not oname.isprintable():      # names go into messages, reports and file rows
-            raise ctx.error("objects", f"object name {oname!r} is empty or holds a control character")
+            raise ctx.error("objects", f"object name {oname!r} is empty or not printable text (a control character, "
+                                       f"a lone surrogate)")
         p = f"objects.{oname}"
         ctx.check_type(o, dict, p)
         model = ctx.get(o, "model", str, p)
