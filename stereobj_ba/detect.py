@@ -1277,6 +1277,9 @@ def _plan(root: Path, spec, vids: dict, notes: list) -> list[_Stream]:
                      f"now (any in rig.jsonl from before are kept)")
     if rig or skipped:
         streams.append(_Stream("rig", rig, None, skipped))
+    elif not (root / "detections" / "rig.jsonl").exists():     # (a re-run for the static cameras alone is fine)
+        notes.append("images/rig/left/ and images/rig/right/: no images and no --video: no rig frames are "
+                     "detected, and a scene needs detections/rig.jsonl to be solved")
     return streams
 
 

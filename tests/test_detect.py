@@ -921,6 +921,16 @@ def test_resume_reads_rows_split_as_the_loaders_split_them(tmp_path):
     assert s["cameras"]["static_1"]["already_done"] == len([x for x in lines if x.strip()])
 
 
+def test_a_scene_without_rig_images_says_so(tmp_path):
+    # it exited 0 with no rig.jsonl and not a word, and the solve then failed on the missing file
+    import shutil
+    root, _ = make_image_scene(tmp_path / "s")
+    shutil.rmtree(root / "images" / "rig")
+    s = D.detect_scene(root, workers=1, progress=False)
+    assert any("no rig frames are detected" in n for n in s["notes"])
+    assert not (root / "detections" / "rig.jsonl").exists()
+
+
 def test_resume_reads_a_file_that_starts_with_a_bom(tmp_path):
     # the loaders accept a BOM; the resume reader raised JSONDecodeError (a traceback) on it
     root, _ = make_image_scene(tmp_path / "s")
