@@ -12,7 +12,7 @@ Example:
     >>> scene = sb.load_scene("data_samples/small")                      # doctest: +SKIP
     >>> s = sb.Session(scene)                                            # solves it first
     >>> p = s.predict("hammer", frame=40, view="left")                   # where to click, 2x2 px covariances
-    >>> r = s.add_click("hammer", 40, "left", 3, p.uv[3] + [0.4, -0.2])  # one factor, ~30 ms
+    >>> r = s.add_click("hammer", 40, "left", 3, p.uv[3] + [0.4, -0.2])  # one factor, ~0.1 s
     >>> r.flagged, r.residual_sigmas, s.world_T_object("hammer")
     >>> s.resolve()                                                      # the full solve (outliers, sigmas)
 
