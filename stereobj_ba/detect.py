@@ -1518,11 +1518,15 @@ class _Provenance:
             notes.append(f"{out.path}: no record of the detector its {len(out.rows)} frames were detected with "
                          f"(simulate's detections, or an older detect's): resumed with this run's, and left "
                          f"unrecorded (--no-resume detects it all with one detector, and records it)")
-        elif {k: v for k, v in made.items() if k != "images"} != self.config:
+        elif not self._same(made):
             raise StereoObjBAError(
                 f"{out.path}: its frames were detected with {_describe(made)} ({self.path}); this run's is "
                 f"{_describe(self.config)}: a resume would mix the two in one file. Pass --no-resume to detect "
                 f"every image again, or the options of the earlier run to resume it")
+
+    def _same(self, made: dict) -> bool:
+        """Whether a file's record names this run's detector, family and parameters (its image stamps aside)."""
+        return {k: v for k, v in made.items() if k != "images"} == self.config
 
     def images_of(self, name: str) -> dict:
         """image name -> [size, mtime_ns] of the images detected into file ``name`` (kept up to date)."""
@@ -1534,7 +1538,7 @@ class _Provenance:
         """Before file ``name`` is written with this run's rows: a record of another detector goes first, so a
         failed or interrupted run between the two writes leaves no record (a note), never a wrong one."""
         made = self.files.get(name)
-        if made is not None and {k: v for k, v in made.items() if k != "images"} != self.config:
+        if made is not None and not self._same(made):
             del self.files[name]
             self._save()
 

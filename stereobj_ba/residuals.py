@@ -90,11 +90,16 @@ def residual_rows(meas: Measurements, est: SceneEstimate, click_rows=None) -> di
     return {"static_corners": used, "rig_corners": m, "clicks": rows}
 
 
+def row_sigmas(meas: Measurements) -> dict:
+    """family -> each measurement row's recipe sigma (px), as :func:`whitened_chi2` whitens by."""
+    return {"static_corners": meas.static.sigma_px, "rig_corners": meas.rig.sigma_px, "clicks": meas.clicks.sigma_px}
+
+
 def whitened_chi2(scene: Scene, meas: Measurements, est: SceneEstimate, click_rows=None, res=None) -> dict:
     """family -> (sum of squared residuals over the recipe's sigmas, number of scalar measurements)."""
     res = residuals(scene, meas, est, click_rows) if res is None else res
     rows = residual_rows(meas, est, click_rows)
-    sig = {"static_corners": meas.static.sigma_px, "rig_corners": meas.rig.sigma_px, "clicks": meas.clicks.sigma_px}
+    sig = row_sigmas(meas)
     out = {}
     for fam in FAMILIES:
         r = res[fam]

@@ -783,14 +783,16 @@ class Session:
         if c.factor is None:
             return "incremental"
         T0 = self._keypoints_now(oi)
+        placed = False                     # the object's clicks left in the graph still place it (or it has none)
         try:
             self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [c.factor])
             c.factor = None
-            if not self.isam.valueExists(keys.O(oi)) or self._placeable(c.object, in_graph=True):
+            placed = not self.isam.valueExists(keys.O(oi)) or self._placeable(c.object, in_graph=True)
+            if placed:
                 self._converge(oi, T0)
         except RuntimeError:
             self._broken = True
-        if not self._broken and (not self.isam.valueExists(keys.O(oi)) or self._placeable(c.object, in_graph=True)):
+        if not self._broken and placed:
             return "incremental"
         if not self._broken and short_ok:
             return "short"

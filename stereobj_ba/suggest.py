@@ -180,12 +180,9 @@ def expected_weight(kernel) -> float:
     """E[w(r)] of a robust kernel for a 2-D click residual of unit Gaussian noise (r Rayleigh): the share of
     its information a good click gives on average once linearised with its weight, as the solve's graph
     does (Huber 1.345: 0.896)."""
-    from .graph.build import _kernel
-    m = _kernel(kernel)
-    if m is None:
-        return 1.0
+    from .graph.build import kernel_weights
     from .variance import rayleigh_mean
-    return rayleigh_mean(np.vectorize(m.weight))
+    return rayleigh_mean(lambda u: kernel_weights(kernel, u))
 
 
 def _rmse(Jkp, Sigma):

@@ -105,13 +105,14 @@ def robust_chi2(norms: np.ndarray, redundancy: float, kernel) -> float:
     chi2 / r). The plain chi2 of a family with 5 % gross clicks read a 6.6x sigma, which stretched Huber's
     corner as far and disarmed it. Started from the median (robust to any kernel), by fixed-point
     iteration."""
-    from .graph.build import _kernel
+    from .graph.build import kernel_weights
     n = np.asarray(norms, float)
     n = n[np.isfinite(n)]
-    m = _kernel(kernel)
-    if m is None or len(n) == 0 or redundancy <= 0:
+    if kernel.name == "none" or len(n) == 0 or redundancy <= 0:
         return float(np.sum(n ** 2))
-    w = np.vectorize(m.weight)
+
+    def w(u):
+        return kernel_weights(kernel, u)
     b = rayleigh_mean(lambda rho: (w(rho) * rho) ** 2)          # E[psi(rho)^2]: 2 without a kernel
     s = max(float(np.median(n)) / np.sqrt(2 * np.log(2)), 1e-12)   # the Rayleigh median is sqrt(2 ln 2)
     target = redundancy * b / 2
@@ -136,7 +137,8 @@ def robust_family_chi2(meas, res: dict, rows: dict, redundancy: dict, recipe, ch
     """``chi2`` (family -> (chi2, n), as residuals.whitened_chi2 gives it) with each family of
     :func:`kernel_read` given its :func:`robust_chi2` instead (res, rows: residuals.residuals and
     residual_rows of the same fit). The solve and covariance read the same way."""
-    sig = {"static_corners": meas.static.sigma_px, "rig_corners": meas.rig.sigma_px, "clicks": meas.clicks.sigma_px}
+    from .residuals import row_sigmas
+    sig = row_sigmas(meas)
     out = dict(chi2)
     for f in kernel_read(recipe):
         norms = np.linalg.norm(res[f] / sig[f][rows[f], None], axis=1)

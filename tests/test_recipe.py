@@ -280,3 +280,16 @@ def test_a_recipe_nested_too_deep_is_one_error_not_a_traceback(tmp_path):
     p.write_text("click_px = " + "[" * 600 + "]" * 600 + "\n")
     with pytest.raises(RecipeError, match="deep.toml: invalid TOML"):
         load_recipe(p)
+
+
+@pytest.mark.parametrize("name", KERNELS)
+def test_vectorised_kernel_weights_are_gtsams(name):
+    import numpy as np
+
+    from stereobj_ba.graph.build import _kernel, kernel_weights
+    for k in (0.5, 1.345, 4.6851):
+        kern = Kernel(name, k)
+        u = np.r_[0.0, np.geomspace(1e-6, 100, 400), k]
+        m = _kernel(kern)
+        want = np.ones_like(u) if m is None else np.array([m.weight(float(x)) for x in u])
+        np.testing.assert_allclose(kernel_weights(kern, u), want, rtol=1e-12, atol=1e-15)

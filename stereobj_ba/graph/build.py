@@ -77,6 +77,26 @@ def _kernel(k: Kernel):
     return {"huber": m.Huber, "cauchy": m.Cauchy, "tukey": m.Tukey, "geman_mcclure": m.GemanMcClure}[k.name].Create(k.k)
 
 
+def kernel_weights(kernel: Kernel, u) -> np.ndarray:
+    """The weights GTSAM's mEstimator of ``kernel`` gives whitened residual norms u (array), vectorised:
+    its weight(u) formulas (Huber min(1, k/|u|), Cauchy k^2/(k^2+u^2), Tukey (1-(u/k)^2)^2 inside k else
+    0, Geman-McClure k^4/(k^2+u^2)^2); 1 without a kernel. (Calling weight() per residual cost 1.9 s for
+    the 134,000 rig corners of a paperlike scene in one noise estimate.)"""
+    u = np.abs(np.asarray(u, float))
+    k = float(kernel.k)
+    if kernel.name == "none":
+        return np.ones_like(u)
+    if kernel.name == "huber":
+        return np.where(u <= k, 1.0, k / np.maximum(u, 1e-300))
+    if kernel.name == "cauchy":
+        return k * k / (k * k + u * u)
+    if kernel.name == "tukey":
+        return np.where(u <= k, (1 - (u / k) ** 2) ** 2, 0.0)
+    if kernel.name == "geman_mcclure":
+        return k ** 4 / (k * k + u * u) ** 2
+    raise ValueError(f"unknown kernel {kernel.name!r}")
+
+
 def noise_models(sqrt_info: np.ndarray, kernel: Kernel, sigma_scale: float = 1.0) -> list:
     """One Gaussian (optionally robust) 2-D model per row of sqrt_info (n, 2, 2); sigma_scale multiplies sigma."""
     robust = _kernel(kernel)

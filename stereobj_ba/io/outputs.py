@@ -56,9 +56,9 @@ def keep_previous(out: Path, new_hash: str, undo: list | None = None) -> bool:
         remove_path(p)
     staging.mkdir()
     try:
-        for name in OUTPUT_FILES:
+        for name in OUTPUT_FILES:         # every file is replaced by a rename, never rewritten: links do
             if (out / name).exists():
-                shutil.copy2(out / name, staging / name)
+                _link_or_copy(out / name, staging / name)
         if prev.exists():
             os.replace(prev, older)           # set aside, not deleted, until the new files are in place
         os.replace(staging, prev)
