@@ -125,6 +125,11 @@ def monte_carlo(scene: Scene, solution: SceneEstimate, report: CovarianceReport,
                 p.terminate()
             for p in procs:
                 p.join(5)
+            # a broken pool's own manager thread terminates and joins its workers (and may have taken them
+            # off _processes already): wait for it too, so none outlives the error (seen under load in CI)
+            manager = getattr(ex, "_executor_manager_thread", None)                # CPython's, as above
+            if manager is not None:
+                manager.join(5)
             if isinstance(e, BrokenProcessPool):
                 raise StereoObjBAError(f"a Monte Carlo worker process died (killed, e.g. for memory?): try fewer "
                                        f"--workers or samples than {workers} / {n}") from None
