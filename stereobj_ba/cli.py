@@ -381,7 +381,7 @@ def solve(scene, graph, out, warm):
                                "family keeps its sequential-pipeline value, which a warm start would replace")
     sc = load_scene(scene)
     for o in sc.spec.objects.values():     # a broken model file fails here, not in every later command
-        load_mesh(sc.root, o.model)
+        load_mesh(sc.root, o.model, keypoints=o.keypoints)
     out = out or scene / "solution"
     _writable_dir(out)
     check_previous(out)                    # found now, not after the solve

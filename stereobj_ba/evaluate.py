@@ -79,7 +79,7 @@ def axis_angle_deg(obj: ObjectModel, world_T_est: np.ndarray, world_T_true: np.n
 def _mesh_points(scene: Scene, obj: ObjectModel, n: int | None = None) -> np.ndarray | None:
     """The model's vertices as the file stores them (the BOP toolkit's ADD points): every one, or a fixed
     random n of them (for an expectation over many poses)."""
-    mesh = load_mesh(scene.root, obj.model, process=False)
+    mesh = load_mesh(scene.root, obj.model, process=False, keypoints=obj.keypoints)
     if mesh is None:
         return None
     v = np.asarray(mesh.vertices, float)

@@ -99,7 +99,7 @@ def _draw_mesh(ax, scene, obj, left_T_object, cam) -> None:
 
     from matplotlib.collections import PolyCollection
     from .io.mesh import load_mesh
-    mesh = load_mesh(scene.root, obj.model)
+    mesh = load_mesh(scene.root, obj.model, keypoints=obj.keypoints)
     if mesh is None:
         return
     v = np.asarray(mesh.vertices) @ left_T_object[:3, :3].T + left_T_object[:3, 3]

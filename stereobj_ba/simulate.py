@@ -57,6 +57,7 @@ import numpy as np
 import trimesh
 
 from .camera import CameraModel
+from .recipe import ValidFrames
 from .visibility import KEYPOINT_HIT_TOL, ImageView, Occluder
 from .frames import inv_T, make_T, rodrigues, tag_corners_local, transform_points
 from .io.atomic import write_bytes_atomic
@@ -525,8 +526,9 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
     (``static_jitter_px``); rig corners get iid ``rig_corner_px``. Every rig
     frame is listed (possibly with empty views); every static frame too.
 
-    Clicks: for each object, the candidate frames are valid rig frames (>= 2
-    markers or >= 8 corners detected in the left or right view) in which
+    Clicks: for each object, the candidate frames are rig frames with >= 2
+    markers detected in the left or the right view (stricter than the default
+    valid-frame rule, which ``noise["valid_rig_frames"]`` counts) in which
     the object is well in view of the left camera (its bounding-box centre
     projects inside the image and >= 60% of its keypoints are visible). The
     annotated frames are picked by farthest-point sampling of the left
@@ -628,8 +630,13 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
     frames = np.arange(n_rig, dtype=np.int64)
     rig_det = RigDetections(frames, np.round(frames / FPS, 6), fi.astype(np.int64), vi.astype(np.int8),
                             marker_ids[ti], rig_meas[fi, vi, ti].reshape(-1, 4, 2), fi.astype(np.int64) + 1)
+    # the clicks go to frames with >= 2 tags in one view (the rig pose well fixed); `valid_rig_frames` counts
+    # the default recipe's rule, as the solver applies it: distinct markers or corners over both views
     n_seen = np.maximum(rig_ok[:, 0].sum(1), rig_ok[:, 1].sum(1))
-    valid = n_seen >= 2          # >= 8 corners is the same as >= 2 tags here
+    annotatable = n_seen >= 2
+    rule = ValidFrames()
+    n_markers = (rig_ok[:, 0] | rig_ok[:, 1]).sum(1)
+    valid = (n_markers >= rule.min_markers) | (4 * rig_ok.sum((1, 2)) >= rule.min_corners)
 
     # ---- static cameras
     n_st = P.n_static
@@ -677,7 +684,7 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
         kw = transform_points(T_true, keypoints[obj])
         _, c_in = views["left"].project(transform_points(inv_T(world_T_left), centre_w[None]))
         _, k_in = views["left"].project(transform_points(inv_T(world_T_left), kw))
-        cand = np.flatnonzero(valid & c_in[:, 0] & (k_in.sum(1) >= WELL_IN_VIEW_FRACTION * n_kp))
+        cand = np.flatnonzero(annotatable & c_in[:, 0] & (k_in.sum(1) >= WELL_IN_VIEW_FRACTION * n_kp))
         cache = {}
 
         def well_in_view(i, obj=obj, n_kp=n_kp, cache=cache, cand=cand, T_true=T_true):

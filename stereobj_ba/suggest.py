@@ -63,7 +63,7 @@ class Suggestion:
 def _meshes(scene: Scene, sol: SceneEstimate):
     out = []
     for n, o in scene.spec.objects.items():
-        m = load_mesh(scene.root, o.model) if n in sol.world_T_object else None
+        m = load_mesh(scene.root, o.model, keypoints=o.keypoints) if n in sol.world_T_object else None
         if m is not None:
             out.append(m.apply_transform(sol.world_T_object[n]))
     return out

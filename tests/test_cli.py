@@ -359,6 +359,22 @@ def test_a_broken_mesh_is_one_line(scene_dir, tmp_path, content):
         assert len(r.output.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("scale, words", [(1000.0, "millimetres"), (40.0, "same units")])
+def test_a_mesh_in_other_units_than_metres_is_refused(scene_dir, tmp_path, scale, words):
+    """A CAD export in millimetres (or centimetres) had given ADD 97 mm for a 0.14 mm pose error."""
+    import trimesh
+    d = fresh(scene_dir, tmp_path)
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    model = json.loads((d / "scene.json").read_text())["objects"]["hammer"]["model"]
+    mesh = trimesh.load(d / model, force="mesh", process=False)
+    mesh.apply_scale(scale)
+    mesh.export(d / model)
+    for cmd in (["evaluate", str(d)], ["suggest-frames", str(d), "--object", "hammer"], ["solve", str(d)]):
+        r = CliRunner().invoke(main, cmd)
+        assert r.exit_code == 2 and model in r.output and words in r.output, r.output
+        assert len(r.output.strip().splitlines()) == 1
+
+
 def test_from_pixels_detect_solve_covariance(tmp_path):
     """data_samples/rendered has images but no detections: detect -> solve -> covariance from pixels."""
     from pathlib import Path

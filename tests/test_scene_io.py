@@ -38,8 +38,18 @@ def rand_T(rng=RNG, scale=1.0):
     return make_T(rodrigues(rng.normal(size=3)), rng.normal(size=3) * scale)
 
 
+def square(cx, cy, half, angle):
+    """A tag's 4 image corners in the contract's order (TL, TR, BR, BL: clockwise on screen, y down)."""
+    c, s = math.cos(angle), math.sin(angle)
+    return [[cx + c * x - s * y, cy + s * x + c * y] for x, y in ((-half, -half), (half, -half), (half, half), (-half, half))]
+
+
 def corners(rng=RNG, n=1):
-    return rng.uniform(0, 1000, (n, 4, 2))
+    """n random tags' corners: squares of 4-100 px turned by any angle, each corner moved up to 0.2 of a side."""
+    half = rng.uniform(2, 50, n)
+    out = np.array([square(cx, cy, h, a) for cx, cy, h, a in
+                    zip(*rng.uniform(100, 900, (2, n)), half, rng.uniform(-np.pi, np.pi, n))])
+    return out + rng.uniform(-0.2, 0.2, (n, 4, 2)) * half[:, None, None]
 
 
 # =========================================================================== round trips
@@ -146,8 +156,8 @@ def test_rig_detections_empty_file(tmp_path):
     assert sio.load_rig_detections(tmp_path / "b.jsonl") == det
 
 
-_corner = st.lists(st.floats(-100, 5000, allow_nan=False, width=64), min_size=2, max_size=2)
-_tags = st.dictionaries(st.integers(0, 586).map(str), st.lists(_corner, min_size=4, max_size=4), max_size=3)
+_quad = st.builds(square, st.floats(-100, 5000), st.floats(-100, 5000), st.floats(0.5, 200), st.floats(-4, 4))
+_tags = st.dictionaries(st.integers(0, 586).map(str), _quad, max_size=3)
 _row = st.fixed_dictionaries({"stamp": st.one_of(st.none(), st.floats(0, 1e4)), "left": _tags, "right": _tags})
 
 
@@ -695,6 +705,16 @@ JSONL_CASES = {
     "rig-corner-far": (RIG, 3, _row_set(3, ["right", "5", 2], [300.0, 1e9]), "right.5", "far outside the 1280x720"),
     "ann-sigma-tiny": (ANN, 2, _row_set(2, ["sigma_px"], 1e-300), "sigma_px", "implausible"),
     "ann-sigma-huge": (ANN, 4, _row_set(4, ["sigma_px"], 1e5), "sigma_px", "implausible"),
+    # corners not in the contract's order (TL, TR, BR, BL, clockwise on screen): a converter's mistake
+    "rig-corners-reversed": (RIG, 1, _row_set(1, ["left", "3"], _quad4[::-1]), "left.3", "counter-clockwise"),
+    "rig-corners-mirrored": (RIG, 2, _row_set(2, ["right", "5"], [_quad4[i] for i in (1, 0, 3, 2)]), "right.5",
+                             "counter-clockwise"),
+    "rig-corners-bow-tie": (RIG, 0, _row_set(0, ["left", "3"], [[1.0, 2.0], [6.0, 2.0], [1.0, 4.0], [5.0, 6.0]]), "left.3",
+                            "convex"),
+    "rig-corners-coincide": (RIG, 3, _row_set(3, ["right", "5"], [[5.0, 6.0]] * 4), "right.5", "no area"),
+    "static-corners-reversed": (S2, 1, _row_set(1, ["tags", "5"], _quad4[::-1]), "tags.5", "counter-clockwise"),
+    "static-corners-on-a-line": (S1, 0, _row_set(0, ["tags", "2"], [[1.0, 1.0], [2.0, 2.0], [3.0, 3.0], [4.0, 4.0]]),
+                                 "tags.2", "no area"),
     # a misspelt view: its tags would vanish
     "rig-misspelt-view": (RIG, 1, lambda rows: rows[1].__setitem__("center", rows[1].pop("left")), "center",
                           "'left' and 'right'"),
@@ -1369,3 +1389,26 @@ def test_annotations_pickled_before_their_extra_keys_existed_still_save(tmp_path
     sio.save_annotations(old, tmp_path / "again.jsonl")
     assert sio.load_annotations(tmp_path / "again.jsonl").select(np.ones(len(ann), bool)) == replace(
         ann, extra=None, line=np.arange(1, len(ann) + 1))
+
+
+@pytest.mark.parametrize("scale", [1000.0, 100.0])
+def test_board_positions_in_millimetres_beside_sizes_in_metres_are_refused(tmp_path, scene_files, scale):
+    """Under the 1,000 m guard, such a board had failed later as 'no rig frame could be posed' (55.7 px)."""
+    sf = copy.deepcopy(scene_files)
+    for t in sf["scene.json"]["board"]["tags"].values():
+        for r in range(3):
+            t["world_T_tag"][r][3] *= scale
+    with pytest.raises(SceneFormatError) as ei:
+        sio.load_scene_spec(write_scene(tmp_path, sf) / "scene.json")
+    assert ei.value.key.startswith("board.tags.") and ei.value.key.endswith(".world_T_tag")
+    assert "times their size" in ei.value.reason and "metres" in ei.value.reason
+
+
+def test_a_marker_size_in_centimetres_is_refused(tmp_path, scene_files):
+    """3.5 'm' passed the 5 m tag guard and failed later as 'Levenberg-Marquardt made no step'."""
+    sf = copy.deepcopy(scene_files)
+    m = next(iter(sf["scene.json"]["markers"]))
+    sf["scene.json"]["markers"][m]["size"] = 3.5
+    with pytest.raises(SceneFormatError) as ei:
+        sio.load_scene_spec(write_scene(tmp_path, sf) / "scene.json")
+    assert ei.value.key == f"markers.{m}.size" and "implausible for a marker" in ei.value.reason

@@ -323,10 +323,14 @@ def test_most_rig_frames_valid_and_annotated_frames(default_small):
     rig, ann = sim.scene.rig, sim.scene.annotations
     nfr = len(rig.frame_numbers)
     per_view = np.stack([np.bincount(rig.frame[rig.view == v], minlength=nfr) for v in (LEFT, RIGHT)])
-    valid = per_view.max(axis=0) >= 2
+    valid = per_view.max(axis=0) >= 2        # where the simulator clicks: >= 2 tags in one view
     assert valid.mean() > 0.85
     noise = sim.truth.extra["noise"]
-    assert noise["valid_rig_frames"] == int(valid.sum())
+    # the count it reports is the solver's rule (distinct markers or corners over both views)
+    from stereobj_ba.measurements import valid_rig_frames
+    from stereobj_ba.recipe import load_recipe
+    solver_valid, _ = valid_rig_frames(sim.scene, load_recipe("default"), np.ones(len(rig.tag), bool))
+    assert noise["valid_rig_frames"] == len(solver_valid) >= int(valid.sum())
     assert set(noise["annotated_frames"]) == set(sim.scene.spec.objects)
     for obj, frames in noise["annotated_frames"].items():
         assert len(frames) == PRESETS["small"].n_annotated == len(set(frames))
@@ -443,3 +447,19 @@ def test_paperlike_shape_and_speed():
     assert len(truth.rig_frames) == 2100 and len(spec.objects) == 5
     assert all(len(d.frame_numbers) == 300 for d in sim.scene.static.values())
     assert all(len(v) == 20 for v in truth.extra["noise"]["annotated_frames"].values())
+
+
+def test_the_reported_valid_frame_count_is_the_solvers_rule():
+    """With half the tags missed, frames with one tag in each view (8 corners: valid) are common; the simulator
+    had counted tags per view and reported fewer valid frames than the solver finds."""
+    from stereobj_ba.measurements import valid_rig_frames
+    from stereobj_ba.recipe import load_recipe
+    sim = simulate("small", seed=2, noise=SimNoise(miss_rate=0.6), n_frames=60)
+    rig = sim.scene.rig
+    solver_valid, _ = valid_rig_frames(sim.scene, load_recipe("default"), np.ones(len(rig.tag), bool))
+    nfr = len(rig.frame_numbers)
+    per_view = np.stack([np.bincount(rig.frame[rig.view == v], minlength=nfr) for v in (LEFT, RIGHT)])
+    assert len(solver_valid) > int((per_view.max(axis=0) >= 2).sum())      # the case is there
+    assert sim.truth.extra["noise"]["valid_rig_frames"] == len(solver_valid)
+    for frames in sim.truth.extra["noise"]["annotated_frames"].values():    # clicks still go to >= 2 tags a view
+        assert all(per_view[:, f].max() >= 2 for f in frames)

@@ -79,6 +79,8 @@ MAX_IMAGE_SIDE_PX = 100_000           # an image side beyond this is a typo (its
 SIGMA_RANGE_PX = (1e-4, 1e4)         # a click's sigma_px
 TAG_SIZE_RANGE_M = (1e-3, 5.0)       # a tag's black square side (metres: 70.3 is millimetres by mistake)
 SCENE_EXTENT_M = 1e3                 # a pose's translation (world, camera, rig): more is a typo or not metres
+MARKER_SIZE_MAX_M = 1.0              # a marker's side: the small tags among the objects (3.5 is centimetres)
+BOARD_SPACING_MAX = 100.0            # board tag centres / their size to the nearest one: more is mm or cm positions
 OBJECT_EXTENT_M = 5.0                # an object's keypoints, and the stereo baseline: more is millimetres by mistake
 # A discrete symmetry's permutation p must be realised by a proper rigid motion:
 # RMS_i ||R kp[i] + t - kp[p[i]]|| (best fit) <= SYMMETRY_REL_TOL * RMS radius + SYMMETRY_ABS_TOL_M.
@@ -421,6 +423,7 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
                               ctx.rigid(ctx.get(t, "world_T_tag", path=p), f"{p}.world_T_tag"))
     if not board:
         raise ctx.error("board.tags", "the board has no tags")
+    _check_board_spacing(ctx, board)
 
     markers = {}
     for key, m in ctx.get(d, "markers", dict).items():
@@ -428,6 +431,9 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
         tid = ctx.tag_id(key, p)
         ctx.check_type(m, dict, p)
         markers[tid] = _tag_size(ctx, ctx.get(m, "size", path=p), f"{p}.size")
+        if markers[tid] > MARKER_SIZE_MAX_M:
+            raise ctx.error(f"{p}.size", f"{_g(markers[tid])} m is implausible for a marker (the small tags placed "
+                                         f"among the objects: at most {_g(MARKER_SIZE_MAX_M)} m; sizes are in metres)")
 
     objects = {}
     for oname, o in ctx.get(d, "objects", dict).items():
@@ -592,6 +598,27 @@ def _looks_like_tags(v) -> bool:
     return isinstance(v, dict) and bool(v) and all(_is_corners(c) for c in v.values())
 
 
+def _quad_fault(c) -> str:
+    """Why four image corners cannot be a tag seen in the contract's order ("" if they can).
+
+    A tag seen from its printed face projects to a convex quad whose corners TL, TR, BR, BL run clockwise
+    on the screen (y down): positive shoelace area, and diagonals that cross. Reversed corners (a
+    converter's counter-clockwise order), a swapped pair (a bow tie) or coincident corners break that;
+    every detector's output keeps it (the simulator's and the example scene's 9,307 detections do)."""
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = c
+    area2 = (x0 * y1 - x1 * y0) + (x1 * y2 - x2 * y1) + (x2 * y3 - x3 * y2) + (x3 * y0 - x0 * y3)
+    if not area2 > 0:
+        return ("enclose no area" if area2 == 0 else
+                "run counter-clockwise in the image (mirrored or reversed order)")
+
+    def side(ax, ay, bx, by, px, py):
+        return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
+    if not (side(x0, y0, x2, y2, x1, y1) * side(x0, y0, x2, y2, x3, y3) < 0 and
+            side(x1, y1, x3, y3, x0, y0) * side(x1, y1, x3, y3, x2, y2) < 0):
+        return "do not form a convex quad (two corners swapped?)"
+    return ""
+
+
 def _tags_block(ctx: _Ctx, tags, name: str, frame: int, ids: list, corners: list, extra: list, lines: list,
                 extra_value, cam: CameraModel | None = None) -> None:
     ctx.check_type(tags, dict, name)
@@ -611,6 +638,10 @@ def _tags_block(ctx: _Ctx, tags, name: str, frame: int, ids: list, corners: list
                 ctx.check_type(v, float, f"{name}.{key}")
             if cam is not None:
                 ctx.in_image(q, cam, f"{name}.{key}", "corner")
+        why = _quad_fault(c)
+        if why:
+            raise ctx.error(f"{name}.{key}", f"the corners {why}: a tag's corners are top-left, top-right, "
+                                             f"bottom-right, bottom-left of its printed face, clockwise in the image")
         ids.append(tid)
         corners.append(c)
         extra.append(extra_value)
@@ -724,6 +755,25 @@ def save_rig_detections(det: RigDetections, path: str | Path) -> None:
             row[vname] = {str(int(det.tag[i])): det.corners[i].tolist() for i in sel}
         rows.append(row)
     write_jsonl_atomic(path, rows)
+
+
+def _check_board_spacing(ctx, board: dict) -> None:
+    """Board tags lie about their own size apart (1.2-2x on a printed grid): centres over BOARD_SPACING_MAX x
+    the tag sizes apart are translations in millimetres or centimetres beside sizes in metres."""
+    if len(board) < 2:
+        return
+    ids = list(board)
+    c = np.array([board[i].world_T_tag[:3, 3] for i in ids])
+    size = np.array([board[i].size for i in ids])
+    d = np.linalg.norm(c[:, None] - c[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    ratio = d.min(1) / size
+    if np.median(ratio) > BOARD_SPACING_MAX:
+        k = int(np.argmax(ratio))
+        raise ctx.error(f"board.tags.{ids[k]}.world_T_tag",
+                        f"the board's tags lie a median {_g(float(np.median(ratio)))} times their size from their "
+                        f"nearest neighbour (a printed board: 1-{_g(BOARD_SPACING_MAX)}): world_T_tag translations "
+                        f"must be in metres, like the sizes")
 
 
 def _tag_size(ctx, value, key: str) -> float:
