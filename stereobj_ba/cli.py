@@ -95,7 +95,7 @@ def _check_fresh(scene: Path, sc, sol, sol_path: Path, given=None):
     stands in only for an older solution whose recipe cannot be found."""
     from .errors import RecipeError
     from .recipe import solved_recipe
-    from .solve import input_hash, legacy_input_hash
+    from .solve import files_input_hash, input_hash, legacy_input_hash
     stored = (sol.extra.get("summary") or {}).get("input_hash")
     if not stored:
         return
@@ -109,9 +109,9 @@ def _check_fresh(scene: Path, sc, sol, sol_path: Path, given=None):
         recipe = given
     if input_hash(sc, recipe) != stored:
         out = "" if Path(sol_path).parent == Path(scene) / "solution" else f" --out {Path(sol_path).parent}"
-        if legacy_input_hash(sc, recipe) == stored:
-            raise _StaleSolution(f"{sol_path}: made by an earlier stereobj-ba, whose input hash covered "
-                                   f"annotations.jsonl's bytes (the inputs are unchanged): run 'stereobj-ba solve "
+        if stored in (legacy_input_hash(sc, recipe), files_input_hash(sc, recipe)):
+            raise _StaleSolution(f"{sol_path}: made by an earlier stereobj-ba, whose input hash was taken "
+                                   f"from the files' bytes (the inputs are unchanged): run 'stereobj-ba solve "
                                    f"{scene}{out}' again")
         raise _StaleSolution(f"{sol_path}: made from other inputs than {scene} has now (scene.json, detections/, "
                                f"annotations.jsonl or the recipe changed since): run 'stereobj-ba solve {scene}{out}' "
@@ -789,6 +789,9 @@ def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear
     for opt in ("--thorough", "--linear-images"):
         _only_with(opt, "--detector hybrid", detector == "hybrid")
     _only_with("--fps", "--video", bool(videos))
+    import math
+    if not math.isfinite(fps):
+        raise click.BadParameter(f"must be a finite number, got {fps}", param_hint="'--fps'")
     from .detect import detect_scene
 
     vids = []          # (camera, (path, fps)) pairs: the library names a camera given twice, aliases included
@@ -796,6 +799,8 @@ def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear
         if "=" not in v:
             raise click.BadParameter(f"takes CAMERA=PATH, got {v!r}", param_hint="'--video'")
         cam, path = v.split("=", 1)
+        if not path:
+            raise click.BadParameter(f"the path is empty in {v!r} (takes CAMERA=PATH)", param_hint="'--video'")
         vids.append((cam, (path, fps)))
     params = {}
     if detector == "hybrid":

@@ -119,6 +119,10 @@ class FrameCovariance:
 
 @dataclass(frozen=True)
 class CovarianceReport:
+    """What :func:`covariance` returns: per object its pose covariance and keypoint error, the static
+    cameras' covariances, each measurement family's noise estimate, and how they were made (plain data;
+    ``report_to_json`` writes solution/covariance.json from it)."""
+
     objects: dict[str, ObjectCovariance]
     static_cameras: dict[str, np.ndarray]                # camera -> (6, 6)
     noise: dict[str, FamilyNoise]                        # exact-leverage estimates
@@ -507,6 +511,9 @@ def covariance(scene: Scene, solution: SceneEstimate, recipe: GraphRecipe | str 
         frames: rig frames (iterable of ints, or "all") for camera-relative label covariances.
         rig_sigmas: also compute every rig frame's translation sigma (for plots).
     """
+    from .scene import as_estimate, as_frames, as_scene
+    scene, solution = as_scene(scene, "covariance"), as_estimate(solution, "covariance")
+    frames = as_frames(frames, "covariance")
     tm = {}
     t0 = time.perf_counter()
     check_solution_fits(scene, solution)

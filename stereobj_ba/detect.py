@@ -104,7 +104,8 @@ over all cores, one detector per process.
 
 Example:
     >>> import cv2                                                   # doctest: +SKIP
-    >>> tags = detect_tags(cv2.imread("frame.png"))                 # doctest: +SKIP
+    >>> # grey pixels as stored, as detect reads them (a plain imread turns a JPEG by its EXIF orientation)
+    >>> tags = detect_tags(cv2.imread("frame.png", cv2.IMREAD_IGNORE_ORIENTATION))   # doctest: +SKIP
     >>> tags[0].id, tags[0].corners.shape                           # doctest: +SKIP
     (3, (4, 2))
     >>> detect_scene("data_samples/rendered")["rig_valid_frames"]   # doctest: +SKIP
@@ -121,6 +122,7 @@ import re
 import stat
 import sys
 import tempfile
+import threading
 import time
 from collections import deque
 from collections.abc import Iterable, Iterator
@@ -341,16 +343,20 @@ def _apriltag_class():
     return _AprilTagDetector
 
 
-_APRILTAG_DETECTORS: dict = {}
+_APRILTAG_DETECTORS = threading.local()
 
 
 def _apriltag_detector(family: str, params: tuple):
-    """One AprilTag 3 detector per (family, parameters) per process (creating one builds a decode table)."""
+    """One AprilTag 3 detector per (family, parameters) per thread (creating one builds a decode table; one
+    detector used from two threads at once crashed the process: the C library keeps its state in it)."""
     key = (family, params)
-    det = _APRILTAG_DETECTORS.get(key)
+    mine = getattr(_APRILTAG_DETECTORS, "by_key", None)
+    if mine is None:
+        mine = _APRILTAG_DETECTORS.by_key = {}
+    det = mine.get(key)
     if det is None:
         det = _apriltag_class()(families=family, **dict(params))
-        _APRILTAG_DETECTORS[key] = det
+        mine[key] = det
     return det
 
 
@@ -604,7 +610,7 @@ def detect_tags(image: np.ndarray, family: str = "tag36h11", detector: str = DEF
     Returns:
         TagDetection list; corners (4, 2) in contract order and OpenCV pixel convention.
 
-    Not thread-safe (one AprilTag 3 detector per process); run frames in processes.
+    Thread-safe: each thread gets detectors of its own (``detect`` runs frames in processes).
 
     Example:
         >>> [(t.id, t.backend) for t in detect_tags(img)]      # doctest: +SKIP
@@ -1074,13 +1080,56 @@ def _check_video(path: Path, fps: float, camera: str, size: tuple[int, int]) -> 
     native = native if native and native > 0 else None
     if not n or n <= 0:
         return None, native
-    return (math.ceil(n * min(1.0, fps / native)) if native else int(n)), native
+    return _samples_in(int(n), fps, native or fps), native
+
+
+def _samples_in(n: int, fps: float, native: float) -> int:
+    """How many samples _video_samples gives from a video of n frames: the k whose frame
+    (:func:`_video_frame_of_sample`, increasing in k, and >= k) is < n. (ceil(n * fps / native) was one
+    more for some rates: a complete 29.97 fps video at --fps 15 was reported truncated.)"""
+    lo, hi = 0, n                     # frame(n) >= n: the count is in [0, n]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if _video_frame_of_sample(mid, fps, native) < n:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
 
 
 def _video_frame_of_sample(k: int, fps: float, native: float) -> int:
     """The video frame _video_samples takes for sample k: the first at or after k / fps s, and each frame at most
-    once (so frame k when fps >= the video's rate)."""
+    once (so frame k when fps >= the video's rate). Above a video's rate samples are so numbered by frame, not
+    by time: a rig whose two videos have different rates is refused at an --fps above the lower one
+    (:func:`_check_rig_rates`), where its left and right of one frame number would be of different moments."""
     return max(k, math.ceil((k / fps - 1e-9) * native))
+
+
+def _check_rig_rates(streams: list) -> None:
+    """Both rig views from videos of different frame rates: --fps must not be above the lower rate (there
+    each video's samples are its frames one by one, numbered by frame: left and right of one rig frame would
+    be of different moments). At or below it both are sampled by time, and pair. A rate the container does
+    not give is not checked."""
+    for stream in streams:
+        vids = [src for src in stream.sources if src.video is not None] if stream.name == "rig" else []
+        if len(vids) != 2:
+            continue
+        if vids[0].video[1] != vids[1].video[1]:        # (the library takes an fps per video)
+            raise StereoObjBAError(f"the rig's videos are sampled at different rates ({vids[0].view} "
+                                   f"{vids[0].video[1]:g} fps, {vids[1].view} {vids[1].video[1]:g} fps): sample k "
+                                   f"of each would be of different moments; give both the same fps")
+        if None in (vids[0].video_native_fps, vids[1].video_native_fps):
+            continue
+        rates = [src.video_native_fps for src in vids]
+        fps = vids[0].video[1]
+        if abs(rates[0] - rates[1]) > 1e-9 * max(rates) and fps > min(rates) * (1 + 1e-12):
+            low = vids[0] if rates[0] < rates[1] else vids[1]
+            high = vids[1] if low is vids[0] else vids[0]
+            raise StereoObjBAError(
+                f"the rig's videos have different frame rates ({low.view} {low.rel}: {low.video_native_fps:g} fps, "
+                f"{high.view} {high.rel}: {high.video_native_fps:g} fps), and --fps {fps:g} is above the lower one: "
+                f"there each video's frames would be taken one by one, so one rig frame's left and right views "
+                f"would be of different moments; use --fps {low.video_native_fps:g} or less")
 
 
 def _check_resume_stamps(stream: _Stream, out: _Output) -> None:
@@ -1156,8 +1205,12 @@ def _normalise_videos(videos, spec) -> dict[tuple[str, str | None], tuple[Path, 
             fps = float(fps)
         except (TypeError, ValueError):
             raise StereoObjBAError(f"video {key!r}: expected (path, fps), got {value!r}") from None
-        if not (math.isfinite(fps) and fps > 0):
+        if not math.isfinite(fps):
+            raise StereoObjBAError(f"video {key!r}: fps must be a finite number, got {fps}")
+        if fps <= 0:
             raise StereoObjBAError(f"video {key!r}: fps must be positive, got {fps}")
+        if str(path) == "":     # Path("") is "." (the current directory): it said "not a regular video file"
+            raise StereoObjBAError(f"video {key!r}: the video's path is empty")
         if key in ("left", spec.rig.left):
             k, label = ("rig", "left"), f"rig left ({spec.rig.left})"
         elif key in ("right", spec.rig.right):
@@ -1217,6 +1270,20 @@ class _Source:
     video_count: int | None = None    # its samples at the fps (None: unknown), from _check_video
     video_native_fps: float | None = None   # its frame rate as the container gives it (None: unknown)
     stamps: dict = field(default_factory=dict)   # frame -> [size, mtime_ns] of its image file when listed
+    camera: str = ""                  # its camera's name in scene.json
+
+    def describe(self, root: Path) -> dict:
+        """What detect.json records of it (``sources``): {"images": folder} or {"video": path, "fps"}, the
+        path relative to the scene directory ``root`` if the video is inside it (a scene moved or mounted
+        elsewhere is resumed from its own video), else absolute."""
+        if self.video is None:
+            return {"images": self.rel}
+        p = Path(self.video[0]).resolve()
+        try:
+            where = p.relative_to(Path(root).resolve()).as_posix()
+        except ValueError:
+            where = str(p)
+        return {"video": where, "fps": float(self.video[1])}
 
 
 @dataclass
@@ -1242,7 +1309,7 @@ def _plan(root: Path, spec, vids: dict, notes: list) -> list[_Stream]:
 
     def source(key, view, folder, rel, cam, skipped):
         cm = spec.cameras[cam]
-        src = _Source(view, rel, (cm.width, cm.height))
+        src = _Source(view, rel, (cm.width, cm.height), camera=cam)
         if key in vids:
             src.video, src.rel = vids[key], str(vids[key][0])
         elif folder.is_dir():
@@ -1432,14 +1499,15 @@ def _run_stream(runner: _Runner, stream: _Stream, out: _Output, known_ids: dict,
     bar = _Progress(stream.name, sum(n or 0 for *_, n in todo) or None, progress,
                     approx=any(src.video for src, *_ in todo))
     t0 = last_write = time.perf_counter()
-    n = 0
+    tried, first_error = {}, {}          # per view: images tried, the first that could not be read
     try:
         for src, tasks, _ in todo:
             for (f, view, target, name, stamp), dets, err in runner.run(tasks):
-                n += 1
+                tried[view] = tried.get(view, 0) + 1
                 bar.update()
                 if err is not None:
                     stream.skipped.append({"name": name, "reason": err})
+                    first_error.setdefault(view, (name, err))
                     continue
                 st["images_read"] += 1
                 views[view]["images_read"] += 1
@@ -1467,6 +1535,22 @@ def _run_stream(runner: _Runner, stream: _Stream, out: _Output, known_ids: dict,
             out.checkpoint()                # after an error or Ctrl-C: a re-run resumes from here
         raise
     bar.close()
+    # a camera none of whose images could be read, now or by an earlier run (every image the wrong size for
+    # scene.json, say): an error, not an empty file and exit 0. A resume that retries only images it could not
+    # read before is not one.
+    failed = [src for src in stream.sources if tried.get(src.view) and not views[src.view]["images_read"]
+              and not views[src.view]["already_done"]]
+    if failed:
+        src = failed[0]
+        name, err = first_error[src.view]
+        after = "left as it was"
+        if st["images_read"]:   # the rig's other view was read: kept for a resume, as after any error
+            out.checkpoint()
+            if not out.dirty:
+                after = f"has the {'left' if src.view == 'right' else 'right'} views read, for a resume"
+        raise StereoObjBAError(
+            f"no image of camera {src.camera}{f' (rig {src.view})' if src.view else ''} could be read "
+            f"({tried[src.view]} tried; the first, {name}: {err}); {out.path} {after}")
     if rows or stream.sources:
         if not out.finish(read_any=st["images_read"] > 0):
             st["kept_earlier"] = True
@@ -1477,7 +1561,7 @@ def _run_stream(runner: _Runner, stream: _Stream, out: _Output, known_ids: dict,
     dt = time.perf_counter() - t0
     st["already_done"] = sum(v["already_done"] for v in views.values())
     st["frames_listed"] = len(rows)
-    st["images_per_s"] = round(n / dt, 2) if n and dt > 0 else 0.0
+    st["images_per_s"] = round(st["images_read"] / dt, 2) if dt > 0 else 0.0     # the skipped ones not counted
     st["seconds"] = round(dt, 3)
     if stream.name == "rig":
         st["views"] = views
@@ -1496,22 +1580,45 @@ class _Provenance:
     resumed by the default): it is refused. A file it does not list (simulate's, an older detect's) is
     resumed, with a note. The entry is written after each write of its file, so it describes its rows. It
     also keeps each image file's (size, mtime_ns) when read (``images``): a resume detects an image again
-    that another file of the same name replaced."""
+    that another file of the same name replaced; and where each view's rows came from (``sources``: an image
+    folder, or a video and its --fps): a resume from another source is refused (a static camera's rows have
+    no stamp to tell a video's sampling by, and a rig's image frames and a video's samples number frames
+    differently)."""
 
     def __init__(self, root: Path, config: dict, notes: list):
         self.path = root / "detections" / PROVENANCE
         self.config, self.files, self.images = config, {}, {}
         self.unknown = set()            # files resumed with rows of no record: they stay unlisted
+        self.outputs: dict[str, _Output] = {}      # file name -> its output (for the views its rows list)
+        self.now: dict[str, dict] = {}             # file name -> {view: this run's source (_Source.describe)}
+        self.before: dict[str, dict] = {}          # file name -> {view: the recorded source} as read
         try:
             d = json.loads(self.path.read_text(encoding="utf-8")) if self.path.is_file() else {}
             self.files = {str(k): v for k, v in d.get("files", {}).items() if isinstance(v, dict)}
         except (OSError, ValueError, AttributeError):     # as if it listed nothing: each file of rows a note
             notes.append(f"{self.path}: unreadable, so which detector made the earlier detections is not known")
 
+    def cover(self, out: "_Output", sources: list) -> None:
+        """This run writes ``out`` from ``sources`` (its _Source list)."""
+        name = out.path.name
+        self.outputs[name] = out
+        self.now[name] = {src.view or "tags": src.describe(self.path.parent.parent) for src in sources}
+        self.before[name] = _recorded_sources(self.files.get(name))
+
+    def _conflict(self, name: str, recorded: dict, views: set) -> tuple[str, dict, dict] | None:
+        """The first (view, recorded source, this run's) of ``views`` whose sources differ."""
+        for view, new in sorted(self.now.get(name, {}).items()):
+            old = recorded.get(view)
+            if view in views and old is not None and old != new:
+                return view, old, new
+        return None
+
     def check(self, out: "_Output", notes: list) -> None:
-        """Before a resume adds rows to ``out``'s earlier ones: they must be this run's detector's."""
+        """Before a resume adds rows to ``out``'s earlier ones: they must be this run's detector's, and from
+        this run's sources (the same image folder, or the same video at the same --fps)."""
         if not out.rows:
             return
+        self._check_sources(out, notes)
         made = self.files.get(out.path.name)
         if made is None:
             self.unknown.add(out.path.name)
@@ -1524,9 +1631,32 @@ class _Provenance:
                 f"{_describe(self.config)}: a resume would mix the two in one file. Pass --no-resume to detect "
                 f"every image again, or the options of the earlier run to resume it")
 
+    def _check_sources(self, out: "_Output", notes: list) -> None:
+        name = out.path.name
+        views = {k for r in out.rows.values() for k in ("tags", "left", "right") if k in r}
+        if name in self.files and "sources" not in self.files[name] and views & set(self.now.get(name, {})):
+            notes.append(f"{out.path}: {self.path} does not say which images or video its frames came from (an "
+                         f"older detect's record): resumed from this run's")
+        c = self._conflict(name, self.before.get(name, {}), views)
+        if c is None:
+            return
+        view, old, new = c
+        what = "tags" if view == "tags" else f"{view} views"
+        key = f"files.{name}.sources.{view}"
+        if "video" in old and "video" in new and old["video"] == new["video"]:
+            key += ".fps"
+            tail = f"; resume with --fps {old['fps']:g}"
+        else:
+            key += ".video" if "video" in old and "video" in new else ""
+            tail = f"; resume from {_source_text(old)}"
+        raise SceneFormatError(str(self.path), f"{out.path}: its {what} were detected from {_source_text(old)}, "
+                               f"this run reads {_source_text(new)}: a resume would mix the two samplings in one "
+                               f"file{tail}, or pass --no-resume to detect every frame again", key=key)
+
     def _same(self, made: dict) -> bool:
-        """Whether a file's record names this run's detector, family and parameters (its image stamps aside)."""
-        return {k: v for k, v in made.items() if k != "images"} == self.config
+        """Whether a file's record names this run's detector, family and parameters (its image stamps and
+        sources aside)."""
+        return {k: v for k, v in made.items() if k not in ("images", "sources")} == self.config
 
     def images_of(self, name: str) -> dict:
         """image name -> [size, mtime_ns] of the images detected into file ``name`` (kept up to date)."""
@@ -1538,14 +1668,23 @@ class _Provenance:
         """Before file ``name`` is written with this run's rows: a record of another detector goes first, so a
         failed or interrupted run between the two writes leaves no record (a note), never a wrong one."""
         made = self.files.get(name)
-        if made is not None and not self._same(made):
+        if made is not None and (not self._same(made) or
+                                 self._conflict(name, _recorded_sources(made), {"tags", "left", "right"})):
             del self.files[name]
             self._save()
 
     def record(self, name: str) -> None:
         if name in self.unknown:        # its rows are partly of a detector not known: no record to give
             return
-        self.files[name] = {**self.config, "images": self.images_of(name)}
+        entry = {**self.config, "images": self.images_of(name)}
+        out = self.outputs.get(name)
+        if out is not None:         # each view the rows list: this run's source, else the one recorded before
+            now, before = self.now.get(name, {}), self.before.get(name, {})
+            views = {k for r in out.rows.values() for k in ("tags", "left", "right") if k in r}
+            sources = {v: now.get(v) or before.get(v) for v in sorted(views) if now.get(v) or before.get(v)}
+            if sources:
+                entry["sources"] = sources
+        self.files[name] = entry
         self._save()
 
     def _save(self) -> None:
@@ -1563,6 +1702,21 @@ def _stamp(path) -> list | None:
     except OSError:
         return None
     return [st.st_size, st.st_mtime_ns]
+
+
+def _recorded_sources(made) -> dict:
+    """{view: source} of a detect.json file entry (none, or not an object: {})."""
+    sources = made.get("sources") if isinstance(made, dict) else None
+    return {str(k): v for k, v in sources.items() if isinstance(v, dict)} if isinstance(sources, dict) else {}
+
+
+def _source_text(d: dict) -> str:
+    """A recorded source (_Source.describe) in words."""
+    if "video" in d:
+        fps = d.get("fps")
+        return f"the video {d.get('video')} at --fps {fps:g}" if isinstance(fps, (int, float)) else \
+            f"the video {d.get('video')}"
+    return f"the images of {d.get('images')}/"
 
 
 def _describe(config: dict) -> str:
@@ -1619,8 +1773,12 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
             (camera, (path, fps)) pairs (two for one camera: an error); the video replaces
             that camera's image folder; frames are sampled at ``fps`` and numbered 0, 1, ... in
             sampling order (a rig frame's ``stamp`` is its left video time). A static camera's
-            video still needs images/<camera>/targets.json. Resume assumes the same fps. Every
-            video is opened and its first frame decoded before any detection.
+            video still needs images/<camera>/targets.json. A resume from another source than
+            the earlier run's (its images or another video, another fps; detect.json's ``sources``)
+            is refused. The rig's two videos take one fps, and if their own frame rates differ, at
+            most the lower one: above a video's rate its frames are taken one by one, numbered by
+            frame, not by time. Every video is opened and its first frame decoded before any
+            detection.
         progress: a progress bar on stderr (images, images/s, ETA).
         resume: keep the frames the existing detections/*.jsonl already list and skip their
             images (a rig view counts as done when its key is in the frame's line); False redoes
@@ -1635,7 +1793,9 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
     Every frame whose image was read is listed, even without tags; an id seen twice in one
     image is left out of it (``duplicate_ids``); ids scene.json does not list are written and
     counted (``unknown_ids``). Undecodable, missing, wrongly named or wrongly sized images and
-    static frames outside targets.json's ranges are reported in ``skipped`` and left out.
+    static frames outside targets.json's ranges are reported in ``skipped`` and left out; but a
+    camera none of whose images could be read (and none was before) is an error, its file left
+    as it was (``images_per_s`` counts the images read).
 
     Returns:
         summary: {"detector", "workers", "seconds", "cameras": {static camera or "rig":
@@ -1654,8 +1814,10 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
 
     Raises:
         SceneFormatError: a missing or broken targets.json, scene.json or existing detections file
-            (with ``resume``), a video that cannot be opened or read or is not its camera's size.
-        StereoObjBAError: a bad ``videos`` argument; detections/ cannot be written.
+            (with ``resume``), a video that cannot be opened or read or is not its camera's size, a
+            resume from another source (detect.json's key named).
+        StereoObjBAError: a bad ``videos`` argument; detections/ cannot be written; no image of a
+            camera could be read.
 
     Example:
         >>> s = detect_scene("data_samples/rendered", workers=2)       # doctest: +SKIP
@@ -1684,6 +1846,7 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
             if src.video is not None:
                 cam = stream.name if src.view is None else getattr(spec.rig, src.view)
                 src.video_count, src.video_native_fps = _check_video(*src.video, cam, src.size)
+    _check_rig_rates(streams)
     _check_detections_folder(root)
     made = not os.path.lexists(root / "detections")
     try:
@@ -1706,6 +1869,7 @@ def _detect_locked(root, spec, streams, detector, workers, progress, resume, par
                                   "params": json.loads(json.dumps(params or {}, sort_keys=True))}, notes)
         for stream, out in zip(streams, outputs):
             _check_resume_stamps(stream, out)
+            prov.cover(out, stream.sources)
             prov.check(out, notes)
             out.written, out.writing = prov.record, prov.before_write
             if not resume:              # every image read again: the earlier stamps go with the earlier rows

@@ -100,6 +100,9 @@ def _percentiles(x: np.ndarray) -> dict:
 
 def evaluate(scene: Scene, est: SceneEstimate, truth: SceneEstimate) -> dict:
     """Errors of ``est`` against ``truth``: a plain dict (see module docstring)."""
+    from .scene import as_estimate, as_scene
+    scene, est = as_scene(scene, "evaluate"), as_estimate(est, "evaluate")
+    truth = as_estimate(truth, "evaluate", "ground truth")
     out = {"objects": {}, "rig": {}, "static_cameras": {}, "markers": {}}
     # the rig frames solved in both (none: no label or rig metrics, left out rather than NaN)
     common, ie, it = np.intersect1d(np.asarray(est.rig_frames, np.int64), np.asarray(truth.rig_frames, np.int64),

@@ -28,6 +28,7 @@ from .scene import BOARD, LEFT, MARKERS, RIGHT, Scene, SceneEstimate
 PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP, cv2.SOLVEPNP_EPNP, cv2.SOLVEPNP_ITERATIVE)
 # per rig frame: planar IPPE and SQPnP (SQPnP alone fails on coplanar table markers); the previous frame competes
 RIG_PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP)
+RIG_BOTH_VIEWS_CORNERS = 8     # a rig frame whose fuller view has this many corners or fewer is posed from both views' PnP
 STALE_FACTOR, STALE_PX = 2.0, 2.0   # a warm start's value is not used if its RMS > 2 x a fresh seed's + 2 px
 MAX_FRAME_RMS_PX = 10.0   # a rig frame whose best pose reprojects worse than this (whitened RMS x sigma) is left out
 
@@ -398,6 +399,24 @@ def init_markers(scene: Scene, meas: Measurements, world_T_static: dict[str, np.
     return corners, squares, unused
 
 
+def _rule_passes(rule, n_markers: int, n_corners: int) -> bool:
+    return n_markers >= rule.min_markers or n_corners >= rule.min_corners
+
+
+def _placed_rule_ok(meas: Measurements, marker_world: dict, frames: np.ndarray) -> np.ndarray:
+    """(len(frames),) bool: each frame passes the valid-frame rule counting only placed markers' corners."""
+    rule = meas.rule
+    if rule is None or not len(frames):
+        return np.ones(len(frames), bool)
+    rc = meas.rig
+    m = np.isin(rc.tag, list(marker_world)) & np.isin(rc.frame, frames)
+    fi = np.searchsorted(frames, rc.frame[m])
+    n_c = np.bincount(fi, minlength=len(frames))
+    pair = np.unique(fi.astype(np.int64) * 10**9 + rc.tag[m])
+    n_m = np.bincount(pair // 10**9, minlength=len(frames))
+    return (n_m >= rule.min_markers) | (n_c >= rule.min_corners)
+
+
 def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarray], skip=None):
     """world_T_left (F, 4, 4) for the valid frames that PnP can pose; frames; left-out list.
     ``skip``: frames not to pose (a warm start has them)."""
@@ -419,16 +438,30 @@ def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarra
                 for f in np.setdiff1d(todo, frames)]
     poses, kept = [], []
     prev = None
+    rule = meas.rule
     for f, idx in zip(frames, groups):
-        # candidates: every PnP solution in the view with more corners (both of IPPE's) and the previous
-        # frame's pose; the one that reprojects best in BOTH views wins (one small tag's flipped pose can
-        # fit one view as well as the true one)
-        v = LEFT if 2 * int(np.sum(view[idx] == LEFT)) >= len(idx) else RIGHT
-        sv = idx[view[idx] == v]
+        if rule is not None:
+            # the valid-frame rule again, on the corners of placed markers only: one tag left in one view
+            # has two poses (IPPE's) that fit it alike, and the flipped one had been kept 84 deg, 0.95 m off
+            n_m = len(np.unique(tag[idx]))
+            if not _rule_passes(rule, n_m, len(idx)):
+                left_out.append({"frame": int(f), "reason": f"{n_m} placed marker{'s' if n_m != 1 else ''}, "
+                                 f"{len(idx)} corners of placed markers (needs {rule.min_markers} markers or "
+                                 f"{rule.min_corners} corners; see unused_markers)"})
+                continue
+        # candidates: every PnP solution in each view with 4 or more corners (both of IPPE's) and the
+        # previous frame's pose; the one that reprojects best in BOTH views wins (one small tag's flipped
+        # pose can fit one view as well as the true one, and a corner detected off spoils one view's PnP:
+        # the other view's is then the one near the truth)
         cands = [] if prev is None else [prev]
-        if len(sv) >= 4:
-            cands += [c_T_w if v == LEFT else rig.left_T_right @ c_T_w                  # left_T_world
-                      for c_T_w in pnp_candidates(wp[sv], uv[sv], K2[v], RIG_PNP_SOLVERS)]
+        major = LEFT if 2 * int(np.sum(view[idx] == LEFT)) >= len(idx) else RIGHT
+        for v in (major, 1 - major):
+            sv = idx[view[idx] == v]
+            # the other view's PnP too where the view with more corners has 2 tags or fewer (PnP of more
+            # is not turned by one corner; the other view's costs a third of the stage)
+            if len(sv) >= 4 and (v == major or np.sum(view[idx] == major) <= RIG_BOTH_VIEWS_CORNERS):
+                cands += [c_T_w if v == LEFT else rig.left_T_right @ c_T_w                  # left_T_world
+                          for c_T_w in pnp_candidates(wp[sv], uv[sv], K2[v], RIG_PNP_SOLVERS)]
         if not cands:
             left_out.append({"frame": int(f), "reason": "PnP failed in both views"})
             continue
@@ -821,7 +854,8 @@ def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, f
         kw = keypoints_world[name]
         ok = np.all(np.isfinite(kw), 1)
         if ok.sum() >= 3:
-            out[name] = kabsch(obj.keypoints[ok], kw[ok])
+            out[name] = (kabsch(obj.keypoints[ok], kw[ok]) if ck is None else
+                         _consensus_kabsch(scene, ck, frames, world_T_left, oi, kw, ok))
             continue
         aside = []
         poses = object_frame_poses(scene, ck, frames, world_T_left, oi, aside) if ck is not None else {}
@@ -836,6 +870,77 @@ def fit_objects(scene: Scene, keypoints_world: dict[str, np.ndarray], ck=None, f
                    f"of posed frames and no view with 4 clicked keypoints (Procrustes needs 3 triangulated keypoints, "
                    f"PnP 4 clicks in one view)")
     return out
+
+
+KABSCH_MAX_TRIPLES = 300    # a consensus seed tries every triple of triangulated keypoints up to this many (else a fixed sample)
+
+
+def _click_costs(scene: Scene, ck, rows, cam, T: np.ndarray) -> np.ndarray:
+    """(c, n): per candidate pose T (c, 4, 4) of a rigid object, each of its clicks ``rows``' whitened squared
+    residual capped at CONSENSUS_MARGIN (a click behind its camera: the cap)."""
+    obj_kp = scene.spec.objects[list(scene.spec.objects)[int(ck.obj[rows[0]])]].keypoints[ck.keypoint[rows]]
+    cTw, K = cam
+    wp = obj_kp[None] @ T[:, :3, :3].transpose(0, 2, 1) + T[:, None, :3, 3]                # (c, n, 3)
+    pc = (cTw[None, :, :3, :3] @ wp[..., None])[..., 0] + cTw[None, :, :3, 3]
+    front = pc[..., 2] > 1e-9
+    z = np.where(front, pc[..., 2], 1.0)
+    uv = np.stack([K[None, :, 0, 0] * pc[..., 0] / z + K[None, :, 0, 2],
+                   K[None, :, 1, 1] * pc[..., 1] / z + K[None, :, 1, 2]], -1)
+    e = (ck.sqrt_info[rows][None] @ (uv - ck.uv[rows][None])[..., None])[..., 0]
+    e2 = np.where(front, np.sum(e ** 2, -1), np.inf)
+    return np.minimum(e2, CONSENSUS_MARGIN)
+
+
+def _consensus_kabsch(scene: Scene, ck, frames, world_T_left, oi: int, kw: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Object oi's pose from its triangulated keypoints ``kw[ok]`` (3 or more), robust to a wrong one.
+
+    A click off along the stereo baseline triangulates far off with no residual to show it (two views
+    leave no redundancy along the epipolar line), and Procrustes of all the points took it at face value:
+    one such click 120-200 px off put the seed 0.17-1 m off and lost the object. So every triple of the
+    points is tried as well (all of them up to KABSCH_MAX_TRIPLES), each pose scored by the object's clicks
+    (capped whitened squared residuals, the PnP consensus's cap), and the best is refitted on the points
+    whose clicks it explains."""
+    obj = list(scene.spec.objects.values())[oi]
+    idx = np.flatnonzero(ok)
+    T_all = kabsch(obj.keypoints[idx], kw[idx])
+    if len(idx) < 4:
+        return T_all
+    rows = np.flatnonzero((ck.obj == oi) & np.isin(ck.frame, frames))
+    if len(rows) == 0:
+        return T_all
+    from itertools import combinations
+    from math import comb
+    if comb(len(idx), 3) <= KABSCH_MAX_TRIPLES:
+        triples = np.array(list(combinations(range(len(idx)), 3)))
+    else:
+        g = np.random.default_rng(0)
+        triples = np.array([g.choice(len(idx), 3, replace=False) for _ in range(KABSCH_MAX_TRIPLES)])
+    src, dst = obj.keypoints[idx[triples]], kw[idx[triples]]                            # (t, 3, 3) each
+    src_c, dst_c = src - src.mean(1, keepdims=True), dst - dst.mean(1, keepdims=True)
+    spread = np.linalg.svd(src_c, compute_uv=False)[:, 1]
+    src, dst, src_c, dst_c = (a[spread >= MIN_SPREAD_M] for a in (src, dst, src_c, dst_c))   # a line fixes no rotation
+    U, _, Vt = np.linalg.svd(src_c.transpose(0, 2, 1) @ dst_c)                           # Kabsch of every triple
+    D = np.tile(np.eye(3), (len(U), 1, 1))
+    D[:, 2, 2] = np.sign(np.linalg.det(Vt.transpose(0, 2, 1) @ U.transpose(0, 2, 1)))
+    R = Vt.transpose(0, 2, 1) @ D @ U.transpose(0, 2, 1)
+    Ts = np.tile(np.eye(4), (len(R) + 1, 1, 1))
+    Ts[0] = T_all
+    Ts[1:, :3, :3] = R
+    Ts[1:, :3, 3] = dst.mean(1) - (R @ src.mean(1)[..., None])[..., 0]
+    cands = list(Ts)
+    cam = _click_cameras(scene, ck, rows, frames, world_T_left)
+    e2 = _click_costs(scene, ck, rows, cam, Ts)
+    costs = e2.sum(1)
+    b = int(np.argmin(costs))
+    if b == 0:
+        return T_all
+    # refit on the points every click of which the best pose explains
+    keep = ~np.isin(idx, ck.keypoint[rows[e2[b] >= CONSENSUS_MARGIN]])
+    if keep.sum() >= 3:
+        T_in = kabsch(obj.keypoints[idx[keep]], kw[idx[keep]])
+        if _click_costs(scene, ck, rows, cam, T_in[None]).sum() <= costs[b]:
+            return T_in
+    return cands[b]
 
 
 def _frame_rms(scene: Scene, meas: Measurements, marker_world: dict, frames: np.ndarray, world_T_left: np.ndarray):
@@ -953,6 +1058,8 @@ def sequential_pipeline(scene: Scene, meas: Measurements, resolve_symmetry: bool
         # ... and reproject their corners as a posed frame must (else PnP poses them again: a stale start)
         kept[kept] = _frame_rms(scene, meas, corners, start.rig_frames[kept],
                                 np.asarray(start.world_T_left)[kept]) <= MAX_FRAME_RMS_PX
+        # ... and pass the valid-frame rule on the corners of placed markers, as init_rig's frames must
+        kept[kept] = _placed_rule_ok(meas, corners, start.rig_frames[kept])
         T_new, f_new, left_out = init_rig(scene, meas, corners, skip=start.rig_frames[kept])
         frames = np.concatenate([start.rig_frames[kept], f_new])
         order = np.argsort(frames, kind="stable")

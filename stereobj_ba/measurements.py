@@ -21,7 +21,7 @@ import numpy as np
 
 from .camera import CameraModel, ideal_sqrt_information
 from .errors import StereoObjBAError
-from .recipe import GraphRecipe
+from .recipe import GraphRecipe, ValidFrames
 from .scene import BOARD, LEFT, RIGHT, Scene
 
 
@@ -93,6 +93,8 @@ class Measurements:
     valid_frames: np.ndarray                     # (m,) sorted rig frames passing the rule
     left_out: list[dict] = field(default_factory=list)   # [{"frame", "reason"}] frames failing it
     ignored: dict[str, int] = field(default_factory=dict)  # unknown tag ids etc., counted
+    rule: ValidFrames | None = None              # the valid-frame rule applied (init_rig applies it again to
+                                                 # the corners of placed markers)
 
 
 VIEW_NAMES = ("left", "right")
@@ -101,6 +103,30 @@ VIEW_NAMES = ("left", "right")
 def _ideal(camera: CameraModel, uv_raw: np.ndarray, sigma: np.ndarray):
     uv = camera.to_ideal(uv_raw)
     return uv, ideal_sqrt_information(camera, uv, sigma)
+
+
+STATIC_OFF_MEDIAN_PX = 2.0    # a static camera's detection this far (any corner) from its tag's median, and
+STATIC_OFF_MEDIAN_RATIO = 6.0  # this many times the group's median such distance, is left out of the average
+
+
+def _far_from_median(group: np.ndarray, n_groups: int, corners: np.ndarray) -> np.ndarray:
+    """(n,) bool: detections (corners (n, 4, 2) of a static camera, grouped by (target, tag)) whose
+    farthest corner lies over max(STATIC_OFF_MEDIAN_PX, STATIC_OFF_MEDIAN_RATIO x the group's median of
+    that distance) from the group's per-coordinate median. The camera does not move, so its detections
+    of one tag agree to the jitter; a plain mean let one misread id (a neighbour's tag decoded as this
+    one) move a marker 1.3 mm and the static camera 2.1 mm, and read the static sigma 3.4x. A group of
+    1 or 2 detections keeps them all (no majority to tell)."""
+    far = np.zeros(len(group), bool)
+    order = np.argsort(group, kind="stable")
+    starts = np.searchsorted(group[order], np.arange(n_groups + 1))
+    for g in range(n_groups):
+        rows = order[starts[g]:starts[g + 1]]
+        if len(rows) < 3:
+            continue
+        c = corners[rows]
+        d = np.linalg.norm(c - np.median(c, axis=0), axis=2).max(1)
+        far[rows] = d > max(STATIC_OFF_MEDIAN_PX, STATIC_OFF_MEDIAN_RATIO * float(np.median(d)))
+    return far
 
 
 def static_corners(scene: Scene, recipe: GraphRecipe, ignored: dict) -> StaticCorners:
@@ -116,9 +142,16 @@ def static_corners(scene: Scene, recipe: GraphRecipe, ignored: dict) -> StaticCo
         if n_unknown:
             ignored[f"{cname}: unknown tag ids"] = n_unknown
         t, tag, corners = det.target[known], det.tag[known], det.corners[known]
-        # one group per (target, tag); average the corners over frames
+        # one group per (target, tag); average the corners over frames, but for detections far from the
+        # group's median (a misread id, a tag moved or knocked between frames)
         gkey = t.astype(np.int64) * 10**9 + tag
-        uniq, inv, counts = np.unique(gkey, return_inverse=True, return_counts=True)
+        uniq, inv = np.unique(gkey, return_inverse=True)
+        far = _far_from_median(inv, len(uniq), corners)
+        if far.any():
+            ignored[f"{cname}: detections off their tag's median over frames (a misread id, a tag that moved)"] = \
+                int(far.sum())
+            inv, corners = inv[~far], corners[~far]
+        counts = np.bincount(inv, minlength=len(uniq))
         sums = np.zeros((len(uniq), 4, 2))
         np.add.at(sums, inv, corners)
         mean = sums / counts[:, None, None]
@@ -208,6 +241,53 @@ def rig_corners(scene: Scene, recipe: GraphRecipe, ignored: dict, previous: "Rig
     return RigCorners(frame, view, tag, corner, uv_raw, uv, sigma, S, line), valid, left_out
 
 
+def _check_held(scene: Scene) -> None:
+    """What the readers check of a file, checked of detections and clicks a caller built in memory (a
+    Scene, or Annotations, made in code or edited with dataclasses.replace): each a one-line
+    StereoObjBAError naming the file and line the row stands for, not an IndexError deep inside."""
+    for cam in scene.spec.static_cameras:
+        d = scene.static.get(cam)
+        if d is None:
+            raise StereoObjBAError(f"static camera {cam!r} of scene.json has no detections in the Scene (its "
+                                   f"static dict): give it StaticDetections, empty if it saw nothing")
+        if len(d.tag):
+            bad = np.flatnonzero(~np.all(np.isfinite(d.corners.reshape(len(d.tag), -1)), 1))
+            if len(bad):
+                raise StereoObjBAError(f"detections/{cam}.jsonl:{d.line[bad[0]]}: key 'tags.{d.tag[bad[0]]}': a "
+                                       f"corner is not finite")
+    r = scene.rig
+    if len(r.tag):
+        bad = np.flatnonzero((r.view != LEFT) & (r.view != RIGHT))
+        if len(bad):
+            raise StereoObjBAError(f"detections/rig.jsonl:{r.line[bad[0]]}: view {r.view[bad[0]]} is neither "
+                                   f"left ({LEFT}) nor right ({RIGHT})")
+        bad = np.flatnonzero(~np.all(np.isfinite(r.corners.reshape(len(r.tag), -1)), 1))
+        if len(bad):
+            i = bad[0]
+            raise StereoObjBAError(f"detections/rig.jsonl:{r.line[i]}: key '{VIEW_NAMES[r.view[i]]}.{r.tag[i]}': a "
+                                   f"corner is not finite")
+    a = scene.annotations
+    if not len(a):
+        return
+    objects = scene.spec.objects
+    names = np.array([str(o) for o in a.object], object)
+    n_kp = np.array([len(objects[o].keypoints) if o in objects else 0 for o in names])
+    sg = np.asarray(a.sigma_px, float)
+    checks = (
+        (n_kp == 0, "object", lambda i: f"{names[i]!r} is not an object of scene.json ({', '.join(map(repr, objects))})"),
+        ((a.view != LEFT) & (a.view != RIGHT), "view", lambda i: f"{a.view[i]} is neither left ({LEFT}) nor right "
+                                                                f"({RIGHT})"),
+        ((a.keypoint < 0) | (a.keypoint >= n_kp), "keypoint", lambda i: f"{a.keypoint[i]} is not a keypoint of "
+                                                                       f"{names[i]!r} (0..{n_kp[i] - 1})"),
+        (~np.all(np.isfinite(a.uv), 1), "uv", lambda i: f"not finite ({a.uv[i].tolist()})"),
+        (~np.isnan(sg) & ~(np.isfinite(sg) & (sg > 0)), "sigma_px",          # NaN: the recipe's sigma
+         lambda i: f"must be a positive number, got {sg[i]}"))
+    for bad, key, say in checks:
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise StereoObjBAError(f"annotations.jsonl:{a.line[i]}: key '{key}': {say(i)}")
+
+
 def clicks(scene: Scene, recipe: GraphRecipe) -> Clicks:
     ann = scene.annotations
     names = list(scene.spec.objects)
@@ -242,6 +322,7 @@ def clicks(scene: Scene, recipe: GraphRecipe) -> Clicks:
 def build_measurements(scene: Scene, recipe: GraphRecipe, previous: "Measurements | None" = None) -> Measurements:
     """All measurement tables of a scene under a recipe's noise and valid-frame rule. ``previous``: an
     earlier build's tables for the same scene spec (see :func:`rig_corners`)."""
+    _check_held(scene)
     ignored: dict[str, int] = {}
     st = static_corners(scene, recipe, ignored)
     rc, valid, left_out = rig_corners(scene, recipe, ignored, previous.rig if previous is not None else None)
@@ -251,4 +332,4 @@ def build_measurements(scene: Scene, recipe: GraphRecipe, previous: "Measurement
         where = ", ".join(f"line {int(ck.line[i])}: frame {int(ck.frame[i])}" for i in orphan[:3])
         ignored[f"clicks in frames rig.jsonl does not list (annotations.jsonl {where}"
                 f"{', ...' if len(orphan) > 3 else ''})"] = len(orphan)
-    return Measurements(st, rc, ck, valid, left_out, ignored)
+    return Measurements(st, rc, ck, valid, left_out, ignored, recipe.valid_frames)

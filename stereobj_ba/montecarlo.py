@@ -78,15 +78,22 @@ def _sample(meas, pred: dict, scales: dict, rng) -> object:
 _STATE = {}
 
 
+def _state(scene, sol, recipe, scales, click_rows, pred, meas) -> dict:
+    return dict(scene=scene, sol=sol, recipe=recipe, scales=scales, click_rows=click_rows, pred=pred, meas=meas)
+
+
 def _init_worker(scene, sol, recipe, scales, click_rows, pred, meas, parent: int | None = None):
+    """A worker process's state (one per process: the module's _STATE)."""
     from .procs import die_with_parent
-    die_with_parent(parent)          # a worker process dies with the command (None: this process)
-    _STATE.update(scene=scene, sol=sol, recipe=recipe, scales=scales, click_rows=click_rows, pred=pred, meas=meas)
+    die_with_parent(parent)          # a worker process dies with the command
+    _STATE.update(_state(scene, sol, recipe, scales, click_rows, pred, meas))
 
 
-def _run(seed: int) -> dict:
+def _run(seed: int, state: dict | None = None) -> dict:
+    """One re-solve; ``state``: in the calling process (workers=1) its own, so that two threads' runs
+    do not share the module's (a second thread's scene had replaced the first's mid-run)."""
     from .solve import extract_estimate, optimize
-    s = _STATE
+    s = _STATE if state is None else state
     meas = _sample(s["meas"], s["pred"], s["scales"], np.random.default_rng(seed))
     bundle = _graph_at(s["scene"], meas, s["recipe"], s["sol"], s["scales"], s["click_rows"])
     values, _, _, _, status = optimize(bundle, s["recipe"], s["scene"], warm=True)
@@ -102,15 +109,22 @@ _STATUS = ("status",)        # a re-solve's LM status, beside its objects' error
 def monte_carlo(scene: Scene, solution: SceneEstimate, report: CovarianceReport, n: int, *, workers: int = 2,
                 seed: int = 0) -> dict:
     """Re-solve ``n`` re-sampled scenes; per object the Monte Carlo keypoint RMSE beside the analytic one."""
+    from .scene import as_estimate, as_scene
+    scene, solution = as_scene(scene, "monte_carlo"), as_estimate(solution, "monte_carlo")
+    for what, v in (("n", n), ("workers", workers)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise StereoObjBAError(f"monte_carlo: {what} must be a positive integer, got {v!r}")
     recipe = report.recipe if report.recipe is not None else solved_recipe(solution)
     meas, click_rows, _ = solved_clicks(scene, build_measurements(scene, recipe), solution, recipe.outliers.downweight)
     pred = predicted_ideal(scene, meas, solution, click_rows)
     args = (scene, solution, recipe, report.sigma_scales, click_rows, pred, meas)
     seeds = [seed * 100003 + i for i in range(n)]
     workers = max(1, min(workers, os.cpu_count() or 1, n))
-    if workers == 1:
-        _init_worker(*args)
-        runs = [_run(s) for s in seeds]
+    if workers == 1 or mp.current_process().daemon:
+        # in this process (also inside a daemonic worker, a multiprocessing Pool's or Dask's, which may not
+        # start processes of its own)
+        state = _state(*args)
+        runs = [_run(s, state) for s in seeds]
     else:
         # an executor (a worker that dies, e.g. killed for memory, is an error, where a Pool would hang);
         # interrupted (Ctrl-C, SIGTERM), its queued chunks are cancelled and its workers stopped at once
@@ -120,16 +134,17 @@ def monte_carlo(scene: Scene, solution: SceneEstimate, report: CovarianceReport,
             runs = list(ex.map(_run, seeds, chunksize=max(1, n // (4 * workers))))
         except BaseException as e:
             procs = list((getattr(ex, "_processes", None) or {}).values())     # CPython's; no public handle
+            # a broken pool's own manager thread terminates and joins its workers (and may have taken them
+            # off _processes already): it is waited for too, so none outlives the error (seen under load in
+            # CI). Taken before shutdown, which drops the executor's handle on it.
+            manager = getattr(ex, "_executor_manager_thread", None)
             ex.shutdown(wait=False, cancel_futures=True)
             for p in procs:
                 p.terminate()
             for p in procs:
                 p.join(5)
-            # a broken pool's own manager thread terminates and joins its workers (and may have taken them
-            # off _processes already): wait for it too, so none outlives the error (seen under load in CI)
-            manager = getattr(ex, "_executor_manager_thread", None)                # CPython's, as above
             if manager is not None:
-                manager.join(5)
+                manager.join(10)
             if isinstance(e, BrokenProcessPool):
                 raise StereoObjBAError(f"a Monte Carlo worker process died (killed, e.g. for memory?): try fewer "
                                        f"--workers or samples than {workers} / {n}") from None

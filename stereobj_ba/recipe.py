@@ -107,6 +107,10 @@ class Optimizer:
 
 @dataclass(frozen=True)
 class GraphRecipe:
+    """A declarative recipe for the scene's graph (graphs/*.toml, :func:`load_recipe`): joint or
+    sequential, the noise model, robust kernels, outlier test, valid-frame rule, which families are free,
+    and the optimizer's settings. Frozen; change one with dataclasses.replace or ``with_noise``."""
+
     name: str
     description: str = ""
     mode: str = "joint"

@@ -272,3 +272,45 @@ class Flags(_ArrayEq):
     clicks: list[dict] = field(default_factory=list)
     relabels: list[dict] = field(default_factory=list)
     frames: list[dict] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------- library argument checks
+def as_scene(scene, where: str) -> Scene:
+    """``scene`` if it is a Scene, else a one-line StereoObjBAError (a path: load_scene it first)."""
+    from .errors import StereoObjBAError
+    if isinstance(scene, Scene):
+        return scene
+    hint = " (load_scene(path) reads a scene directory)" if isinstance(scene, (str, Path)) else ""
+    raise StereoObjBAError(f"{where}: expected a Scene, got {type(scene).__name__}{hint}")
+
+
+def as_estimate(value, where: str, what: str = "solution") -> SceneEstimate:
+    """A SceneEstimate from ``value``: itself, or a SolveResult's (anything with a SceneEstimate
+    ``estimate``); else a one-line StereoObjBAError."""
+    from .errors import StereoObjBAError
+    if isinstance(value, SceneEstimate):
+        return value
+    inner = getattr(value, "estimate", None)
+    if isinstance(inner, SceneEstimate):
+        return inner
+    raise StereoObjBAError(f"{where}: expected the {what} as a SceneEstimate (or the SolveResult of solve()), "
+                           f"got {type(value).__name__}")
+
+
+def as_frames(frames, where: str) -> "tuple[int, ...] | str | None":
+    """None, "all", or a tuple of ints from an iterable of integers; else a one-line StereoObjBAError (a
+    string other than "all" had been read character by character: "40" as frames 4 and 0)."""
+    from .errors import StereoObjBAError
+    if frames is None or (isinstance(frames, str) and frames == "all"):
+        return frames
+    bad = StereoObjBAError(f"{where}: frames must be \"all\" or an iterable of frame numbers (ints), got "
+                           f"{frames!r:.60}")
+    if isinstance(frames, (str, bytes)) or not hasattr(frames, "__iter__") or \
+            (isinstance(frames, np.ndarray) and frames.ndim != 1):
+        raise bad
+    out = []
+    for f in frames:
+        if isinstance(f, (bool, np.bool_)) or not isinstance(f, (int, np.integer)):
+            raise bad
+        out.append(int(f))
+    return tuple(out)

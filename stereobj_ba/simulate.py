@@ -61,7 +61,7 @@ from .recipe import ValidFrames
 from .visibility import KEYPOINT_HIT_TOL, ImageView, Occluder
 from .frames import inv_T, make_T, rodrigues, tag_corners_local, transform_points
 from .io.atomic import write_bytes_atomic
-from .io.scene_io import save_ground_truth, save_scene
+from .io.scene_io import quads_reversed, save_ground_truth, save_scene
 from .scene import (
     Annotations,
     BoardTag,
@@ -626,6 +626,7 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
     rig_ok = np.stack(rig_ok, 1)      # (n, 2, m)
     rig_ok &= g_miss.uniform(size=rig_ok.shape) >= noise.miss_rate
     rig_meas = _round_px(rig_uv + noise.rig_corner_px * g_rig.standard_normal(rig_uv.shape))
+    rig_ok &= ~quads_reversed(rig_meas)        # noise turned round (a detector reports no such quad)
     fi, vi, ti = np.nonzero(rig_ok)
     frames = np.arange(n_rig, dtype=np.int64)
     rig_det = RigDetections(frames, np.round(frames / FPS, 6), fi.astype(np.int64), vi.astype(np.int8),
@@ -652,6 +653,7 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
             jit = noise.static_jitter_px * g_static.standard_normal((n_st, m, 4, 2))
             det = np.broadcast_to(ok, (n_st, m)) & (g_miss.uniform(size=(n_st, m)) >= noise.miss_rate)
             meas = _round_px(uv + bias[None] + jit)
+            det &= ~quads_reversed(meas)
             f, t = np.nonzero(det)
             parts.append((f + phase * n_st, np.full(len(f), phase, np.int8), ids[t], meas[f, t]))
         fr = np.concatenate([p[0] for p in parts]).astype(np.int64)

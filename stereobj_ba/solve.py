@@ -9,6 +9,7 @@ Example:
 from __future__ import annotations
 
 import hashlib
+import json
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -90,20 +91,56 @@ def _hash_inputs(h, scene: Scene, with_annotations_file: bool) -> None:
             h.update(p.read_bytes())
 
 
-def input_hash(scene: Scene, recipe: GraphRecipe) -> str:
-    """sha256 over the scene's input files, its clicks and the recipe (recognises a stale solution).
-
-    The clicks are hashed as the scene holds them (object, frame, view, keypoint, pixels, sigma, line),
-    not as annotations.jsonl's bytes: a solve of clicks an annotation tool holds in memory (a live
-    Session) is not taken for a solve of the file until the file holds them too."""
-    h = hashlib.sha256()
-    _hash_inputs(h, scene, with_annotations_file=False)
+def _hash_clicks(h, scene: Scene) -> None:
     a = scene.annotations
     h.update(b"annotations")
     h.update("\0".join(str(o) for o in a.object).encode())
     for arr, dt in ((a.frame, np.int64), (a.view, np.int64), (a.keypoint, np.int64), (a.uv, np.float64),
                     (a.sigma_px, np.float64), (a.line, np.int64)):
         h.update(np.ascontiguousarray(arr, dt).tobytes())
+
+
+def files_input_hash(scene: Scene, recipe: GraphRecipe) -> str:
+    """The input hash of solutions made before the scene was hashed as held: scene.json's and the
+    detections files' bytes as the disk had them at solve time, and the clicks as held; only to tell such
+    a solution apart from one of other inputs."""
+    h = hashlib.sha256()
+    _hash_inputs(h, scene, with_annotations_file=False)
+    _hash_clicks(h, scene)
+    h.update(repr(recipe.settings_only()).encode())
+    return h.hexdigest()
+
+
+def _hash_arrays(h, label: str, obj, names) -> None:
+    h.update(label.encode() + b"\0")
+    for name in names:
+        a = np.asarray(getattr(obj, name))
+        h.update(f"{name}{a.shape}".encode())
+        if a.dtype.kind in "OUS":
+            h.update("\0".join(map(str, a.ravel())).encode("utf-8", "surrogatepass"))
+        else:
+            h.update(np.ascontiguousarray(a, np.float64 if a.dtype.kind == "f" else np.int64).tobytes())
+
+
+def input_hash(scene: Scene, recipe: GraphRecipe) -> str:
+    """sha256 over the scene as it is held (its spec, detections and clicks) and the recipe (recognises a
+    stale solution).
+
+    Everything is hashed as the Scene holds it, not as the files on disk have it: a solve of clicks an
+    annotation tool holds in memory (a live Session) is not taken for a solve of the file until the file
+    holds them too, and a scene changed on disk after it was loaded (or changed in memory) is not taken for
+    the one solved. (It had hashed scene.json's and detections/' bytes when the solve ran: detections moved
+    5 px on disk under a loaded scene gave a solution of the old ones the new files' hash.)"""
+    from .io.scene_io import scene_spec_to_json
+    h = hashlib.sha256()
+    h.update(json.dumps(scene_spec_to_json(scene.spec), sort_keys=True).encode("utf-8", "surrogatepass"))
+    for cam in scene.spec.static_cameras:
+        det = scene.static.get(cam)
+        if det is not None:
+            _hash_arrays(h, f"static {cam}", det, ("frame_numbers", "frame_targets", "frame", "target", "tag",
+                                                   "corners", "line"))
+    _hash_arrays(h, "rig", scene.rig, ("frame_numbers", "stamps", "frame", "view", "tag", "corners", "line"))
+    _hash_clicks(h, scene)
     h.update(repr(recipe.settings_only()).encode())
     return h.hexdigest()
 
@@ -627,6 +664,10 @@ def solve(scene: Scene, recipe: GraphRecipe | str = "default",
     the static cameras triangulated them, but that the optimised markers pose consistently, is posed
     and the scene solved again from the result (summary ``frames_reposed``; markers seeded 13-38 mm off
     left out 8 or 20 of 80 frames that a warm re-solve then took in)."""
+    from .scene import as_estimate, as_scene
+    scene = as_scene(scene, "solve")
+    if start is not None and not isinstance(start, SolveResult):
+        start = as_estimate(start, "solve: start")
     recipe = load_recipe(recipe) if not isinstance(recipe, GraphRecipe) else checked_recipe(recipe)
     if holds_a_family(recipe):
         start = None

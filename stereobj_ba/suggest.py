@@ -55,6 +55,9 @@ RIGHT_VIEW_PRIOR_FRAMES = 4.0   # the prior's weight, in annotated frames (right
 
 @dataclass(frozen=True)
 class Suggestion:
+    """One frame :func:`suggest_frames` proposes to annotate next: its number, the object's keypoints
+    visible in its left view, and the keypoint RMSE predicted after clicking it (information method)."""
+
     frame: int
     visible_keypoints: int | None               # in the left view (None: the object has no pose yet)
     predicted_keypoint_rmse_m: float | None     # after clicking this frame and the ones listed before it
@@ -409,6 +412,10 @@ def suggest_frames(scene: Scene, solution: SceneEstimate, name: str, k: int, met
     expected share of their right views clicked too (default :func:`right_view_share` of the scene's
     clicks). ``min_angle_deg`` (information only): no two frames, suggested or annotated, that see the
     object from directions closer than this (module docstring)."""
+    from .scene import as_estimate, as_scene
+    scene, solution = as_scene(scene, "suggest_frames"), as_estimate(solution, "suggest_frames")
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+        raise StereoObjBAError(f"suggest_frames: k (how many frames) must be a non-negative integer, got {k!r}")
     if name not in scene.spec.objects:
         raise StereoObjBAError(f"unknown object {name!r} (scene.json lists {sorted(scene.spec.objects)})")
     ann = scene.annotations

@@ -606,18 +606,40 @@ def test_output_problems_are_found_before_the_solve(scene_dir, tmp_path, monkeyp
     assert r.exit_code == 2 and "symbolic link to nothing" in r.output and not called, r.output
 
 
-def test_an_earlier_versions_solution_is_named_as_such(scene_dir, tmp_path):
+@pytest.mark.parametrize("which", ["legacy_input_hash", "files_input_hash"])
+def test_an_earlier_versions_solution_is_named_as_such(scene_dir, tmp_path, which):
+    import importlib
     from stereobj_ba.io.scene_io import load_scene
     from stereobj_ba.recipe import load_recipe
-    from stereobj_ba.solve import legacy_input_hash
+    old_hash = getattr(importlib.import_module("stereobj_ba.solve"), which)
     d = fresh(scene_dir, tmp_path)
     assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
     p = d / "solution" / "solution.json"
     sol = json.loads(p.read_text())
-    sol["summary"]["input_hash"] = legacy_input_hash(load_scene(d), load_recipe("default"))
+    sol["summary"]["input_hash"] = old_hash(load_scene(d), load_recipe("default"))
     p.write_text(json.dumps(sol))
     r = CliRunner().invoke(main, ["evaluate", str(d)])
     assert r.exit_code == 2 and "made by an earlier stereobj-ba" in r.output and "inputs are unchanged" in r.output
+
+
+def test_a_solution_of_a_scene_changed_on_disk_after_loading_is_stale(scene_dir, tmp_path):
+    """The hash had been taken from the files when the solve ran: a loaded scene solved after its
+    detections moved 5 px on disk got the new files' hash, and covariance and evaluate took it."""
+    import stereobj_ba as sb
+    from stereobj_ba.io.outputs import write_solution
+    d = fresh(scene_dir, tmp_path)
+    sc = sb.load_scene(d)
+    rig = d / "detections" / "rig.jsonl"
+    rows = [json.loads(x) for x in rig.read_text().splitlines() if x.strip()]
+    for tid, c in rows[10]["left"].items():
+        rows[10]["left"][tid] = [[u + 5.0, v] for u, v in c]
+    rig.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    write_solution(sb.solve(sc), d / "solution")                  # the scene as loaded, before the edit
+    for cmd in ("covariance", "evaluate"):
+        r = CliRunner().invoke(main, [cmd, str(d)])
+        assert r.exit_code == 2 and "made from other inputs" in r.output, r.output
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    assert CliRunner().invoke(main, ["evaluate", str(d)]).exit_code == 0
 
 
 def test_a_malformed_flag_in_the_earlier_solution_does_not_break_a_warm_solve(scene_dir, tmp_path):

@@ -183,9 +183,13 @@ def test_a_monte_carlo_worker_that_dies_is_an_error_not_a_hang(solved, monkeypat
     rep = sb.covariance(scene, sol)
     monkeypatch.setattr(mc_mod, "_real_run_for_test", mc_mod._run, raising=False)
     monkeypatch.setattr(mc_mod, "_run", _dies_on_the_third)          # forked workers inherit it
+    import multiprocessing
+    before = {p.pid for p in multiprocessing.active_children()}      # (an earlier test's, still winding down)
     with pytest.raises(StereoObjBAError, match="worker process died"):
         monte_carlo(scene, sol, rep, 8, workers=2)
-    assert not [p for p in __import__("multiprocessing").active_children() if p.is_alive()]
+    assert not [p for p in multiprocessing.active_children() if p.is_alive() and p.pid not in before]
+    import threading                # and the pool's manager thread, which joins them, is done
+    assert not [t for t in threading.enumerate() if type(t).__name__ == "_ExecutorManagerThread" and t.is_alive()]
 
 
 def test_nees_and_coverage_on_a_few_scenes(tmp_path_factory):

@@ -867,9 +867,8 @@ def test_a_no_resume_run_that_reads_no_image_keeps_the_earlier_file(tmp_path):
         if p.suffix == ".png":
             img = cv2.imread(str(p))
             cv2.imwrite(str(p), img[: img.shape[0] // 2, : img.shape[1] // 2])
-    s = D.detect_scene(root, workers=1, progress=False, resume=False)
-    cam = s["cameras"]["static_1"]
-    assert cam["images_read"] == 0 and cam["skipped"] and cam.get("kept_earlier") is True
+    with pytest.raises(StereoObjBAError, match="no image of camera static_1 could be read"):   # (was exit 0)
+        D.detect_scene(root, workers=1, progress=False, resume=False)
     assert _files(root)["static_1.jsonl"] == before["static_1.jsonl"]
 
 
@@ -1225,3 +1224,230 @@ def test_an_unreadable_detect_record_is_no_record(tmp_path):
     D.detect_scene(root, detector="opencv", workers=1, progress=False, resume=False)      # all of it again: recorded
     made = json.loads((root / "detections" / "detect.json").read_text())["files"]
     assert {v["detector"] for v in made.values()} == {"opencv"}
+
+
+# --------------------------------------------------------------------------- sources, rates, unreadable cameras
+def _video(path: Path, rate: float, n: int) -> Path:
+    """An MJPG .avi of n frames at ``rate`` fps, SIZE, tag 3 moving (skips the test where OpenCV cannot write it)."""
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), rate, SIZE)
+    if not vw.isOpened():
+        pytest.skip("this OpenCV build cannot write MJPG video")
+    for i in range(n):
+        vw.write(cv2.cvtColor(_img([(3, (60 + 150 * i / n, 100), 44)], i)[0], cv2.COLOR_GRAY2BGR))
+    vw.release()
+    return path
+
+
+def _static_video_scene(root: Path) -> Path:
+    write_scene(root, {"scene.json": _scene_json()})
+    (root / "images" / "static_1").mkdir(parents=True)
+    (root / "images" / "static_1" / "targets.json").write_text(json.dumps({"board": [0, 100]}))
+    return root
+
+
+def test_a_static_video_resumed_at_another_fps_is_refused(tmp_path):
+    """A static camera's rows have no stamp: the resume check passed any --fps, and the file mixed two samplings
+    under one frame numbering. detect.json now records each view's source."""
+    from click.testing import CliRunner
+
+    from stereobj_ba.cli import main
+    root = _static_video_scene(tmp_path / "s")
+    path = _video(tmp_path / "s1.avi", 10.0, 10)
+    s = D.detect_scene(root, workers=1, progress=False, videos={"static_1": (str(path), 5.0)})
+    assert s["cameras"]["static_1"]["images_read"] == 5
+    made = json.loads((root / "detections" / "detect.json").read_text())["files"]["static_1.jsonl"]
+    assert made["sources"] == {"tags": {"video": str(path.resolve()), "fps": 5.0}}
+    s = D.detect_scene(root, workers=1, progress=False, videos={"static_1": (str(path), 5.0)})    # same: resumed
+    assert s["cameras"]["static_1"]["images_read"] == 0 and s["cameras"]["static_1"]["already_done"] == 5
+    before = _files(root)
+    with pytest.raises(SceneFormatError, match=r"static_1.jsonl: its tags were detected from the video .*s1.avi at "
+                                               r"--fps 5, this run reads .* at --fps 10.*--fps 5.*--no-resume") as e:
+        D.detect_scene(root, workers=1, progress=False, videos={"static_1": (str(path), 10.0)})
+    assert e.value.file.endswith("detect.json") and e.value.key == "files.static_1.jsonl.sources.tags.fps"
+    assert _files(root) == before
+    r = CliRunner().invoke(main, ["detect", str(root), "--workers", "1", "--no-progress", "--fps", "10",
+                                  "--video", f"static_1={path}"])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1 and "--no-resume" in r.output, r.output
+    other = _video(tmp_path / "other.avi", 10.0, 10)         # another video at the same rate: refused too
+    with pytest.raises(SceneFormatError, match="other.avi") as e:
+        D.detect_scene(root, workers=1, progress=False, videos={"static_1": (str(other), 5.0)})
+    assert e.value.key == "files.static_1.jsonl.sources.tags.video"
+    s = D.detect_scene(root, workers=1, progress=False, videos={"static_1": (str(path), 10.0)}, resume=False)
+    assert s["cameras"]["static_1"]["images_read"] == 10
+    made = json.loads((root / "detections" / "detect.json").read_text())["files"]["static_1.jsonl"]
+    assert made["sources"]["tags"]["fps"] == 10.0
+
+
+def test_a_rig_detected_from_images_is_not_resumed_from_videos(tmp_path):
+    """Rig frames detected from images/ (no stamps), then resumed from --video: the video's samples 0, 1, ... were
+    added to the image frames of those numbers."""
+    root, _ = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+    made = json.loads((root / "detections" / "detect.json").read_text())["files"]["rig.jsonl"]
+    assert made["sources"] == {"left": {"images": "images/rig/left"}, "right": {"images": "images/rig/right"}}
+    vids = {v: (str(_video(tmp_path / f"{v}.avi", 10.0, 10)), 5.0) for v in ("left", "right")}
+    before = _files(root)
+    with pytest.raises(SceneFormatError, match=r"rig.jsonl: its left views were detected from the images of "
+                                               r"images/rig/left/, this run reads the video .*left.avi") as e:
+        D.detect_scene(root, workers=1, progress=False, videos=vids)
+    assert e.value.key == "files.rig.jsonl.sources.left" and "\n" not in str(e.value)
+    assert _files(root) == before
+    s = D.detect_scene(root, workers=1, progress=False, videos=vids, resume=False)
+    assert s["cameras"]["rig"]["images_read"] == 10
+    # and back: the video's samples are not resumed from the images either
+    with pytest.raises(SceneFormatError, match="this run reads the images of images/rig/left/"):
+        D.detect_scene(root, workers=1, progress=False)
+
+
+def test_a_record_without_sources_is_resumed_with_a_note(tmp_path):
+    # an older detect's detect.json: no "sources" (optional), so nothing to check against
+    root, _ = make_image_scene(tmp_path / "s")
+    D.detect_scene(root, workers=1, progress=False)
+    p = root / "detections" / "detect.json"
+    d = json.loads(p.read_text())
+    for v in d["files"].values():
+        del v["sources"]
+    p.write_text(json.dumps(d))
+    s = D.detect_scene(root, workers=1, progress=False)
+    assert any("does not say which images or video" in n for n in s["notes"])
+    assert "sources" in json.loads(p.read_text())["files"]["rig.jsonl"]
+
+
+def test_rig_videos_of_two_rates_above_the_lower_rate_are_refused(tmp_path):
+    """Above a video's rate its frames are taken one by one, numbered by frame: with a 10 and a 30 fps video at
+    --fps 20, rig frame 10 paired the left video's 1.0 s with the right video's 0.33 s."""
+    root = write_scene(tmp_path / "v", {"scene.json": _scene_json()})
+    paths = {"left": _video(tmp_path / "left.avi", 10.0, 10), "right": _video(tmp_path / "right.avi", 30.0, 30)}
+    with pytest.raises(StereoObjBAError, match=r"different frame rates \(left .*left.avi: 10 fps, right .*: 30 fps\), "
+                                                r"and --fps 20 is above the lower one.*--fps 10 or less") as e:
+        D.detect_scene(root, workers=1, progress=False, videos={v: (str(p), 20.0) for v, p in paths.items()})
+    assert "\n" not in str(e.value) and not (root / "detections").exists()
+    s = D.detect_scene(root, workers=1, progress=False, videos={v: (str(p), 10.0) for v, p in paths.items()})
+    rows = [json.loads(x) for x in (root / "detections" / "rig.jsonl").read_text().splitlines()]
+    assert s["cameras"]["rig"]["images_read"] == 20 and [r["stamp"] for r in rows] == pytest.approx(
+        [k / 10 for k in range(10)])
+    with pytest.raises(StereoObjBAError, match="sampled at different rates"):      # the library takes one per video
+        D.detect_scene(root, workers=1, progress=False, videos={"left": (str(paths["left"]), 5.0),
+                                                                "right": (str(paths["right"]), 10.0)})
+
+
+@pytest.mark.parametrize("fps,native,n", [(15.0, 29.97, 30), (15.0, 29.97, 300), (4.0, 10.0, 10), (10.0, 10.0, 7),
+                                          (20.0, 10.0, 9), (30.0, 29.97, 1000), (7.0, 25.0, 101), (3.0, 60.0, 1)])
+def test_the_promised_sample_count_is_the_sampling_rules(fps, native, n):
+    """The count the truncation check compares with is what _video_samples' rule gives for n frames (before:
+    ceil(n * fps / native), one more for a complete 29.97 fps video at --fps 15)."""
+    k = 0
+    while D._video_frame_of_sample(k, fps, native) < n:
+        k += 1
+    assert D._samples_in(n, fps, native) == k
+
+
+def test_a_complete_29_97_fps_video_is_not_reported_truncated(tmp_path):
+    root = write_scene(tmp_path / "v", {"scene.json": _scene_json()})
+    path = _video(tmp_path / "left.avi", 29.97, 30)
+    cap = cv2.VideoCapture(str(path))
+    native, n = cap.get(cv2.CAP_PROP_FPS), cap.get(cv2.CAP_PROP_FRAME_COUNT)
+    cap.release()
+    if abs(native - 29.97) > 1e-3 or n != 30:
+        pytest.skip(f"this OpenCV build reads the AVI back as {native} fps, {n} frames")
+    s = D.detect_scene(root, workers=1, progress=False, videos={"left": (str(path), 15.0)})
+    assert s["cameras"]["rig"]["images_read"] == 15
+    assert not [x for x in s["cameras"]["rig"]["skipped"] if "truncated" in x["reason"]], s["cameras"]["rig"]["skipped"]
+
+
+def _shrink(folder: Path, names=None) -> None:
+    for p in sorted(folder.glob("*.png")):
+        if names is None or p.name in names:
+            img = cv2.imread(str(p))
+            if img is not None:         # (make_image_scene's corrupt one stays corrupt)
+                cv2.imwrite(str(p), img[: img.shape[0] // 2, : img.shape[1] // 2])
+
+
+def test_a_camera_none_of_whose_images_can_be_read_is_an_error(tmp_path):
+    """Every image of a camera the wrong size for scene.json: detect wrote an empty file and exited 0, so
+    `detect && solve` went on."""
+    from click.testing import CliRunner
+
+    from stereobj_ba.cli import main
+    root, _ = make_image_scene(tmp_path / "s")
+    _shrink(root / "images" / "static_1")
+    with pytest.raises(StereoObjBAError, match=r"no image of camera static_1 could be read \(4 tried; the first, "
+                                                r"images/static_1/000000.png: image is 160x120, scene.json gives its "
+                                                r"camera 320x240\); .*static_1.jsonl left as it was") as e:
+        D.detect_scene(root, workers=1, progress=False)
+    assert "\n" not in str(e.value) and not (root / "detections" / "static_1.jsonl").exists()
+    r = CliRunner().invoke(main, ["detect", str(root), "--workers", "1", "--no-progress"])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1 and "no image of camera static_1" in r.output
+
+    fresh, _ = make_image_scene(tmp_path / "rig")            # one rig view unreadable: named, the other kept
+    _shrink(fresh / "images" / "rig" / "right")
+    with pytest.raises(StereoObjBAError, match=r"no image of camera right \(rig right\) could be read .*"
+                                                r"rig.jsonl has the left views read, for a resume"):
+        D.detect_scene(fresh, workers=1, progress=False)
+    rows = [json.loads(x) for x in (fresh / "detections" / "rig.jsonl").read_text().splitlines()]
+    assert all("right" not in r for r in rows) and sum("left" in r for r in rows) == 4
+
+
+def test_images_per_s_counts_only_the_images_read(tmp_path, monkeypatch):
+    import time
+    root, _ = make_image_scene(tmp_path / "s")
+    _shrink(root / "images" / "static_1", {"000000.png", "000001.png"})      # 2 of 4 skipped, 2 read
+    monkeypatch.setattr(D, "detect_tags", lambda *a, **k: time.sleep(0.15) or [])
+    s = D.detect_scene(root, workers=1, progress=False)
+    c = s["cameras"]["static_1"]
+    assert c["images_read"] == 2 and len([x for x in c["skipped"] if "160x120" in x["reason"]]) == 2
+    assert c["images_per_s"] * c["seconds"] == pytest.approx(2, rel=0.1)      # before: 4 (the skipped counted)
+
+
+def test_empty_video_path_and_infinite_fps_messages(tmp_path):
+    from click.testing import CliRunner
+
+    from stereobj_ba.cli import main
+    root = write_scene(tmp_path / "v", {"scene.json": _scene_json()})
+    with pytest.raises(StereoObjBAError, match="the video's path is empty"):     # was "not a regular video file"
+        D.detect_scene(root, progress=False, videos={"left": ("", 5.0)})
+    for fps in (float("inf"), float("nan")):                                      # was "must be positive"
+        with pytest.raises(StereoObjBAError, match="fps must be a finite number"):
+            D.detect_scene(root, progress=False, videos={"left": (str(tmp_path), fps)})
+    r = CliRunner().invoke(main, ["detect", str(root), "--no-progress", "--video", "left="])
+    assert r.exit_code == 2 and "the path is empty" in r.output and len(r.output.strip().splitlines()) == 1, r.output
+    r = CliRunner().invoke(main, ["detect", str(root), "--no-progress", "--video", f"left={tmp_path}", "--fps", "inf"])
+    assert r.exit_code == 2 and "--fps" in r.output and "finite" in r.output, r.output
+
+
+def test_the_module_example_reads_pixels_as_detect_does():
+    # cv2.imread("frame.png") applies a JPEG's EXIF orientation; detect reads with IMREAD_IGNORE_ORIENTATION
+    example = [ln for ln in D.__doc__.splitlines() if "detect_tags(cv2.imread(" in ln]
+    assert example and all("IMREAD_IGNORE_ORIENTATION" in ln for ln in example)
+
+
+def test_detect_tags_from_two_threads_gives_what_one_thread_gives():
+    """One AprilTag 3 detector shared by two threads had crashed the process (a segmentation fault)."""
+    from concurrent.futures import ThreadPoolExecutor
+    paths = sorted((Path(__file__).resolve().parents[1] / "data_samples" / "rendered" / "images" / "rig"
+                    ).glob("*/*.jpg"))[:12]
+    assert len(paths) == 12
+    imgs = [cv2.imread(str(p), cv2.IMREAD_IGNORE_ORIENTATION) for p in paths]
+
+    def run(im):
+        return sorted((t.id, t.corners.round(6).tobytes()) for t in D.detect_tags(im))
+    ref = [run(im) for im in imgs]
+    assert sum(map(len, ref)) > 40
+    with ThreadPoolExecutor(2) as ex:
+        assert list(ex.map(run, imgs)) == ref
+
+
+def test_a_moved_scene_resumes_from_its_own_video(tmp_path):
+    """A video inside the scene is recorded relative to it: the moved scene's resume had been refused as
+    'from another video' (the absolute path of the old place), leaving only --no-resume."""
+    import shutil
+    root = _static_video_scene(tmp_path / "s")
+    (root / "videos").mkdir()
+    path = _video(root / "videos" / "s1.avi", 10.0, 10)
+    D.detect_scene(root, workers=1, progress=False, videos={"static_1": (str(path), 5.0)})
+    made = json.loads((root / "detections" / "detect.json").read_text())["files"]["static_1.jsonl"]
+    assert made["sources"] == {"tags": {"video": "videos/s1.avi", "fps": 5.0}}
+    moved = tmp_path / "elsewhere"
+    shutil.move(str(root), moved)
+    s = D.detect_scene(moved, workers=1, progress=False, videos={"static_1": (str(moved / "videos" / "s1.avi"), 5.0)})
+    assert s["cameras"]["static_1"]["images_read"] == 0 and s["cameras"]["static_1"]["already_done"] == 5

@@ -117,9 +117,12 @@ def test_default_look_recall_and_no_common_offset(sim, default_render):
 
 
 def test_apriltag3_corners_within_a_tenth_of_a_pixel(linear_render):
-    pa = pytest.importorskip("pupil_apriltags")
+    pytest.importorskip("pupil_apriltags")
+    from stereobj_ba.detect import _apriltag_class
     out, res = linear_render
-    det = pa.Detector(families="tag36h11", quad_decimate=1.0, refine_edges=True)
+    # the library's own Detector, with its destructor's order fixed (pupil-apriltags 1.0.4 frees the family
+    # first and then reads it: it segfaulted the suite at this test's teardown)
+    det = _apriltag_class()(families="tag36h11", quad_decimate=1.0, refine_edges=True)
     err = []
     for key, tags in res["truth_corners"].items():
         img = cv2.imread(str(out / "images" / f"{key}.png"), cv2.IMREAD_GRAYSCALE)

@@ -709,12 +709,9 @@ JSONL_CASES = {
     "rig-corners-reversed": (RIG, 1, _row_set(1, ["left", "3"], _quad4[::-1]), "left.3", "counter-clockwise"),
     "rig-corners-mirrored": (RIG, 2, _row_set(2, ["right", "5"], [_quad4[i] for i in (1, 0, 3, 2)]), "right.5",
                              "counter-clockwise"),
-    "rig-corners-bow-tie": (RIG, 0, _row_set(0, ["left", "3"], [[1.0, 2.0], [6.0, 2.0], [1.0, 4.0], [5.0, 6.0]]), "left.3",
-                            "convex"),
-    "rig-corners-coincide": (RIG, 3, _row_set(3, ["right", "5"], [[5.0, 6.0]] * 4), "right.5", "no area"),
+    "rig-corners-coincide": (RIG, 3, _row_set(3, ["right", "5"], [[5.0, 6.0]] * 4), "right.5", "coincide"),
     "static-corners-reversed": (S2, 1, _row_set(1, ["tags", "5"], _quad4[::-1]), "tags.5", "counter-clockwise"),
-    "static-corners-on-a-line": (S1, 0, _row_set(0, ["tags", "2"], [[1.0, 1.0], [2.0, 2.0], [3.0, 3.0], [4.0, 4.0]]),
-                                 "tags.2", "no area"),
+    "static-corners-coincide": (S1, 0, _row_set(0, ["tags", "2"], [[7.5, 1.0]] * 4), "tags.2", "coincide"),
     # a misspelt view: its tags would vanish
     "rig-misspelt-view": (RIG, 1, lambda rows: rows[1].__setitem__("center", rows[1].pop("left")), "center",
                           "'left' and 'right'"),
@@ -1412,3 +1409,14 @@ def test_a_marker_size_in_centimetres_is_refused(tmp_path, scene_files):
     with pytest.raises(SceneFormatError) as ei:
         sio.load_scene_spec(write_scene(tmp_path, sf) / "scene.json")
     assert ei.value.key == f"markers.{m}.size" and "implausible for a marker" in ei.value.reason
+
+
+def test_a_noisy_tags_folded_quad_is_read_and_a_reversed_one_refused():
+    """Noise may fold a tiny tag's quad (simulated detections at 10x the noise did): only an order that
+    turns the whole quad round is refused."""
+    from stereobj_ba.io.scene_io import _quad_fault
+    sq = square(50.0, 60.0, 3.0, 0.3)
+    folded = [[0.0, 0.0], [10.0, 0.0], [10.0, -0.4], [0.0, -0.2]]   # an edge-on tag, BR and BL moved by noise
+    assert _quad_fault(sq) == "" and _quad_fault(folded) == ""
+    assert "counter-clockwise" in _quad_fault(sq[::-1])
+    assert "counter-clockwise" in _quad_fault([sq[i] for i in (1, 0, 3, 2)])

@@ -416,3 +416,99 @@ def test_a_robust_kernel_without_the_outlier_test_reads_its_noise_robustly():
     plain = sb.evaluate(sim.scene, sb.solve(sim.scene, off.with_noise(estimate=False)).estimate, sim.truth)["objects"]
     for n_ in ev:                        # as good as with the recipe's sigma kept (Huber at its own corner)
         assert ev[n_]["keypoint_rmse_mm"] < 1.15 * plain[n_]["keypoint_rmse_mm"] + 0.02, n_
+
+
+@pytest.mark.parametrize("du", [120.0, 200.0])
+def test_one_gross_click_along_the_baseline_does_not_lose_its_object(du):
+    """Two views leave no residual along the epipolar line: a right-view click shifted along u triangulates
+    its keypoint 1-9 m off, and Procrustes of all the keypoints had put the seed 0.17-1 m off (16 of 19
+    clicks flagged and the object lost at 120 px; at 200 px the whole solve failed, blaming a good click)."""
+    s = simulate("small", 0, n_frames=40)
+    sc, a = s.scene, s.scene.annotations
+    keep = (a.object != "hammer") | (a.frame == 1)        # the hammer clicked in one frame: 9 left, 10 right
+    i = np.flatnonzero((a.object == "hammer") & (a.frame == 1) & (a.view == 1) & (a.keypoint == 9))[0]
+    uv = a.uv.copy()
+    uv[i, 0] += du
+    sc2 = replace(sc, annotations=replace(a, uv=uv).select(keep))
+    r = sb.solve(sc2)
+    summ = r.estimate.extra["summary"]
+    assert "hammer" not in summ["objects_not_solved"]
+    assert sb.evaluate(sc2, r.estimate, s.truth)["objects"]["hammer"]["keypoint_rmse_mm"] < 0.6
+    hammer = [d for d in summ["flagged_clicks"] if d["object"] == "hammer"]
+    assert [(d["frame"], d["view"], d["keypoint"]) for d in hammer] == [(1, "right", 9)]
+
+
+def test_one_misread_id_in_a_static_cameras_frame_is_left_out_of_its_average():
+    """One of static_1's 30 marker frames decodes marker 2 as id 1: the plain mean over frames had moved
+    marker 1 by 1.3 mm and static_1 by 2.1 mm, and read the static sigma 3.4x (nothing reported)."""
+    s = simulate("small", 0, n_frames=40)
+    sc, d = s.scene, s.scene.static["static_1"]
+    rows = np.flatnonzero(d.frame == np.unique(d.frame[d.target == 1])[0])
+    tag = d.tag.copy()
+    tag[rows[1]] = d.tag[rows[0]]                       # the second tag read as the first's id ...
+    keep = np.ones(len(tag), bool)
+    keep[rows[0]] = False                               # ... which is not detected in that frame
+    bad = replace(d, frame=d.frame[keep], target=d.target[keep], tag=tag[keep], corners=d.corners[keep],
+                  line=d.line[keep])
+    sc2 = replace(sc, static={**sc.static, "static_1": bad})
+    r = sb.solve(sc2)
+    ev = sb.evaluate(sc2, r.estimate, s.truth)
+    summ = r.estimate.extra["summary"]
+    assert ev["markers"][str(int(d.tag[rows[0]]))]["corner_rmse_mm"] < 0.3
+    assert ev["static_cameras"]["static_1"]["translation_mm"] < 0.5
+    assert summ["sigma_scales"]["static_corners"] < 1.5
+    assert sum(v for k, v in summ["ignored"].items() if k.startswith("static_1: detections off")) == 1
+
+
+def test_a_frame_left_with_one_placed_tag_in_one_view_is_left_out():
+    """Marker 12 placed by no static camera: frames seeing it and one placed tag in one view pass the
+    valid-frame rule (2 markers) but pose from 4 corners, where IPPE's flipped pose fits as well: one had
+    been kept 84 deg, 0.95 m off."""
+    from stereobj_ba.frames import rotation_angle
+    s = simulate("small", 0, n_frames=40)
+    sc, rig = s.scene, s.scene.rig
+    B = 12
+    st = {n: replace(d, **{k: getattr(d, k)[~((d.target == 1) & (d.tag == B))]
+                           for k in ("frame", "target", "tag", "corners", "line")}) for n, d in sc.static.items()}
+    keep, frames = np.ones(len(rig.frame), bool), []
+    for f in range(1, 40, 3):
+        m = rig.frame == f
+        L = rig.tag[m & (rig.view == 0)]
+        if B in L:
+            A = [t for t in L if t != B][0]
+            keep[m] = (((rig.view == 0) & (rig.tag == A)) | (rig.tag == B))[m]
+            frames.append(f)
+    assert len(frames) >= 5
+    sc2 = replace(sc, static=st, rig=replace(rig, **{k: getattr(rig, k)[keep]
+                                                      for k in ("frame", "view", "tag", "corners", "line")}))
+    r = sb.solve(sc2)
+    out = {d["frame"]: d["reason"] for d in r.estimate.extra["summary"]["frames_left_out"]}
+    assert set(frames) <= set(out) and all("1 placed marker, 4 corners" in out[f] for f in frames)
+    for f in r.estimate.rig_frames:              # every frame posed is posed right
+        E = inv_T(s.truth.rig_pose(int(f))) @ r.estimate.rig_pose(int(f))
+        assert np.degrees(rotation_angle(E[:3, :3])) < 2 and np.linalg.norm(E[:3, 3]) < 0.05
+
+
+@pytest.mark.parametrize("offset_px, most_flipped", [(7.0, 0), (15.0, 1)])
+def test_a_frame_with_one_corner_detected_far_off_is_posed_from_its_other_view(offset_px, most_flipped):
+    """Four frames see one marker in both views (8 corners, valid); one left corner is moved. Posed from
+    the fuller view's PnP alone (the left, by a tie) all four had flipped, 111-137 deg and 1.4-1.6 m off, at
+    15 px (two at 7 px); with the other view's PnP among the candidates none does at 7 px, and one (frame 9)
+    still does at 15 px: its flipped pose fits both views better than the true one with that corner."""
+    from stereobj_ba.frames import rotation_angle
+    s = simulate("small", 0, n_frames=40)
+    sc, rig = s.scene, s.scene.rig
+    keep, c, fs = np.ones(len(rig.frame), bool), rig.corners.copy(), [5, 9, 13, 33]
+    for f in fs:
+        m = rig.frame == f
+        A = np.intersect1d(rig.tag[m & (rig.view == 0)], rig.tag[m & (rig.view == 1)])[0]
+        keep[m] = (rig.tag == A)[m]
+        c[np.flatnonzero(m & (rig.tag == A) & (rig.view == 0))[0], 1, 0] += offset_px
+    rc = replace(rig, corners=c)
+    sc2 = replace(sc, rig=replace(rc, **{k: getattr(rc, k)[keep] for k in ("frame", "view", "tag", "corners", "line")}))
+    r = sb.solve(sc2)
+    flipped = 0
+    for f in fs:
+        E = inv_T(s.truth.rig_pose(f)) @ r.estimate.rig_pose(f)
+        flipped += np.degrees(rotation_angle(E[:3, :3])) > 20
+    assert flipped <= most_flipped

@@ -109,6 +109,9 @@ def write_solution(result, out: str | Path) -> dict:
     leaves the earlier solution whole); the files are written to a staging directory inside
     ``out`` and then renamed into place, solution.json last.
     """
+    from ..scene import SceneEstimate
+    if not (isinstance(getattr(result, "estimate", None), SceneEstimate) and hasattr(result, "labels")):
+        raise StereoObjBAError(f"write_solution: expected the SolveResult of solve(), got {type(result).__name__}")
     out = Path(out)
     waiting = result.summary.get("objects_not_solved") or {}
     if waiting:      # poses.jsonl must list every object of the scene in every line (docs/scene-format.md)

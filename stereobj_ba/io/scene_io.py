@@ -95,6 +95,7 @@ KEYPOINT_SPREAD_M = 1e-4     # an object's keypoints must spread this far (RMS) 
 # A listed identity is dropped (the contract leaves it out; converters often write it).
 SYMMETRY_REL_TOL = 1e-2
 SYMMETRY_ABS_TOL_M = 1e-3
+QUAD_REVERSED = 0.25     # a tag quad's signed area under -this x its mean squared side: corners in reversed order
 
 
 # --------------------------------------------------------------------------- validation
@@ -585,6 +586,7 @@ def scene_spec_to_json(spec: SceneSpec) -> dict:
 
 
 def save_scene_spec(spec: SceneSpec, path: str | Path) -> None:
+    """Write scene.json (cameras, rig, board, markers, objects and any extra keys) atomically."""
     write_json_atomic(path, scene_spec_to_json(spec))
 
 
@@ -598,25 +600,30 @@ def _looks_like_tags(v) -> bool:
     return isinstance(v, dict) and bool(v) and all(_is_corners(c) for c in v.values())
 
 
+def quads_reversed(corners: np.ndarray) -> np.ndarray:
+    """(...,) bool of tag quads (..., 4, 2) whose corners cannot be a tag seen in the contract's order.
+
+    A tag seen from its printed face projects to a quad whose corners TL, TR, BR, BL run clockwise on
+    the screen (y down): a positive shoelace area. Reversed or mirrored corners (another tool's order)
+    give minus the quad's area, and four coincident corners none. Noise may fold a tiny or edge-on tag's
+    quad, so only an area below -QUAD_REVERSED of the mean squared side counts (a reversed square's is -1),
+    or all four corners at one point. (The simulator leaves out what this refuses, as a detector would.)"""
+    c = np.asarray(corners, float)
+    nxt = np.roll(c, -1, axis=-2)
+    side2 = np.mean(np.sum((nxt - c) ** 2, -1), -1)
+    area = np.sum(c[..., 0] * nxt[..., 1] - nxt[..., 0] * c[..., 1], -1) / 2
+    return (side2 == 0) | (area < -QUAD_REVERSED * side2)
+
+
 def _quad_fault(c) -> str:
-    """Why four image corners cannot be a tag seen in the contract's order ("" if they can).
-
-    A tag seen from its printed face projects to a convex quad whose corners TL, TR, BR, BL run clockwise
-    on the screen (y down): positive shoelace area, and diagonals that cross. Reversed corners (a
-    converter's counter-clockwise order), a swapped pair (a bow tie) or coincident corners break that;
-    every detector's output keeps it (the simulator's and the example scene's 9,307 detections do)."""
-    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = c
-    area2 = (x0 * y1 - x1 * y0) + (x1 * y2 - x2 * y1) + (x2 * y3 - x3 * y2) + (x3 * y0 - x0 * y3)
-    if not area2 > 0:
-        return ("enclose no area" if area2 == 0 else
-                "run counter-clockwise in the image (mirrored or reversed order)")
-
-    def side(ax, ay, bx, by, px, py):
-        return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
-    if not (side(x0, y0, x2, y2, x1, y1) * side(x0, y0, x2, y2, x3, y3) < 0 and
-            side(x1, y1, x3, y3, x0, y0) * side(x1, y1, x3, y3, x2, y2) < 0):
-        return "do not form a convex quad (two corners swapped?)"
-    return ""
+    """Why four image corners cannot be a tag seen in the contract's order ("" if they can: see
+    :func:`quads_reversed`)."""
+    c = np.asarray(c, float)
+    if not quads_reversed(c):
+        return ""
+    if np.all(c == c[0]):
+        return "coincide (no area)"
+    return "run counter-clockwise in the image (mirrored or reversed order)"
 
 
 def _tags_block(ctx: _Ctx, tags, name: str, frame: int, ids: list, corners: list, extra: list, lines: list,
@@ -675,6 +682,7 @@ def load_static_detections(path: str | Path, camera: str | None = None,
 
 
 def save_static_detections(det: StaticDetections, path: str | Path) -> None:
+    """Write detections/<static camera>.jsonl (one line per frame: its target and tags) atomically."""
     rows = []
     order = np.argsort(det.frame, kind="stable")
     starts = {}
@@ -742,6 +750,7 @@ def load_rig_detections(path: str | Path, spec: SceneSpec | None = None) -> RigD
 
 
 def save_rig_detections(det: RigDetections, path: str | Path) -> None:
+    """Write detections/rig.jsonl (one line per rig frame, its left and right tags) atomically."""
     order = np.lexsort((det.view, det.frame))
     by_frame = {int(f): order[lo:hi] for f, lo, hi in _runs(det.frame[order])}
     rows = []
@@ -1043,6 +1052,7 @@ def load_solution(path: str | Path, spec: SceneSpec | None = None) -> SceneEstim
 
 
 def save_solution(est: SceneEstimate, path: str | Path) -> None:
+    """Write one solution.json atomically; :func:`stereobj_ba.write_solution` writes a whole solution/ folder."""
     write_json_atomic(path, estimate_to_json(est, SOLUTION_FORMAT), indent=None)
 
 
@@ -1052,6 +1062,7 @@ def load_ground_truth(path: str | Path) -> SceneEstimate:
 
 
 def save_ground_truth(est: SceneEstimate, path: str | Path) -> None:
+    """Write ground_truth.json (a simulated scene's true poses and its ``extra``) atomically."""
     write_json_atomic(path, estimate_to_json(est, GROUND_TRUTH_FORMAT), indent=None)
 
 
@@ -1063,10 +1074,12 @@ def poses_rows(labels: PoseLabels) -> list[dict]:
 
 
 def save_poses(labels: PoseLabels, path: str | Path) -> None:
+    """Write solution/poses.jsonl, one line per solved frame, atomically."""
     write_jsonl_atomic(path, poses_rows(labels))
 
 
 def load_poses(path: str | Path) -> PoseLabels:
+    """Read solution/poses.jsonl (every object's left_T_object in every solved frame) as :class:`PoseLabels`."""
     path = Path(path)
     ctx = _Ctx(path)
     frames, per = [], {}
@@ -1093,10 +1106,12 @@ def flags_to_json(flags: Flags) -> dict:
 
 
 def save_flags(flags: Flags, path: str | Path) -> None:
+    """Write solution/flags.json atomically (a temporary file, then a rename)."""
     write_json_atomic(path, flags_to_json(flags))
 
 
 def load_flags(path: str | Path) -> Flags:
+    """Read solution/flags.json (flagged clicks, relabels, frames left out) as :class:`Flags`."""
     path = Path(path)
     ctx, d = _read_object(path, FLAGS_FORMAT)
     clicks = ctx.get(d, "clicks", list)
