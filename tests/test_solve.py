@@ -487,6 +487,10 @@ def test_a_frame_left_with_one_placed_tag_in_one_view_is_left_out():
     for f in r.estimate.rig_frames:              # every frame posed is posed right
         E = inv_T(s.truth.rig_pose(int(f))) @ r.estimate.rig_pose(int(f))
         assert np.degrees(rotation_angle(E[:3, :3])) < 2 and np.linalg.norm(E[:3, 3]) < 0.05
+    # a warm start from a solve where marker 12 was placed (and those frames posed) leaves them out too
+    placed = replace(sc2, static=sc.static)
+    warm = sb.solve(sc2, start=sb.solve(placed))
+    assert not set(frames) & set(warm.estimate.rig_frames.tolist())
 
 
 @pytest.mark.parametrize("offset_px, most_flipped", [(7.0, 0), (15.0, 1)])
