@@ -29,6 +29,7 @@ PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP, cv2.SOLVEPNP_EPNP, cv2.SOL
 # per rig frame: planar IPPE and SQPnP (SQPnP alone fails on coplanar table markers); the previous frame competes
 RIG_PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP)
 RIG_BOTH_VIEWS_CORNERS = 8     # a rig frame whose fuller view has this many corners or fewer is posed from both views' PnP
+RIG_CANDIDATE_CAUCHY_SIGMAS = 5.0   # ... and its PnP candidates scored by a Cauchy loss of this many corner sigmas
 STALE_FACTOR, STALE_PX = 2.0, 2.0   # a warm start's value is not used if its RMS > 2 x a fresh seed's + 2 px
 MAX_FRAME_RMS_PX = 10.0   # a rig frame whose best pose reprojects worse than this (whitened RMS x sigma) is left out
 
@@ -425,7 +426,7 @@ def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarra
     if skip is not None and len(skip):
         usable &= ~np.isin(rc.frame, skip)
     frame, view, tag, corner = rc.frame[usable], rc.view[usable], rc.tag[usable], rc.corner[usable]
-    uv, S = rc.uv[usable], rc.sqrt_info[usable]
+    uv, S, sigma_px = rc.uv[usable], rc.sqrt_info[usable], rc.sigma_px[usable]
     wp = corner_points(marker_world, tag, corner)
     rig = scene.spec.rig
     K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
@@ -455,11 +456,12 @@ def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarra
         # the other view's is then the one near the truth)
         cands = [] if prev is None else [prev]
         major = LEFT if 2 * int(np.sum(view[idx] == LEFT)) >= len(idx) else RIGHT
+        # the other view's PnP too where the view with more corners has 2 tags or fewer (PnP of more is not
+        # turned by one corner; the other view's costs a third of the stage)
+        fragile = np.sum(view[idx] == major) <= RIG_BOTH_VIEWS_CORNERS
         for v in (major, 1 - major):
             sv = idx[view[idx] == v]
-            # the other view's PnP too where the view with more corners has 2 tags or fewer (PnP of more
-            # is not turned by one corner; the other view's costs a third of the stage)
-            if len(sv) >= 4 and (v == major or np.sum(view[idx] == major) <= RIG_BOTH_VIEWS_CORNERS):
+            if len(sv) >= 4 and (v == major or fragile):
                 cands += [c_T_w if v == LEFT else rig.left_T_right @ c_T_w                  # left_T_world
                           for c_T_w in pnp_candidates(wp[sv], uv[sv], K2[v], RIG_PNP_SOLVERS)]
         if not cands:
@@ -471,7 +473,13 @@ def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarra
         Kn = K2[view[idx]]
         z = np.where(pc[..., 2:] > 0, pc[..., 2:], 1.0)
         pred = pc[..., :2] / z * Kn[:, [0, 1], [0, 1]] + Kn[:, :2, 2]
-        errs = np.where(front, np.sum((pred - uv[idx]) ** 2, axis=(1, 2)), np.inf)
+        e2 = np.sum((pred - uv[idx]) ** 2, axis=2)                              # (C, n) px^2 per corner
+        if fragile:
+            # a robust score where the frame is a tag or two: one corner detected far off made the flipped
+            # pose fit both views better in least squares (2.4 px at every corner against 15 px at one)
+            c2 = (RIG_CANDIDATE_CAUCHY_SIGMAS * float(np.mean(sigma_px[idx]))) ** 2
+            e2 = np.log1p(e2 / c2)
+        errs = np.where(front, np.sum(e2, axis=1), np.inf)
         if not np.isfinite(errs.min()):
             left_out.append({"frame": int(f), "reason": "PnP put markers behind the camera"})
             continue

@@ -493,12 +493,13 @@ def test_a_frame_left_with_one_placed_tag_in_one_view_is_left_out():
     assert not set(frames) & set(warm.estimate.rig_frames.tolist())
 
 
-@pytest.mark.parametrize("offset_px, most_flipped", [(7.0, 0), (15.0, 1)])
-def test_a_frame_with_one_corner_detected_far_off_is_posed_from_its_other_view(offset_px, most_flipped):
+@pytest.mark.parametrize("offset_px", [7.0, 15.0])
+def test_a_frame_with_one_corner_detected_far_off_is_posed_from_its_other_view(offset_px):
     """Four frames see one marker in both views (8 corners, valid); one left corner is moved. Posed from
     the fuller view's PnP alone (the left, by a tie) all four had flipped, 111-137 deg and 1.4-1.6 m off, at
-    15 px (two at 7 px); with the other view's PnP among the candidates none does at 7 px, and one (frame 9)
-    still does at 15 px: its flipped pose fits both views better than the true one with that corner."""
+    15 px (two at 7 px). With the other view's PnP among the candidates none did at 7 px, and one (frame 9)
+    still did at 15 px: its flipped pose fit both views better in least squares (2.4 px at every corner
+    against 15 px at one); a Cauchy score of the candidates keeps the true one."""
     from stereobj_ba.frames import rotation_angle
     s = simulate("small", 0, n_frames=40)
     sc, rig = s.scene, s.scene.rig
@@ -515,4 +516,4 @@ def test_a_frame_with_one_corner_detected_far_off_is_posed_from_its_other_view(o
     for f in fs:
         E = inv_T(s.truth.rig_pose(f)) @ r.estimate.rig_pose(f)
         flipped += np.degrees(rotation_angle(E[:3, :3])) > 20
-    assert flipped <= most_flipped
+    assert flipped == 0
