@@ -22,7 +22,7 @@ import numpy as np
 
 from .errors import InitializationError
 from .frames import corner_points, inv_T, kabsch, se3_exp, se3_log, skew, tag_corners_local, transform_points
-from .measurements import Measurements
+from .measurements import Measurements, frame_counts
 from .scene import BOARD, LEFT, MARKERS, RIGHT, Scene, SceneEstimate
 
 PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP, cv2.SOLVEPNP_EPNP, cv2.SOLVEPNP_ITERATIVE)
@@ -400,22 +400,11 @@ def init_markers(scene: Scene, meas: Measurements, world_T_static: dict[str, np.
     return corners, squares, unused
 
 
-def _rule_passes(rule, n_markers: int, n_corners: int) -> bool:
-    return n_markers >= rule.min_markers or n_corners >= rule.min_corners
-
-
-def _placed_rule_ok(meas: Measurements, marker_world: dict, frames: np.ndarray) -> np.ndarray:
-    """(len(frames),) bool: each frame passes the valid-frame rule counting only placed markers' corners."""
-    rule = meas.rule
-    if rule is None or not len(frames):
-        return np.ones(len(frames), bool)
+def _placed_counts(meas: Measurements, marker_world: dict, frames: np.ndarray):
+    """Per frame (sorted), what the valid-frame rule counts of the corners of placed markers only."""
     rc = meas.rig
     m = np.isin(rc.tag, list(marker_world)) & np.isin(rc.frame, frames)
-    fi = np.searchsorted(frames, rc.frame[m])
-    n_c = np.bincount(fi, minlength=len(frames))
-    pair = np.unique(fi.astype(np.int64) * 10**9 + rc.tag[m])
-    n_m = np.bincount(pair // 10**9, minlength=len(frames))
-    return (n_m >= rule.min_markers) | (n_c >= rule.min_corners)
+    return frame_counts(np.searchsorted(frames, rc.frame[m]), rc.tag[m], len(frames), 1)
 
 
 def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarray], skip=None):
@@ -440,16 +429,17 @@ def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarra
     poses, kept = [], []
     prev = None
     rule = meas.rule
-    for f, idx in zip(frames, groups):
-        if rule is not None:
-            # the valid-frame rule again, on the corners of placed markers only: one tag left in one view
-            # has two poses (IPPE's) that fit it alike, and the flipped one had been kept 84 deg, 0.95 m off
-            n_m = len(np.unique(tag[idx]))
-            if not _rule_passes(rule, n_m, len(idx)):
-                left_out.append({"frame": int(f), "reason": f"{n_m} placed marker{'s' if n_m != 1 else ''}, "
-                                 f"{len(idx)} corners of placed markers (needs {rule.min_markers} markers or "
-                                 f"{rule.min_corners} corners; see unused_markers)"})
-                continue
+    # the valid-frame rule again, on the corners of placed markers only: one tag left in one view has two
+    # poses (IPPE's) that fit it alike, and the flipped one had been kept 84 deg, 0.95 m off
+    n_placed = _placed_counts(meas, marker_world, frames)
+    ok = np.ones(len(frames), bool) if rule is None else rule.passes(*n_placed)
+    for fi, (f, idx) in enumerate(zip(frames, groups)):
+        if not ok[fi]:
+            n_m, n_c = int(n_placed[0][fi]), int(n_placed[1][fi])
+            left_out.append({"frame": int(f), "reason": f"{n_m} placed marker{'s' if n_m != 1 else ''}, "
+                             f"{n_c} corners of placed markers (needs {rule.min_markers} markers or "
+                             f"{rule.min_corners} corners; see unused_markers)"})
+            continue
         # candidates: every PnP solution in each view with 4 or more corners (both of IPPE's) and the
         # previous frame's pose; the one that reprojects best in BOTH views wins (one small tag's flipped
         # pose can fit one view as well as the true one, and a corner detected off spoils one view's PnP:
@@ -935,7 +925,6 @@ def _consensus_kabsch(scene: Scene, ck, frames, world_T_left, oi: int, kw: np.nd
     Ts[0] = T_all
     Ts[1:, :3, :3] = R
     Ts[1:, :3, 3] = dst.mean(1) - (R @ src.mean(1)[..., None])[..., 0]
-    cands = list(Ts)
     cam = _click_cameras(scene, ck, rows, frames, world_T_left)
     e2 = _click_costs(scene, ck, rows, cam, Ts)
     costs = e2.sum(1)
@@ -948,7 +937,7 @@ def _consensus_kabsch(scene: Scene, ck, frames, world_T_left, oi: int, kw: np.nd
         T_in = kabsch(obj.keypoints[idx[keep]], kw[idx[keep]])
         if _click_costs(scene, ck, rows, cam, T_in[None]).sum() <= costs[b]:
             return T_in
-    return cands[b]
+    return Ts[b]
 
 
 def _frame_rms(scene: Scene, meas: Measurements, marker_world: dict, frames: np.ndarray, world_T_left: np.ndarray):
@@ -1067,7 +1056,8 @@ def sequential_pipeline(scene: Scene, meas: Measurements, resolve_symmetry: bool
         kept[kept] = _frame_rms(scene, meas, corners, start.rig_frames[kept],
                                 np.asarray(start.world_T_left)[kept]) <= MAX_FRAME_RMS_PX
         # ... and pass the valid-frame rule on the corners of placed markers, as init_rig's frames must
-        kept[kept] = _placed_rule_ok(meas, corners, start.rig_frames[kept])
+        if meas.rule is not None:
+            kept[kept] = meas.rule.passes(*_placed_counts(meas, corners, start.rig_frames[kept]))
         T_new, f_new, left_out = init_rig(scene, meas, corners, skip=start.rig_frames[kept])
         frames = np.concatenate([start.rig_frames[kept], f_new])
         order = np.argsort(frames, kind="stable")

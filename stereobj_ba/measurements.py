@@ -22,7 +22,7 @@ import numpy as np
 from .camera import CameraModel, ideal_sqrt_information
 from .errors import StereoObjBAError
 from .recipe import GraphRecipe, ValidFrames
-from .scene import BOARD, LEFT, RIGHT, Scene
+from .scene import BOARD, LEFT, RIGHT, VIEW_NAMES, Scene
 
 
 @dataclass(frozen=True)
@@ -96,8 +96,6 @@ class Measurements:
     rule: ValidFrames | None = None              # the valid-frame rule applied (init_rig applies it again to
                                                  # the corners of placed markers)
 
-
-VIEW_NAMES = ("left", "right")
 
 
 def _ideal(camera: CameraModel, uv_raw: np.ndarray, sigma: np.ndarray):
@@ -185,18 +183,21 @@ def static_corners(scene: Scene, recipe: GraphRecipe, ignored: dict) -> StaticCo
     return StaticCorners(c["cam"], c["target"], c["tag"], c["corner"], c["uv_raw"], c["uv"], c["n"], c["sigma"], c["S"])
 
 
+def frame_counts(frame_index: np.ndarray, tags: np.ndarray, n_frames: int, corners_per_row: int):
+    """What the valid-frame rule counts, per frame over both views: (distinct markers, corners) of rows
+    (a tag, ``corners_per_row`` 4; or a corner, 1) at ``frame_index`` into the n_frames frames."""
+    pair = np.unique(np.asarray(frame_index, np.int64) * 10**9 + tags)
+    n_markers = np.bincount(pair // 10**9, minlength=n_frames)
+    return n_markers, corners_per_row * np.bincount(frame_index, minlength=n_frames)
+
+
 def valid_rig_frames(scene: Scene, recipe: GraphRecipe, known: np.ndarray):
     """Apply the valid-frame rule. Returns (valid frames (m,), left-out list)."""
     det = scene.rig
     vf = recipe.valid_frames
     frames = np.unique(np.concatenate([det.frame_numbers, det.frame]))
-    fi = np.searchsorted(frames, det.frame[known])
-    tags = det.tag[known]
-    # distinct markers per frame over both views, and corners over both views
-    pair = np.unique(fi.astype(np.int64) * 10**9 + tags)
-    n_markers = np.bincount(pair // 10**9, minlength=len(frames))
-    n_corners = 4 * np.bincount(fi, minlength=len(frames))
-    ok = (n_markers >= vf.min_markers) | (n_corners >= vf.min_corners)
+    n_markers, n_corners = frame_counts(np.searchsorted(frames, det.frame[known]), det.tag[known], len(frames), 4)
+    ok = vf.passes(n_markers, n_corners)
     left_out = [{"frame": int(f), "reason": f"{int(m)} marker{'s' if m != 1 else ''}, {int(c)} corners "
                  f"(needs {vf.min_markers} markers or {vf.min_corners} corners)"}
                 for f, m, c in zip(frames[~ok], n_markers[~ok], n_corners[~ok])]

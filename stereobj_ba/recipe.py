@@ -74,6 +74,10 @@ class ValidFrames:
     min_markers: int = 2
     min_corners: int = 8
 
+    def passes(self, n_markers, n_corners):
+        """Whether frames with these counts (ints or arrays) are valid: the rule, in one place."""
+        return (n_markers >= self.min_markers) | (n_corners >= self.min_corners)
+
 
 @dataclass(frozen=True)
 class Outliers:

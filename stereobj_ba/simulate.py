@@ -635,9 +635,7 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
     # the default recipe's rule, as the solver applies it: distinct markers or corners over both views
     n_seen = np.maximum(rig_ok[:, 0].sum(1), rig_ok[:, 1].sum(1))
     annotatable = n_seen >= 2
-    rule = ValidFrames()
-    n_markers = (rig_ok[:, 0] | rig_ok[:, 1]).sum(1)
-    valid = (n_markers >= rule.min_markers) | (4 * rig_ok.sum((1, 2)) >= rule.min_corners)
+    valid = ValidFrames().passes((rig_ok[:, 0] | rig_ok[:, 1]).sum(1), 4 * rig_ok.sum((1, 2)))
 
     # ---- static cameras
     n_st = P.n_static
