@@ -340,6 +340,9 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
         lines.append("markers not used: " + ", ".join(f"{k} ({v})" for k, v in s["unused_markers"].items()))
     if s.get("ignored"):
         lines.append("ignored: " + ", ".join(f"{v} {k}" for k, v in s["ignored"].items()))
+    if s.get("left_to_kernel"):
+        lines.append("left to the robust kernel (over 8 sigmas at the solution): " + ", ".join(
+            f"{v['count']} of {v['of']} {k.replace('_', ' ')}" for k, v in s["left_to_kernel"].items()))
     w = s.get("warm_start")
     if w:
         lines.append(f"warm start from the earlier solution: {w['rig_frames']} rig frames and "

@@ -29,6 +29,9 @@ PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP, cv2.SOLVEPNP_EPNP, cv2.SOL
 # per rig frame: planar IPPE and SQPnP (SQPnP alone fails on coplanar table markers); the previous frame competes
 RIG_PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP)
 RIG_BOTH_VIEWS_CORNERS = 8     # a rig frame whose fuller view has this many corners or fewer is posed from both views' PnP
+ROBUST_REFINE_TOL = 1e-6   # refine_poses under a kernel stops at this relative gain: its reweighted steps converge
+                           # linearly, and to 1e-9 a 700-frame scan's took 0.45 s against 0.31 s (least squares
+                           # 0.17 s), for seeds the joint LM refines anyway
 RIG_CANDIDATE_CAUCHY_SIGMAS = 5.0   # ... and its PnP candidates scored by a Cauchy loss of this many corner sigmas
 STALE_FACTOR, STALE_PX = 2.0, 2.0   # a warm start's value is not used if its RMS > 2 x a fresh seed's + 2 px
 MAX_FRAME_RMS_PX = 10.0   # a rig frame whose best pose reprojects worse than this (whitened RMS x sigma) is left out
@@ -104,18 +107,19 @@ def _gauss_newton_terms(J: np.ndarray, rw: np.ndarray):
     return H, g
 
 
-def _converged(cost, new_cost, better, lam):
-    """Per group: an accepted step gained < 1e-9 relative, or damping grew hopeless."""
+def _converged(cost, new_cost, better, lam, tol=1e-9):
+    """Per group: an accepted step gained < tol relative, or damping grew hopeless."""
     gain = (cost - new_cost) / np.maximum(cost, 1e-300)
-    return np.where(better, gain < 1e-9, lam > 1e4)
+    return np.where(better, gain < tol, lam > 1e4)
 
 
 def refine_poses(world_T_body: np.ndarray, body: np.ndarray, cam_T_body: np.ndarray, K: np.ndarray,
-                 world_p: np.ndarray, uv: np.ndarray, S: np.ndarray, iterations: int = 15):
+                 world_p: np.ndarray, uv: np.ndarray, S: np.ndarray, iterations: int = 15, kernel=None):
     """Batched Levenberg-Marquardt of many independent body poses (right perturbation).
 
     Each body stops as soon as it has converged, and only the observations of bodies still
-    moving are evaluated, so a few slow frames cost little.
+    moving are evaluated, so a few slow frames cost little. With ``kernel`` (a recipe Kernel) the cost
+    is the graph's, sum of 2 rho(|whitened residual|), minimised by reweighted steps.
 
     Args:
         world_T_body: (F, 4, 4) initial poses.
@@ -124,12 +128,14 @@ def refine_poses(world_T_body: np.ndarray, body: np.ndarray, cam_T_body: np.ndar
         K: (n, 3, 3) ideal pinhole camera matrices.
         world_p: (n, 3) known world points; uv: (n, 2) ideal px; S: (n, 2, 2) sqrt information.
     Returns:
-        (F, 4, 4) refined poses and (F,) whitened cost per body.
+        (F, 4, 4) refined poses and (F,) whitened cost per body (robust with ``kernel``).
     """
+    from .graph.build import kernel_loss, kernel_weights
     T = world_T_body.copy()
     F = len(T)
     lam = np.full(F, 1e-4)
     K = np.broadcast_to(K, (len(body), 3, 3))
+    robust = kernel is not None and kernel.name != "none"
 
     def evaluate(Tb, rows):
         b = body[rows]
@@ -138,7 +144,11 @@ def refine_poses(world_T_body: np.ndarray, body: np.ndarray, cam_T_body: np.ndar
         pc = np.einsum("nij,nj->ni", cam_T_body[rows, :3, :3], body_p) + cam_T_body[rows, :3, 3]
         pred, Juv = project_ideal(pc, K[rows])
         rw = _whitened(S[rows], pred - uv[rows])
-        return np.bincount(b, (rw**2).sum(1), minlength=F), rw, body_p, Juv
+        if not robust:
+            return np.bincount(b, (rw**2).sum(1), minlength=F), rw, body_p, Juv
+        u = np.linalg.norm(rw, axis=1)
+        sw = np.sqrt(kernel_weights(kernel, u))[:, None]          # reweighted: the step of sum 2 rho
+        return np.bincount(b, 2 * kernel_loss(kernel, u), minlength=F), rw * sw, body_p, Juv * sw[:, :, None]
 
     rows = np.arange(len(body))
     cost, rw, body_p, Juv = evaluate(T, rows)
@@ -155,7 +165,7 @@ def refine_poses(world_T_body: np.ndarray, body: np.ndarray, cam_T_body: np.ndar
         Tn = T @ se3_exp(xi)
         cn = evaluate(Tn, rows)[0]
         better = active & (cn < cost)
-        done = _converged(cost, cn, better, lam)
+        done = _converged(cost, cn, better, lam, ROBUST_REFINE_TOL if robust else 1e-9)
         T[better] = Tn[better]
         cost = np.where(better, cn, cost)
         lam = np.where(better, lam * 0.1, lam * 10.0)
@@ -429,34 +439,33 @@ def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarra
     poses, kept = [], []
     prev = None
     rule = meas.rule
-    # the valid-frame rule again, on the corners of placed markers only: one tag left in one view has two
-    # poses (IPPE's) that fit it alike, and the flipped one had been kept 84 deg, 0.95 m off
-    n_placed = _placed_counts(meas, marker_world, frames)
-    ok = np.ones(len(frames), bool) if rule is None else rule.passes(*n_placed)
-    for fi, (f, idx) in enumerate(zip(frames, groups)):
-        if not ok[fi]:
-            n_m, n_c = int(n_placed[0][fi]), int(n_placed[1][fi])
-            left_out.append({"frame": int(f), "reason": f"{n_m} placed marker{'s' if n_m != 1 else ''}, "
-                             f"{n_c} corners of placed markers (needs {rule.min_markers} markers or "
-                             f"{rule.min_corners} corners; see unused_markers)"})
-            continue
-        # candidates: every PnP solution in each view with 4 or more corners (both of IPPE's) and the
-        # previous frame's pose; the one that reprojects best in BOTH views wins (one small tag's flipped
-        # pose can fit one view as well as the true one, and a corner detected off spoils one view's PnP:
-        # the other view's is then the one near the truth)
+    robust = meas.rig_kernel is not None and meas.rig_kernel.name != "none"
+
+    def candidates(idx, prev, wide):
+        """left_T_world candidates of a frame's rows idx, and whether to score them robustly: every PnP
+        solution in each view with 4 or more corners (both of IPPE's) and the previous frame's pose; the
+        one that reprojects best in BOTH views wins (one small tag's flipped pose can fit one view as well
+        as the true one, and a corner detected off spoils one view's PnP: the other view's is then the one
+        near the truth). The other view's PnP only where the view with more corners has 2 tags or fewer
+        (PnP of more is not turned by one corner; the other view's costs a third of the stage), unless
+        ``wide``: then both views' and each tag's alone (a frame's second chance)."""
         cands = [] if prev is None else [prev]
         major = LEFT if 2 * int(np.sum(view[idx] == LEFT)) >= len(idx) else RIGHT
-        # the other view's PnP too where the view with more corners has 2 tags or fewer (PnP of more is not
-        # turned by one corner; the other view's costs a third of the stage)
         fragile = np.sum(view[idx] == major) <= RIG_BOTH_VIEWS_CORNERS
         for v in (major, 1 - major):
             sv = idx[view[idx] == v]
-            if len(sv) >= 4 and (v == major or fragile):
-                cands += [c_T_w if v == LEFT else rig.left_T_right @ c_T_w                  # left_T_world
-                          for c_T_w in pnp_candidates(wp[sv], uv[sv], K2[v], RIG_PNP_SOLVERS)]
-        if not cands:
-            left_out.append({"frame": int(f), "reason": "PnP failed in both views"})
-            continue
+            to_left = (lambda c_T_w: c_T_w) if v == LEFT else (lambda c_T_w: rig.left_T_right @ c_T_w)
+            if len(sv) >= 4 and (v == major or fragile or wide):
+                cands += [to_left(c) for c in pnp_candidates(wp[sv], uv[sv], K2[v], RIG_PNP_SOLVERS)]
+            if wide and len(np.unique(tag[sv])) > 1:
+                for t in np.unique(tag[sv]):
+                    st = sv[tag[sv] == t]
+                    if len(st) == 4:
+                        cands += [to_left(c) for c in pnp_candidates(wp[st], uv[st], K2[v], (cv2.SOLVEPNP_IPPE,))]
+        return cands, fragile or wide or robust
+
+    def best(idx, cands, robust_score):
+        """The candidate's index that reprojects best (inf if every one puts a marker behind a camera)."""
         A = cam_T_left2[view[idx]] @ np.array(cands)[:, None]                  # (C, n, 4, 4) cam_T_world
         pc = np.einsum("cnij,nj->cni", A[..., :3, :3], wp[idx]) + A[..., :3, 3]
         front = np.all(pc[..., 2] > 0, axis=1)
@@ -464,32 +473,68 @@ def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarra
         z = np.where(pc[..., 2:] > 0, pc[..., 2:], 1.0)
         pred = pc[..., :2] / z * Kn[:, [0, 1], [0, 1]] + Kn[:, :2, 2]
         e2 = np.sum((pred - uv[idx]) ** 2, axis=2)                              # (C, n) px^2 per corner
-        if fragile:
+        if robust_score:
             # a robust score where the frame is a tag or two: one corner detected far off made the flipped
-            # pose fit both views better in least squares (2.4 px at every corner against 15 px at one)
+            # pose fit both views better in least squares (2.4 px at every corner against 15 px at one);
+            # and wherever the graph's rig corners have a kernel: a tag read as another marker's id made a
+            # pose 1.4 m off, 134 deg turned, fit a frame's 16 corners better than the true one
             c2 = (RIG_CANDIDATE_CAUCHY_SIGMAS * float(np.mean(sigma_px[idx]))) ** 2
             e2 = np.log1p(e2 / c2)
         errs = np.where(front, np.sum(e2, axis=1), np.inf)
-        if not np.isfinite(errs.min()):
+        return int(np.argmin(errs)), bool(np.isfinite(errs.min()))
+
+    def refine(Ts, fs):
+        rows = np.isin(frame, fs)
+        body = np.searchsorted(fs, frame[rows])
+        return refine_poses(np.array(Ts), body, cam_T_left2[view[rows]], K2[view[rows]], wp[rows], uv[rows],
+                            S[rows], kernel=meas.rig_kernel)[0]
+
+    # the valid-frame rule again, on the corners of placed markers only: one tag left in one view has two
+    # poses (IPPE's) that fit it alike, and the flipped one had been kept 84 deg, 0.95 m off
+    n_placed = _placed_counts(meas, marker_world, frames)
+    ok = np.ones(len(frames), bool) if rule is None else rule.passes(*n_placed)
+    rows_of = dict(zip(frames.tolist(), groups))
+    for fi, (f, idx) in enumerate(zip(frames, groups)):
+        if not ok[fi]:
+            n_m, n_c = int(n_placed[0][fi]), int(n_placed[1][fi])
+            left_out.append({"frame": int(f), "reason": f"{n_m} placed marker{'s' if n_m != 1 else ''}, "
+                             f"{n_c} corners of placed markers (needs {rule.min_markers} markers or "
+                             f"{rule.min_corners} corners; see unused_markers)"})
+            continue
+        cands, robust_score = candidates(idx, prev, False)
+        if not cands:
+            left_out.append({"frame": int(f), "reason": "PnP failed in both views"})
+            continue
+        i, front = best(idx, cands, robust_score)
+        if not front:
             left_out.append({"frame": int(f), "reason": "PnP put markers behind the camera"})
             continue
-        prev = cands[int(np.argmin(errs))]
+        prev = cands[i]
         poses.append(inv_T(prev))
         kept.append(f)
     kept = np.array(kept, np.int64)
     if len(kept) == 0:
         return np.zeros((0, 4, 4)), kept, left_out
-    keep_rows = np.isin(frame, kept)
-    body = np.searchsorted(kept, frame[keep_rows])
-    T, cost = refine_poses(np.array(poses), body, cam_T_left2[view[keep_rows]], K2[view[keep_rows]],
-                           wp[keep_rows], uv[keep_rows], S[keep_rows])
-    n_obs = np.bincount(body, minlength=len(kept))
-    sig = np.bincount(body, rc.sigma_px[usable][keep_rows], minlength=len(kept)) / np.maximum(n_obs, 1)
-    rms_px = np.sqrt(cost / np.maximum(2 * n_obs, 1)) * sig
-    bad = rms_px > MAX_FRAME_RMS_PX
-    for f, r in zip(kept[bad], rms_px[bad]):
-        left_out.append({"frame": int(f), "reason": f"no consistent pose (reprojection RMS {r:.1f} px)"})
-    return T[~bad], kept[~bad], left_out
+    T = refine(poses, kept)
+    ok, rms_px, n_in, n_all = _consistent(scene, meas, marker_world, kept, T)
+    if robust and not ok.all():
+        # a second chance where the graph's kernel will weigh the corners: each tag's PnP alone, in both
+        # views (a misread id in the fuller view had spoiled its PnP, and the frame was left out)
+        again = np.flatnonzero(~ok)
+        T2 = []
+        for j in again:
+            idx = rows_of[int(kept[j])]
+            cands, _ = candidates(idx, inv_T(T[j]), True)
+            T2.append(inv_T(cands[best(idx, cands, True)[0]]))
+        T2 = refine(T2, kept[again])
+        ok2, rms2, n_in2, n_all2 = _consistent(scene, meas, marker_world, kept[again], T2)
+        take = again[ok2]
+        T[take], ok[take], rms_px[take], n_in[take] = T2[ok2], True, rms2[ok2], n_in2[ok2]
+    for f, r, a, b in zip(kept[~ok], rms_px[~ok], n_in[~ok], n_all[~ok]):
+        why = f"reprojection RMS {r:.1f} px" if a == b else \
+            f"{a} of its {b} corners within {MAX_FRAME_RMS_PX:g} px, RMS {r:.1f} px"
+        left_out.append({"frame": int(f), "reason": f"no consistent pose ({why})"})
+    return T[ok], kept[ok], left_out
 
 
 
@@ -940,9 +985,31 @@ def _consensus_kabsch(scene: Scene, ck, frames, world_T_left, oi: int, kw: np.nd
     return Ts[b]
 
 
-def _frame_rms(scene: Scene, meas: Measurements, marker_world: dict, frames: np.ndarray, world_T_left: np.ndarray):
-    """Per frame, the RMS (ideal px per axis) of its marker corners reprojected through world_T_left
-    (inf if one is behind its camera)."""
+def _consistent(scene: Scene, meas: Measurements, marker_world: dict, frames: np.ndarray, world_T_left: np.ndarray):
+    """Per frame (sorted ``frames`` posed at ``world_T_left``): whether its corners agree with its pose,
+    the RMS (ideal px per axis) of the corners that count, and how many of how many count. Without a
+    robust kernel on the rig corners all count, and the frame is consistent if their RMS is at most
+    MAX_FRAME_RMS_PX. With one, a corner that far off is left to the kernel (a misread id, a corner
+    detected far off: least squares had left such a frame out, or posed it cm off) and the frame is
+    consistent if more than half its corners are within it (one tag's flipped pose fits one view's four
+    of its eight). The valid-frame rule stays one of detections: a frame of one tag in both views with one
+    corner far off is posed by its seven others (as well as without that corner: 2-6 mm)."""
+    fi, e2 = _frame_errors(scene, meas, marker_world, frames, world_T_left)
+    F = len(frames)
+    n = np.bincount(fi, minlength=F)
+    kern = meas.rig_kernel
+    if kern is None or kern.name == "none":
+        rms = np.sqrt(np.bincount(fi, e2, minlength=F) / np.maximum(2 * n, 1))
+        return rms <= MAX_FRAME_RMS_PX, rms, n, n
+    inl = e2 <= 2 * MAX_FRAME_RMS_PX ** 2
+    n_in = np.bincount(fi[inl], minlength=F)
+    rms = np.sqrt(np.bincount(fi[inl], e2[inl], minlength=F) / np.maximum(2 * n_in, 1))
+    return 2 * n_in > n, rms, n_in, n
+
+
+def _frame_errors(scene: Scene, meas: Measurements, marker_world: dict, frames: np.ndarray, world_T_left: np.ndarray):
+    """The corners of placed markers in ``frames`` reprojected through world_T_left: (frame index, squared
+    error in ideal px (inf behind the camera)) per corner."""
     rc = meas.rig
     m = np.flatnonzero(np.isin(rc.frame, frames) & np.isin(rc.tag, list(marker_world)))
     rig = scene.spec.rig
@@ -955,8 +1022,7 @@ def _frame_rms(scene: Scene, meas: Measurements, marker_world: dict, frames: np.
     front = pc[:, 2] > 1e-9
     uv, _ = project_ideal(np.where(front[:, None], pc, 1.0), K2[rc.view[m]])
     e2 = np.where(front, np.sum((uv - rc.uv[m]) ** 2, 1), np.inf)
-    n = np.bincount(fi, minlength=len(frames))
-    return np.sqrt(np.bincount(fi, e2, minlength=len(frames)) / np.maximum(2 * n, 1))
+    return fi, e2
 
 
 def _stale(rms_start: float, rms_fresh: float) -> bool:
@@ -1053,8 +1119,8 @@ def sequential_pipeline(scene: Scene, meas: Measurements, resolve_symmetry: bool
         seen = np.unique(meas.rig.frame[np.isin(meas.rig.tag, list(corners))])
         kept = np.isin(start.rig_frames, seen)
         # ... and reproject their corners as a posed frame must (else PnP poses them again: a stale start)
-        kept[kept] = _frame_rms(scene, meas, corners, start.rig_frames[kept],
-                                np.asarray(start.world_T_left)[kept]) <= MAX_FRAME_RMS_PX
+        kept[kept] = _consistent(scene, meas, corners, start.rig_frames[kept],
+                                 np.asarray(start.world_T_left)[kept])[0]
         # ... and pass the valid-frame rule on the corners of placed markers, as init_rig's frames must
         if meas.rule is not None:
             kept[kept] = meas.rule.passes(*_placed_counts(meas, corners, start.rig_frames[kept]))

@@ -21,7 +21,7 @@ import numpy as np
 
 from .camera import CameraModel, ideal_sqrt_information
 from .errors import StereoObjBAError
-from .recipe import GraphRecipe, ValidFrames
+from .recipe import GraphRecipe, Kernel, ValidFrames
 from .scene import BOARD, LEFT, RIGHT, VIEW_NAMES, Scene
 
 
@@ -95,6 +95,8 @@ class Measurements:
     ignored: dict[str, int] = field(default_factory=dict)  # unknown tag ids etc., counted
     rule: ValidFrames | None = None              # the valid-frame rule applied (init_rig applies it again to
                                                  # the corners of placed markers)
+    rig_kernel: Kernel | None = None             # the recipe's rig-corner kernel (init_rig's refinement and
+                                                 # frame-consistency test follow it)
 
 
 
@@ -333,4 +335,4 @@ def build_measurements(scene: Scene, recipe: GraphRecipe, previous: "Measurement
         where = ", ".join(f"line {int(ck.line[i])}: frame {int(ck.frame[i])}" for i in orphan[:3])
         ignored[f"clicks in frames rig.jsonl does not list (annotations.jsonl {where}"
                 f"{', ...' if len(orphan) > 3 else ''})"] = len(orphan)
-    return Measurements(st, rc, ck, valid, left_out, ignored, recipe.valid_frames)
+    return Measurements(st, rc, ck, valid, left_out, ignored, recipe.valid_frames, recipe.robust["rig_corners"])

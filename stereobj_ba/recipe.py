@@ -53,7 +53,7 @@ class Kernel:
             object.__setattr__(self, "k", DEFAULT_K.get(self.name, DEFAULT_K["none"]))
 
 
-DEFAULT_KERNELS = {"static_corners": Kernel(), "rig_corners": Kernel(), "clicks": Kernel("huber", 1.345)}
+DEFAULT_KERNELS = {"static_corners": Kernel(), "rig_corners": Kernel("cauchy", 4.0), "clicks": Kernel("huber", 1.345)}
 
 
 @dataclass(frozen=True)

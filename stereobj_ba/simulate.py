@@ -121,6 +121,9 @@ class SimNoise:
     outlier_click_fraction: float = 0.0   # fraction of clicks replaced by gross errors
     outlier_px: tuple[float, float] = (15.0, 60.0)  # their displacement magnitude range (uniform, random direction)
     swapped_symmetric_fraction: float = 0.0  # fraction of the discrete-symmetric object's annotated frames labelled with its symmetric permutation
+    outlier_corner_fraction: float = 0.0  # fraction of rig tag detections with one corner detected far off
+    outlier_corner_px: tuple[float, float] = (5.0, 40.0)  # that corner's displacement range (uniform, random direction)
+    misread_id_fraction: float = 0.0  # fraction of rig tag detections reported with another marker's id
 
     def family_scaled(self, static: float, rig: float, click: float) -> "SimNoise":
         """Each measurement family's pixel noise times its own factor."""
@@ -136,7 +139,7 @@ class SimNoise:
     @staticmethod
     def noiseless() -> "SimNoise":
         """No pixel noise, no misses, no outliers, no swaps."""
-        return SimNoise(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, (15.0, 60.0), 0.0)
+        return SimNoise(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, (15.0, 60.0), 0.0, 0.0, (5.0, 40.0), 0.0)
 
 
 @dataclass(frozen=True)
@@ -629,8 +632,12 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
     rig_ok &= ~quads_reversed(rig_meas)        # noise turned round (a detector reports no such quad)
     fi, vi, ti = np.nonzero(rig_ok)
     frames = np.arange(n_rig, dtype=np.int64)
+    det_corners, det_ids, bad_corner, misread = _corrupt_rig(noise, int(seed), rig_meas[fi, vi, ti], ti, marker_ids)
+    keep = ~quads_reversed(det_corners)        # a corner moved across its tag: no detector reports that quad
+    fi, vi, det_ids, det_corners = fi[keep], vi[keep], det_ids[keep], det_corners[keep]
+    bad_corner, misread = bad_corner[keep], misread[keep]
     rig_det = RigDetections(frames, np.round(frames / FPS, 6), fi.astype(np.int64), vi.astype(np.int8),
-                            marker_ids[ti], rig_meas[fi, vi, ti].reshape(-1, 4, 2), fi.astype(np.int64) + 1)
+                            det_ids, det_corners, fi.astype(np.int64) + 1)
     # the clicks go to frames with >= 2 tags in one view (the rig pose well fixed); `valid_rig_frames` counts
     # the default recipe's rule, as the solver applies it: distinct markers or corners over both views
     n_seen = np.maximum(rig_ok[:, 0].sum(1), rig_ok[:, 1].sum(1))
@@ -756,6 +763,13 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
         "miss_rate": float(noise.miss_rate), "right_click_p": RIGHT_CLICK_P,
         "outlier_clicks": float(noise.outlier_click_fraction), "outlier_px": [float(x) for x in noise.outlier_px],
         "outlier_lines": [int(i) + 1 for i in out_idx],
+        "outlier_corner_fraction": float(noise.outlier_corner_fraction),
+        "outlier_corner_px": [float(x) for x in noise.outlier_corner_px],
+        "outlier_corner_detections": [[int(rig_det.frame[i]), int(rig_det.view[i]), int(rig_det.tag[i])]
+                                      for i in np.flatnonzero(bad_corner)],
+        "misread_id_fraction": float(noise.misread_id_fraction),
+        "misread_id_detections": [[int(rig_det.frame[i]), int(rig_det.view[i]), int(marker_ids[ti[keep][i]]),
+                                   int(rig_det.tag[i])] for i in np.flatnonzero(misread)],
         "swapped_symmetric": float(noise.swapped_symmetric_fraction), "swapped_sets": swapped_sets,
         "continuous_phase": continuous_phase,
         "annotated_frames": annotated,
@@ -770,6 +784,29 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
         {n: world_T_object[n] for n in names},
         frames.copy(), world_T_left, {"noise": noise_dict})
     return SimulatedScene(scene, truth, meshes)
+
+
+def _corrupt_rig(noise: SimNoise, seed: int, corners: np.ndarray, ti: np.ndarray, marker_ids: np.ndarray):
+    """The rig detections' gross errors, from a stream of their own (the rest of the scene is the same
+    with and without): round(outlier_corner_fraction * n) detections (chosen uniformly) get one corner moved
+    by a magnitude uniform in outlier_corner_px in a random direction; round(misread_id_fraction * n)
+    others are reported with another of the markers' ids. Returns (corners, ids, moved, misread)."""
+    n = len(corners)
+    g = np.random.default_rng([seed, 0xC0 + 0xDE])
+    corners, ids = corners.copy(), marker_ids[ti].copy()
+    n_bad = int(round(noise.outlier_corner_fraction * n))
+    n_mis = int(round(noise.misread_id_fraction * n)) if len(marker_ids) > 1 else 0
+    pick = g.permutation(n)
+    bad, mis = np.zeros(n, bool), np.zeros(n, bool)
+    bad[pick[:n_bad]] = True
+    mis[pick[n_bad:n_bad + n_mis]] = True
+    for i in np.flatnonzero(bad):
+        a, m = g.uniform(0, 2 * np.pi), g.uniform(*noise.outlier_corner_px)
+        corners[i, g.integers(4)] += _round_px(m * np.array([np.cos(a), np.sin(a)]))
+    for i in np.flatnonzero(mis):
+        others = marker_ids[marker_ids != ids[i]]
+        ids[i] = others[g.integers(len(others))]
+    return corners, ids, bad, mis
 
 
 def _lazy_fps(rng, positions: np.ndarray, k: int, accept) -> list[int]:

@@ -602,6 +602,25 @@ def _ignored(scene, meas, left_out, unplaced) -> dict:
     return out
 
 
+def _left_to_kernel(meas, est, click_rows, raw: dict, recipe: GraphRecipe, scales: dict) -> dict:
+    """Per family whose robust kernel keeps gross measurements out (variance.kernel_read), how many of its
+    measurements the solution leaves over variance.GROSS_SIGMAS of the sigma solved with (their weight
+    under Cauchy 4 is below 0.2; e.g. a misread tag id's corners): {family: {"count", "of"}}, families
+    with none left out."""
+    from .residuals import residual_rows, row_sigmas
+    from .variance import GROSS_SIGMAS, kernel_read
+    if recipe.mode != "joint":
+        return {}
+    rows, sig = residual_rows(meas, est, click_rows), row_sigmas(meas)
+    out = {}
+    for f in kernel_read(recipe):
+        n = np.linalg.norm(raw[f], axis=1) / (sig[f][rows[f]] * scales.get(f, 1.0))
+        c = int(np.sum(n[np.isfinite(n)] > GROSS_SIGMAS))
+        if c:
+            out[f] = {"count": c, "of": int(np.sum(np.isfinite(n)))}
+    return out
+
+
 def _flags(scene, meas, est, state: _ClickState, recipe, left_out) -> Flags:
     from .residuals import residuals as raw_residuals
     ck = meas.clicks
@@ -779,7 +798,9 @@ def _solve_pass(scene: Scene, recipe: GraphRecipe, start) -> SolveResult:
                       f"{it_all} iterations in all")
             it = it_all
     t0 = time.perf_counter()
-    res = residual_summary(residuals(scene, meas, est, np.setdiff1d(used, state.flagged)))
+    raw = residuals(scene, meas, est, np.setdiff1d(used, state.flagged))
+    res = residual_summary(raw)
+    gross = _left_to_kernel(meas, est, np.setdiff1d(used, state.flagged), raw, recipe, scales)
     labels = pose_labels(est, scene.spec.objects)
     tm["residuals"] = time.perf_counter() - t0
     flags = _flags(scene, meas, est, state, recipe, left_out)
@@ -803,6 +824,7 @@ def _solve_pass(scene: Scene, recipe: GraphRecipe, start) -> SolveResult:
         "frames_left_out": [{"frame": d["frame"], "reason": d["reason"]} for d in left_out],
         "unused_markers": {str(k): v for k, v in init.unused_markers.items()},
         "ignored": _ignored(scene, meas, left_out, init.unplaced),
+        **({"left_to_kernel": gross} if gross else {}),
         "timings_s": {k: round(v, 4) for k, v in tm.items()},
         "warm_start": None if init.warm is None else {
             "from": "solve" if start_result is not None else "estimate", **init.warm,

@@ -26,6 +26,7 @@ import numpy as np
 from .residuals import FAMILIES
 
 MIN_SIGMA_SCALE = 1e-3
+GROSS_SIGMAS = 8.0        # robust_chi2: a whitened residual norm over this many sigmas is left out of the scale
 MIN_REDUNDANCY = 4.0      # below it an estimated sigma's own spread is taken as at r = 4 (see estimate_inflation)
 
 
@@ -104,7 +105,16 @@ def robust_chi2(norms: np.ndarray, redundancy: float, kernel) -> float:
     unit Gaussian noise; n_i the whitened residual norms with the recipe's sigmas; w = 1 gives the plain
     chi2 / r). The plain chi2 of a family with 5 % gross clicks read a 6.6x sigma, which stretched Huber's
     corner as far and disarmed it. Started from the median (robust to any kernel), by fixed-point
-    iteration."""
+    iteration.
+
+    A residual over GROSS_SIGMAS is no draw of the noise (a Rayleigh one is, once in 1e14): it leaves the
+    sum and the count alike (Cauchy's psi all but vanishes there, so misread tag ids, their corners in the
+    count and not the sum, had read the rig sigma low; Huber's psi stays at k, reading it high).
+
+    The rig corners' robust scale reads 0.5-1.4 % above their plain chi2's on clean simulated scenes (a
+    fit shrinks residuals of unequal leverage unequally, which the bounded psi does not average out; at
+    Cauchy's 2-D 95 % point k = 2.3849 the fit's residuals had a kurtosis of 2.09 against the noise's 2,
+    and the scale read 3-6 % high): on the safe side, and left so."""
     from .graph.build import kernel_weights
     n = np.asarray(norms, float)
     n = n[np.isfinite(n)]
@@ -115,10 +125,12 @@ def robust_chi2(norms: np.ndarray, redundancy: float, kernel) -> float:
         return kernel_weights(kernel, u)
     b = rayleigh_mean(lambda rho: (w(rho) * rho) ** 2)          # E[psi(rho)^2]: 2 without a kernel
     s = max(float(np.median(n)) / np.sqrt(2 * np.log(2)), 1e-12)   # the Rayleigh median is sqrt(2 ln 2)
-    target = redundancy * b / 2
     for _ in range(100):
-        u = n / s
-        s_new = s * np.sqrt(float(np.sum((w(u) * u) ** 2)) / target)
+        fine = n / s <= GROSS_SIGMAS
+        if not fine.any():
+            break
+        u = n[fine] / s
+        s_new = s * np.sqrt(float(np.sum((w(u) * u) ** 2)) / (redundancy * b / 2 * np.mean(fine)))
         if abs(s_new / s - 1) < 1e-10:
             s = s_new
             break

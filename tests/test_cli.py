@@ -884,9 +884,12 @@ def test_suggest_frames_notes_a_missing_model(scene_dir, tmp_path):
     assert r.exit_code == 0 and "note: model file not found for 'hammer' (models/nope.ply)" in r.output, r.output
 
 
-def test_a_one_static_camera_scene_solves_every_rig_frame(tmp_path):
-    # one static camera triangulates the markers badly (one view each): PnP against them left 73 of 150
-    # frames out ("no consistent pose"), which the optimised markers pose; --warm took them in already
+@pytest.mark.parametrize("rig_kernel", ["cauchy", "none"])
+def test_a_one_static_camera_scene_solves_every_rig_frame(tmp_path, rig_kernel):
+    # one static camera triangulates the markers badly (one view each, 13-38 mm off). Without a kernel on
+    # the rig corners PnP against them left 73 of 150 frames out ("no consistent pose"), which the
+    # optimised markers pose in a second pass; with the default's, each such frame is posed by the
+    # corners that agree, in one pass (the same errors: mean keypoint RMSE 0.635 mm both ways)
     d = tmp_path / "one"
     assert CliRunner().invoke(main, ["simulate", str(d), "--seed", "2"]).exit_code == 0
     spec = json.loads((d / "scene.json").read_text())
@@ -894,10 +897,18 @@ def test_a_one_static_camera_scene_solves_every_rig_frame(tmp_path):
     del spec["cameras"]["static_2"]
     (d / "scene.json").write_text(json.dumps(spec))
     (d / "detections" / "static_2.jsonl").unlink()
-    r = CliRunner().invoke(main, ["solve", str(d)])
-    assert r.exit_code == 0 and "rig frames: 150 solved, 0 left out; " in r.output, r.output
+    args = []
+    if rig_kernel == "none":
+        (tmp_path / "ls.toml").write_text('[robust]\nrig_corners = { name = "none" }\n')
+        args = ["--graph", str(tmp_path / "ls.toml")]
+    r = CliRunner().invoke(main, ["solve", str(d), *args])
+    assert r.exit_code == 0 and "rig frames: 150 solved, 0 left out" in r.output, r.output
     s = json.loads((d / "solution" / "solution.json").read_text())["summary"]
-    assert len(s["frames_reposed"]) > 50 and s["warm_start"] is None
+    assert s["warm_start"] is None
+    if rig_kernel == "none":
+        assert len(s["frames_reposed"]) > 50
+    else:
+        assert "frames_reposed" not in s
 
 
 def test_an_edited_solution_or_a_scene_without_clicks_is_one_line(scene_dir, tmp_path):

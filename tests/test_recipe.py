@@ -26,7 +26,8 @@ def test_default_recipe():
     assert isinstance(r, GraphRecipe)
     assert r.name == "default" and r.mode == "joint" and r.source == "graphs/default.toml"
     assert r.robust["clicks"].name == "huber" and r.robust["clicks"].k == 1.345
-    assert r.robust["static_corners"].name == "none" and r.robust["rig_corners"].name == "none"
+    assert r.robust["static_corners"].name == "none"
+    assert r.robust["rig_corners"].name == "cauchy" and r.robust["rig_corners"].k == 4.0
     assert set(r.robust) == set(FAMILIES)
     assert r.noise.click_px == 1.0 and r.noise.rig_corner_px == 0.3
     assert r.free.static_cameras and r.free.markers and r.free.rig and r.free.objects

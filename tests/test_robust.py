@@ -511,3 +511,160 @@ def test_few_clicks_per_object_do_not_talk_the_outlier_test_into_flagging_good_o
     r = sb.solve(scene)
     assert r.flags.clicks == []
     assert 0.6 < r.summary["noise"]["clicks"]["estimated_sigma_px"] / sim.truth.extra["noise"]["click_px"] < 1.6
+
+
+# --------------------------------------------------------------------------- bad rig detections
+def _least_squares_rig():
+    from stereobj_ba.recipe import Kernel, load_recipe
+    d = load_recipe("default")
+    return replace(d, robust={**d.robust, "rig_corners": Kernel()})
+
+
+@pytest.fixture(scope="module")
+def rig_clean():
+    sim = simulate("small", 5, n_frames=80)
+    r = sb.solve(sim.scene)
+    return sim, r, sb.evaluate(sim.scene, r.estimate, sim.truth)
+
+
+@pytest.mark.parametrize("kind", ["corner", "id"])
+def test_bad_rig_detections_are_left_to_the_rig_corners_kernel(rig_clean, kind):
+    # 2 % of the rig's tag detections with one corner 5-40 px off, or reported with another marker's id.
+    # Least squares read the rig sigma 4.1x from the bad corners and posed a frame 4.9 mm off (clean
+    # worst 1.6 mm), and left the 20 frames of misread ids out ("no consistent pose"); the default's
+    # Cauchy kernel on the rig corners solves both scenes as their clean twin
+    sim0, r0, e0 = rig_clean
+    nz = SimNoise(outlier_corner_fraction=0.02) if kind == "corner" else SimNoise(misread_id_fraction=0.02)
+    sim = simulate("small", 5, nz, n_frames=80)
+    listed = sim.truth.extra["noise"]["outlier_corner_detections" if kind == "corner" else "misread_id_detections"]
+    assert len(listed) >= 20
+    r = sb.solve(sim.scene)
+    e = sb.evaluate(sim.scene, r.estimate, sim.truth)
+    assert e["rig"]["frames_compared"] == e0["rig"]["frames_compared"] == 80
+    assert e["mean_keypoint_rmse_mm"] == pytest.approx(e0["mean_keypoint_rmse_mm"], rel=0.02)
+    assert e["rig"]["translation_mm"]["max"] < 1.1 * e0["rig"]["translation_mm"]["max"] + 0.1
+    assert r.summary["noise"]["rig_corners"]["sigma_scale"] == pytest.approx(
+        r0.summary["noise"]["rig_corners"]["sigma_scale"], rel=0.02)
+    # the summary counts the corners left to the kernel: each moved corner (5-40 px, 17+ sigmas), or the
+    # four of each misread detection; none in the clean twin
+    assert r.summary["left_to_kernel"]["rig_corners"]["count"] == len(listed) * (1 if kind == "corner" else 4)
+    assert "left_to_kernel" not in r0.summary
+    ls = sb.solve(sim.scene, _least_squares_rig())
+    if kind == "corner":
+        assert ls.summary["noise"]["rig_corners"]["sigma_scale"] > 2.0
+    else:
+        assert len(ls.summary["frames_left_out"]) >= 10
+        assert all("no consistent pose" in d["reason"] for d in ls.summary["frames_left_out"])
+
+
+def test_a_frame_with_a_misread_id_is_posed_by_the_corners_that_agree():
+    # init_rig's refinement follows the recipe's rig kernel, and its consistency test asks more than half a
+    # frame's corners within 10 px: a frame of one tag in each view whose right tag reads as another marker
+    # has 4 of 8 (its left view's pose fits them alike), and is left out, not posed from one tag's view
+    from stereobj_ba.initialize import sequential_pipeline as initialize
+    sim = simulate("small", 5, SimNoise(misread_id_fraction=0.02), n_frames=80)
+    sc = sim.scene
+    meas = build_measurements(sc, load_default())
+    init = initialize(sc, meas)
+    bad_frames = {f for f, _, _, _ in sim.truth.extra["noise"]["misread_id_detections"]}
+    posed = set(init.estimate.rig_frames.tolist())
+    assert bad_frames <= posed
+    for f in bad_frames:
+        E = np.linalg.inv(sim.truth.rig_pose(f)) @ init.estimate.rig_pose(f)
+        assert np.linalg.norm(E[:3, 3]) < 0.01
+    lone = sc.rig.frame == 3
+    keep = ~lone | (sc.rig.tag == sc.rig.tag[lone][0])
+    rig = replace(sc.rig, **{k: getattr(sc.rig, k)[keep] for k in ("frame", "view", "tag", "corners", "line")})
+    one_tag = rig.frame == 3
+    assert len(set(rig.view[one_tag].tolist())) == 2 and len(set(rig.tag[one_tag].tolist())) == 1
+    other = next(int(t) for t in sc.spec.markers if t != int(rig.tag[one_tag][0]))
+    tag = rig.tag.copy()
+    tag[np.flatnonzero(one_tag & (rig.view == 1))] = other
+    sc2 = replace(sc, rig=replace(rig, tag=tag))
+    init2 = initialize(sc2, build_measurements(sc2, load_default()))
+    assert 3 not in init2.estimate.rig_frames
+    assert any(d["frame"] == 3 and "4 of its 8 corners" in d["reason"] for d in init2.left_out)
+
+
+def load_default():
+    from stereobj_ba.recipe import load_recipe
+    return load_recipe("default")
+
+
+def test_robust_scale_leaves_gross_residuals_out_of_sum_and_count():
+    # Cauchy's psi all but vanishes beyond a few sigmas: 2 % gross residuals in the count and not the sum
+    # had read the scale 1 % low per 2 % of them; over GROSS_SIGMAS they leave both
+    from stereobj_ba.recipe import Kernel
+    from stereobj_ba.variance import GROSS_SIGMAS, robust_chi2
+    g = np.random.default_rng(3)
+    n = 1.3 * np.linalg.norm(g.standard_normal((50000, 2)), axis=1)
+    gross = np.concatenate([n, g.uniform(1.3 * GROSS_SIGMAS + 1, 400, 5000)])
+    for k in (Kernel("cauchy", 4.0), Kernel("huber", 1.345), Kernel("cauchy")):
+        clean = np.sqrt(robust_chi2(n, 2 * len(n), k) / (2 * len(n)))
+        mixed = np.sqrt(robust_chi2(gross, 2 * len(gross), k) / (2 * len(gross)))
+        assert clean == pytest.approx(1.3, rel=0.01) and mixed == pytest.approx(clean, rel=0.002), k
+
+
+def test_kernel_losses_are_gtsams():
+    import gtsam  # noqa: F401
+    from stereobj_ba.graph.build import _kernel, kernel_loss, kernel_weights
+    from stereobj_ba.recipe import Kernel
+    u = np.array([0.0, 0.2, 1.0, 1.4, 2.5, 4.0, 9.0, 150.0])
+    for name in ("huber", "cauchy", "tukey", "geman_mcclure"):
+        k = Kernel(name)
+        g = _kernel(k)
+        np.testing.assert_allclose(kernel_loss(k, u), [g.loss(x) for x in u], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(kernel_weights(k, u), [g.weight(x) for x in u], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(kernel_loss(Kernel(), u), u * u / 2)
+
+
+def test_noise_models_are_shared_by_rows_of_one_sigma_and_keep_each_rows_own():
+    from stereobj_ba.graph.build import noise_models
+    from stereobj_ba.recipe import Kernel
+    S = np.tile(np.eye(2) / 0.3, (6, 1, 1))
+    S[4] = np.diag([1 / 0.6, 1 / 0.9])
+    for kern in (Kernel(), Kernel("cauchy", 4.0)):
+        m = noise_models(S, kern, sigma_scale=2.0)
+        assert len(m) == 6 and m[0] is m[5] and m[4] is not m[0]
+        base = [x.noise() if kern.name != "none" else x for x in m]
+        np.testing.assert_allclose(base[0].sigmas(), [0.6, 0.6])
+        np.testing.assert_allclose(base[4].sigmas(), [1.2, 1.8])
+    assert noise_models(np.zeros((0, 2, 2)), Kernel()) == []
+
+
+def test_pose_refinement_with_a_kernel_is_not_pulled_by_a_gross_point():
+    from stereobj_ba.initialize import refine_poses
+    from stereobj_ba.recipe import Kernel
+    g = np.random.default_rng(0)
+    K = np.array([[800.0, 0, 640], [0, 800, 360], [0, 0, 1]])
+    world_p = g.uniform([-0.3, -0.2, 1.5], [0.3, 0.2, 2.5], (12, 3))
+    uv = world_p[:, :2] / world_p[:, 2:] * 800 + [640, 360] + 0.3 * g.standard_normal((12, 2))
+    uv[0] += [30.0, -20.0]
+    S = np.tile(np.eye(2) / 0.3, (12, 1, 1))
+    start = make_T(np.eye(3), [0.01, -0.01, 0.02])
+    cam = np.tile(np.eye(4), (12, 1, 1))
+    ref, _ = refine_poses(start[None], np.zeros(11, int), cam[1:], K, world_p[1:], uv[1:], S[1:])   # without it
+    off = {}
+    for kern in (None, Kernel("cauchy", 4.0)):
+        T, _ = refine_poses(start[None], np.zeros(12, int), cam, K, world_p, uv, S, kernel=kern)
+        off[kern is None] = np.linalg.norm(T[0, :3, 3] - ref[0, :3, 3]) * 1e3
+    assert off[False] < 0.3 and off[True] > 20           # mm: 0.14 against 57
+
+
+def test_a_misread_id_in_the_sparser_view_does_not_pick_a_turned_pose():
+    # paperlike seed 4 with 1 % misread ids, frame 457: tag 16 in the left view reads as 1, the right view
+    # sees 15, 16 and 19. Its candidates scored by least squares, a pose 1.43 m off and 134 deg turned fit
+    # the 16 corners better than the true one (the 4 misread ones far off), and with a kernel on the rig
+    # corners more than half its corners agreed with it: kept. Scored as the kernel will weigh them: 3.6 mm
+    from stereobj_ba.initialize import sequential_pipeline
+    sim = simulate("paperlike", 4, SimNoise(misread_id_fraction=0.01))
+    sc, rig = sim.scene, sim.scene.rig
+    assert [457, 0, 16, 1] in sim.truth.extra["noise"]["misread_id_detections"]
+    keep = (rig.frame >= 440) & (rig.frame < 470)
+    fk = (rig.frame_numbers >= 440) & (rig.frame_numbers < 470)
+    sub = replace(sc, rig=replace(rig, frame_numbers=rig.frame_numbers[fk], stamps=rig.stamps[fk],
+                                  **{k: getattr(rig, k)[keep] for k in ("frame", "view", "tag", "corners", "line")}))
+    init = sequential_pipeline(sub, build_measurements(sub, load_default()))
+    for f in (457, 459):                    # 459: tag 19 in the right view reads as 13
+        E = np.linalg.inv(sim.truth.rig_pose(f)) @ init.estimate.rig_pose(f)
+        assert np.linalg.norm(E[:3, 3]) < 0.01, f

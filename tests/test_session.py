@@ -858,7 +858,8 @@ def test_the_removal_rule_reads_relabelled_frames_in_the_solves_labels():
     kp[mb] = np.array([4, 5, 6, 7, 0, 1, 2, 3])[kp[mb]]
     sc = replace(scene, annotations=replace(b, keypoint=kp, line=np.arange(1, len(b) + 1)))
     s = sb.Session(sc)
-    assert (name, B) in s._relabels and s.world_T_object(name) is not None
+    # one of the two frames is read in the other's labels (which one is the solve's choice of the twin)
+    assert len({(name, A), (name, B)} & set(s._relabels)) == 1 and s.world_T_object(name) is not None
     ids = {(s.click_state(i)["frame"], s.click_state(i)["keypoint"]): i for i in s.click_ids()
            if s.click_state(i)["object"] == name}
     hows = [s.remove_click(ids[(A, 3)]), s.remove_click(ids[(B, 3)])]

@@ -326,15 +326,30 @@ def test_warm_and_cold_agree_on_a_barely_posed_object_with_a_gross_click(seed):
     assert "cup" not in warm.estimate.world_T_object
 
 
-def test_which_rig_frames_are_solved_does_not_depend_on_the_start():
-    # markers the static cameras triangulated 13-38 mm off left 8 of 80 frames out of the cold solve ("no
-    # consistent pose") that a warm re-solve from that very solve took in: frames are decided at the optimum
+def _least_squares_rig():
+    """The default recipe without its kernel on the rig corners: frames whose PnP against markers seeded
+    far off reprojects badly are left out of a first pass and posed again (frames_reposed)."""
+    from stereobj_ba.recipe import Kernel, load_recipe
+    d = load_recipe("default")
+    return replace(d, robust={**d.robust, "rig_corners": Kernel()})
+
+
+@pytest.mark.parametrize("kernel", ["default", "none"])
+def test_which_rig_frames_are_solved_does_not_depend_on_the_start(kernel):
+    # markers the static cameras triangulated 13-38 mm off left 8 of 80 frames out of a least-squares cold
+    # solve ("no consistent pose") that a warm re-solve from that very solve took in: frames are decided at
+    # the optimum. With the default's kernel on the rig corners the corners that agree pose them at once
     sim = simulate("small", 51, SimNoise(outlier_click_fraction=0.1, swapped_symmetric_fraction=0.3),
                    n_frames=80, continuous_object=True)
-    cold = sb.solve(sim.scene)
-    assert len(cold.summary["frames_reposed"]) >= 5 and not cold.summary["frames_left_out"]
+    rec = _least_squares_rig() if kernel == "none" else "default"
+    cold = sb.solve(sim.scene, rec)
+    assert not cold.summary["frames_left_out"]
+    if kernel == "none":
+        assert len(cold.summary["frames_reposed"]) >= 5
+    else:
+        assert "frames_reposed" not in cold.summary
     assert cold.summary["warm_start"] is None                  # the caller's start, not the internal one
-    warm = sb.solve(sim.scene, start=cold)
+    warm = sb.solve(sim.scene, rec, start=cold)
     assert "frames_reposed" not in warm.summary
     np.testing.assert_array_equal(warm.estimate.rig_frames, cold.estimate.rig_frames)
     assert [c["line"] for c in warm.flags.clicks] == [c["line"] for c in cold.flags.clicks]
@@ -361,7 +376,7 @@ def test_frames_reposed_lists_what_a_later_solve_solved_not_what_pnp_predicted(m
             raise SolveError("a new frame is behind a camera")
         return start                 # solved nothing new
     monkeypatch.setattr(solve_mod, "_solve_pass", one_pass)
-    res = sb.solve(sim.scene)
+    res = sb.solve(sim.scene, _least_squares_rig())
     assert len(calls) == 2           # the markers predicted frames, so a second pass was tried, and only one
     first = calls[1]
     assert "frames_reposed" not in res.summary and len(res.summary["frames_left_out"]) >= 5

@@ -97,16 +97,45 @@ def kernel_weights(kernel: Kernel, u) -> np.ndarray:
     raise ValueError(f"unknown kernel {kernel.name!r}")
 
 
+def kernel_loss(kernel: Kernel, u) -> np.ndarray:
+    """GTSAM's mEstimator loss rho(u) of whitened residual norms u, vectorised (u^2 / 2 without a kernel):
+    Huber u^2/2 inside k, k|u| - k^2/2 beyond; Cauchy k^2/2 log(1 + u^2/k^2); Tukey k^2/6 (1 - (1 -
+    (u/k)^2)^3) inside k, k^2/6 beyond; Geman-McClure k^2 u^2 / (2 (k^2 + u^2))."""
+    u = np.abs(np.asarray(u, float))
+    k = float(kernel.k)
+    if kernel.name == "none":
+        return u * u / 2
+    if kernel.name == "huber":
+        return np.where(u <= k, u * u / 2, k * u - k * k / 2)
+    if kernel.name == "cauchy":
+        return k * k / 2 * np.log1p(u * u / (k * k))
+    if kernel.name == "tukey":
+        return np.where(u <= k, k * k / 6 * (1 - (1 - (u / k) ** 2) ** 3), k * k / 6)
+    if kernel.name == "geman_mcclure":
+        return k * k * u * u / (2 * (k * k + u * u))
+    raise ValueError(f"unknown kernel {kernel.name!r}")
+
+
 def noise_models(sqrt_info: np.ndarray, kernel: Kernel, sigma_scale: float = 1.0) -> list:
-    """One Gaussian (optionally robust) 2-D model per row of sqrt_info (n, 2, 2); sigma_scale multiplies sigma."""
+    """One Gaussian (optionally robust) 2-D model per row of sqrt_info (n, 2, 2); sigma_scale multiplies sigma.
+    Rows with the same sqrt_info share one (immutable) model: a scan's corners have a handful of sigmas
+    (a model per corner took 0.3-0.4 s of a 134,000-corner build)."""
     robust = _kernel(kernel)
-    out = []
     SqrtInfo = gtsam.noiseModel.Gaussian.SqrtInformation
     Robust = gtsam.noiseModel.Robust.Create
-    for S in sqrt_info / sigma_scale:
-        nm = SqrtInfo(S)
-        out.append(Robust(robust, nm) if robust is not None else nm)
-    return out
+    S = np.asarray(sqrt_info, float).reshape(-1, 2, 2) / sigma_scale
+    if len(S) == 0:
+        return []
+    flat = S.reshape(len(S), 4)
+    if np.all(flat == flat[0]):
+        uniq, inv = flat[:1], np.zeros(len(S), np.intp)
+    else:
+        uniq, inv = np.unique(flat, axis=0, return_inverse=True)
+    models = []
+    for u in uniq:
+        nm = SqrtInfo(u.reshape(2, 2))
+        models.append(Robust(robust, nm) if robust is not None else nm)
+    return [models[i] for i in inv.ravel()]
 
 
 def _cal(K: np.ndarray) -> gtsam.Cal3_S2:
