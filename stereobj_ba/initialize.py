@@ -502,10 +502,14 @@ def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarra
                              f"{rule.min_corners} corners; see unused_markers)"})
             continue
         cands, robust_score = candidates(idx, prev, False)
+        i, front = best(idx, cands, robust_score) if cands else (0, False)
+        if robust and not front:
+            # the second chance below, at once (a misread id in the fuller view had failed its PnP)
+            cands, robust_score = candidates(idx, prev, True)
+            i, front = best(idx, cands, robust_score) if cands else (0, False)
         if not cands:
             left_out.append({"frame": int(f), "reason": "PnP failed in both views"})
             continue
-        i, front = best(idx, cands, robust_score)
         if not front:
             left_out.append({"frame": int(f), "reason": "PnP put markers behind the camera"})
             continue
@@ -1001,10 +1005,13 @@ def _consistent(scene: Scene, meas: Measurements, marker_world: dict, frames: np
     if kern is None or kern.name == "none":
         rms = np.sqrt(np.bincount(fi, e2, minlength=F) / np.maximum(2 * n, 1))
         return rms <= MAX_FRAME_RMS_PX, rms, n, n
-    inl = e2 <= 2 * MAX_FRAME_RMS_PX ** 2
+    inl = e2 <= MAX_FRAME_RMS_PX ** 2
     n_in = np.bincount(fi[inl], minlength=F)
     rms = np.sqrt(np.bincount(fi[inl], e2[inl], minlength=F) / np.maximum(2 * n_in, 1))
-    return 2 * n_in > n, rms, n_in, n
+    # a corner behind its camera is no outlier the kernel can take: the graph refuses the whole estimate
+    # (a warm start's frame with a misread id naming a marker behind the camera had failed the solve)
+    behind = np.bincount(fi[np.isinf(e2)], minlength=F) > 0
+    return (2 * n_in > n) & ~behind, rms, n_in, n
 
 
 def _frame_errors(scene: Scene, meas: Measurements, marker_world: dict, frames: np.ndarray, world_T_left: np.ndarray):

@@ -632,7 +632,8 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
     rig_ok &= ~quads_reversed(rig_meas)        # noise turned round (a detector reports no such quad)
     fi, vi, ti = np.nonzero(rig_ok)
     frames = np.arange(n_rig, dtype=np.int64)
-    det_corners, det_ids, bad_corner, misread = _corrupt_rig(noise, int(seed), rig_meas[fi, vi, ti], ti, marker_ids)
+    det_corners, det_ids, bad_corner, misread = _corrupt_rig(noise, int(seed), rig_meas[fi, vi, ti], fi, vi, ti,
+                                                             marker_ids)
     keep = ~quads_reversed(det_corners)        # a corner moved across its tag: no detector reports that quad
     fi, vi, det_ids, det_corners = fi[keep], vi[keep], det_ids[keep], det_corners[keep]
     bad_corner, misread = bad_corner[keep], misread[keep]
@@ -786,11 +787,14 @@ def simulate(preset: str = "small", seed: int = 0, noise: SimNoise | None = None
     return SimulatedScene(scene, truth, meshes)
 
 
-def _corrupt_rig(noise: SimNoise, seed: int, corners: np.ndarray, ti: np.ndarray, marker_ids: np.ndarray):
+def _corrupt_rig(noise: SimNoise, seed: int, corners: np.ndarray, fi: np.ndarray, vi: np.ndarray, ti: np.ndarray,
+                 marker_ids: np.ndarray):
     """The rig detections' gross errors, from a stream of their own (the rest of the scene is the same
     with and without): round(outlier_corner_fraction * n) detections (chosen uniformly) get one corner moved
     by a magnitude uniform in outlier_corner_px in a random direction; round(misread_id_fraction * n)
-    others are reported with another of the markers' ids. Returns (corners, ids, moved, misread)."""
+    others are reported with the id of a marker that view of that frame does not otherwise report (the
+    file holds one quad per id and view: an id seen twice had lost one of the two when written; where
+    there is none, that detection is read right). Returns (corners, ids, moved, misread)."""
     n = len(corners)
     g = np.random.default_rng([seed, 0xC0 + 0xDE])
     corners, ids = corners.copy(), marker_ids[ti].copy()
@@ -803,8 +807,12 @@ def _corrupt_rig(noise: SimNoise, seed: int, corners: np.ndarray, ti: np.ndarray
     for i in np.flatnonzero(bad):
         a, m = g.uniform(0, 2 * np.pi), g.uniform(*noise.outlier_corner_px)
         corners[i, g.integers(4)] += _round_px(m * np.array([np.cos(a), np.sin(a)]))
+    key = fi.astype(np.int64) * 2 + vi
     for i in np.flatnonzero(mis):
-        others = marker_ids[marker_ids != ids[i]]
+        others = np.setdiff1d(marker_ids, ids[key == key[i]])
+        if len(others) == 0:
+            mis[i] = False
+            continue
         ids[i] = others[g.integers(len(others))]
     return corners, ids, bad, mis
 

@@ -529,12 +529,13 @@ def rig_clean():
 
 @pytest.mark.parametrize("kind", ["corner", "id"])
 def test_bad_rig_detections_are_left_to_the_rig_corners_kernel(rig_clean, kind):
-    # 2 % of the rig's tag detections with one corner 5-40 px off, or reported with another marker's id.
-    # Least squares read the rig sigma 4.1x from the bad corners and posed a frame 4.9 mm off (clean
-    # worst 1.6 mm), and left the 20 frames of misread ids out ("no consistent pose"); the default's
-    # Cauchy kernel on the rig corners solves both scenes as their clean twin
+    # 2 % of the rig's tag detections with one corner 5-40 px off, or 5 % reported with the id of a marker
+    # their view does not see (31 such). Least squares read the rig sigma 4.1x from the bad corners and
+    # posed a frame 4.9 mm off (clean worst 1.6 mm), and left 25 frames of misread ids out ("no
+    # consistent pose"); the default's Cauchy kernel on the rig corners solves both scenes as their
+    # clean twin
     sim0, r0, e0 = rig_clean
-    nz = SimNoise(outlier_corner_fraction=0.02) if kind == "corner" else SimNoise(misread_id_fraction=0.02)
+    nz = SimNoise(outlier_corner_fraction=0.02) if kind == "corner" else SimNoise(misread_id_fraction=0.05)
     sim = simulate("small", 5, nz, n_frames=80)
     listed = sim.truth.extra["noise"]["outlier_corner_detections" if kind == "corner" else "misread_id_detections"]
     assert len(listed) >= 20
@@ -668,3 +669,42 @@ def test_a_misread_id_in_the_sparser_view_does_not_pick_a_turned_pose():
     for f in (457, 459):                    # 459: tag 19 in the right view reads as 13
         E = np.linalg.inv(sim.truth.rig_pose(f)) @ init.estimate.rig_pose(f)
         assert np.linalg.norm(E[:3, 3]) < 0.01, f
+
+
+def test_a_frame_with_a_corner_behind_its_camera_is_not_consistent():
+    # a misread id naming a marker behind the camera: the kernel cannot take that corner (the graph refuses
+    # an estimate with a point behind a camera), so a majority agreeing is not enough. A warm start's frame
+    # had been kept so, and the whole solve failed ("a marker corner lies behind a rig camera")
+    from stereobj_ba.initialize import _consistent
+    sim = simulate("small", 1, n_frames=80)
+    sc, t = sim.scene, sim.truth
+    meas = build_measurements(sc, load_default())
+    f = 40
+    m = (meas.rig.frame == f) & (meas.rig.view == 0)
+    M = int(meas.rig.tag[m][0])
+    T = np.asarray(t.world_T_left)[[int(np.flatnonzero(t.rig_frames == f)[0])]]
+    assert np.sum(meas.rig.frame == f) >= 12                      # M's 4 corners are a minority
+    ok, _, n_in, n = _consistent(sc, meas, t.marker_corners_world, np.array([f]), T)
+    assert ok[0] and n_in[0] == n[0]
+    C = t.marker_corners_world[M]
+    cam = T[0][:3, 3]
+    behind = {**t.marker_corners_world, M: 2 * cam - C}           # M mirrored through the camera centre
+    ok, _, n_in, n = _consistent(sc, meas, behind, np.array([f]), T)
+    assert not ok[0] and 2 * n_in[0] > n[0]
+
+
+def test_simulated_misread_ids_survive_writing_the_scene(tmp_path):
+    # the file holds one quad per id and view: a misread id that another detection of the view also
+    # reported had lost one of the two when written (12 of 34 misreads overwrote the genuine detection,
+    # 16 were not on disk at all)
+    sim = simulate("paperlike", 1, SimNoise(misread_id_fraction=0.01), n_frames=300)
+    rig = sim.scene.rig
+    key = rig.frame.astype(np.int64) * 2 * 10**6 + rig.view.astype(np.int64) * 10**6 + rig.tag
+    assert len(np.unique(key)) == len(key)
+    write_scene(sim, tmp_path / "s")
+    disk = sb.load_scene(tmp_path / "s").rig
+    assert len(disk.tag) == len(rig.tag)
+    listed = sim.truth.extra["noise"]["misread_id_detections"]
+    assert len(listed) >= 25
+    on_disk = set(zip(disk.frame.tolist(), disk.view.tolist(), disk.tag.tolist()))
+    assert all((f, v, read) in on_disk for f, v, _, read in listed)
