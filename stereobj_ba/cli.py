@@ -343,6 +343,11 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
     if s.get("left_to_kernel"):
         lines.append("left to the robust kernel (over 8 sigmas at the solution): " + ", ".join(
             f"{v['count']} of {v['of']} {k.replace('_', ' ')}" for k, v in s["left_to_kernel"].items()))
+        det = s["left_to_kernel"].get("rig_corners", {}).get("detections", [])
+        if det:
+            lines.append("  most of them in: " + ", ".join(
+                f"frame {d['frame']} {d['view']} tag {d['tag']} ({d['corners']})" for d in det[:5])
+                + (" ..." if len(det) > 5 else "") + " (a misread id, a corner detected far off, a marker that moved)")
     w = s.get("warm_start")
     if w:
         lines.append(f"warm start from the earlier solution: {w['rig_frames']} rig frames and "

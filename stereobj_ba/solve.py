@@ -30,7 +30,7 @@ from .variance import counted_redundancy, family_noise, recipe_sigmas
 
 MAX_ROUNDS = 6            # LM solves at most, re-reading clicks and re-weighting between them
 NOISE_SETTLED = 0.02      # stop re-weighting when no family's sigma moves by more than 2 %
-from .scene import Flags, PoseLabels, Scene, SceneEstimate
+from .scene import VIEW_NAMES, Flags, PoseLabels, Scene, SceneEstimate
 
 
 @dataclass(frozen=True)
@@ -602,11 +602,15 @@ def _ignored(scene, meas, left_out, unplaced) -> dict:
     return out
 
 
+LEFT_TO_KERNEL_LISTED = 20      # the summary's left_to_kernel lists this many rig detections at most
+
+
 def _left_to_kernel(meas, est, click_rows, raw: dict, recipe: GraphRecipe, scales: dict) -> dict:
     """Per family whose robust kernel keeps gross measurements out (variance.kernel_read), how many of its
     measurements the solution leaves over variance.GROSS_SIGMAS of the sigma solved with (their weight
     under Cauchy 4 is below 0.2; e.g. a misread tag id's corners): {family: {"count", "of"}}, families
-    with none left out."""
+    with none left out; the rig corners' also list the detections with most such corners, up to
+    LEFT_TO_KERNEL_LISTED ("detections": [{"frame", "view", "tag", "corners"}])."""
     from .residuals import residual_rows, row_sigmas
     from .variance import GROSS_SIGMAS, kernel_read
     if recipe.mode != "joint":
@@ -615,9 +619,16 @@ def _left_to_kernel(meas, est, click_rows, raw: dict, recipe: GraphRecipe, scale
     out = {}
     for f in kernel_read(recipe):
         n = np.linalg.norm(raw[f], axis=1) / (sig[f][rows[f]] * scales.get(f, 1.0))
-        c = int(np.sum(n[np.isfinite(n)] > GROSS_SIGMAS))
-        if c:
-            out[f] = {"count": c, "of": int(np.sum(np.isfinite(n)))}
+        far = np.isfinite(n) & (n > GROSS_SIGMAS)
+        if not far.any():
+            continue
+        out[f] = {"count": int(far.sum()), "of": int(np.sum(np.isfinite(n)))}
+        if f == "rig_corners":
+            rc, r = meas.rig, rows[f][far]
+            det, cnt = np.unique(np.stack([rc.frame[r], rc.view[r], rc.tag[r]], 1), axis=0, return_counts=True)
+            top = np.lexsort((det[:, 0], -cnt))[:LEFT_TO_KERNEL_LISTED]
+            out[f]["detections"] = [{"frame": int(det[i, 0]), "view": VIEW_NAMES[int(det[i, 1])], "tag": int(det[i, 2]),
+                                     "corners": int(cnt[i])} for i in top]
     return out
 
 

@@ -549,6 +549,11 @@ def test_bad_rig_detections_are_left_to_the_rig_corners_kernel(rig_clean, kind):
     # the summary counts the corners left to the kernel: each moved corner (5-40 px, 17+ sigmas), or the
     # four of each misread detection; none in the clean twin
     assert r.summary["left_to_kernel"]["rig_corners"]["count"] == len(listed) * (1 if kind == "corner" else 4)
+    names = {"left": 0, "right": 1}
+    bad = {(x[0], x[1], x[-1]) for x in listed}          # (frame, view, id as reported)
+    shown = r.summary["left_to_kernel"]["rig_corners"]["detections"]
+    assert len(shown) == min(20, len(listed))
+    assert all((d["frame"], names[d["view"]], d["tag"]) in bad for d in shown)
     assert "left_to_kernel" not in r0.summary
     ls = sb.solve(sim.scene, _least_squares_rig())
     if kind == "corner":
