@@ -118,8 +118,8 @@ def kernel_loss(kernel: Kernel, u) -> np.ndarray:
 
 def noise_models(sqrt_info: np.ndarray, kernel: Kernel, sigma_scale: float = 1.0) -> list:
     """One Gaussian (optionally robust) 2-D model per row of sqrt_info (n, 2, 2); sigma_scale multiplies sigma.
-    Rows with the same sqrt_info share one (immutable) model: a scan's corners have a handful of sigmas
-    (a model per corner took 0.3-0.4 s of a 134,000-corner build)."""
+    Where every row has the same sqrt_info (a lens without distortion, clicks of one sigma) they share
+    one (immutable) model."""
     robust = _kernel(kernel)
     SqrtInfo = gtsam.noiseModel.Gaussian.SqrtInformation
     Robust = gtsam.noiseModel.Robust.Create
@@ -128,14 +128,13 @@ def noise_models(sqrt_info: np.ndarray, kernel: Kernel, sigma_scale: float = 1.0
         return []
     flat = S.reshape(len(S), 4)
     if np.all(flat == flat[0]):
-        uniq, inv = flat[:1], np.zeros(len(S), np.intp)
-    else:
-        uniq, inv = np.unique(flat, axis=0, return_inverse=True)
-    models = []
-    for u in uniq:
-        nm = SqrtInfo(u.reshape(2, 2))
-        models.append(Robust(robust, nm) if robust is not None else nm)
-    return [models[i] for i in inv.ravel()]
+        nm = SqrtInfo(S[0])
+        return [Robust(robust, nm) if robust is not None else nm] * len(S)
+    out = []
+    for s in S:                       # rig corners' ideal sqrt-information differs per corner (the lens)
+        nm = SqrtInfo(s)
+        out.append(Robust(robust, nm) if robust is not None else nm)
+    return out
 
 
 def _cal(K: np.ndarray) -> gtsam.Cal3_S2:
