@@ -624,17 +624,24 @@ def test_kernel_losses_are_gtsams():
     np.testing.assert_allclose(kernel_loss(Kernel(), u), u * u / 2)
 
 
-def test_noise_models_are_shared_by_rows_of_one_sigma_and_keep_each_rows_own():
+def test_noise_models_keep_each_rows_sigma_and_are_shared_when_all_rows_have_one():
     from stereobj_ba.graph.build import noise_models
     from stereobj_ba.recipe import Kernel
     S = np.tile(np.eye(2) / 0.3, (6, 1, 1))
-    S[4] = np.diag([1 / 0.6, 1 / 0.9])
     for kern in (Kernel(), Kernel("cauchy", 4.0)):
         m = noise_models(S, kern, sigma_scale=2.0)
-        assert len(m) == 6 and m[0] is m[5] and m[4] is not m[0]
-        base = [x.noise() if kern.name != "none" else x for x in m]
-        np.testing.assert_allclose(base[0].sigmas(), [0.6, 0.6])
+        assert len(m) == 6 and m[0] is m[5]
+        S2 = S.copy()
+        S2[4] = np.diag([1 / 0.6, 1 / 0.9])
+        m2 = noise_models(S2, kern, sigma_scale=2.0)
+        for mm in (m, m2):
+            base = [x.noise() if kern.name != "none" else x for x in mm]
+            np.testing.assert_allclose(base[0].sigmas(), [0.6, 0.6])
+        base = [x.noise() if kern.name != "none" else x for x in m2]
         np.testing.assert_allclose(base[4].sigmas(), [1.2, 1.8])
+        np.testing.assert_allclose(base[5].sigmas(), [0.6, 0.6])
+        if kern.name != "none":
+            assert all(isinstance(x, type(m2[0])) for x in m2) and "Robust" in type(m2[0]).__name__
     assert noise_models(np.zeros((0, 2, 2)), Kernel()) == []
 
 
