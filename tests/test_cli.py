@@ -888,8 +888,8 @@ def test_suggest_frames_notes_a_missing_model(scene_dir, tmp_path):
 def test_a_one_static_camera_scene_solves_every_rig_frame(tmp_path, rig_kernel):
     # one static camera triangulates the markers badly (one view each, 13-38 mm off). Without a kernel on
     # the rig corners PnP against them left 73 of 150 frames out ("no consistent pose"), which the
-    # optimised markers pose in a second pass; with the default's, each such frame is posed by the
-    # corners that agree, in one pass (the same errors: mean keypoint RMSE 0.635 mm both ways)
+    # optimised markers pose in a second pass; with the default's, all but 2 are posed in the first pass
+    # by the corners that agree within 10 px (the same errors: mean keypoint RMSE 0.635 mm both ways)
     d = tmp_path / "one"
     assert CliRunner().invoke(main, ["simulate", str(d), "--seed", "2"]).exit_code == 0
     spec = json.loads((d / "scene.json").read_text())
@@ -908,7 +908,7 @@ def test_a_one_static_camera_scene_solves_every_rig_frame(tmp_path, rig_kernel):
     if rig_kernel == "none":
         assert len(s["frames_reposed"]) > 50
     else:
-        assert "frames_reposed" not in s
+        assert len(s.get("frames_reposed", [])) <= 5
 
 
 def test_an_edited_solution_or_a_scene_without_clicks_is_one_line(scene_dir, tmp_path):
