@@ -531,7 +531,7 @@ def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarra
             cands, _ = candidates(idx, inv_T(T[j]), True)
             T2.append(inv_T(cands[best(idx, cands, True)[0]]))
         T2 = refine(T2, kept[again])
-        ok2, rms2, n_in2, n_all2 = _consistent(scene, meas, marker_world, kept[again], T2)
+        ok2, rms2, n_in2, _ = _consistent(scene, meas, marker_world, kept[again], T2)
         take = again[ok2]
         T[take], ok[take], rms_px[take], n_in[take] = T2[ok2], True, rms2[ok2], n_in2[ok2]
     for f, r, a, b in zip(kept[~ok], rms_px[~ok], n_in[~ok], n_all[~ok]):
