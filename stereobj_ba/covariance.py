@@ -405,7 +405,7 @@ def _clicks_only_covariance(scene: Scene, meas: Measurements, sol: SceneEstimate
     """Information of one object's pose from its clicks alone, with cameras taken as exact: each click
     weighted as the graph's linearisation weights it (its robust kernel at the solution's residual), and
     a continuous object's per-frame phase integrated out frame by frame (the graph leaves it free)."""
-    from .graph.build import PHASE_PRIOR_SIGMA, kernel_weights
+    from .graph.build import PHASE_PRIOR_SIGMA, row_sqrt_weights
     ck = meas.clicks
     name, obj = list(scene.spec.objects.items())[oi]
     r = rows[(ck.obj[rows] == oi) & np.isin(ck.frame[rows], sol.rig_frames)]
@@ -419,9 +419,7 @@ def _clicks_only_covariance(scene: Scene, meas: Measurements, sol: SceneEstimate
     uv, Juv = project_ideal(pc, K)
     S = ck.sqrt_info[r] / scale
     J = S @ Juv @ cTw[:, :3, :3] @ keypoint_jacobian(T, q)                              # (n, 2, 6)
-    if kernel is not None and kernel.name != "none":
-        e = np.linalg.norm(np.einsum("nij,nj->ni", S, uv - ck.uv[r]), axis=1)
-        J = J * np.sqrt(kernel_weights(kernel, e))[:, None, None]
+    J = J * row_sqrt_weights(kernel, S, uv - ck.uv[r])[:, None, None]
     if obj.symmetry.type != "continuous":
         return np.einsum("nki,nkj->ij", J, J)
     tw = obj.symmetry_twist                 # a frame's phase moves its pose along it (they commute)

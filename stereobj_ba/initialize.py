@@ -23,6 +23,7 @@ import numpy as np
 from .errors import InitializationError
 from .frames import corner_points, inv_T, kabsch, se3_exp, se3_log, skew, tag_corners_local, transform_points
 from .measurements import Measurements, frame_counts
+from .recipe import is_robust
 from .scene import BOARD, LEFT, MARKERS, RIGHT, Scene, SceneEstimate
 
 PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP, cv2.SOLVEPNP_EPNP, cv2.SOLVEPNP_ITERATIVE)
@@ -135,7 +136,7 @@ def refine_poses(world_T_body: np.ndarray, body: np.ndarray, cam_T_body: np.ndar
     F = len(T)
     lam = np.full(F, 1e-4)
     K = np.broadcast_to(K, (len(body), 3, 3))
-    robust = kernel is not None and kernel.name != "none"
+    robust = is_robust(kernel)
 
     def evaluate(Tb, rows):
         b = body[rows]
@@ -439,7 +440,7 @@ def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarra
     poses, kept = [], []
     prev = None
     rule = meas.rule
-    robust = meas.rig_kernel is not None and meas.rig_kernel.name != "none"
+    robust = is_robust(meas.rig_kernel)
 
     def candidates(idx, prev, wide):
         """left_T_world candidates of a frame's rows idx, and whether to score them robustly: every PnP
@@ -1002,7 +1003,7 @@ def _consistent(scene: Scene, meas: Measurements, marker_world: dict, frames: np
     F = len(frames)
     n = np.bincount(fi, minlength=F)
     kern = meas.rig_kernel
-    if kern is None or kern.name == "none":
+    if not is_robust(kern):
         rms = np.sqrt(np.bincount(fi, e2, minlength=F) / np.maximum(2 * n, 1))
         return rms <= MAX_FRAME_RMS_PX, rms, n, n
     inl = e2 <= MAX_FRAME_RMS_PX ** 2

@@ -53,6 +53,11 @@ class Kernel:
             object.__setattr__(self, "k", DEFAULT_K.get(self.name, DEFAULT_K["none"]))
 
 
+def is_robust(kernel: Kernel | None) -> bool:
+    """Whether a family's kernel (None: no kernel) downweights large residuals at all."""
+    return kernel is not None and kernel.name != "none"
+
+
 DEFAULT_KERNELS = {"static_corners": Kernel(), "rig_corners": Kernel("cauchy", 4.0), "clicks": Kernel("huber", 1.345)}
 
 

@@ -204,7 +204,9 @@ class Session:
             raise StereoObjBAError(f"iSAM2 cannot factorise the solve's graph ({str(err).strip().splitlines()[0]})")
         idx = list(res.getNewFactorsIndices())
         live = [i for i, c in enumerate(self._clicks) if not c.removed]
-        flagged = {int(d["line"]) for d in result.flags.clicks}      # lines of the scene the solve read
+        # lines of the scene the solve read; an unsolved object's clicks wait untested (the flags the solve
+        # left it, docs/format-extensions.md, judged a pose its clicks did not determine)
+        flagged = {int(d["line"]) for d in result.flags.clicks if not d.get("object_not_solved")}
         lines = scene.annotations.line
         factor = {}
         ck = result.measurements.clicks                 # clicks fragment -> measurement rows -> annotation rows

@@ -581,22 +581,25 @@ def _undetermined(scene, meas, est, flagged) -> dict[str, str]:
     names = list(scene.spec.objects)
     for oi in _unposed(scene, ck, kept, est.world_T_object):
         n_kept, n_all = int(np.sum(ck.obj[kept] == oi)), int(np.sum(ck.obj[used] == oi))
+        lines = sorted(int(x) for x in ck.line[np.setdiff1d(used[ck.obj[used] == oi], kept)])
+        at = ", ".join(map(str, lines[:5])) + (", ..." if len(lines) > 5 else "")
         out[names[oi]] = (f"{n_all - n_kept} of its {n_all} clicks in solved frames were flagged by the outlier "
-                          f"test, and the {n_kept} left do not pose it ({placement_rule(scene.spec.objects[names[oi]])}): "
-                          f"check its clicks")
+                          f"test (annotations.jsonl line{'s' if len(lines) > 1 else ''} {at}), and the {n_kept} "
+                          f"left do not pose it ({placement_rule(scene.spec.objects[names[oi]])}): check its clicks")
     return out
 
 
-def _ignored(scene, meas, left_out, unplaced) -> dict:
+def _ignored(scene, meas, left_out, unplaced, n_flagged_unplaced: int = 0) -> dict:
     """The measurements' counts of what could not be used, with the clicks in frames the solve left out and
-    those of objects not solved (every click is used, flagged, or counted here)."""
+    those of objects not solved but for the ``n_flagged_unplaced`` of theirs in flags.json (every click is
+    used, flagged, or counted here)."""
     out = dict(meas.ignored)
     a = scene.annotations
     waiting = np.isin(a.object, list(unplaced))
     n = int(np.sum(np.isin(meas.clicks.frame, [d["frame"] for d in left_out])))
     if n:
         out["clicks in frames the solve left out (flags.json frames)"] = n
-    n = int(np.sum(waiting & np.isin(a.frame, scene.rig.frame_numbers)))
+    n = int(np.sum(waiting & np.isin(a.frame, scene.rig.frame_numbers))) - n_flagged_unplaced
     if n:
         out["clicks of objects not solved (objects_not_solved)"] = n
     return out
@@ -654,7 +657,8 @@ def _start_state(start: SceneEstimate | None, recipe: GraphRecipe, scene: Scene,
                  init: Initialization):
     """A warm start's sigma scales (if the recipe estimates them; else None) and the rows of meas.clicks
     where the click outlier test starts flagged: those its summary flagged (matched by object, frame, view
-    and keypoint as the file labels them) and those the objects' seeds set aside (init.set_aside)."""
+    and keypoint as the file labels them; not those of an object it left unsolved, whose flags judged a pose
+    its clicks did not determine) and those the objects' seeds set aside (init.set_aside)."""
     aside = np.flatnonzero(np.isin(meas.clicks.row, init.set_aside))
     if start is None:
         return None, aside
@@ -663,7 +667,7 @@ def _start_state(start: SceneEstimate | None, recipe: GraphRecipe, scene: Scene,
     scales = {f: float(got[f]) for f in FAMILIES
               if isinstance(got.get(f), (int, float)) and 0 < got[f] < np.inf} if recipe.noise.estimate else {}
     flagged = {(d.get("object"), d.get("frame"), d.get("view"), d.get("keypoint"))
-               for d in summ.get("flagged_clicks") or [] if isinstance(d, dict)
+               for d in summ.get("flagged_clicks") or [] if isinstance(d, dict) and not d.get("object_not_solved")
                and isinstance(d.get("object"), str) and isinstance(d.get("view"), str)
                and all(isinstance(d.get(k), int) and not isinstance(d.get(k), bool) for k in ("frame", "keypoint"))}
     ann, ck = scene.annotations, meas.clicks
@@ -765,6 +769,7 @@ def _solve_pass(scene: Scene, recipe: GraphRecipe, start) -> SolveResult:
         init = replace(init, relabels={k: v for k, v in init.relabels.items() if k[0] not in gone})
 
     scales0, flagged0 = _start_state(start, recipe, scene, meas, init)
+    lost_flags = []              # flagged clicks of objects the outlier test left unposed (taken out)
     if recipe.mode == "sequential":
         est = init.estimate
         status, reason, it, e0, e1, bundle, values = "sequential", "the paper's pipeline, no joint optimisation", 0, \
@@ -785,8 +790,12 @@ def _solve_pass(scene: Scene, recipe: GraphRecipe, start) -> SolveResult:
             if not lost:
                 break
             # the outlier test left too few of an object's clicks to pose it: solved again without it, its
-            # clicks waiting as an unplaced object's
+            # clicks waiting as an unplaced object's; the clicks the test flagged stay in flags.json (as that
+            # pass read them), so the annotator sees which to check
             names = list(scene.spec.objects)
+            rows = state.flagged[np.isin(meas.clicks.obj[state.flagged], [names.index(n) for n in lost])]
+            lost_flags += [{**d, "object_not_solved": True} for d in
+                           _flags(scene, meas, est, replace(state, flagged=rows), recipe, []).clicks]
             taken += list(lost)
             gone = [names.index(n) for n in init.unplaced.keys() | lost.keys() if n in names]
             meas = replace(pre, clicks=pre.clicks.select(~np.isin(pre.clicks.obj, gone)))
@@ -815,6 +824,8 @@ def _solve_pass(scene: Scene, recipe: GraphRecipe, start) -> SolveResult:
     labels = pose_labels(est, scene.spec.objects)
     tm["residuals"] = time.perf_counter() - t0
     flags = _flags(scene, meas, est, state, recipe, left_out)
+    if lost_flags:
+        flags = replace(flags, clicks=sorted(flags.clicks + lost_flags, key=lambda d: d["line"]))
     summary = {
         "recipe": recipe.name,
         "recipe_source": recipe_source(recipe),
@@ -834,7 +845,7 @@ def _solve_pass(scene: Scene, recipe: GraphRecipe, start) -> SolveResult:
                                if n not in est.world_T_object},
         "frames_left_out": [{"frame": d["frame"], "reason": d["reason"]} for d in left_out],
         "unused_markers": {str(k): v for k, v in init.unused_markers.items()},
-        "ignored": _ignored(scene, meas, left_out, init.unplaced),
+        "ignored": _ignored(scene, meas, left_out, init.unplaced, len(lost_flags)),
         **({"left_to_kernel": gross} if gross else {}),
         "timings_s": {k: round(v, 4) for k, v in tm.items()},
         "warm_start": None if init.warm is None else {

@@ -39,7 +39,7 @@ from .camera import ideal_sqrt_information
 from .covariance import CovarianceReport, best_move_projector, is_sequential, keypoint_jacobian, require_joint
 from .errors import StereoObjBAError
 from .frames import corner_points, inv_T, skew, transform_points
-from .graph.build import PHASE_PRIOR_SIGMA
+from .graph.build import PHASE_PRIOR_SIGMA, kernel_weights, row_sqrt_weights
 from .initialize import placement_rule, project_ideal
 from .io.mesh import load_mesh
 from .measurements import build_measurements
@@ -92,10 +92,13 @@ def visible_keypoints(scene: Scene, sol: SceneEstimate, name: str, view: int = 0
     return frames, vis, uv
 
 
-def _rig_regression(scene: Scene, meas, sol: SceneEstimate, frames: np.ndarray, col: dict, nz: int, scale: float):
+def _rig_regression(scene: Scene, meas, sol: SceneEstimate, frames: np.ndarray, col: dict, nz: int, scale: float,
+                    kernel=None):
     """Exact X_f = A_f z + e_f for frames whose rig pose is tied to the rest of the graph by its tag corners
     alone (markers' corners in z at columns col[(tag, corner)]): A (F, 6, nz), Cov(e_f) (F, 6, 6), and
-    which frames' corners determine the pose well enough for this (F,) bool."""
+    which frames' corners determine the pose well enough for this (F,) bool. Under a robust ``kernel`` each
+    corner counts with its weight at the solution, as GTSAM linearises a robust factor (sqrt(w) on its
+    whitened row), so this is the covariance graph's own linearisation."""
     rc = meas.rig
     rig = scene.spec.rig
     K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
@@ -110,8 +113,10 @@ def _rig_regression(scene: Scene, meas, sol: SceneEstimate, frames: np.ndarray, 
         S = rc.sqrt_info[m] / scale
         JX = rig_pose_jacobian(wp, Tl, cTl, K2[rc.view[m]], S)
         p_left = np.einsum("nji,nj->ni", Tl[:, :3, :3], wp - Tl[:, :3, 3])
-        _, Juv = project_ideal(np.einsum("nij,nj->ni", cTl[:, :3, :3], p_left) + cTl[:, :3, 3], K2[rc.view[m]])
+        uv, Juv = project_ideal(np.einsum("nij,nj->ni", cTl[:, :3, :3], p_left) + cTl[:, :3, 3], K2[rc.view[m]])
         JN = S @ Juv @ cTl[:, :3, :3] @ np.swapaxes(Tl[:, :3, :3], 1, 2)          # d uv / d world corner
+        sw = row_sqrt_weights(kernel, S, uv - rc.uv[m])[:, None, None]
+        JX, JN = JX * sw, JN * sw
         fi = np.searchsorted(frames, rc.frame[m])
         np.add.at(W, fi, np.einsum("nki,nkj->nij", JX, JX))
         cols = np.array([col[(int(t), int(c))] for t, c in zip(rc.tag[m], rc.corner[m])])[:, None] + np.arange(3)
@@ -183,7 +188,6 @@ def expected_weight(kernel) -> float:
     """E[w(r)] of a robust kernel for a 2-D click residual of unit Gaussian noise (r Rayleigh): the share of
     its information a good click gives on average once linearised with its weight, as the solve's graph
     does (Huber 1.345: 0.896)."""
-    from .graph.build import kernel_weights
     from .variance import rayleigh_mean
     return rayleigh_mean(lambda u: kernel_weights(kernel, u))
 
@@ -254,10 +258,10 @@ class InformationModel:
                 blk = np.asarray(jm.at(ka, zk[j]))
                 Szz[off[i]:off[i + 1], off[j]:off[j + 1]] = blk
                 Szz[off[j]:off[j + 1], off[i]:off[i + 1]] = blk.T
-        # X_f = A_f z + e_f: from its tag corners where those are its only factors (exact), otherwise by
-        # regression on z of the Bayes tree's joint marginal (frames with other objects' clicks, robust or
-        # fixed rig poses)
-        analytic = (recipe.robust["rig_corners"].name == "none") & recipe.free.rig
+        # X_f = A_f z + e_f: from its tag corners where those are its only factors (exact, each corner with
+        # its kernel weight), otherwise by regression on z of the Bayes tree's joint marginal (frames with
+        # other objects' clicks, fixed rig poses; 2 ms a frame, 3.8 s of 5.2 when every candidate took it)
+        analytic = recipe.free.rig
         clicked = np.unique(meas.clicks.frame) if len(meas.clicks) else np.zeros(0, int)
         easy = np.isin(self.cand, clicked, invert=True) & analytic
         A = np.zeros((len(self.cand), 6, nz))
@@ -265,7 +269,7 @@ class InformationModel:
         if easy.any():
             e = np.flatnonzero(easy)
             A[e], P[e], ok = _rig_regression(scene, meas, solution, self.cand[e], col, nz,
-                                             report.sigma_scales["rig_corners"])
+                                             report.sigma_scales["rig_corners"], recipe.robust["rig_corners"])
             easy[e[~ok]] = False
         if (~easy).any():
             d = np.sqrt(np.diag(Szz))

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .recipe import is_robust
 from .residuals import FAMILIES
 
 MIN_SIGMA_SCALE = 1e-3
@@ -141,7 +142,7 @@ def robust_chi2(norms: np.ndarray, redundancy: float, kernel) -> float:
 def kernel_read(recipe) -> list[str]:
     """The families whose robust kernel, not an outlier test, keeps gross measurements out (a kernel on the
     static or rig corners; on the clicks with outliers.enabled false): their sigma is read robustly."""
-    return [f for f in FAMILIES if recipe.robust[f].name != "none"
+    return [f for f in FAMILIES if is_robust(recipe.robust[f])
             and not (f == "clicks" and recipe.outliers.enabled)]
 
 

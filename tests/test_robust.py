@@ -378,6 +378,9 @@ def test_an_object_whose_clicks_the_test_all_flags_is_not_solved(small, tmp_path
     assert "hammer" not in r.estimate.world_T_object and "hammer" not in r.labels.left_T_object
     why = r.summary["objects_not_solved"]["hammer"]
     assert f"{int(m.sum())} of its {int(m.sum())} clicks" in why and "outlier test" in why
+    mine = [d for d in r.flags.clicks if d["object"] == "hammer"]
+    assert sorted(d["line"] for d in mine) == sorted(a.line[m & np.isin(a.frame, r.estimate.rig_frames)].tolist())
+    assert all(d["object_not_solved"] for d in mine)
     assert set(r.estimate.world_T_object) == set(scene.spec.objects) - {"hammer"}
     with pytest.raises(sb.StereoObjBAError, match="hammer.*outlier test"):
         sb.write_solution(r, tmp_path / "solution")
@@ -399,7 +402,7 @@ def _not_solved_anywhere(scene, ann, r, name):
 
 
 def test_an_object_left_with_too_few_good_clicks_is_not_solved(small):
-    # 4 clicks in one view, one of them 60 px off: the test drops it, 3 cannot pose the object
+    # 4 clicks in one view, one of them 60 px off: the test drops one, 3 cannot pose the object
     scene, _ = small
     a = scene.annotations
     f = int(np.unique(a.frame[a.object == "hammer"])[0])
@@ -423,6 +426,15 @@ def test_an_object_left_with_too_few_good_clicks_is_not_solved(small):
         r = sb.solve(replace(scene, annotations=ann))
     assert "hammer" in r.summary["objects_not_solved"] and "outlier test" in r.summary["objects_not_solved"]["hammer"]
     _not_solved_anywhere(scene, ann, r, "hammer")
+    # flags.json names the click the test flagged, as the pass that flagged it read it (with 8 coordinates
+    # for 6 degrees of freedom the fit spreads the 60 px over all four, and the largest residual is another
+    # one's: the flag says where to look, not which click is wrong)
+    mine = [d for d in r.flags.clicks if d["object"] == "hammer"]
+    assert len(mine) == 1 and mine[0]["line"] in ann.line[ann.object == "hammer"]
+    assert f"(annotations.jsonl line {mine[0]['line']})" in r.summary["objects_not_solved"]["hammer"]
+    assert mine[0]["object_not_solved"] is True and mine[0]["residual_px"] > 10
+    assert not any("object_not_solved" in d for d in r.flags.clicks if d["object"] != "hammer")
+    assert r.summary["flagged_clicks"] == r.flags.clicks
     assert len(passes) == 2                          # solved again without it; both passes' times count
     for k in ("build", "optimize"):
         assert r.timings[k] == pytest.approx(passes[0][k] + passes[1][k], rel=1e-9)

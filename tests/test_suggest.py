@@ -111,6 +111,29 @@ def test_joint_model_matches_the_bayes_tree(case):
         assert np.allclose(m.Sigma0[:6, :6], J[:6, :6], rtol=0, atol=1e-6 * np.abs(J[:6, :6]).max())
 
 
+def test_joint_model_weights_the_rig_corners_as_the_kernel_does(tmp_path):
+    """Under the rig corners' robust kernel, a frame posed by tag corners alone still gets its closed form
+    (each corner with its kernel weight at the solution, as GTSAM linearises it), and that reproduces the
+    Bayes tree also where bad corners sit far down the kernel (2 % of detections with a corner 5-40 px
+    off): the closed form without the weights is off there by more than the tolerance."""
+    from stereobj_ba.simulate import SimNoise
+    sim, scene, sol, rep = _solved_case(tmp_path, simulate("small", 5, SimNoise(outlier_corner_fraction=0.02),
+                                                           n_frames=60))
+    assert rep.recipe.robust["rig_corners"].name == "cauchy"
+    name = "bracket"
+    cand = candidate_frames(scene, sol, name)
+    bad = {int(x[0]) for x in sim.truth.extra["noise"]["outlier_corner_detections"]}
+    tagged_only = np.flatnonzero(~np.isin(cand, scene.annotations.frame) & np.isin(cand, list(bad)))
+    assert len(tagged_only) >= 2
+    m = InformationModel(scene, sol, name, cand, rep)
+    oi = list(scene.spec.objects).index(name)
+    for i in tagged_only[:4]:
+        J = joint_marginal(rep, [keys.O(oi), keys.X(int(cand[i]))])
+        SXX = m.A[i] @ m.Sigma0 @ m.A[i].T + m.P[i]
+        assert np.allclose(SXX, J[6:, 6:], rtol=0, atol=1e-4 * np.abs(J[6:, 6:]).max())
+        assert np.allclose(m.Sigma0[:6] @ m.A[i].T, J[:6, 6:], rtol=0, atol=1e-4 * np.abs(J[:6, 6:]).max())
+
+
 def test_prediction_after_many_frames_matches_a_resolve(case):
     """Ten suggestions clicked at once (right views too): the last one's predicted RMSE is the re-solve's.
     The shared marker errors make later frames worth less than independent ones would be."""

@@ -9,7 +9,7 @@ import numpy as np
 from .. import keys
 from ..frames import tag_corners_local, transform_points
 from ..measurements import Measurements
-from ..recipe import GraphRecipe, Kernel
+from ..recipe import GraphRecipe, Kernel, is_robust
 from ..scene import BOARD, LEFT, Scene, SceneEstimate
 
 FIXED_SIGMA = 1e-8   # prior sigma (m, rad) that holds a non-free variable at its initial value
@@ -95,6 +95,15 @@ def kernel_weights(kernel: Kernel, u) -> np.ndarray:
     if kernel.name == "geman_mcclure":
         return k ** 4 / (k * k + u * u) ** 2
     raise ValueError(f"unknown kernel {kernel.name!r}")
+
+
+def row_sqrt_weights(kernel: Kernel | None, S: np.ndarray, residual: np.ndarray) -> np.ndarray:
+    """sqrt of the weight a robust model gives each 2-D row of whitened residual S r (S (n, 2, 2), r (n, 2)):
+    the factor GTSAM's linearisation multiplies that row's whitened Jacobian by (n,); ones without a
+    kernel."""
+    if not is_robust(kernel):
+        return np.ones(len(residual))
+    return np.sqrt(kernel_weights(kernel, np.linalg.norm(np.einsum("nij,nj->ni", S, residual), axis=1)))
 
 
 def kernel_loss(kernel: Kernel, u) -> np.ndarray:
