@@ -522,10 +522,13 @@ def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarra
         return np.zeros((0, 4, 4)), kept, left_out
     T = refine(poses, kept)
     ok, rms_px, n_in, n_all = _consistent(scene, meas, marker_world, kept, T)
-    if robust and not ok.all():
+    if robust and (not ok.all() or (n_in < n_all).any()):
         # a second chance where the graph's kernel will weigh the corners: each tag's PnP alone, in both
-        # views (a misread id in the fuller view had spoiled its PnP, and the frame was left out)
-        again = np.flatnonzero(~ok)
+        # views, for a frame left out (a misread id in the fuller view had spoiled its PnP) and for one
+        # kept with corners beyond MAX_FRAME_RMS_PX, which takes the new pose if more of its corners agree
+        # with it (two misread ids among 11 tags had drawn every PnP 160 mm off, where 23 of 44 corners
+        # still agreed: consistent, and the joint LM stayed there)
+        again = np.flatnonzero(~ok | (n_in < n_all))
         T2 = []
         for j in again:
             idx = rows_of[int(kept[j])]
@@ -533,8 +536,9 @@ def init_rig(scene: Scene, meas: Measurements, marker_world: dict[int, np.ndarra
             T2.append(inv_T(cands[best(idx, cands, True)[0]]))
         T2 = refine(T2, kept[again])
         ok2, rms2, n_in2, _ = _consistent(scene, meas, marker_world, kept[again], T2)
-        take = again[ok2]
-        T[take], ok[take], rms_px[take], n_in[take] = T2[ok2], True, rms2[ok2], n_in2[ok2]
+        better = ok2 & (~ok[again] | (n_in2 > n_in[again]))
+        take = again[better]
+        T[take], ok[take], rms_px[take], n_in[take] = T2[better], True, rms2[better], n_in2[better]
     for f, r, a, b in zip(kept[~ok], rms_px[~ok], n_in[~ok], n_all[~ok]):
         why = f"reprojection RMS {r:.1f} px" if a == b else \
             f"{a} of its {b} corners within {MAX_FRAME_RMS_PX:g} px, RMS {r:.1f} px"

@@ -539,6 +539,24 @@ def rig_clean():
     return sim, r, sb.evaluate(sim.scene, r.estimate, sim.truth)
 
 
+def test_a_frame_whose_pnp_misread_ids_draw_off_gets_the_second_chance_too():
+    # paperlike seed 2, 5 % of the rig's detections with a misread id: frame 97 has two among its 11
+    # (left: tag 11 read as 6; right: 5 read as 8). Every PnP of all its corners was 160 mm off, where 23
+    # of its 44 corners still agreed: consistent, so no second chance, and the joint LM stayed there. A
+    # kept frame with corners beyond 10 px now gets the second chance (each tag's PnP alone) as well, and
+    # takes its pose where more corners agree (36 of 44 here)
+    from stereobj_ba.simulate import SimNoise, simulate
+    sim = simulate("paperlike", 2, SimNoise(misread_id_fraction=0.05), n_frames=300)
+    assert sorted(b[1] for b in sim.truth.extra["noise"]["misread_id_detections"] if b[0] == 97) == [0, 1]
+    r = sb.solve(sim.scene)
+    tr, ie = sim.truth, r.initialization.estimate
+    seed_err = np.linalg.norm(ie.world_T_left[np.searchsorted(ie.rig_frames, 97), :3, 3]
+                              - tr.world_T_left[np.searchsorted(tr.rig_frames, 97), :3, 3])
+    assert seed_err < 0.005
+    e = sb.evaluate(sim.scene, r.estimate, tr)
+    assert e["rig"]["frames_compared"] == 300 and e["rig"]["translation_mm"]["max"] < 3.0
+
+
 @pytest.mark.parametrize("kind", ["corner", "id"])
 def test_bad_rig_detections_are_left_to_the_rig_corners_kernel(rig_clean, kind):
     # 2 % of the rig's tag detections with one corner 5-40 px off, or 5 % reported with the id of a marker
