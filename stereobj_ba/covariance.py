@@ -27,7 +27,6 @@ from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
-import scipy.linalg
 
 from . import keys
 from .clickgeom import click_cameras, click_world_points
@@ -227,6 +226,7 @@ def observable_covariance(cov_with_prior: np.ndarray, prior_sigma: float, radius
     info = np.linalg.inv(B.T @ cov_with_prior @ B) - np.eye(B.shape[1]) / prior_sigma**2
     info = (info + info.T) / 2
     M2 = np.diag([radius**2] * 3 + [1.0] * 3)                     # |xi|^2 in metric units: xi^T M2 xi
+    import scipy.linalg                # here: importing it cost every solve 0.24 s (solve imports this module)
     w, Y = scipy.linalg.eigh(info, B.T @ M2 @ B)                  # eigenvectors in metric units
     bad = w < UNOBSERVABLE_REL * max(w[-1], 1e-300)
     dirs = (B @ Y[:, bad]).T

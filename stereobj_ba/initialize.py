@@ -30,6 +30,8 @@ PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP, cv2.SOLVEPNP_EPNP, cv2.SOL
 # per rig frame: planar IPPE and SQPnP (SQPnP alone fails on coplanar table markers); the previous frame competes
 RIG_PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP)
 RIG_BOTH_VIEWS_CORNERS = 8     # a rig frame whose fuller view has this many corners or fewer is posed from both views' PnP
+ROBUST_MIN_CURVATURE = 0.1   # refine_poses: a row's curvature along its residual at least this share of its weight,
+ROBUST_NEWTON_GAIN = 1e-2     # ... put back once a body's last step gained less than this (relative)
 ROBUST_REFINE_TOL = 1e-6   # refine_poses under a kernel stops at this relative gain: its reweighted steps converge
                            # linearly, and to 1e-9 a 700-frame scan's took 0.45 s against 0.31 s (least squares
                            # 0.17 s), for seeds the joint LM refines anyway
@@ -120,7 +122,12 @@ def refine_poses(world_T_body: np.ndarray, body: np.ndarray, cam_T_body: np.ndar
 
     Each body stops as soon as it has converged, and only the observations of bodies still
     moving are evaluated, so a few slow frames cost little. With ``kernel`` (a recipe Kernel) the cost
-    is the graph's, sum of 2 rho(|whitened residual|), minimised by reweighted steps.
+    is the graph's, sum of 2 rho(|whitened residual|), minimised by reweighted steps; a body whose last
+    step gained less than ROBUST_NEWTON_GAIN (relative) steps with each row's curvature along its
+    residual put back (Triggs' correction, at least ROBUST_MIN_CURVATURE of its weight, so an outlier's
+    negative curvature is no step). Reweighting alone converges linearly: a 2,100-frame scan's seeds
+    took 15 iterations to 1e-6 relative gain (0.84 s; least squares 0.41 s). Far from the optimum the
+    corrected steps overshoot (a frame seeded at 2x its optimal cost was still 12 % above it after 15).
 
     Args:
         world_T_body: (F, 4, 4) initial poses.
@@ -131,14 +138,17 @@ def refine_poses(world_T_body: np.ndarray, body: np.ndarray, cam_T_body: np.ndar
     Returns:
         (F, 4, 4) refined poses and (F,) whitened cost per body (robust with ``kernel``).
     """
-    from .graph.build import kernel_loss, kernel_weights
+    from .graph.build import kernel_loss, kernel_weight_slopes, kernel_weights
     T = world_T_body.copy()
     F = len(T)
     lam = np.full(F, 1e-4)
     K = np.broadcast_to(K, (len(body), 3, 3))
     robust = is_robust(kernel)
+    newton = np.zeros(F, bool)
 
     def evaluate(Tb, rows):
+        """Cost per body, whitened residuals, body-frame points, d uv / d p_cam and (robust) each row's
+        weight w and w'/u (clamped: w + u^2 w'/u >= ROBUST_MIN_CURVATURE w)."""
         b = body[rows]
         R = Tb[b, :3, :3]
         body_p = np.einsum("nji,nj->ni", R, world_p[rows] - Tb[b, :3, 3])      # R^T (p - t)
@@ -146,35 +156,63 @@ def refine_poses(world_T_body: np.ndarray, body: np.ndarray, cam_T_body: np.ndar
         pred, Juv = project_ideal(pc, K[rows])
         rw = _whitened(S[rows], pred - uv[rows])
         if not robust:
-            return np.bincount(b, (rw**2).sum(1), minlength=F), rw, body_p, Juv
+            return np.bincount(b, (rw**2).sum(1), minlength=F), rw, body_p, Juv, None
         u = np.linalg.norm(rw, axis=1)
-        sw = np.sqrt(kernel_weights(kernel, u))[:, None]          # reweighted: the step of sum 2 rho
-        return np.bincount(b, 2 * kernel_loss(kernel, u), minlength=F), rw * sw, body_p, Juv * sw[:, :, None]
+        w = kernel_weights(kernel, u)
+        c = np.maximum(kernel_weight_slopes(kernel, u), -(1 - ROBUST_MIN_CURVATURE) * w / np.maximum(u * u, 1e-300))
+        return np.bincount(b, 2 * kernel_loss(kernel, u), minlength=F), rw, body_p, Juv, np.stack([w, c], 1)
+
+    def system(rows, rw, Juv, wc):
+        """The step's whitened rows: A J and y with sum (A J)^T (A J) = sum J^T M J and sum (A J)^T y =
+        sum J^T w r, M = w I + (w'/u) r r^T (the row's Hessian of rho, halved) where its body steps with
+        the correction, else w I (reweighting): A = L^T, y = L^-1 w r for M = L L^T."""
+        SJR = S[rows] @ Juv @ cam_T_body[rows, :3, :3]                       # (n, 2, 3)
+        if wc is None:
+            return SJR, rw
+        w, c = wc[:, 0], np.where(newton[body[rows]], wc[:, 1], 0.0)
+        l11 = np.sqrt(np.maximum(w + c * rw[:, 0] ** 2, 1e-300))
+        l21 = c * rw[:, 0] * rw[:, 1] / l11
+        l22 = np.sqrt(np.maximum(w + c * rw[:, 1] ** 2 - l21 * l21, 1e-300))
+        y1 = w * rw[:, 0] / l11
+        y = np.stack([y1, (w * rw[:, 1] - l21 * y1) / l22], 1)
+        A = np.zeros((len(rows), 2, 2))
+        A[:, 0, 0], A[:, 0, 1], A[:, 1, 1] = l11, l21, l22
+        return A @ SJR, y
 
     rows = np.arange(len(body))
-    cost, rw, body_p, Juv = evaluate(T, rows)
+    cost, rw, body_p, Juv, wc = evaluate(T, rows)
     active = np.ones(F, bool)
     for _ in range(iterations):
-        SJR = S[rows] @ Juv @ cam_T_body[rows, :3, :3]                       # (n, 2, 3)
+        SJR, y = system(rows, rw, Juv, wc)
         J = np.concatenate([SJR @ skew(body_p), -SJR], axis=2)              # (n, 2, 6)
-        Hn, gn = _gauss_newton_terms(J, rw)
+        Hn, gn = _gauss_newton_terms(J, y)
         gsum = _GroupSum(body[rows], F)
         H, g = gsum(Hn), gsum(gn)
         diag = np.einsum("fii->fi", H)
         Hd = H + lam[:, None, None] * (np.eye(6) * (diag[:, :, None] + 1e-9)) + np.eye(6) * (~active)[:, None, None]
         xi = -np.linalg.solve(Hd, g[..., None])[..., 0]
         Tn = T @ se3_exp(xi)
-        cn = evaluate(Tn, rows)[0]
+        cn, rw_n, body_p_n, Juv_n, wc_n = evaluate(Tn, rows)
         better = active & (cn < cost)
         done = _converged(cost, cn, better, lam, ROBUST_REFINE_TOL if robust else 1e-9)
+        if robust:     # the correction near the optimum; a step it spoils goes back to reweighting
+            gain = (cost - cn) / np.maximum(cost, 1e-300)
+            newton = np.where(better, gain < ROBUST_NEWTON_GAIN, False)
         T[better] = Tn[better]
         cost = np.where(better, cn, cost)
         lam = np.where(better, lam * 0.1, lam * 10.0)
         active &= ~done
         if not active.any():
             break
-        rows = np.flatnonzero(active[body])
-        _, rw, body_p, Juv = evaluate(T, rows)
+        # the next step's terms at T: the trial's where it was taken, the last ones where not (evaluating
+        # T again cost a second pass over the corners each iteration, 0.2 s of a 2,100-frame scan's seeds)
+        new = better[body[rows]]
+        keep = active[body[rows]]
+        rw = np.where(new[:, None], rw_n, rw)[keep]
+        body_p = np.where(new[:, None], body_p_n, body_p)[keep]
+        Juv = np.where(new[:, None, None], Juv_n, Juv)[keep]
+        wc = None if wc is None else np.where(new[:, None], wc_n, wc)[keep]
+        rows = rows[keep]
     return T, cost
 
 

@@ -542,4 +542,6 @@ def test_a_symmetric_object_without_a_mesh_has_an_expected_add_s_of_its_keypoint
     (d / "models" / "twinpost.ply").unlink()
     scene = sb.load_scene(d)
     o = sb.covariance(scene, sb.solve(scene).estimate).objects["twinpost"]
-    assert o.add_metric == "adds" and o.expected_adds_m is not None and 0 < o.expected_adds_m <= o.expected_add_m
+    # (at most ADD: equal where each displaced keypoint's nearest is itself, up to the two sums' rounding)
+    assert o.add_metric == "adds" and o.expected_adds_m is not None
+    assert 0 < o.expected_adds_m <= o.expected_add_m * (1 + 1e-12)

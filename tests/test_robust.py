@@ -694,6 +694,49 @@ def test_pose_refinement_with_a_kernel_is_not_pulled_by_a_gross_point():
     assert off[False] < 0.3 and off[True] > 20           # mm: 0.14 against 57
 
 
+@pytest.mark.parametrize("name", ["huber", "cauchy", "tukey", "geman_mcclure"])
+def test_pose_refinement_with_a_kernel_ends_at_a_minimum_of_the_robust_cost(name):
+    # the reweighted steps with each row's curvature put back near the optimum (refine_poses): for every
+    # kernel, with 3 gross points among 20 and a seed 2 cm / 3 deg off, the pose it returns is a minimum
+    # of sum 2 rho (no move of 1e-6 along any of the 12 axis directions lowers it, and the gradient is
+    # ~0), and its cost is the one a long run of plain reweighting reaches
+    from stereobj_ba.frames import se3_exp
+    from stereobj_ba.graph.build import kernel_loss
+    from stereobj_ba.initialize import refine_poses
+    from stereobj_ba.recipe import Kernel
+    g = np.random.default_rng(3)
+    K = np.array([[800.0, 0, 640], [0, 800, 360], [0, 0, 1]])
+    world_p = g.uniform([-0.3, -0.2, 1.5], [0.3, 0.2, 2.5], (20, 3))
+    uv = world_p[:, :2] / world_p[:, 2:] * 800 + [640, 360] + 0.3 * g.standard_normal((20, 2))
+    uv[:3] += [[25.0, -15.0], [-12.0, 30.0], [18.0, 9.0]]
+    S = np.tile(np.eye(2) / 0.3, (20, 1, 1))
+    cam = np.tile(np.eye(4), (20, 1, 1))
+    kern = Kernel(name, 4.0 if name == "cauchy" else float("nan"))
+    start = make_T(se3_exp(np.array([0.03, -0.04, 0.02, 0, 0, 0]))[:3, :3], [0.02, -0.01, 0.01])
+
+    def cost(T):
+        pc = (world_p - T[:3, 3]) @ T[:3, :3]
+        pred = pc[:, :2] / pc[:, 2:] * 800 + [640, 360]
+        return float(np.sum(2 * kernel_loss(kern, np.linalg.norm((pred - uv) / 0.3, axis=1))))
+
+    T, c = refine_poses(start[None], np.zeros(20, int), cam, K, world_p, uv, S, iterations=30, kernel=kern)
+    assert c[0] == pytest.approx(cost(T[0]), rel=1e-9)
+    h = 1e-6
+    moves = [T[0] @ se3_exp(s * h * np.eye(6)[i]) for i in range(6) for s in (1, -1)]
+    assert min(cost(M) for M in moves) > cost(T[0]) - 1e-9 * cost(T[0])
+    grad = np.array([(cost(moves[2 * i]) - cost(moves[2 * i + 1])) / (2 * h) for i in range(6)])
+    assert np.abs(grad).max() < 1e-2 * cost(T[0])
+    # plain reweighting, given many more steps, gets no lower
+    import stereobj_ba.initialize as ini
+    old = ini.ROBUST_NEWTON_GAIN
+    try:
+        ini.ROBUST_NEWTON_GAIN = 0.0
+        _, c_plain = refine_poses(start[None], np.zeros(20, int), cam, K, world_p, uv, S, iterations=200, kernel=kern)
+    finally:
+        ini.ROBUST_NEWTON_GAIN = old
+    assert c[0] <= c_plain[0] * (1 + 1e-6)
+
+
 def test_a_misread_id_in_the_sparser_view_does_not_pick_a_turned_pose():
     # paperlike seed 4 with 1 % misread ids, frame 457: tag 16 in the left view reads as 1, the right view
     # sees 15, 16 and 19. Its candidates scored by least squares, a pose 1.43 m off and 134 deg turned fit

@@ -97,6 +97,25 @@ def kernel_weights(kernel: Kernel, u) -> np.ndarray:
     raise ValueError(f"unknown kernel {kernel.name!r}")
 
 
+def kernel_weight_slopes(kernel: Kernel, u) -> np.ndarray:
+    """w'(u) / u of :func:`kernel_weights`, vectorised (0 without a kernel): the curvature of 2 rho(|r|)
+    along r is 2 (w + u^2 w'(u)/u), which the reweighted step leaves out (Huber beyond k: -k/u^3; Cauchy
+    -2 k^2/(k^2+u^2)^2; Tukey inside k -4 (1-(u/k)^2)/k^2; Geman-McClure -4 k^4/(k^2+u^2)^3)."""
+    u = np.abs(np.asarray(u, float))
+    k = float(kernel.k)
+    if kernel.name == "none":
+        return np.zeros_like(u)
+    if kernel.name == "huber":
+        return np.where(u <= k, 0.0, -k / np.maximum(u, 1e-300) ** 3)
+    if kernel.name == "cauchy":
+        return -2 * k * k / (k * k + u * u) ** 2
+    if kernel.name == "tukey":
+        return np.where(u <= k, -4 * (1 - (u / k) ** 2) / (k * k), 0.0)
+    if kernel.name == "geman_mcclure":
+        return -4 * k ** 4 / (k * k + u * u) ** 3
+    raise ValueError(f"unknown kernel {kernel.name!r}")
+
+
 def row_sqrt_weights(kernel: Kernel | None, S: np.ndarray, residual: np.ndarray) -> np.ndarray:
     """sqrt of the weight a robust model gives each 2-D row of whitened residual S r (S (n, 2, 2), r (n, 2)):
     the factor GTSAM's linearisation multiplies that row's whitened Jacobian by (n,); ones without a
