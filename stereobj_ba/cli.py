@@ -330,8 +330,7 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
     fc = s.get("flagged_clicks", [])
     if fc:
         lines.append(f"clicks flagged by the outlier test ({len(fc)}, {fc[0]['action']}): " + ", ".join(
-            f"line {c['line']} ({c['object']} kp {c['keypoint']} frame {c['frame']} {c['view']}: {c['residual_px']:.1f} px"
-            f"{', object not solved' if c.get('object_not_solved') else ''})"
+            f"line {c['line']} ({c['object']} kp {c['keypoint']} frame {c['frame']} {c['view']}: {c['residual_px']:.1f} px)"
             for c in fc[:8]) + (" ..." if len(fc) > 8 else ""))
     rl = s.get("relabels", [])
     if rl:

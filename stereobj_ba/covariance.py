@@ -245,9 +245,15 @@ def _complement(dirs: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- the graph at a solution
+def marker_squares(scene: Scene, sol: SceneEstimate) -> dict[int, np.ndarray]:
+    """world_T_marker of each solved marker: its square fitted to the solution's corners, whose corners
+    the covariance graph is linearised at (within ~1e-7 m of the solution's own)."""
+    return {t: kabsch(tag_corners_local(scene.spec.markers[t]), c) for t, c in sol.marker_corners_world.items()}
+
+
 def _graph_at(scene: Scene, meas: Measurements, recipe: GraphRecipe, sol: SceneEstimate, scales: dict,
               click_rows=None) -> GraphBundle:
-    squares = {t: kabsch(tag_corners_local(scene.spec.markers[t]), c) for t, c in sol.marker_corners_world.items()}
+    squares = marker_squares(scene, sol)
     bundle = build_graph(scene, meas, recipe, sol, squares, click_rows=click_rows, sigma_scales=scales)
     weak = gtsam.noiseModel.Isotropic.Sigma(6, WEAK_PRIOR_SIGMA)
     g = gtsam.NonlinearFactorGraph()

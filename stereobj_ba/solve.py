@@ -582,10 +582,11 @@ def _undetermined(scene, meas, est, flagged) -> dict[str, str]:
     for oi in _unposed(scene, ck, kept, est.world_T_object):
         n_kept, n_all = int(np.sum(ck.obj[kept] == oi)), int(np.sum(ck.obj[used] == oi))
         lines = sorted(int(x) for x in ck.line[np.setdiff1d(used[ck.obj[used] == oi], kept)])
-        at = ", ".join(map(str, lines[:5])) + (", ..." if len(lines) > 5 else "")
+        at = "" if not lines else (f" (annotations.jsonl line{'s' if len(lines) > 1 else ''} "
+                                   + ", ".join(map(str, lines[:5])) + (", ..." if len(lines) > 5 else "") + ")")
         out[names[oi]] = (f"{n_all - n_kept} of its {n_all} clicks in solved frames were flagged by the outlier "
-                          f"test (annotations.jsonl line{'s' if len(lines) > 1 else ''} {at}), and the {n_kept} "
-                          f"left do not pose it ({placement_rule(scene.spec.objects[names[oi]])}): check its clicks")
+                          f"test{at}, and the {n_kept} left do not pose it "
+                          f"({placement_rule(scene.spec.objects[names[oi]])}): check its clicks")
     return out
 
 
@@ -790,8 +791,8 @@ def _solve_pass(scene: Scene, recipe: GraphRecipe, start) -> SolveResult:
             if not lost:
                 break
             # the outlier test left too few of an object's clicks to pose it: solved again without it, its
-            # clicks waiting as an unplaced object's; the clicks the test flagged stay in flags.json (as that
-            # pass read them), so the annotator sees which to check
+            # clicks waiting as an unplaced object's; the clicks the test flagged stay in the result's flags
+            # (as that pass read them), and its reason names their lines, so the annotator sees which to check
             names = list(scene.spec.objects)
             rows = state.flagged[np.isin(meas.clicks.obj[state.flagged], [names.index(n) for n in lost])]
             lost_flags += [{**d, "object_not_solved": True} for d in

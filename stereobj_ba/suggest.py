@@ -36,9 +36,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import ideal_sqrt_information
-from .covariance import CovarianceReport, best_move_projector, is_sequential, keypoint_jacobian, require_joint
+from .covariance import (CovarianceReport, best_move_projector, is_sequential, keypoint_jacobian, marker_squares,
+                         require_joint)
 from .errors import StereoObjBAError
-from .frames import corner_points, inv_T, skew, transform_points
+from .frames import corner_points, inv_T, skew, tag_corners_local, transform_points
 from .graph.build import PHASE_PRIOR_SIGMA, kernel_weights, row_sqrt_weights
 from .initialize import placement_rule, project_ideal
 from .io.mesh import load_mesh
@@ -98,7 +99,8 @@ def _rig_regression(scene: Scene, meas, sol: SceneEstimate, frames: np.ndarray, 
     alone (markers' corners in z at columns col[(tag, corner)]): A (F, 6, nz), Cov(e_f) (F, 6, 6), and
     which frames' corners determine the pose well enough for this (F,) bool. Under a robust ``kernel`` each
     corner counts with its weight at the solution, as GTSAM linearises a robust factor (sqrt(w) on its
-    whitened row), so this is the covariance graph's own linearisation."""
+    whitened row), at the covariance graph's own marker corners (covariance.marker_squares): its own
+    linearisation."""
     rc = meas.rig
     rig = scene.spec.rig
     K2 = np.array([scene.camera(rig.left).K, scene.camera(rig.right).K])
@@ -108,7 +110,9 @@ def _rig_regression(scene: Scene, meas, sol: SceneEstimate, frames: np.ndarray, 
     C = np.zeros((len(frames), 6, nz))
     if len(m):
         Tl = sol.world_T_left[np.searchsorted(sol.rig_frames, rc.frame[m])]
-        wp = corner_points(sol.marker_corners_world, rc.tag[m], rc.corner[m])
+        squares = marker_squares(scene, sol)
+        at = {t: transform_points(T, tag_corners_local(scene.spec.markers[t])[None])[0] for t, T in squares.items()}
+        wp = corner_points(at, rc.tag[m], rc.corner[m])
         cTl = c_T_l[rc.view[m]]
         S = rc.sqrt_info[m] / scale
         JX = rig_pose_jacobian(wp, Tl, cTl, K2[rc.view[m]], S)

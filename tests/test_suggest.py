@@ -115,7 +115,7 @@ def test_joint_model_weights_the_rig_corners_as_the_kernel_does(tmp_path):
     """Under the rig corners' robust kernel, a frame posed by tag corners alone still gets its closed form
     (each corner with its kernel weight at the solution, as GTSAM linearises it), and that reproduces the
     Bayes tree also where bad corners sit far down the kernel (2 % of detections with a corner 5-40 px
-    off): the closed form without the weights is off there by more than the tolerance."""
+    off): within 1e-8 of its largest entry, where the closed form without the weights is off by 1e-2."""
     from stereobj_ba.simulate import SimNoise
     sim, scene, sol, rep = _solved_case(tmp_path, simulate("small", 5, SimNoise(outlier_corner_fraction=0.02),
                                                            n_frames=60))
@@ -125,13 +125,19 @@ def test_joint_model_weights_the_rig_corners_as_the_kernel_does(tmp_path):
     bad = {int(x[0]) for x in sim.truth.extra["noise"]["outlier_corner_detections"]}
     tagged_only = np.flatnonzero(~np.isin(cand, scene.annotations.frame) & np.isin(cand, list(bad)))
     assert len(tagged_only) >= 2
+    from unittest import mock
+
+    import stereobj_ba.suggest as sug
     m = InformationModel(scene, sol, name, cand, rep)
+    with mock.patch.object(sug, "row_sqrt_weights", lambda k, S, r: np.ones(len(r))):
+        m1 = InformationModel(scene, sol, name, cand, rep)           # the closed form without the weights
     oi = list(scene.spec.objects).index(name)
     for i in tagged_only[:4]:
         J = joint_marginal(rep, [keys.O(oi), keys.X(int(cand[i]))])
-        SXX = m.A[i] @ m.Sigma0 @ m.A[i].T + m.P[i]
-        assert np.allclose(SXX, J[6:, 6:], rtol=0, atol=1e-4 * np.abs(J[6:, 6:]).max())
-        assert np.allclose(m.Sigma0[:6] @ m.A[i].T, J[:6, 6:], rtol=0, atol=1e-4 * np.abs(J[:6, 6:]).max())
+        for mm, tol, same in ((m, 1e-8, True), (m1, 1e-2, False)):
+            SXX = mm.A[i] @ mm.Sigma0 @ mm.A[i].T + mm.P[i]
+            assert np.allclose(SXX, J[6:, 6:], rtol=0, atol=tol * np.abs(J[6:, 6:]).max()) == same
+        assert np.allclose(m.Sigma0[:6] @ m.A[i].T, J[:6, 6:], rtol=0, atol=1e-8 * np.abs(J[:6, 6:]).max())
 
 
 def test_prediction_after_many_frames_matches_a_resolve(case):
