@@ -592,8 +592,8 @@ def _undetermined(scene, meas, est, flagged) -> dict[str, str]:
 
 def _ignored(scene, meas, left_out, unplaced, n_flagged_unplaced: int = 0) -> dict:
     """The measurements' counts of what could not be used, with the clicks in frames the solve left out and
-    those of objects not solved but for the ``n_flagged_unplaced`` of theirs in flags.json (every click is
-    used, flagged, or counted here)."""
+    those of objects not solved but for the ``n_flagged_unplaced`` of theirs in the result's flags (every
+    click is used, flagged, or counted here)."""
     out = dict(meas.ignored)
     a = scene.annotations
     waiting = np.isin(a.object, list(unplaced))
