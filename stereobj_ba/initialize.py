@@ -32,9 +32,8 @@ RIG_PNP_SOLVERS = (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP)
 RIG_BOTH_VIEWS_CORNERS = 8     # a rig frame whose fuller view has this many corners or fewer is posed from both views' PnP
 ROBUST_MIN_CURVATURE = 0.1   # refine_poses: a row's curvature along its residual at least this share of its weight,
 ROBUST_NEWTON_GAIN = 1e-2     # ... put back once a body's last step gained less than this (relative)
-ROBUST_REFINE_TOL = 1e-6   # refine_poses under a kernel stops at this relative gain: its reweighted steps converge
-                           # linearly, and to 1e-9 a 700-frame scan's took 0.45 s against 0.31 s (least squares
-                           # 0.17 s), for seeds the joint LM refines anyway
+ROBUST_REFINE_TOL = 1e-6   # refine_poses under a kernel stops at this relative gain (not least squares' 1e-9: the
+                           # seeds are refined by the joint LM anyway)
 RIG_CANDIDATE_CAUCHY_SIGMAS = 5.0   # ... and its PnP candidates scored by a Cauchy loss of this many corner sigmas
 STALE_FACTOR, STALE_PX = 2.0, 2.0   # a warm start's value is not used if its RMS > 2 x a fresh seed's + 2 px
 MAX_FRAME_RMS_PX = 10.0   # a rig frame whose best pose reprojects worse than this (whitened RMS x sigma) is left out

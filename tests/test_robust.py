@@ -695,7 +695,7 @@ def test_pose_refinement_with_a_kernel_is_not_pulled_by_a_gross_point():
 
 
 @pytest.mark.parametrize("name", ["huber", "cauchy", "tukey", "geman_mcclure"])
-def test_pose_refinement_with_a_kernel_ends_at_a_minimum_of_the_robust_cost(name):
+def test_pose_refinement_with_a_kernel_ends_at_a_minimum_of_the_robust_cost(name, monkeypatch):
     # the reweighted steps with each row's curvature put back near the optimum (refine_poses): for every
     # kernel, with 3 gross points among 20 and a seed 2 cm / 3 deg off, the pose it returns is a minimum
     # of sum 2 rho (no move of 1e-6 along any of the 12 axis directions lowers it, and the gradient is
@@ -728,12 +728,8 @@ def test_pose_refinement_with_a_kernel_ends_at_a_minimum_of_the_robust_cost(name
     assert np.abs(grad).max() < 1e-2 * cost(T[0])
     # plain reweighting, given many more steps, gets no lower
     import stereobj_ba.initialize as ini
-    old = ini.ROBUST_NEWTON_GAIN
-    try:
-        ini.ROBUST_NEWTON_GAIN = 0.0
-        _, c_plain = refine_poses(start[None], np.zeros(20, int), cam, K, world_p, uv, S, iterations=200, kernel=kern)
-    finally:
-        ini.ROBUST_NEWTON_GAIN = old
+    monkeypatch.setattr(ini, "ROBUST_NEWTON_GAIN", 0.0)
+    _, c_plain = refine_poses(start[None], np.zeros(20, int), cam, K, world_p, uv, S, iterations=200, kernel=kern)
     assert c[0] <= c_plain[0] * (1 + 1e-6)
 
 
