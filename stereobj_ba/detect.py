@@ -43,7 +43,7 @@ contract's pixel convention (the centre of the top-left pixel is (0, 0)):
 
 Why this default (``python bench/bench_detect.py --rendered
 bench/out/frontend/1_pixels --scan bench/out/frontend/1_pixels``, this 2-core
-machine; recall = found / total):
+machine, 2026-12-22; recall = found / total):
 
 ==================================  ===========  ============  ==============  ============
 set                                 opencv def   opencv tuned  apriltag3 qd=1  hybrid
@@ -52,13 +52,13 @@ set                                 opencv def   opencv tuned  apriltag3 qd=1  h
   median px vs apriltag3            0.81         0.48          0               0.24
 synthetic 11-80 px: found           189/240      191/240       200/240         226/240
   median / p90 corner px            0.93/1.42    0.56/0.95     0.25/0.66       0.09/0.24
-synthetic 9-25 px: found            234/600      238/600       283/600         402/600
+synthetic 9-25 px: found            234/600      238/600       283/600         400/600
 synthetic, 4-7 px motion blur       60/240       60/240        99/240          92/240
   median corner px                  1.42         1.40          1.09            0.17
 rendered scene, tags >= 20 px       0.927        0.927         0.958           0.965
   median corner px vs truth         1.06         0.69          0.49            0.12
-ms per synthetic 1280x720 image     11           12            58              37
-rig scan (1,200 PNGs), images/s     -            -             19.4            34.8
+ms per synthetic 1280x720 image     12           14            69              46
+rig scan (1,200 PNGs), images/s     -            -             16.6            31.5
 ==================================  ===========  ============  ==============  ============
 
 Under motion blur the decimated pass loses tags whose only OpenCV quad is the
@@ -75,10 +75,10 @@ hybrid's linear-light re-fit removes it.) quad_decimate 1.5 / 2 alone found
 164 / 132 of the 240 tags (3 / 0 of the 46 under 15 px). cv2.cornerSubPix on
 AprilTag 3's corners (a window of half a cell) made them worse (0.25 -> 0.52
 px). No backend reported anything on 30 tag-free clutter images. Throughput
-with 2 worker processes at 1280x720, images in memory: hybrid 52.0 images/s
-on the synthetic clutter set, 30.0 on 2x2 mosaics of the real photographs
-(AprilTag 3 alone: 33.2 and 63.2); ``detect_scene`` on PNG files 39.0 (grey)
-and 31.7 (colour) images/s, worker start-up (~1 s) included.
+with 2 worker processes at 1280x720, images in memory: hybrid 44.6 images/s
+on the synthetic clutter set, 26.9 on 2x2 mosaics of the real photographs
+(AprilTag 3 alone: 28.8 and 50.9); ``detect_scene`` on PNG files 37.7 (grey)
+and 30.6 (colour) images/s, worker start-up (~1 s) included.
 
 Two conversions make AprilTag 3's output contract-valid (found by rendering
 ``cv2.aruco.generateImageMarker`` tags with a known homography, rotated by
@@ -294,19 +294,44 @@ class TagDetection:
         c = np.array(self.corners, dtype=np.float64).reshape(4, 2)
         c.setflags(write=False)
         object.__setattr__(self, "corners", c)
+        # derived once: the hybrid compares every candidate with every detection
+        ctr = c.mean(axis=0)
+        ctr.setflags(write=False)
+        sides = _sides(c)
+        object.__setattr__(self, "_center", ctr)
+        object.__setattr__(self, "_sides", (float(sides.min()), float(sides.max())))
 
     @property
     def center(self) -> np.ndarray:
-        """(2,) mean of the corners, px."""
-        return self.corners.mean(axis=0)
+        """(2,) mean of the corners, px (read-only)."""
+        return self._center
 
     @property
     def shortest_side_px(self) -> float:
-        return float(np.min(np.linalg.norm(self.corners - np.roll(self.corners, 1, axis=0), axis=1)))
+        return self._sides[0]
 
     @property
     def longest_side_px(self) -> float:
-        return float(np.max(np.linalg.norm(self.corners - np.roll(self.corners, 1, axis=0), axis=1)))
+        return self._sides[1]
+
+
+def _sides(corners: np.ndarray) -> np.ndarray:
+    """Side lengths (..., 4) of quads (..., 4, 2): corner i to corner i - 1."""
+    d = corners - corners[..., [3, 0, 1, 2], :]
+    return np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
+
+
+def _overlaps(dets: list[TagDetection], others: list[TagDetection], same_id: bool = True) -> np.ndarray:
+    """Per detection of ``dets``, whether one of ``others`` is the same tag (:func:`_same_tag`; with
+    ``same_id=False`` whatever its id: centres closer than half the longer one's longest side)."""
+    if not dets or not others:
+        return np.zeros(len(dets), bool)
+    c1, c2 = np.array([d.center for d in dets]), np.array([d.center for d in others])
+    r1, r2 = np.array([d.longest_side_px for d in dets]), np.array([d.longest_side_px for d in others])
+    near = np.linalg.norm(c1[:, None] - c2[None], axis=2) < 0.5 * np.maximum(r1[:, None], r2[None])
+    if same_id:
+        near &= np.array([d.id for d in dets])[:, None] == np.array([d.id for d in others])[None]
+    return np.any(near, axis=1)
 
 
 # --------------------------------------------------------------------------- detectors
@@ -453,20 +478,36 @@ def _same_tag(a: TagDetection, b: TagDetection) -> bool:
 
 def _crop_box(grey_shape, det_or_quad, margin: float) -> tuple[int, int, int, int, float]:
     """(x0, y0, x1, y1, radius): a square window of ``margin`` x the corner radius (+4 px) around a quad."""
-    corners = det_or_quad.corners if isinstance(det_or_quad, TagDetection) else np.asarray(det_or_quad, float)
-    ctr = corners.mean(axis=0)
-    radius = float(np.max(np.linalg.norm(corners - ctr, axis=1)))
-    half = math.ceil(margin * radius) + 4
+    return _crop_boxes(grey_shape, [det_or_quad], margin)[0]
+
+
+def _crop_boxes(grey_shape, quads, margin: float) -> list[tuple[int, int, int, int, float]]:
+    """:func:`_crop_box` of each quad ((4, 2) arrays or detections), in one pass."""
+    if not len(quads):
+        return []
+    Q = np.array([q.corners if isinstance(q, TagDetection) else q for q in quads], float).reshape(-1, 4, 2)
+    ctr = Q.mean(axis=1)
+    radius = np.max(np.linalg.norm(Q - ctr[:, None], axis=2), axis=1)
+    half = np.ceil(margin * radius).astype(np.int64) + 4
+    c = np.round(ctr).astype(np.int64)            # half to even, as round() of one value
     h, w = grey_shape
-    x0, y0 = max(round(ctr[0]) - half, 0), max(round(ctr[1]) - half, 0)
-    x1, y1 = min(round(ctr[0]) + half + 1, w), min(round(ctr[1]) + half + 1, h)
-    return x0, y0, x1, y1, radius
+    x0, y0 = np.maximum(c[:, 0] - half, 0), np.maximum(c[:, 1] - half, 0)
+    x1, y1 = np.minimum(c[:, 0] + half + 1, w), np.minimum(c[:, 1] + half + 1, h)
+    return [(int(a), int(b), int(e), int(f), float(r)) for a, b, e, f, r in zip(x0, y0, x1, y1, radius)]
+
+
+# crop half-width around a candidate quad or an OpenCV-decoded tag, in corner radii (+4 px): quiet zone and
+# context. Around OpenCV-decoded tags it had been 2.0: 1.4 finds the same tags on the real photographs, their
+# 15 degradations and the mixed and motion sets (bench_detect.py), 1 more on the rendered scene (3722 of
+# 3856) and 2 fewer of 600 small ones (400), and the hybrid runs 13 % faster on the real mosaics (27.5-27.9
+# against 24.4-24.6 images/s) and 5 % on synthetic frames: those crops are upsampled 2x
+CROP_MARGIN = 1.4
 
 
 def _verify_on_crop(grey, cand: TagDetection, family, pa, scales) -> TagDetection | None:
     """AprilTag 3 on an upsampled crop around an OpenCV candidate: its detection of the same id, or None."""
     ctr = cand.center
-    x0, y0, x1, y1, radius = _crop_box(grey.shape, cand, 2.0)
+    x0, y0, x1, y1, radius = _crop_box(grey.shape, cand, CROP_MARGIN)
     crop = grey[y0:y1, x0:x1]
     det = _apriltag_detector(family, pa)
     for s in scales:
@@ -516,9 +557,6 @@ def _detect_on_canvas(crops: list[np.ndarray], offsets_xy: list[tuple[int, int]]
     return out
 
 
-CROP_MARGIN = 1.4      # crop half-width around a candidate quad, in corner radii (+4 px): quiet zone and context
-
-
 def _verify_rejected(grey, quads: list[np.ndarray], found: list[TagDetection], family, pa, min_side: float,
                      max_side: float, scales) -> list[TagDetection]:
     """Tags among OpenCV's rejected candidate quads (found, but not decoded by OpenCV), confirmed by
@@ -532,7 +570,7 @@ def _verify_rejected(grey, quads: list[np.ndarray], found: list[TagDetection], f
     if not quads:
         return []
     Q = np.asarray(quads, float).reshape(-1, 4, 2)
-    sides = np.linalg.norm(Q - np.roll(Q, 1, axis=1), axis=2)
+    sides = _sides(Q)
     side = sides.min(axis=1)
     # a tag seen obliquely has one side up to ~2-3x the other; a longer sliver is texture, and costly
     ok = (side >= min_side) & (side <= max_side) & (sides.max(axis=1) <= np.minimum(3.0 * side, 2.0 * max_side))
@@ -543,29 +581,28 @@ def _verify_rejected(grey, quads: list[np.ndarray], found: list[TagDetection], f
         fr = np.array([0.5 * d.longest_side_px for d in found])
         keep = ~np.any(np.linalg.norm(ctr[:, None] - fc[None], axis=2) < fr[None], axis=1)
         Q, side, ctr = Q[keep], side[keep], ctr[keep]
-    todo = []
-    for i in range(len(Q)):   # one quad per place (OpenCV reports the same quad at several thresholds)
-        if not any(np.linalg.norm(ctr[j] - ctr[i]) < 0.5 * side[i] for j in todo):
-            todo.append(i)
-    todo = [Q[i] for i in todo]
+    # one quad per place (OpenCV reports the same quad at several thresholds): the first of each
+    close = np.linalg.norm(ctr[:, None] - ctr[None], axis=2) < 0.5 * side[:, None]    # [i, j]: j is i's place
+    taken = np.zeros(len(Q), bool)
+    for i in range(len(Q)):
+        taken[i] = not close[i, taken].any()
+    todo = list(np.flatnonzero(taken))
     new: list[TagDetection] = []
     for s in scales:
         if not todo:
             break
-        boxes = [_crop_box(grey.shape, q, CROP_MARGIN) for q in todo]
+        boxes = _crop_boxes(grey.shape, Q[todo], CROP_MARGIN)
         per = _detect_on_canvas([grey[y0:y1, x0:x1] for x0, y0, x1, y1, _ in boxes], [b[:2] for b in boxes],
                                family, pa, "apriltag3-crop", s)
         left = []
-        for q, (*_, radius), dets in zip(todo, boxes, per):
-            ctr = q.mean(axis=0)
+        for i, (*_, radius), dets in zip(todo, boxes, per):
             # near the quad, and not where a tag was already found (whatever its id)
-            near = [d for d in dets if np.linalg.norm(d.center - ctr) < radius
-                    and not any(np.linalg.norm(d.center - e.center) < 0.5 * max(d.longest_side_px, e.longest_side_px)
-                                for e in found + new)]
+            dets = [d for d in dets if np.linalg.norm(d.center - ctr[i]) < radius]
+            near = [d for d, o in zip(dets, _overlaps(dets, found + new, same_id=False)) if not o]
             if near:
-                new.append(min(near, key=lambda d: np.linalg.norm(d.center - ctr)))
+                new.append(min(near, key=lambda d: np.linalg.norm(d.center - ctr[i])))
             else:
-                left.append(q)
+                left.append(i)
         todo = left
     return new
 
@@ -641,14 +678,16 @@ def detect_tags(image: np.ndarray, family: str = "tag36h11", detector: str = DEF
     if not hy["union_opencv"]:
         return refit(found)
     cands, rejected = _opencv_candidates(seen, family, cv)
-    for cand in cands:
-        if any(_same_tag(cand, d) for d in found):
+    added: list[TagDetection] = []
+    for cand, known in zip(cands, _overlaps(cands, found)):
+        if known or _overlaps([cand], added)[0]:
             continue
         v = _verify_on_crop(grey, cand, family, pa, tuple(hy["verify_scales"]))
-        if v is not None and not any(_same_tag(v, d) for d in found):
-            found.append(v)
+        if v is not None and not _overlaps([v], found + added)[0]:
+            added.append(v)
         elif v is None and hy["keep_unverified"]:
-            found.append(cand)
+            added.append(cand)
+    found += added
     if hy["rejected_min_side_px"] > 0:
         found += _verify_rejected(grey, rejected, found, family, pa, hy["rejected_min_side_px"],
                                   hy["rejected_max_side_px"], tuple(hy["rejected_scales"]))

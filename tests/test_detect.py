@@ -179,6 +179,37 @@ def test_hybrid_keeps_every_apriltag3_tag_and_its_corners():
     assert all(h.backend in ("apriltag3", "apriltag3-crop") for h in hyb + thorough)
 
 
+def test_vectorised_geometry_helpers_agree_with_their_definitions():
+    """_overlaps, _crop_boxes and the cached sides and centre give what _same_tag, one _crop_box at a time and
+    the corners themselves give (the hybrid's candidate bookkeeping runs on them)."""
+    rng = np.random.default_rng(21)
+    dets = [D.TagDetection(int(rng.integers(0, 3)), rng.uniform(0, 60, 2) + rng.uniform(-12, 12, (4, 2)))
+            for _ in range(40)]
+    a, b = dets[:25], dets[25:]
+    want = np.array([any(D._same_tag(x, y) for y in b) for x in a])
+    assert want.any() and not want.all()
+    np.testing.assert_array_equal(D._overlaps(a, b), want)
+    near = np.array([any(np.linalg.norm(x.center - y.center) < 0.5 * max(x.longest_side_px, y.longest_side_px)
+                         for y in b) for x in a])
+    assert (near & ~want).any()          # some overlap only when the id is ignored
+    np.testing.assert_array_equal(D._overlaps(a, b, same_id=False), near)
+    assert D._overlaps(a, []).tolist() == [False] * 25 and D._overlaps([], b).shape == (0,)
+    for d in dets:
+        sides = np.linalg.norm(d.corners - np.roll(d.corners, 1, axis=0), axis=1)
+        assert (d.shortest_side_px, d.longest_side_px) == (sides.min(), sides.max())
+        np.testing.assert_array_equal(d.center, d.corners.mean(axis=0))
+        assert not d.center.flags.writeable
+    quads = [d.corners for d in dets] + [np.array([[-3.0, -2], [5, -2], [5, 6], [-3, 6]])]   # past the border
+    boxes = D._crop_boxes((50, 55), quads, 1.4)
+    for q, box in zip(quads, boxes):
+        ctr = q.mean(axis=0)
+        radius = float(np.max(np.linalg.norm(q - ctr, axis=1)))
+        half = int(np.ceil(1.4 * radius)) + 4
+        assert box == (max(round(ctr[0]) - half, 0), max(round(ctr[1]) - half, 0),
+                       min(round(ctr[0]) + half + 1, 55), min(round(ctr[1]) + half + 1, 50), radius)
+    assert D._crop_box((50, 55), dets[0], 1.4) == boxes[0]
+
+
 def test_rejected_quads_are_retried_on_crops_and_mapped_back():
     """An undecoded candidate quad (no id) around a tag is confirmed by AprilTag 3 at 1x or 2x; corners exact."""
     H = D.square_homography((70.2, 52.7), 22.0, 0.4, tilt=(0.25, -0.1))
