@@ -39,8 +39,8 @@ from .camera import ideal_sqrt_information
 from .covariance import (CovarianceReport, best_move_projector, is_sequential, keypoint_jacobian, marker_squares,
                          require_joint)
 from .errors import StereoObjBAError
-from .frames import corner_points, inv_T, skew, tag_corners_local, transform_points
-from .graph.build import PHASE_PRIOR_SIGMA, kernel_weights, row_sqrt_weights
+from .frames import corner_points, inv_T, skew, transform_points
+from .graph.build import PHASE_PRIOR_SIGMA, kernel_weights, row_sqrt_weights, square_corners
 from .initialize import placement_rule, project_ideal
 from .io.mesh import load_mesh
 from .measurements import build_measurements
@@ -110,9 +110,7 @@ def _rig_regression(scene: Scene, meas, sol: SceneEstimate, frames: np.ndarray, 
     C = np.zeros((len(frames), 6, nz))
     if len(m):
         Tl = sol.world_T_left[np.searchsorted(sol.rig_frames, rc.frame[m])]
-        squares = marker_squares(scene, sol)
-        at = {t: transform_points(T, tag_corners_local(scene.spec.markers[t])[None])[0] for t, T in squares.items()}
-        wp = corner_points(at, rc.tag[m], rc.corner[m])
+        wp = corner_points(square_corners(scene, marker_squares(scene, sol)), rc.tag[m], rc.corner[m])
         cTl = c_T_l[rc.view[m]]
         S = rc.sqrt_info[m] / scale
         JX = rig_pose_jacobian(wp, Tl, cTl, K2[rc.view[m]], S)

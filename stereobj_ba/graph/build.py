@@ -350,6 +350,11 @@ def fixed_fragment(values: gtsam.Values, pose_keys) -> Fragment:
 
 
 # --------------------------------------------------------------------------- values and composition
+def square_corners(scene: Scene, world_T_marker: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    """Each marker's (4, 3) world corners on its square world_T_marker: the graph's N values."""
+    return {t: transform_points(T, tag_corners_local(scene.spec.markers[t])[None])[0] for t, T in world_T_marker.items()}
+
+
 def initial_values(scene: Scene, est: SceneEstimate, world_T_marker: dict[int, np.ndarray],
                    clicked: dict[int, np.ndarray], board_points, phased=None) -> gtsam.Values:
     v = gtsam.Values()
@@ -359,12 +364,12 @@ def initial_values(scene: Scene, est: SceneEstimate, world_T_marker: dict[int, n
     board = scene.spec.board_corners_world()
     for t, c in board_points:
         v.insert(keys.B(t, c), board[t][c])
+    corners = square_corners(scene, world_T_marker)
     for t, T in world_T_marker.items():
         v.insert(keys.M(t), gtsam.Pose3(T))
         local = tag_corners_local(scene.spec.markers[t])
-        world = transform_points(T, local[None])[0]
         for c in range(4):
-            v.insert(keys.N(t, c), world[c])
+            v.insert(keys.N(t, c), corners[t][c])
             v.insert(keys.A(t, c), local[c])
     for f, T in zip(est.rig_frames, est.world_T_left):
         v.insert(keys.X(int(f)), gtsam.Pose3(T))
