@@ -150,6 +150,9 @@ def _fresh_solution(scene: Path, sc, solution_dir: Path | None, graph: str | Non
         stale = e if isinstance(e, _StaleSolution) else _StaleSolution(str(e))
         stale.solution = sol
         raise stale from None
+    if (sol.extra.get("summary") or {}).get("status") == "max_iterations":
+        click.echo(f"note: {path} is from a solve that stopped at the recipe's optimizer.max_iterations, short of "
+                   f"convergence: what is read from it may be off the optimum", err=True)
     return sol, path, given
 
 
@@ -230,14 +233,14 @@ def _require_joint(sol, path, use: str, instead: str) -> None:
 def _graph_recipe(sol, given):
     """The recipe of the graph covariance and suggestions are built on: --graph if given, else the solve's
     (a sequential solve's graph is the default recipe's)."""
-    from .recipe import load_recipe, solved_recipe
+    from .recipe import describe, load_recipe, solved_recipe
     settings = (sol.extra.get("summary") or {}).get("recipe_settings")
     if given is None or isinstance(settings, dict):
         # the solve's recipe, or the graph built for it (a sequential solve's is the default recipe's)
         if given is not None and given.settings_only() not in (solved_recipe(sol, joint=False).settings_only(),
                                                               solved_recipe(sol).settings_only()):
-            raise StereoObjBAError(f"--graph {given.source}: not the recipe the solution was solved with (its "
-                                   f"summary keeps that one); solve again with it to use it")
+            raise StereoObjBAError(f"--graph {describe(given.name, given.source)}: not the recipe the solution was "
+                                   f"solved with (its summary keeps that one); solve again with it to use it")
         return solved_recipe(sol)
     return load_recipe("default") if given.mode == "sequential" else given
 
@@ -298,7 +301,9 @@ def main():
 
 
 def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
-    lines = [f"solved {out / 'solution.json'} with recipe '{s['recipe']}': {s['status']} ({s['reason']})"]
+    from .recipe import describe
+    lines = [f"solved {out / 'solution.json'} with recipe {describe(s['recipe'], s.get('recipe_source'))}: "
+             f"{s['status']} ({s['reason']})"]
     lines.append(f"{'family':<16}{'points':>8}{'RMS px':>9}{'max px':>9}")
     for fam, r in s["residuals"].items():
         lines.append(f"{fam:<16}{r['count']:>8}{r['rms_px']:>9.3f}{r['max_px']:>9.3f}")
@@ -319,7 +324,7 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
             + f"  ({why})")
     t = s["timings_s"]
     stages = sorted((k for k in t if "." not in k), key=lambda k: (k != "load", k == "write"))   # in run order
-    lines.append("time: " + ", ".join(f"{k} {t[k]:.2f} s" for k in stages) + f"; wall {wall:.2f} s")
+    lines.append("time: " + ", ".join(f"{k} {t[k]:.2f} s" for k in stages) + f"; wall {wall:.2f} s (start-up, the imports, not counted)")
     lo = s["frames_left_out"]
     rp = s.get("frames_reposed", [])
     lines.append(f"rig frames: {s['frames_solved']} solved, {len(lo)} left out" +
@@ -353,7 +358,9 @@ def _format_summary(s: dict, wall: float, out: Path, io: dict) -> str:
         lines.append(f"warm start from the earlier solution: {w['rig_frames']} rig frames and "
                      f"{len(w['objects'])} object{'s' if len(w['objects']) != 1 else ''} kept, the rest seeded anew")
     if io.get("previous_kept"):
-        lines.append(f"the earlier solution (other inputs) was kept in {out / 'previous'}")
+        lines.append(f"the earlier solution (other inputs) was kept in {out / 'previous'}"
+                     + (" (in place of the one kept there before: previous/ holds one; copy it elsewhere to keep "
+                        "more)" if io.get("previous_replaced") else ""))
     if io.get("covariance_kept"):
         lines.append(f"the same solution as before: its {out / 'covariance.json'} still holds")
     return "\n".join(lines)
@@ -826,7 +833,8 @@ def _format_detect(s: dict) -> str:
     for cam, c in s.get("cameras", {}).items():
         sk = c.get("skipped", [])
         lines.append(f"{cam}: {c.get('images_read', 0)} images read, {c.get('already_done', 0)} already done, "
-                     f"{c.get('tags_found', 0)} tags in the images read, {c.get('images_per_s', 0):.1f} images/s"
+                     f"{c.get('tags_found', 0)} tags in the images read"
+                     + (f", {c.get('images_per_s', 0):.1f} images/s" if c.get("images_read") else "")
                      + (f"; skipped {len(sk)}: " + ", ".join(f"{x['name']} ({x['reason']})" for x in sk[:3])
                         + (" ..." if len(sk) > 3 else "") if sk else "")
                      + ("; no image could be read, so its earlier detections file was kept" if c.get("kept_earlier")

@@ -1361,6 +1361,12 @@ def _plan(root: Path, spec, vids: dict, notes: list) -> list[_Stream]:
         src = source((cam, None), None, images / cam, f"images/{cam}", cam, skipped)
         if src or skipped:
             streams.append(_Stream(cam, [src] if src else [], load_targets(images / cam / "targets.json"), skipped))
+        elif (root / "detections" / f"{cam}.jsonl").exists():
+            notes.append(f"images/{cam}/: no images and no --video: nothing detected for static camera {cam!r} "
+                         f"now (its detections/{cam}.jsonl from before is kept)")
+        else:
+            notes.append(f"images/{cam}/: no images and no --video: nothing detected for static camera {cam!r}, "
+                         f"and a scene needs detections/{cam}.jsonl to be solved")
     skipped = []
     rig = [s for view in ("left", "right") if (s := source(("rig", view), view, images / "rig" / view,
                                                            f"images/rig/{view}", getattr(spec.rig, view), skipped))]
@@ -1896,6 +1902,27 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
                 (root / "detections").rmdir()     # only if empty
 
 
+def _no_tags_note(streams, family: str, n_read: int) -> str:
+    """What to say when no image held a tag: the family scene.json names, or another one found on a few of
+    the images (AprilTag 3 reads every family this module knows)."""
+    files = [p for st in streams for src in st.sources for p in list(src.files.values())[:2]][:4]
+    others = {}
+    for p in files:
+        grey = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if grey is None:
+            continue
+        for fam in FAMILIES:
+            if fam != family:
+                # exact codes only: a small family's decoder reads other families' bits as its own with
+                # corrected errors (tag16h5 found 30 such in a board image of 36h11 tags, none exact)
+                others[fam] = others.get(fam, 0) + sum(t.hamming == 0 for t in detect_tags(grey, fam,
+                                                                                           detector="apriltag3"))
+    found = [f"{n} {f}" for f, n in others.items() if n]
+    return (f"no {family} tag found in any of the {n_read} images read: "
+            + (f"{' and '.join(found)} tags are in {len(files)} of them; is scene.json's tag_family right?" if found
+               else "is scene.json's tag_family right, and do the images show the board and markers?"))
+
+
 def _detect_locked(root, spec, streams, detector, workers, progress, resume, params, recipe, notes, t_start):
     """detect_scene's work under the scene directory's lock: one detect per scene at a time (two would each
     rewrite the files from the rows they read, the last dropping the other's frames), and no `simulate
@@ -1946,5 +1973,9 @@ def _detect_locked(root, spec, streams, detector, workers, progress, resume, par
             summary["rig_frames"] = len(np.unique(np.concatenate([rig.frame_numbers, rig.frame])))
             summary["rig_valid_frames"] = len(valid)
             summary["cameras"]["rig"]["valid_frames"] = len(valid)
+        cams = summary["cameras"].values()
+        n_read = sum(c.get("images_read", 0) for c in cams)
+        if n_read and not any(c.get("tags_found", 0) for c in cams):
+            notes.append(_no_tags_note(streams, spec.tag_family, n_read))
     summary["seconds"] = round(time.perf_counter() - t_start, 3)
     return summary

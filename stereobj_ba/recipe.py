@@ -389,6 +389,15 @@ def recipe_source(recipe: GraphRecipe) -> str | None:
     return str(Path(src).resolve()) if src and Path(src).is_file() else None
 
 
+def describe(name: str, source: str | None) -> str:
+    """How to name a recipe to the user: 'default' for a shipped one, 'name' (PATH) for one from a file
+    (its name is the TOML's ``name`` key, which a copy of a shipped recipe keeps)."""
+    src = str(source or "")
+    shipped = not src or src == f"graphs/{name}.toml" or (
+        name in shipped_recipes() and Path(src).resolve() == (_recipes_dir() / f"{name}.toml").resolve())
+    return f"'{name}'" if shipped else f"'{name}' ({src})"
+
+
 def solved_recipe(solution, joint: bool = True) -> GraphRecipe:
     """The recipe a solution was solved with: its summary's ``recipe_settings`` (exact), else (older
     solutions) the file ``recipe_source`` or the shipped recipe named ``recipe``.

@@ -137,7 +137,7 @@ def _html_report(rep: CovarianceReport, scene: Scene, solution: SceneEstimate, r
     names = list(rep.objects)
     if names:                                   # none solved: no object plots, the page says so
         # 1. per-object error bars
-        fig, ax = plt.subplots(1, 2, figsize=(10, 3.2))
+        fig, ax = plt.subplots(1, 2, figsize=(10, 3.2), layout="constrained")    # the right y label clear of the left
         x = np.arange(len(names))
         ax[0].bar(x - 0.2, [rep.objects[n].keypoint_rmse_m * 1e3 for n in names], 0.4, label="expected keypoint RMSE")
         ax[0].bar(x + 0.2, [np.nan if rep.objects[n].expected_add_bop_m is None else rep.objects[n].expected_add_bop_m * 1e3
@@ -145,6 +145,7 @@ def _html_report(rep: CovarianceReport, scene: Scene, solution: SceneEstimate, r
                   label="expected ADD (ADD-S if symmetric)")
         ax[0].set_xticks(x, names, rotation=20)
         ax[0].set_ylabel("mm")
+        ax[0].set_ylim(0, 1.3 * ax[0].get_ylim()[1])          # room for the legend above the bars
         ax[0].legend(fontsize=8)
         ax[0].set_title("labeling error per object")
         tr = np.array([rep.objects[n].sigma_translation_mm for n in names])
@@ -214,11 +215,11 @@ def _html_report(rep: CovarianceReport, scene: Scene, solution: SceneEstimate, r
     if len(fr):
         pos = np.array([solution.rig_pose(int(f))[:3, 3] for f in fr])
         sig = np.array([rep.rig_translation_sigma_m[int(f)] for f in fr]) * 1e3
-        fig, ax = plt.subplots(figsize=(6, 5))
+        fig, ax = plt.subplots(figsize=(6, 5), layout="constrained")
         sc = ax.scatter(pos[:, 0], pos[:, 1], c=sig, s=6, cmap="viridis")
         for n_, T in solution.world_T_object.items():
             ax.plot(T[0, 3], T[1, 3], "k^")
-            ax.annotate(n_, T[:2, 3], fontsize=7)
+            ax.annotate(n_, T[:2, 3], xytext=(3, 3), textcoords="offset points", fontsize=7, clip_on=False)
         plt.colorbar(sc, label="1-sigma position (mm)")
         ax.set_aspect("equal")
         ax.set_xlabel("world x (m)")

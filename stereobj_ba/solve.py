@@ -551,7 +551,8 @@ def _joint(scene, meas0, recipe, init, tm, scales0=None, flagged0=None, reuse_fr
     noise = _noise_of(scene, meas, est, np.setdiff1d(used, state.flagged), recipe)
     reason = (f"Levenberg-Marquardt, {it} iterations, error {e0:.6g} -> {e1:.6g}" if rounds == 1 else
               f"Levenberg-Marquardt, {it} iterations in {rounds} rounds, first error {e0:.6g}, final error "
-              f"{e1:.6g} (not comparable: the final graph has the estimated sigmas and the flagged clicks out)")
+              f"{e1:.6g} (not comparable: the final graph has the estimated sigmas and the flagged clicks "
+              f"{'down-weighted' if out.enabled and out.action == 'downweighted' else 'out'})")
     if unsettled:
         reason += (f"; the click tests and noise estimates had not settled after {MAX_ROUNDS} rounds (the last "
                    f"fit's clicks were not tested again)")

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -84,6 +85,13 @@ def test_changed_inputs_keep_the_previous_solution(scene_dir, tmp_path):
     assert prev["summary"]["input_hash"] == first["summary"]["input_hash"]
     now = json.loads((d / "solution" / "solution.json").read_text())
     assert now["summary"]["input_hash"] != first["summary"]["input_hash"]
+    assert "in place of the one kept there before" not in r.output        # there was none
+    # changed once more: previous/ holds one solution, and the output says the first one went
+    (d / "annotations.jsonl").write_text("\n".join(ann[:-4]) + "\n")
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 0 and "in place of the one kept there before" in r.output, r.output
+    prev = json.loads((d / "solution" / "previous" / "solution.json").read_text())
+    assert prev["summary"]["input_hash"] == now["summary"]["input_hash"]
 
 
 def _two_solutions(scene_dir, tmp_path):
@@ -436,6 +444,13 @@ def test_graph_must_be_the_solve_recipe_when_the_summary_keeps_it(scene_dir, tmp
     other.write_text((_recipes_dir() / "default.toml").read_text().replace("click_px = 1.0", "click_px = 3.0"))
     r = CliRunner().invoke(main, ["covariance", str(d), "--graph", str(other)])
     assert r.exit_code == 2 and "not the recipe the solution was solved with" in r.output, r.output
+    assert f"--graph 'default' ({other}):" in r.output      # the copy keeps its name: the file tells them apart
+    r = CliRunner().invoke(main, ["solve", str(d), "--graph", str(other)])
+    assert r.exit_code == 0 and f"with recipe 'default' ({other}):" in r.output.splitlines()[0], r.output
+    r = CliRunner().invoke(main, ["covariance", str(d), "--graph", "default"])
+    assert r.exit_code == 2 and "--graph 'default': not the recipe" in r.output, r.output   # not graphs/default.toml
+    assert CliRunner().invoke(main, ["solve", str(d)]).output.startswith(f"solved {d / 'solution' / 'solution.json'} "
+                                                                         f"with recipe 'default': ")
     same = tmp_path / "same.toml"
     same.write_text((_recipes_dir() / "default.toml").read_text())
     assert CliRunner().invoke(main, ["covariance", str(d), "--graph", str(same)]).exit_code == 0
@@ -1121,3 +1136,22 @@ def test_a_static_cameras_missing_detections_file_is_named(scene_dir, tmp_path):
     r = CliRunner().invoke(main, ["solve", str(d)])
     assert r.exit_code == 2 and f"{d / 'detections' / 'static_1.jsonl'}: file not found" in r.output, r.output
     assert len(r.output.strip().splitlines()) == 1 and not (d / "solution").exists()
+
+
+def test_a_solve_short_of_convergence_is_noted_where_it_is_read(scene_dir, tmp_path):
+    """A solve that stops at optimizer.max_iterations exits 0 (its status says so), and covariance and
+    evaluate say, on stderr, that the solution they read is short of convergence; a converged one gets no
+    such note."""
+    from stereobj_ba.recipe import _recipes_dir
+    d = fresh(scene_dir, tmp_path)
+    short = tmp_path / "short.toml"
+    text = (_recipes_dir() / "default.toml").read_text()
+    assert "max_iterations = " in text
+    short.write_text(re.sub(r"max_iterations = \d+", "max_iterations = 1", text))
+    r = CliRunner().invoke(main, ["solve", str(d), "--graph", str(short)])
+    assert r.exit_code == 0 and ": max_iterations (" in r.output.splitlines()[0], r.output
+    r = CliRunner().invoke(main, ["covariance", str(d)])
+    assert r.exit_code == 0 and "short of convergence" in r.output, r.output
+    assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
+    r = CliRunner().invoke(main, ["covariance", str(d)])
+    assert r.exit_code == 0 and "short of convergence" not in r.output

@@ -961,6 +961,37 @@ def test_a_scene_without_rig_images_says_so(tmp_path):
     assert not (root / "detections" / "rig.jsonl").exists()
 
 
+def test_a_static_camera_without_images_says_so(tmp_path):
+    # it was passed over without a word (exit 0), and the solve then failed on the missing file
+    root, _ = make_image_scene(tmp_path / "s")                         # images of static_1 and the rig only
+    assert not (root / "images" / "static_2").exists()
+    s = D.detect_scene(root, workers=1, progress=False)
+    assert "static_2" not in s["cameras"] and not (root / "detections" / "static_2.jsonl").exists()
+    assert [n for n in s["notes"] if "static_2" in n] == [
+        "images/static_2/: no images and no --video: nothing detected for static camera 'static_2', and a scene "
+        "needs detections/static_2.jsonl to be solved"]
+    (root / "detections" / "static_2.jsonl").write_text("")            # detected before, by another tool say
+    s = D.detect_scene(root, workers=1, progress=False)
+    assert any("static_2.jsonl from before is kept" in n for n in s["notes"])
+
+
+def test_no_tag_of_the_scenes_family_names_the_family_found(tmp_path):
+    """Images of 36h11 tags under a scene.json saying tag25h9: no tag anywhere, and the note says which family
+    the images hold (exact codes only: tag16h5's decoder reads 36h11 tags as its own with corrected bits)."""
+    root, _ = make_image_scene(tmp_path / "s")
+    d = json.loads((root / "scene.json").read_text())
+    d["tag_family"] = "tag25h9"
+    (root / "scene.json").write_text(json.dumps(d))
+    s = D.detect_scene(root, workers=1, progress=False)
+    assert not any(c["tags_found"] for c in s["cameras"].values())
+    note = [n for n in s["notes"] if n.startswith("no tag25h9 tag found")]
+    assert len(note) == 1 and "tag36h11 tags are in" in note[0] and "tag16h5" not in note[0], note
+    d["tag_family"] = "tag36h11"                                       # the right family: no such note
+    (root / "scene.json").write_text(json.dumps(d))
+    s = D.detect_scene(root, workers=1, progress=False, resume=False)
+    assert not any("tag found in any" in n for n in s["notes"])
+
+
 def test_resume_reads_a_file_that_starts_with_a_bom(tmp_path):
     # the loaders accept a BOM; the resume reader raised JSONDecodeError (a traceback) on it
     root, _ = make_image_scene(tmp_path / "s")

@@ -55,6 +55,7 @@ def test_downweighting_is_a_recipe_choice(tmp_path_factory):
     r = sb.solve(scene, recipe)
     assert r.flags.clicks and all(c["action"] == "downweighted" for c in r.flags.clicks)
     assert sb.evaluate(scene, r.estimate, truth)["mean_keypoint_rmse_mm"] < 1.0
+    assert "the flagged clicks down-weighted)" in r.reason and "clicks out" not in r.reason   # it said "out"
 
 
 def test_symmetric_swaps_are_resolved_and_reported(tmp_path_factory, clean):

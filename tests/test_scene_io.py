@@ -400,6 +400,7 @@ SCENE_JSON_CASES = {
     "width-string": (_set(["cameras", "static_1", "width"], "1920"), "cameras.static_1.width", "integer"),
     "width-bool": (_set(["cameras", "static_1", "height"], True), "cameras.static_1.height", ""),
     "width-negative": (_set(["cameras", "right", "width"], -1280), "cameras.right.width", "positive"),
+    "height-zero": (_set(["cameras", "left", "height"], 0), "cameras.left.height", "positive"),
     "K-2x3": (_set(["cameras", "static_2", "K"], [[1000, 0, 960], [0, 1000, 540]]), "cameras.static_2.K", "shape"),
     "K-string": (_set(["cameras", "static_2", "K", 0, 0], "1000"), "cameras.static_2.K", ""),
     "K-skew": (_set(["cameras", "static_2", "K", 0, 1], 0.5), "cameras.static_2.K", ""),

@@ -102,7 +102,8 @@ def _check_extent(est) -> None:
 
 
 def write_solution(result, out: str | Path) -> dict:
-    """Write a SolveResult's files into ``out``; returns {"dir", "previous_kept", "covariance_kept"}
+    """Write a SolveResult's files into ``out``; returns {"dir", "previous_kept", "previous_replaced" (the
+    solution kept in previous/ before went), "covariance_kept"}
     (covariance.json is removed unless the solution is the one it describes, solved again).
 
     Every file's text is made before anything on disk changes (a result that cannot be written
@@ -149,6 +150,7 @@ def write_solution(result, out: str | Path) -> dict:
                     if (out / name).is_file():
                         _link_or_copy(out / name, backup / name)
                         backed.append(name)
+                had_previous = (out / "previous").is_dir()
                 moved = keep_previous(out, result.summary["input_hash"], undo)
                 stale_cov = out / "covariance.json"
                 cov_kept = stale_cov.exists() and not moved and _same_solution(out, texts)
@@ -177,7 +179,8 @@ def write_solution(result, out: str | Path) -> dict:
                     raise renamed_error(e, staging, out) from None
                 raise
         shutil.rmtree(staging, ignore_errors=True)
-    return {"dir": str(out), "previous_kept": moved, "covariance_kept": cov_kept}
+    return {"dir": str(out), "previous_kept": moved, "previous_replaced": moved and had_previous,
+            "covariance_kept": cov_kept}
 
 
 def _put_back(out: Path, backup: Path, backed: list, changed: list, undo: list) -> list[str]:

@@ -362,7 +362,7 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
         w = ctx.get(c, "width", int, p)
         h = ctx.get(c, "height", int, p)
         if w <= 0 or h <= 0:
-            raise ctx.error(f"{p}.width", f"image size must be positive, got {w}x{h}")
+            raise ctx.error(f"{p}.width" if w <= 0 else f"{p}.height", f"image size must be positive, got {w}x{h}")
         if max(w, h) > MAX_IMAGE_SIDE_PX:
             raise ctx.error(f"{p}.width" if w > MAX_IMAGE_SIDE_PX else f"{p}.height",
                             f"image size {w}x{h} is implausible (a side of at most {MAX_IMAGE_SIDE_PX:,} px)")
