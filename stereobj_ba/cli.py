@@ -793,7 +793,7 @@ def _staged_scene(out: Path, stale: list[str], fill) -> list:
               help="The images are linear light (raw machine-vision output), not sRGB: no linear-light re-fit.")
 @click.option("--thorough", is_flag=True,
               help="hybrid: run AprilTag 3 on the whole image at full resolution too (a superset of "
-                   "--detector apriltag3 by construction), ~2.2x slower on cluttered frames.")
+                   "--detector apriltag3 by construction), ~2.3x slower on cluttered frames.")
 @click.option("--graph", "graph", default="default", show_default=True,
               help="The recipe whose valid-frame rule the rig frames are counted by (as solve's --graph).")
 def detect(scene, detector, videos, fps, workers, no_resume, no_progress, linear_images, thorough, graph):

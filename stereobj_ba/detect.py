@@ -37,7 +37,7 @@ contract's pixel convention (the centre of the top-left pixel is (0, 0)):
   sRGB images (:func:`_refine_in_linear_light`).
   ``full_image_quad_decimate=1`` (``detect --thorough``) runs pass 1 at full
   resolution: a superset of AprilTag 3 alone by construction (the very same
-  corners for linear images), 2.2x slower on the rendered scan. Keeping the
+  corners for linear images), 2.3x slower on the rendered scan. Keeping the
   unconfirmed OpenCV tags (``keep_unverified=True``) added 4 true tags and no
   false one on the small-tag set below.
 
@@ -217,7 +217,7 @@ HYBRID_PARAMS = {
     # AprilTag 3's quad fitting at full resolution costs ~75 of its ~95 ms; decimated by 2 it takes
     # ~22 ms and loses the small and blurred tags, which OpenCV's candidates (decoded ones, and
     # rejected quads re-tried below) bring back. 1 / 0 (`detect --thorough`): the old default, a
-    # superset of AprilTag 3 alone by construction, ~2.2x slower. Figures: see the module docstring.
+    # superset of AprilTag 3 alone by construction, ~2.3x slower. Figures: see the module docstring.
     "full_image_quad_decimate": 2.0,
     "full_image_quad_sigma": 0.0,
     # OpenCV's rejected candidate quads (found but not decoded) with a side in [min, max] px are
@@ -581,12 +581,12 @@ def _verify_rejected(grey, quads: list[np.ndarray], found: list[TagDetection], f
         fr = np.array([0.5 * d.longest_side_px for d in found])
         keep = ~np.any(np.linalg.norm(ctr[:, None] - fc[None], axis=2) < fr[None], axis=1)
         Q, side, ctr = Q[keep], side[keep], ctr[keep]
-    # one quad per place (OpenCV reports the same quad at several thresholds): the first of each
-    close = np.linalg.norm(ctr[:, None] - ctr[None], axis=2) < 0.5 * side[:, None]    # [i, j]: j is i's place
-    taken = np.zeros(len(Q), bool)
+    # one quad per place (OpenCV reports the same quad at several thresholds): the first of each (against the
+    # quads kept so far only: a matrix of all pairs took 1.4 GB for the 5,460 quads of a 4K texture)
+    todo: list[int] = []
     for i in range(len(Q)):
-        taken[i] = not close[i, taken].any()
-    todo = list(np.flatnonzero(taken))
+        if not todo or not np.any(np.hypot(*(ctr[todo] - ctr[i]).T) < 0.5 * side[i]):
+            todo.append(i)
     new: list[TagDetection] = []
     for s in scales:
         if not todo:
@@ -1902,24 +1902,44 @@ def detect_scene(scene_dir, *, detector: str = DEFAULT, workers: int | None = No
                 (root / "detections").rmdir()     # only if empty
 
 
-def _no_tags_note(streams, family: str, n_read: int) -> str:
-    """What to say when no image held a tag: the family scene.json names, or another one found on a few of
-    the images (AprilTag 3 reads every family this module knows)."""
-    files = [p for st in streams for src in st.sources for p in list(src.files.values())[:2]][:4]
-    others = {}
+def _no_tags_note(root: Path, spec, streams, n_read: int) -> str | None:
+    """The note when no detections file of the scene holds a tag (earlier rows included) after a run that
+    read images: the family scene.json names, or another one found in a few of the images listed (AprilTag 3
+    reads every family this module knows). None if some file holds a tag."""
+    from .io.scene_io import load_rig_detections, load_static_detections
+    listed = {}                                    # stream name -> frames its detections file lists
+    for name in list(spec.static_cameras) + ["rig"]:
+        path = root / "detections" / f"{name}.jsonl"
+        if not path.exists():
+            continue
+        det = (load_rig_detections if name == "rig" else load_static_detections)(path)
+        if len(det.tag):
+            return None
+        listed[name] = set(det.frame_numbers.tolist())
+    files = []
+    for st in streams:
+        for src in st.sources:
+            files += [src.files[f] for f in sorted(set(src.files) & listed.get(st.name, set()))[:2]]
+    files = files[:4]
+    others, hit, checked = {}, {}, 0
     for p in files:
-        grey = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        try:
+            grey = _decode_grey(np.fromfile(p, np.uint8))
+        except (OSError, ValueError, cv2.error):   # (detect skipped it too: a header past OpenCV's pixel limit)
+            grey = None
         if grey is None:
             continue
+        checked += 1
         for fam in FAMILIES:
-            if fam != family:
+            if fam != spec.tag_family:
                 # exact codes only: a small family's decoder reads other families' bits as its own with
                 # corrected errors (tag16h5 found 30 such in a board image of 36h11 tags, none exact)
-                others[fam] = others.get(fam, 0) + sum(t.hamming == 0 for t in detect_tags(grey, fam,
-                                                                                           detector="apriltag3"))
-    found = [f"{n} {f}" for f, n in others.items() if n]
-    return (f"no {family} tag found in any of the {n_read} images read: "
-            + (f"{' and '.join(found)} tags are in {len(files)} of them; is scene.json's tag_family right?" if found
+                n = sum(t.hamming == 0 for t in detect_tags(grey, fam, detector="apriltag3"))
+                others[fam] = others.get(fam, 0) + n
+                hit[fam] = hit.get(fam, 0) + (n > 0)
+    found = [f"{others[f]} {f} tags in {hit[f]} of the {checked} images checked" for f in others if others[f]]
+    return (f"no {spec.tag_family} tag in any detections file ({n_read} images read now): "
+            + (f"{' and '.join(found)}; is scene.json's tag_family right?" if found
                else "is scene.json's tag_family right, and do the images show the board and markers?"))
 
 
@@ -1976,6 +1996,8 @@ def _detect_locked(root, spec, streams, detector, workers, progress, resume, par
         cams = summary["cameras"].values()
         n_read = sum(c.get("images_read", 0) for c in cams)
         if n_read and not any(c.get("tags_found", 0) for c in cams):
-            notes.append(_no_tags_note(streams, spec.tag_family, n_read))
+            note = _no_tags_note(root, spec, streams, n_read)
+            if note:
+                notes.append(note)
     summary["seconds"] = round(time.perf_counter() - t_start, 3)
     return summary

@@ -274,6 +274,11 @@ def _recipes_dir():
         return Path(__file__).resolve().parent.parent / "graphs"
 
 
+# the source of a recipe loaded by its name: no path (a relative "graphs/default.toml" had been taken for a file
+# of the current directory, the user's own copy say)
+SHIPPED_SOURCE = "<shipped>/"
+
+
 def shipped_recipes() -> list[str]:
     return sorted(p.name[:-5] for p in _recipes_dir().iterdir() if p.name.endswith(".toml"))
 
@@ -298,7 +303,7 @@ def load_recipe(name_or_path: str | Path = "default") -> GraphRecipe:
         if not res.is_file():
             raise RecipeError(f"no recipe named {s!r} (shipped: {', '.join(shipped_recipes())}; or give a .toml path)")
         text = res.read_text(encoding="utf-8")
-        source = f"graphs/{s}.toml"
+        source = f"{SHIPPED_SOURCE}{s}.toml"
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -384,18 +389,18 @@ def recipe_to_dict(recipe: GraphRecipe) -> dict:
 
 def recipe_source(recipe: GraphRecipe) -> str | None:
     """The file a recipe was read from (absolute), if there is one; None for one made in code or shipped
-    in an installed package. Informational: later commands rebuild the summary's ``recipe_settings``."""
+    (loaded by its name). Informational: later commands rebuild the summary's ``recipe_settings``."""
     src = str(recipe.source)
-    return str(Path(src).resolve()) if src and Path(src).is_file() else None
+    if not src or src.startswith(SHIPPED_SOURCE):
+        return None
+    return str(Path(src).resolve()) if Path(src).is_file() else None
 
 
 def describe(name: str, source: str | None) -> str:
-    """How to name a recipe to the user: 'default' for a shipped one, 'name' (PATH) for one from a file
-    (its name is the TOML's ``name`` key, which a copy of a shipped recipe keeps)."""
+    """How to name a recipe to the user: 'default' for a shipped one (or one made in code), 'name' (PATH)
+    for one from a file (its name is the TOML's ``name`` key, which a copy of a shipped recipe keeps)."""
     src = str(source or "")
-    shipped = not src or src == f"graphs/{name}.toml" or (
-        name in shipped_recipes() and Path(src).resolve() == (_recipes_dir() / f"{name}.toml").resolve())
-    return f"'{name}'" if shipped else f"'{name}' ({src})"
+    return f"'{name}'" if not src or src.startswith(SHIPPED_SOURCE) else f"'{name}' ({src})"
 
 
 def solved_recipe(solution, joint: bool = True) -> GraphRecipe:

@@ -1155,3 +1155,26 @@ def test_a_solve_short_of_convergence_is_noted_where_it_is_read(scene_dir, tmp_p
     assert CliRunner().invoke(main, ["solve", str(d)]).exit_code == 0
     r = CliRunner().invoke(main, ["covariance", str(d)])
     assert r.exit_code == 0 and "short of convergence" not in r.output
+
+
+def test_a_shipped_recipe_is_not_taken_for_a_file_of_the_current_directory(scene_dir, tmp_path, monkeypatch):
+    """A recipe loaded by its name had the source "graphs/default.toml", which a directory holding its own
+    graphs/default.toml (a source checkout, a user's modified copy) resolved to that file: the solve then
+    printed and recorded the user's file as the recipe used."""
+    from stereobj_ba.recipe import _recipes_dir
+    d = fresh(scene_dir, tmp_path)
+    work = tmp_path / "work"
+    (work / "graphs").mkdir(parents=True)
+    (work / "graphs" / "default.toml").write_text(
+        (_recipes_dir() / "default.toml").read_text().replace("click_px = 1.0", "click_px = 3.0"))
+    monkeypatch.chdir(work)
+    r = CliRunner().invoke(main, ["solve", str(d)])
+    assert r.exit_code == 0 and " with recipe 'default': " in r.output.splitlines()[0], r.output
+    summary = json.loads((d / "solution" / "solution.json").read_text())["summary"]
+    assert summary["recipe_source"] is None and summary["recipe_settings"]["noise"]["click_px"] == 1.0
+    r = CliRunner().invoke(main, ["covariance", str(d), "--graph", "graphs/default.toml"])
+    assert r.exit_code == 2 and "--graph 'default' (graphs/default.toml): not the recipe" in r.output, r.output
+    r = CliRunner().invoke(main, ["solve", str(d), "--graph", "graphs/default.toml"])
+    mine = str((work / "graphs" / "default.toml").resolve())
+    assert r.exit_code == 0 and f" with recipe 'default' ({mine}): " in r.output.splitlines()[0], r.output
+    assert json.loads((d / "solution" / "solution.json").read_text())["summary"]["recipe_source"] == mine

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -208,6 +209,50 @@ def test_vectorised_geometry_helpers_agree_with_their_definitions():
         assert box == (max(round(ctr[0]) - half, 0), max(round(ctr[1]) - half, 0),
                        min(round(ctr[0]) + half + 1, 55), min(round(ctr[1]) + half + 1, 50), radius)
     assert D._crop_box((50, 55), dets[0], 1.4) == boxes[0]
+
+
+def test_rejected_quads_one_crop_a_place_and_one_detection_a_tag(monkeypatch):
+    """OpenCV reports a quad at several thresholds: copies of one quad at one place are tried once (one crop
+    a place, so the canvas holds 2 crops for 2 tags), and a quad beside a tag already found in the same pass
+    (its crop holds that tag too) adds no second detection of it."""
+    tags = [(7, D.square_homography((60.0, 60.0), 24.0, 0.2)), (8, D.square_homography((180.0, 70.0), 22.0, -0.3))]
+    img = D.render_tags((140, 260), tags, blur_px=0.5, noise_std=1.0, rng=np.random.default_rng(5), encoding="linear")
+    truth = {i: D.homography_corners(H) for i, H in tags}
+    pa = tuple(sorted(D.APRILTAG3_PARAMS.items()))
+    crops = []
+    real = D._detect_on_canvas
+    monkeypatch.setattr(D, "_detect_on_canvas", lambda c, *a, **k: crops.append(len(c)) or real(c, *a, **k))
+    quads = [truth[7], truth[7] + 0.7, truth[8], truth[8] - [0.5, 0.3], truth[7] + [0.2, -0.4]]
+    new = D._verify_rejected(img, quads, [], "tag36h11", pa, 10.0, 60.0, (1,))
+    assert crops == [2] and sorted(d.id for d in new) == [7, 8]
+    crops.clear()
+    beside = truth[7] + [0.6 * 24.0, 0.0]            # not the same place (centres 14 px apart), its crop holds tag 7
+    new = D._verify_rejected(img, [truth[7], beside], [], "tag36h11", pa, 10.0, 60.0, (1,))
+    assert crops == [2] and [d.id for d in new] == [7]
+
+
+def test_opencv_candidates_are_verified_once_each(monkeypatch):
+    """An OpenCV-decoded candidate that the whole-image pass already found is not verified again, and two
+    candidates of one tag are verified once: one detection a tag."""
+    tags = [(3, D.square_homography((70.0, 60.0), 40.0, 0.1)), (4, D.square_homography((200.0, 70.0), 13.0, 0.3))]
+    img = D.render_tags((140, 280), tags, blur_px=0.6, noise_std=1.0, rng=np.random.default_rng(6), encoding="linear")
+    truth = {i: D.homography_corners(H) for i, H in tags}
+    whole = D._detect_apriltag3(img, "tag36h11", tuple(sorted({**D.APRILTAG3_PARAMS, "quad_decimate": 2.0}.items())))
+    assert [d.id for d in whole] == [3]              # the small tag is lost by the decimated pass
+    cands = [D.TagDetection(3, truth[3], "opencv"), D.TagDetection(4, truth[4], "opencv"),
+             D.TagDetection(4, truth[4] + 0.4, "opencv")]
+    monkeypatch.setattr(D, "_opencv_candidates", lambda *a: (cands, []))
+    calls = []
+    real = D._verify_on_crop
+    monkeypatch.setattr(D, "_verify_on_crop", lambda g, cand, *a: calls.append(cand.id) or real(g, cand, *a))
+    out = D.detect_tags(img, linear_refine=False)
+    assert calls == [4] and sorted(d.id for d in out) == [3, 4]
+    # a candidate of tag 4 off its place (7.8 px, over half its side): verified too, and its crop finds the
+    # tag already added, which is not added twice
+    cands[2] = D.TagDetection(4, truth[4] + [0.6 * 13.0, 0.0], "opencv")
+    calls.clear()
+    out = D.detect_tags(img, linear_refine=False)
+    assert calls == [4, 4] and sorted(d.id for d in out) == [3, 4]
 
 
 def test_rejected_quads_are_retried_on_crops_and_mapped_back():
@@ -984,12 +1029,29 @@ def test_no_tag_of_the_scenes_family_names_the_family_found(tmp_path):
     (root / "scene.json").write_text(json.dumps(d))
     s = D.detect_scene(root, workers=1, progress=False)
     assert not any(c["tags_found"] for c in s["cameras"].values())
-    note = [n for n in s["notes"] if n.startswith("no tag25h9 tag found")]
-    assert len(note) == 1 and "tag36h11 tags are in" in note[0] and "tag16h5" not in note[0], note
+    note = [n for n in s["notes"] if n.startswith("no tag25h9 tag in any detections file")]
+    assert len(note) == 1 and re.search(r"\d+ tag36h11 tags in [1-4] of the 4 images checked", note[0]), note
+    assert "tag16h5" not in note[0]
     d["tag_family"] = "tag36h11"                                       # the right family: no such note
     (root / "scene.json").write_text(json.dumps(d))
     s = D.detect_scene(root, workers=1, progress=False, resume=False)
-    assert not any("tag found in any" in n for n in s["notes"])
+    assert not any("tag in any detections file" in n for n in s["notes"])
+    # a resume that reads only tagless new frames, in a scene whose files hold tags: no note either
+    blank = np.full((240, 320), 200, np.uint8)
+    for view in ("left", "right"):
+        cv2.imwrite(str(root / "images" / "rig" / view / "000077.png"), blank)
+    s = D.detect_scene(root, workers=1, progress=False)
+    assert s["cameras"]["rig"]["images_read"] == 2 and s["cameras"]["rig"]["tags_found"] == 0
+    assert not any("tag in any detections file" in n for n in s["notes"])
+    # an image the note cannot decode (a PNG header past OpenCV's pixel limit) is passed over, not a traceback
+    d["tag_family"] = "tag25h9"
+    (root / "scene.json").write_text(json.dumps(d))
+    bomb = root / "images" / "static_1" / "000000.png"
+    data = bytearray(bomb.read_bytes())
+    data[16:24] = (50000).to_bytes(4, "big") * 2                        # IHDR width, height
+    bomb.write_bytes(bytes(data))
+    s = D.detect_scene(root, workers=1, progress=False, resume=False)
+    assert any(n.startswith("no tag25h9 tag in any detections file") for n in s["notes"])
 
 
 def test_resume_reads_a_file_that_starts_with_a_bom(tmp_path):

@@ -24,7 +24,7 @@ def test_default_recipe():
     r = load_recipe()
     assert r == load_recipe("default")
     assert isinstance(r, GraphRecipe)
-    assert r.name == "default" and r.mode == "joint" and r.source == "graphs/default.toml"
+    assert r.name == "default" and r.mode == "joint" and r.source == "<shipped>/default.toml"
     assert r.robust["clicks"].name == "huber" and r.robust["clicks"].k == 1.345
     assert r.robust["static_corners"].name == "none"
     assert r.robust["rig_corners"].name == "cauchy" and r.robust["rig_corners"].k == 4.0

@@ -150,7 +150,7 @@ def write_solution(result, out: str | Path) -> dict:
                     if (out / name).is_file():
                         _link_or_copy(out / name, backup / name)
                         backed.append(name)
-                had_previous = (out / "previous").is_dir()
+                had_previous = (out / "previous" / "solution.json").is_file()
                 moved = keep_previous(out, result.summary["input_hash"], undo)
                 stale_cov = out / "covariance.json"
                 cov_kept = stale_cov.exists() and not moved and _same_solution(out, texts)
