@@ -17,6 +17,18 @@ import numpy as np
 import pytest
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _ctrl_c_delivered_as_from_a_terminal():
+    """The Ctrl-C tests need SIGINT delivered as a terminal delivers it. A suite started in the background
+    of a non-interactive shell (``nohup bash run.sh &``) inherits it ignored, and so does every subprocess
+    it starts: three Ctrl-C tests then failed, with nothing wrong in the code. Python's own handler is set
+    for the session in that case (a subprocess then starts with the default disposition, as from a shell)."""
+    import signal
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+
+
 def _eye(t=(0.0, 0.0, 0.0)):
     return [[1.0, 0.0, 0.0, t[0]], [0.0, 1.0, 0.0, t[1]], [0.0, 0.0, 1.0, t[2]], [0.0, 0.0, 0.0, 1.0]]
 
