@@ -322,8 +322,8 @@ def _sides(corners: np.ndarray) -> np.ndarray:
 
 
 def _overlaps(dets: list[TagDetection], others: list[TagDetection], same_id: bool = True) -> np.ndarray:
-    """Per detection of ``dets``, whether one of ``others`` is the same tag (:func:`_same_tag`; with
-    ``same_id=False`` whatever its id: centres closer than half the longer one's longest side)."""
+    """Per detection of ``dets``, whether one of ``others`` is the same tag: the same id, and centres closer
+    than half the longer one's longest side (``same_id=False``: whatever its id)."""
     if not dets or not others:
         return np.zeros(len(dets), bool)
     c1, c2 = np.array([d.center for d in dets]), np.array([d.center for d in others])
@@ -472,10 +472,6 @@ def _opencv_candidates(grey, family, cv) -> tuple[list[TagDetection], list[np.nd
     return [TagDetection(int(i), np.asarray(c, float).reshape(4, 2), "opencv") for c, i in zip(corners, ids.ravel())], quads
 
 
-def _same_tag(a: TagDetection, b: TagDetection) -> bool:
-    return a.id == b.id and np.linalg.norm(a.center - b.center) < 0.5 * max(a.longest_side_px, b.longest_side_px)
-
-
 def _crop_box(grey_shape, det_or_quad, margin: float) -> tuple[int, int, int, int, float]:
     """(x0, y0, x1, y1, radius): a square window of ``margin`` x the corner radius (+4 px) around a quad."""
     return _crop_boxes(grey_shape, [det_or_quad], margin)[0]
@@ -620,7 +616,7 @@ def _refine_in_linear_light(grey, dets: list[TagDetection], family, pa, lut=SRGB
     """
     if not dets:
         return dets
-    boxes = [_crop_box(grey.shape, d, 1.6) for d in dets]
+    boxes = _crop_boxes(grey.shape, dets, 1.6)
     per = _detect_on_canvas([grey[y0:y1, x0:x1] if lut is None else lut[grey[y0:y1, x0:x1]] for x0, y0, x1, y1, _ in boxes],
                            [b[:2] for b in boxes], family, pa, "apriltag3")
     out = []

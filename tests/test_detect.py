@@ -180,6 +180,11 @@ def test_hybrid_keeps_every_apriltag3_tag_and_its_corners():
     assert all(h.backend in ("apriltag3", "apriltag3-crop") for h in hyb + thorough)
 
 
+def _same_tag(a: D.TagDetection, b: D.TagDetection) -> bool:
+    """One pair at a time, the rule detect._overlaps applies in arrays (the hybrid's, before it was vectorised)."""
+    return a.id == b.id and np.linalg.norm(a.center - b.center) < 0.5 * max(a.longest_side_px, b.longest_side_px)
+
+
 def test_vectorised_geometry_helpers_agree_with_their_definitions():
     """_overlaps, _crop_boxes and the cached sides and centre give what _same_tag, one _crop_box at a time and
     the corners themselves give (the hybrid's candidate bookkeeping runs on them)."""
@@ -187,7 +192,7 @@ def test_vectorised_geometry_helpers_agree_with_their_definitions():
     dets = [D.TagDetection(int(rng.integers(0, 3)), rng.uniform(0, 60, 2) + rng.uniform(-12, 12, (4, 2)))
             for _ in range(40)]
     a, b = dets[:25], dets[25:]
-    want = np.array([any(D._same_tag(x, y) for y in b) for x in a])
+    want = np.array([any(_same_tag(x, y) for y in b) for x in a])
     assert want.any() and not want.all()
     np.testing.assert_array_equal(D._overlaps(a, b), want)
     near = np.array([any(np.linalg.norm(x.center - y.center) < 0.5 * max(x.longest_side_px, y.longest_side_px)
